@@ -1,0 +1,92 @@
+"""The two backend interfaces every stage implementation plugs into.
+
+Images are RGB ``uint8`` arrays of shape (H, W, 3). Legend: N images, D descriptor
+dimension, K candidate references.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+
+class GlobalEmbedder(ABC):
+    """Stage one: one L2-normalised global vector per image.
+
+    Implementations with parts learned from the catalog (codebooks, PCA) fit them
+    in ``fit``; deep backends ignore it. ``save``/``load`` move those parts, and
+    any config, in and out of an index bundle directory.
+    """
+
+    backend_id: ClassVar[str]
+
+    @property
+    @abstractmethod
+    def dim(self) -> int:
+        """D, the length of each embedding."""
+
+    def fit(self, images: Sequence[np.ndarray]) -> None:
+        """Learn catalog-specific parts from the reference images (default: nothing to learn)."""
+
+    @abstractmethod
+    def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """Embed N images: returns (N, D) float32, each row of unit length."""
+
+    def fuse_views(self, view_embeddings: np.ndarray) -> np.ndarray:
+        """Combine the (S, D) embeddings of one query's views into one (D,) unit vector."""
+        fused = view_embeddings.mean(axis=0)
+        return (fused / max(float(np.linalg.norm(fused)), 1e-12)).astype(np.float32)
+
+    @abstractmethod
+    def config(self) -> dict[str, Any]:
+        """JSON-serialisable settings recorded in the bundle manifest (checkpoint checksums included)."""
+
+    @abstractmethod
+    def save(self, directory: Path) -> list[str]:
+        """Write the learned parts into ``directory``; returns the file names written."""
+
+    @classmethod
+    @abstractmethod
+    def load(cls, directory: Path, config: dict[str, Any]) -> GlobalEmbedder:
+        """Rebuild the embedder from a bundle directory and its recorded config."""
+
+
+@dataclass
+class ReferenceData:
+    """What the scorer gets for one catalog reference.
+
+    ``arrays`` holds what ``GeometricScorer.precompute_reference`` stored at index
+    time; ``load_image`` fetches the reference pixels from the bundle when a
+    backend needs them.
+    """
+
+    reference_id: int
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    load_image: Callable[[], np.ndarray] | None = None
+
+
+class GeometricScorer(ABC):
+    """Stage two: a match score in [0, 1] for each query/reference pair."""
+
+    backend_id: ClassVar[str]
+
+    @abstractmethod
+    def precompute_reference(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-reference data the indexer stores so a query pays only for itself ({} if none)."""
+
+    @abstractmethod
+    def prepare_query(self, image: np.ndarray) -> Any:
+        """Work done once per query view (keypoints, preprocessing), reused for all K pairs."""
+
+    @abstractmethod
+    def score(self, query: Any, references: Sequence[ReferenceData]) -> np.ndarray:
+        """Score one prepared query view against K references: (K,) float32 in [0, 1]."""
+
+    @abstractmethod
+    def config(self) -> dict[str, Any]:
+        """JSON-serialisable settings recorded in the bundle manifest."""

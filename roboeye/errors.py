@@ -1,0 +1,29 @@
+"""Domain errors. Services map them to gRPC status codes in one place (services/common/status.py)."""
+
+
+class RoboEyeError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class InvalidInputError(RoboEyeError):
+    """The caller sent something we cannot accept (maps to INVALID_ARGUMENT)."""
+
+
+class OverloadedError(RoboEyeError):
+    """Too much work queued; the caller should retry later (maps to RESOURCE_EXHAUSTED)."""
+
+
+class UnavailableError(RoboEyeError):
+    """No catalog loaded, shutting down, or a dependency is down (maps to UNAVAILABLE)."""
+
+
+class CatalogMismatchError(RoboEyeError):
+    """Two parts disagree on the catalog version (maps to FAILED_PRECONDITION)."""
+
+
+class BundleError(RoboEyeError):
+    """An index bundle is missing, incomplete, corrupt or built by another backend."""
+
+
+class CheckpointError(RoboEyeError):
+    """A model checkpoint is missing keys, has unexpected keys or mismatched shapes."""
