@@ -27,3 +27,11 @@ class BundleError(RoboEyeError):
 
 class CheckpointError(RoboEyeError):
     """A model checkpoint is missing keys, has unexpected keys or mismatched shapes."""
+
+
+class RerankFailedError(RoboEyeError):
+    """Stage two could not answer; embed-gate falls back to the 2D ranking with ``reason`` as the cause."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason  # e.g. "reranker_unavailable", "deadline", "catalog_mismatch"

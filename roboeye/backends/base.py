@@ -30,7 +30,7 @@ class GlobalEmbedder(ABC):
     def dim(self) -> int:
         """D, the length of each embedding."""
 
-    def fit(self, images: Sequence[np.ndarray]) -> None:
+    def fit(self, images: Sequence[np.ndarray]) -> None:  # noqa: B027 (optional hook, not abstract)
         """Learn catalog-specific parts from the reference images (default: nothing to learn)."""
 
     @abstractmethod
@@ -41,6 +41,11 @@ class GlobalEmbedder(ABC):
         """Combine the (S, D) embeddings of one query's views into one (D,) unit vector."""
         fused = view_embeddings.mean(axis=0)
         return (fused / max(float(np.linalg.norm(fused)), 1e-12)).astype(np.float32)
+
+    @classmethod
+    @abstractmethod
+    def from_config(cls, config: dict[str, Any]) -> GlobalEmbedder:
+        """Build an unfitted embedder from settings (what ``config()`` returns, or a subset of it)."""
 
     @abstractmethod
     def config(self) -> dict[str, Any]:
@@ -86,6 +91,11 @@ class GeometricScorer(ABC):
     @abstractmethod
     def score(self, query: Any, references: Sequence[ReferenceData]) -> np.ndarray:
         """Score one prepared query view against K references: (K,) float32 in [0, 1]."""
+
+    @classmethod
+    @abstractmethod
+    def from_config(cls, config: dict[str, Any]) -> GeometricScorer:
+        """Build a scorer from settings (what ``config()`` returns, or a subset of it)."""
 
     @abstractmethod
     def config(self) -> dict[str, Any]:

@@ -1,0 +1,1 @@
+"""Offline jobs: build and publish index bundles, train the gate, evaluate."""

@@ -1,0 +1,73 @@
+"""The CSV inputs of the offline jobs.
+
+Catalog: ``item_id,image`` (one row per reference image). Queries:
+``query_id,item_id,image`` (rows sharing a query_id are the views of one query,
+in order). Image paths are relative to the CSV's folder (absolute paths work too).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class CatalogRow:
+    item_id: str
+    image: Path
+
+
+@dataclass
+class LabelledQuery:
+    query_id: str
+    item_id: str
+    images: list[Path] = field(default_factory=list)
+    container_id: str = ""
+
+
+def _rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
+    try:
+        with open(path, newline="") as handle:
+            reader = csv.DictReader(handle)
+            missing = [c for c in required if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{path}: header lacks column(s) {missing}; expected {','.join(required)}")
+            rows = list(reader)
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from None
+    for line, row in enumerate(rows, start=2):
+        empty = [c for c in required if not (row.get(c) or "").strip()]
+        if empty:
+            raise ValueError(f"{path}:{line}: empty {', '.join(empty)}")
+    if not rows:
+        raise ValueError(f"{path} has a header but no rows")
+    return rows
+
+
+def read_catalog_csv(path: Path) -> list[CatalogRow]:
+    base = path.parent
+    return [
+        CatalogRow(r["item_id"].strip(), base / r["image"].strip()) for r in _rows(path, ("item_id", "image"))
+    ]
+
+
+def read_queries_csv(path: Path) -> list[LabelledQuery]:
+    base = path.parent
+    queries: dict[str, LabelledQuery] = {}
+    for line, row in enumerate(_rows(path, ("query_id", "item_id", "image")), start=2):
+        qid, item = row["query_id"].strip(), row["item_id"].strip()
+        query = queries.setdefault(
+            qid, LabelledQuery(qid, item, container_id=(row.get("container_id") or "").strip())
+        )
+        if query.item_id != item:
+            raise ValueError(f"{path}:{line}: query {qid} has rows for items {query.item_id!r} and {item!r}")
+        query.images.append(base / row["image"].strip())
+    return list(queries.values())
+
+
+def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        writer.writerows(rows)

@@ -1,0 +1,41 @@
+"""SIFT keypoints and RootSIFT descriptors, shared by the default 2D descriptor and the default verifier."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from roboeye.images import resize_long_side
+
+
+@dataclass(frozen=True)
+class SiftSettings:
+    long_side: int = 480  # images are resized to this long side before detection
+    max_keypoints: int = 1000
+    contrast_threshold: float = 0.02  # below OpenCV's 0.04: packaging is low-contrast print
+
+
+def detect_sift(rgb: np.ndarray, settings: SiftSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Detect SIFT on a resized grey image.
+
+    Returns keypoints (N, 2) float32 as (x, y) in the resized frame and raw SIFT
+    descriptors (N, 128) uint8 (OpenCV's values are integers in [0, 255]).
+    """
+    grey = cv2.cvtColor(resize_long_side(rgb, settings.long_side), cv2.COLOR_RGB2GRAY)
+    sift = cv2.SIFT_create(nfeatures=settings.max_keypoints, contrastThreshold=settings.contrast_threshold)
+    keypoints, descriptors = sift.detectAndCompute(grey, None)
+    if descriptors is None or not keypoints:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
+    points = np.array([kp.pt for kp in keypoints], dtype=np.float32)  # (N, 2)
+    return points[: settings.max_keypoints], np.clip(descriptors, 0, 255).astype(np.uint8)[
+        : settings.max_keypoints
+    ]
+
+
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelovic and Zisserman 2012): L1-normalise, then square root; rows have unit L2 norm."""
+    d = descriptors.astype(np.float32)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-7)
+    return np.sqrt(d)

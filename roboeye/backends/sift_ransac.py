@@ -1,0 +1,91 @@
+"""Default geometric backend: SIFT matches, Lowe's ratio test, MAGSAC++ homography inliers.
+
+The inlier count is turned into a match probability by a logistic curve; a
+chance alignment of unrelated images gives a handful of inliers, a true match
+tens to hundreds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from roboeye.backends.base import GeometricScorer, ReferenceData
+from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift
+
+
+@dataclass(frozen=True)
+class SiftRansacConfig:
+    sift: SiftSettings = SiftSettings()
+    ratio: float = 0.8  # Lowe's ratio test
+    min_matches: int = 8  # fewer tentative matches: score 0 without running RANSAC
+    reprojection_px: float = 6.0  # RANSAC threshold in the resized frame
+    # calibration: p = sigmoid((inliers - inlier_midpoint) / inlier_scale)
+    inlier_midpoint: float = 15.0
+    inlier_scale: float = 4.0
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> SiftRansacConfig:
+        values = dict(values)
+        values["sift"] = SiftSettings(**values.get("sift", {}))
+        return cls(**values)
+
+
+@dataclass
+class PreparedQuery:
+    points: np.ndarray  # (N, 2) float32
+    descriptors: np.ndarray  # (N, 128) float32 RootSIFT
+
+
+class SiftRansacScorer(GeometricScorer):
+    backend_id = "sift_ransac"
+
+    def __init__(self, config: SiftRansacConfig | None = None) -> None:
+        self.cfg = config or SiftRansacConfig()
+        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+
+    def precompute_reference(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        points, descriptors = detect_sift(image, self.cfg.sift)
+        return {"points": points, "descriptors": descriptors}
+
+    def prepare_query(self, image: np.ndarray) -> PreparedQuery:
+        points, descriptors = detect_sift(image, self.cfg.sift)
+        return PreparedQuery(points, root_sift(descriptors))
+
+    def inliers(self, query: PreparedQuery, reference: ReferenceData) -> tuple[int, np.ndarray]:
+        """Homography inliers between a query and one reference; also returns the (M, 4) inlier pairs."""
+        ref_points = reference.arrays["points"]
+        ref_descriptors = root_sift(reference.arrays["descriptors"])
+        none = np.zeros((0, 4), np.float32)
+        if len(query.descriptors) < 2 or len(ref_descriptors) < 2:
+            return 0, none
+        pairs = self._matcher.knnMatch(query.descriptors, ref_descriptors, k=2)
+        good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < self.cfg.ratio * n.distance]
+        if len(good) < self.cfg.min_matches:
+            return 0, none
+        src = query.points[[m.queryIdx for m in good]]
+        dst = ref_points[[m.trainIdx for m in good]]
+        _, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.cfg.reprojection_px)
+        if mask is None:
+            return 0, none
+        keep = mask.ravel().astype(bool)
+        return int(keep.sum()), np.hstack([src[keep], dst[keep]])
+
+    def probability(self, inliers: int) -> float:
+        return float(1.0 / (1.0 + np.exp(-(inliers - self.cfg.inlier_midpoint) / self.cfg.inlier_scale)))
+
+    def score(self, query: PreparedQuery, references: Sequence[ReferenceData]) -> np.ndarray:
+        return np.array(
+            [self.probability(self.inliers(query, ref)[0]) for ref in references], dtype=np.float32
+        )
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> SiftRansacScorer:
+        return cls(SiftRansacConfig.from_dict(config))
+
+    def config(self) -> dict[str, Any]:
+        return asdict(self.cfg)

@@ -1,0 +1,225 @@
+"""The ``roboeye`` command: offline jobs, services and clients. Each subcommand calls importable functions."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import random
+import sys
+from pathlib import Path
+
+from roboeye.errors import RoboEyeError
+
+
+def _cmd_index_build(args: argparse.Namespace) -> int:
+    from indexer.build import build_bundle
+    from roboeye.backends import embedder_class, scorer_class
+
+    embedder = embedder_class(args.embedder).from_config({})
+    scorer = scorer_class(args.scorer).from_config({})
+    build_bundle(args.catalog, args.out, embedder, scorer, args.pool_size, args.fusion_weight)
+    return 0
+
+
+def _sample(queries: list, limit: int | None, seed: int) -> list:
+    if limit is None or limit >= len(queries):
+        return queries
+    return sorted(random.Random(seed).sample(queries, limit), key=queries.index)
+
+
+def _cmd_gate_train(args: argparse.Namespace) -> int:
+    from indexer.csv_files import read_queries_csv
+    from indexer.evaluate import local_engine
+    from indexer.gate_train import train_and_publish
+    from roboeye.gate import GateTrainingConfig
+
+    queries = _sample(read_queries_csv(args.queries), args.max_queries, args.seed)
+    engine = local_engine(args.bundle)
+    train_and_publish(args.bundle, queries, engine.identify, GateTrainingConfig(seed=args.seed))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from indexer.csv_files import read_queries_csv
+    from indexer.evaluate import run_queries, summarise
+    from roboeye.identify import RerankPolicy
+
+    queries = _sample(read_queries_csv(args.queries), args.max_queries, args.seed)
+    if args.server:
+        from services.embed_gate.client import IdentifierClient
+
+        identify = IdentifierClient(args.server).identify
+    else:
+        from indexer.evaluate import local_engine
+
+        identify = local_engine(args.bundle).identify
+    summary = summarise(run_queries(identify, queries, RerankPolicy(args.policy)))
+    summary = {"policy": args.policy, **summary}
+    if not args.json:
+        for key, value in summary.items():
+            print(f"{key:>24}  {value:.4f}" if isinstance(value, float) else f"{key:>24}  {value}")
+    print(json.dumps(summary))
+    return 0
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from roboeye.identify import IdentifyRequest, RerankPolicy
+    from services.embed_gate.client import IdentifierClient
+
+    request = IdentifyRequest(
+        views=[p.read_bytes() for p in args.images],
+        candidate_item_ids=args.candidates or [],
+        top_k=args.top_k,
+        policy=RerankPolicy(args.policy),
+    )
+    answer = IdentifierClient(args.server).identify(request)
+    gate = "-" if answer.gate_probability is None else f"{answer.gate_probability:.3f}"
+    print(
+        f"catalog {answer.catalog_version}  reranked={answer.reranked}  gate={gate}  "
+        f"degraded={answer.degraded}{' (' + answer.degraded_reason + ')' if answer.degraded else ''}  "
+        f"total {answer.timings.total_seconds * 1000:.1f} ms"
+    )
+    print(f"{'rank':>4}  {'item':<28} {'score':>7} {'2D':>7} {'geo':>7} {'2D rank':>7}")
+    for rank, m in enumerate(answer.matches, start=1):
+        geo = "-" if m.geometric_score is None else f"{m.geometric_score:.3f}"
+        print(f"{rank:>4}  {m.item_id:<28} {m.score:>7.3f} {m.score_2d:>7.3f} {geo:>7} {m.rank_2d:>7}")
+    return 0
+
+
+def _cmd_serve_rerank(args: argparse.Namespace) -> int:
+    from services.geometric_rerank.server import serve
+
+    serve(args.bundle, args.port, host=args.host)
+    return 0
+
+
+def _cmd_serve_embed_gate(args: argparse.Namespace) -> int:
+    from services.embed_gate.server import serve
+
+    serve(args.bundle, args.port, args.reranker, host=args.host)
+    return 0
+
+
+def _cmd_demo_generate(args: argparse.Namespace) -> int:
+    from roboeye.demo import DemoConfig, generate_demo
+
+    counts = generate_demo(args.out, DemoConfig(items=args.items, seed=args.seed))
+    print(json.dumps(counts))
+    return 0
+
+
+def _cmd_protocol(args: argparse.Namespace) -> int:
+    from indexer.protocols import write_protocol
+
+    print(json.dumps(write_protocol(args.name, args.datasets, args.out)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="roboeye", description=__doc__)
+    parser.add_argument("--log-level", default="WARNING", help="Python logging level (DEBUG, INFO, ...)")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    index = commands.add_parser("index", help="catalog index bundles").add_subparsers(
+        dest="action", required=True
+    )
+    build = index.add_parser("build", help="embed a catalog into a new bundle version and publish it")
+    build.add_argument("--catalog", type=Path, required=True, help="CSV with header item_id,image")
+    build.add_argument("--out", type=Path, required=True, help="publish root (created if missing)")
+    build.add_argument("--embedder", default="rootsift_vlad", help="2D backend id")
+    build.add_argument("--scorer", default="sift_ransac", help="geometric backend id")
+    build.add_argument("--pool-size", type=int, default=16, help="K, the 2D candidates sent to re-ranking")
+    build.add_argument(
+        "--fusion-weight",
+        type=float,
+        default=0.5,
+        help="w in score = (1-w)*2D + w*geometric after re-ranking",
+    )
+    build.set_defaults(func=_cmd_index_build)
+
+    gate = commands.add_parser("gate", help="the re-ranking gate").add_subparsers(
+        dest="action", required=True
+    )
+    train = gate.add_parser(
+        "train", help="label queries by the MRR rule, train the gate, publish a new version"
+    )
+    train.add_argument("--bundle", type=Path, required=True, help="bundle directory or publish root")
+    train.add_argument("--queries", type=Path, required=True, help="CSV with header query_id,item_id,image")
+    train.add_argument("--max-queries", type=int, help="use a seeded random sample of this many queries")
+    train.add_argument("--seed", type=int, default=0, help="seed for sampling and training")
+    train.set_defaults(func=_cmd_gate_train)
+
+    evaluate = commands.add_parser("eval", help="Recall@k, MRR, fire rate and latency of a policy")
+    evaluate.add_argument("--bundle", type=Path, help="bundle directory or publish root (in-process run)")
+    evaluate.add_argument("--server", help="HOST:PORT of a live Identifier instead of --bundle")
+    evaluate.add_argument(
+        "--queries", type=Path, required=True, help="CSV with header query_id,item_id,image"
+    )
+    evaluate.add_argument(
+        "--policy", choices=["never", "always", "auto"], default="auto", help="re-rank policy"
+    )
+    evaluate.add_argument(
+        "--max-queries", type=int, help="evaluate a seeded random sample of this many queries"
+    )
+    evaluate.add_argument("--seed", type=int, default=0, help="seed for sampling")
+    evaluate.add_argument("--json", action="store_true", help="print only the JSON summary line")
+    evaluate.set_defaults(func=_cmd_eval)
+
+    identify = commands.add_parser("identify", help="send images to a live Identifier and print the answer")
+    identify.add_argument("--server", required=True, help="HOST:PORT of the Identifier")
+    identify.add_argument("images", type=Path, nargs="+", help="1 to 3 views of one item")
+    identify.add_argument(
+        "--policy", choices=["never", "always", "auto"], default="auto", help="re-rank policy"
+    )
+    identify.add_argument("--top-k", type=int, default=5, help="how many items to return")
+    identify.add_argument("--candidates", nargs="*", help="restrict the search to these item ids")
+    identify.set_defaults(func=_cmd_identify)
+
+    serve = commands.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)
+    rerank = serve.add_parser("rerank", help="the geometric re-ranking service")
+    embed_gate = serve.add_parser("embed-gate", help="the identification service")
+    for sub in (rerank, embed_gate):
+        sub.add_argument("--bundle", type=Path, required=True, help="bundle directory or publish root")
+        sub.add_argument("--port", type=int, required=True, help="gRPC port (0 = any free port)")
+        sub.add_argument("--host", default="127.0.0.1", help="interface to bind")
+    embed_gate.add_argument("--reranker", required=True, help="HOST:PORT of the re-ranking service")
+    rerank.set_defaults(func=_cmd_serve_rerank)
+    embed_gate.set_defaults(func=_cmd_serve_embed_gate)
+
+    demo = commands.add_parser("demo", help="the synthetic demo catalog").add_subparsers(
+        dest="action", required=True
+    )
+    generate = demo.add_parser("generate", help="write a seeded synthetic catalog and labelled queries")
+    generate.add_argument("--out", type=Path, required=True, help="output folder")
+    generate.add_argument("--items", type=int, default=40, help="number of catalog items")
+    generate.add_argument("--seed", type=int, default=0, help="random seed")
+    generate.set_defaults(func=_cmd_demo_generate)
+
+    protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")
+    protocol.add_argument(
+        "name", choices=["grocery", "grocery_packages", "coil100", "eth80"], help="protocol"
+    )
+    protocol.add_argument("--datasets", type=Path, default=Path("../shared/datasets"), help="datasets folder")
+    protocol.add_argument("--out", type=Path, required=True, help="output folder for the CSVs")
+    protocol.set_defaults(func=_cmd_protocol)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    if args.command == "eval" and bool(args.bundle) == bool(args.server):
+        parser.error("eval needs exactly one of --bundle or --server")
+    try:
+        return args.func(args)
+    except (RoboEyeError, ValueError) as exc:
+        print(f"roboeye: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

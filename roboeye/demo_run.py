@@ -1,0 +1,165 @@
+"""``make run``: the whole system end to end on the demo catalog.
+
+Generate the demo catalog, build and publish its index, train the gate, start
+both services on loopback as separate processes, send the test queries through
+gRPC for each policy, print what happened, and stop the services.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from indexer.build import build_bundle
+from indexer.csv_files import read_queries_csv
+from indexer.evaluate import local_engine, run_queries, summarise
+from indexer.gate_train import train_and_publish
+from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.demo import DemoConfig, generate_demo
+from roboeye.gate import GateTrainingConfig
+from roboeye.identify import RerankPolicy
+from services.embed_gate.client import IdentifierClient
+
+SERVING_LINE = re.compile(r"serving .* on (\S+):(\d+)")
+
+
+class ServiceProcess:
+    """A service started as ``roboeye serve ...`` in its own process, port 0, port read from its output."""
+
+    def __init__(self, name: str, args: Sequence[str]) -> None:
+        self.name = name
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "roboeye.cli", "serve", *args, "--port", "0"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.target = self._read_target()
+
+    def _read_target(self) -> str:
+        assert self.process.stdout is not None
+        for line in self.process.stdout:
+            match = SERVING_LINE.search(line)
+            if match:
+                return f"{match.group(1)}:{match.group(2)}"
+        raise RuntimeError(f"{self.name} exited with code {self.process.wait()} before serving")
+
+    def wait_serving(self, timeout: float = 60.0) -> None:
+        with grpc.insecure_channel(self.target) as channel:
+            stub = health_pb2_grpc.HealthStub(channel)
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                try:
+                    status = stub.Check(health_pb2.HealthCheckRequest(), timeout=2).status
+                    if status == health_pb2.HealthCheckResponse.SERVING:
+                        return
+                except grpc.RpcError:
+                    pass
+                time.sleep(0.2)
+        raise TimeoutError(f"{self.name} at {self.target} did not become SERVING in {timeout} s")
+
+    def stop(self) -> int:
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            return self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait()
+
+
+def print_table(rows: list[dict]) -> None:
+    header = (
+        f"{'policy':<8} {'R@1':>6} {'R@2':>6} {'R@3':>6} {'MRR':>6} {'fire':>6} {'mean ms':>8} {'p95 ms':>8}"
+    )
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(
+            f"{r['policy']:<8} {r['recall@1']:>6.3f} {r['recall@2']:>6.3f} {r['recall@3']:>6.3f} "
+            f"{r['mrr']:>6.3f} "
+            f"{r['fire_rate']:>6.2f} {r['seconds_per_query'] * 1000:>8.1f} {r['p95_seconds'] * 1000:>8.1f}"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument(
+        "--workdir", type=Path, default=Path("demo"), help="where data and bundles are written"
+    )
+    parser.add_argument("--items", type=int, default=40, help="demo catalog size")
+    parser.add_argument("--seed", type=int, default=0, help="demo generator seed")
+    args = parser.parse_args(argv)
+
+    data, root = args.workdir / "data", args.workdir / "catalog"
+    shutil.rmtree(data, ignore_errors=True)
+    print(f"== 1. generating the demo catalog in {data}")
+    print("  ", generate_demo(data, DemoConfig(items=args.items, seed=args.seed)))
+    print(f"== 2. building and publishing its index under {root}")
+    build_bundle(
+        data / "catalog.csv",
+        root,
+        RootSiftVladEmbedder(),
+        SiftRansacScorer(),
+        progress=lambda m: print("  ", m),
+    )
+    print("== 3. training the gate on the demo training queries")
+    train_queries = read_queries_csv(data / "queries_train.csv")
+    train_and_publish(
+        root,
+        train_queries,
+        local_engine(root).identify,
+        GateTrainingConfig(),
+        progress=lambda m: print("  ", m),
+    )
+
+    print("== 4. starting both services on loopback")
+    reranker = ServiceProcess("rerank", ["rerank", "--bundle", str(root)])
+    services = [reranker]
+    try:
+        reranker.wait_serving()
+        embed_gate = ServiceProcess(
+            "embed-gate", ["embed-gate", "--bundle", str(root), "--reranker", reranker.target]
+        )
+        services.append(embed_gate)
+        embed_gate.wait_serving()
+        print(f"   rerank at {reranker.target}, embed-gate at {embed_gate.target}")
+        client = IdentifierClient(embed_gate.target)
+        info = client.catalog_info()
+        print(
+            f"   catalog {info.catalog_version}: {info.item_count} items, {info.reference_count} references, "
+            f"gate loaded: {info.gate_loaded}"
+        )
+
+        test_queries = read_queries_csv(data / "queries_test.csv")
+        print(f"== 5. identifying {len(test_queries)} test queries through gRPC, once per policy")
+        rows = []
+        for policy in (RerankPolicy.NEVER, RerankPolicy.ALWAYS, RerankPolicy.AUTO):
+            outcomes = run_queries(client.identify, test_queries, policy, top_k=5)
+            rows.append({"policy": policy.value, **summarise(outcomes)})
+        example = outcomes[0]
+        print(
+            f"   e.g. {example.query.query_id} (true {example.query.item_id}) -> "
+            + ", ".join(f"{m.item_id} {m.score:.2f}" for m in example.answer.matches[:3])
+        )
+        print()
+        print_table(rows)
+        print()
+        client.close()
+    finally:
+        print("== 6. stopping both services")
+        codes = {s.name: s.stop() for s in reversed(services)}
+        print("  ", ", ".join(f"{name} exited {code}" for name, code in codes.items()))
+    return 0 if all(code == 0 for code in codes.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Code both services share: error-to-status mapping, proto conversion, server plumbing."""

@@ -1,0 +1,31 @@
+"""A small Identifier client, as warehouse control software would use it."""
+
+from __future__ import annotations
+
+import grpc
+
+from roboeye.identify import Identification, IdentifyRequest
+from roboeye.v1 import roboeye_pb2 as pb
+from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common import convert
+from services.common.server import MESSAGE_OPTIONS
+
+
+class IdentifierClient:
+    def __init__(self, target: str, timeout: float = 10.0) -> None:
+        self.timeout = timeout
+        self.channel = grpc.insecure_channel(target, options=MESSAGE_OPTIONS)
+        self.stub = pb_grpc.IdentifierStub(self.channel)
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        grpc.channel_ready_future(self.channel).result(timeout=timeout)
+
+    def identify(self, request: IdentifyRequest) -> Identification:
+        response = self.stub.Identify(convert.to_proto_identify_request(request), timeout=self.timeout)
+        return convert.from_proto_identification(response)
+
+    def catalog_info(self) -> pb.CatalogInfoResponse:
+        return self.stub.CatalogInfo(pb.CatalogInfoRequest(), timeout=self.timeout)
+
+    def close(self) -> None:
+        self.channel.close()

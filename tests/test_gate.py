@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+import torch
+
+from roboeye.errors import BundleError
+from roboeye.gate import Gate, GateTrainingConfig, TrainedGate, mrr_label, reciprocal_rank, train_gate
+
+
+def test_gate_architecture_matches_the_paper():
+    gate = Gate(768)
+    shapes = {k: tuple(v.shape) for k, v in gate.state_dict().items()}
+    assert shapes == {
+        "norm.weight": (768,),
+        "norm.bias": (768,),
+        "classifier.0.weight": (64, 768),
+        "classifier.0.bias": (64,),
+        "classifier.2.weight": (2, 64),
+        "classifier.2.bias": (2,),
+    }
+    assert gate(torch.zeros(3, 768)).shape == (3, 2)
+
+
+@pytest.mark.parametrize(
+    "ranked, true, expected",
+    [(["a", "b", "c"], "a", 1.0), (["a", "b", "c"], "c", 1 / 3), (["a", "b"], "z", 0.0), ([], "a", 0.0)],
+)
+def test_reciprocal_rank(ranked, true, expected):
+    assert reciprocal_rank(ranked, true) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize(
+    "before, after, label",
+    [
+        (["b", "a"], ["a", "b"], 1),  # 1/2 -> 1: helps
+        (["a", "b"], ["b", "a"], 0),  # 1 -> 1/2: hurts
+        (["a", "b"], ["a", "b"], 0),  # unchanged: no gain
+        (["x", "y"], ["y", "x"], 0),  # true item absent in both
+        (["x", "y", "a"], ["x", "a", "y"], 1),  # 1/3 -> 1/2: any gain counts, not only at rank 1
+    ],
+)
+def test_mrr_label_rule(before, after, label):
+    assert mrr_label(before, after, "a") == label
+
+
+def test_training_separates_a_learnable_rule_and_round_trips(tmp_path):
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(300, 16)).astype(np.float32)
+    labels = (features[:, 0] > 0.8).astype(np.int64)  # a minority class, as re-rank gains are
+    gate = train_gate(features, labels, GateTrainingConfig(epochs=40))
+    probabilities = np.array([gate.probability(f) for f in features])
+    fire = probabilities >= gate.threshold
+    assert gate.stats["loss_last"] < gate.stats["loss_first"]
+    assert (fire & (labels == 1)).sum() / labels.sum() > 0.9  # the 4:1 weight favours recall
+    assert fire[labels == 0].mean() < 0.3
+    path = tmp_path / "gate.pt"
+    path.write_bytes(gate.to_bytes())
+    loaded = TrainedGate.load(path, expected_dim=16)
+    assert loaded.probability(features[0]) == pytest.approx(gate.probability(features[0]), abs=1e-6)
+    with pytest.raises(BundleError, match="takes 16-d input"):
+        TrainedGate.load(path, expected_dim=32)
+
+
+def test_training_refuses_mismatched_inputs():
+    with pytest.raises(ValueError, match="matching non-empty"):
+        train_gate(np.zeros((3, 4), np.float32), np.zeros(2, np.int64), GateTrainingConfig())

@@ -1,0 +1,76 @@
+import io
+import struct
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from roboeye.errors import InvalidInputError
+from roboeye.images import ImageLimits, decode_image, encode_image, read_header
+
+LIMITS = ImageLimits()
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose IHDR declares the given size, with no pixel data behind it."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = b"IHDR" + ihdr
+    header = (
+        b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(ihdr)) + chunk + struct.pack(">I", zlib.crc32(chunk))
+    )
+    return header + struct.pack(">I", 1 << 20) + b"IDAT"  # a pixel chunk announced, none sent
+
+
+def _image(fmt: str, size: tuple[int, int] = (64, 48), mode: str = "RGB") -> bytes:
+    buffer = io.BytesIO()
+    Image.new(mode, size, (10, 200, 30, 0)[: len(mode)]).save(buffer, format=fmt)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("fmt", ["JPEG", "PNG", "WEBP"])
+def test_decodes_allowed_formats_to_rgb(fmt):
+    rgb = decode_image(_image(fmt), LIMITS)
+    assert rgb.shape == (48, 64, 3) and rgb.dtype == np.uint8
+    assert abs(int(rgb[0, 0, 1]) - 200) < 8
+
+
+def test_transparency_is_composited_on_white():
+    rgb = decode_image(_image("PNG", mode="RGBA"), LIMITS)
+    assert rgb[0, 0].tolist() == [255, 255, 255]
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        (b"", "empty"),
+        (b"\x00" * 100, "not a JPEG, PNG or WebP"),
+        (_image("GIF"), "not a JPEG, PNG or WebP"),
+        (_image("BMP"), "not a JPEG, PNG or WebP"),
+        (_png_header(100_000, 100_000), "at most"),
+        (_png_header(9000, 100), "at most 8192 px"),
+        (_image("PNG", size=(8, 8)), "at least 16 px"),
+    ],
+)
+def test_rejected_inputs_name_the_problem(data, message):
+    with pytest.raises(InvalidInputError, match=message):
+        decode_image(data, LIMITS, "view 1")
+
+
+def test_oversized_payload_is_rejected_before_parsing():
+    with pytest.raises(InvalidInputError, match="bytes, at most 10 allowed"):
+        read_header(_image("PNG"), ImageLimits(max_bytes=10))
+
+
+@pytest.mark.parametrize("fmt", ["JPEG", "PNG", "WEBP"])
+def test_truncated_pixel_data_is_invalid_input(fmt):
+    rng = np.random.default_rng(0)
+    data = encode_image(rng.integers(0, 255, (200, 200, 3), dtype=np.uint8), fmt)
+    with pytest.raises(InvalidInputError, match="view 2"):
+        decode_image(data[: len(data) // 3], LIMITS, "view 2")
+
+
+def test_header_check_does_not_decode_pixels():
+    # A header declaring a huge image is refused although no pixel data follows.
+    with pytest.raises(InvalidInputError, match="pixels, at most"):
+        read_header(_png_header(100_000, 100_000), LIMITS)
