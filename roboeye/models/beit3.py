@@ -263,7 +263,8 @@ class Encoder(nn.Module):
         super().__init__()
         self.pos_offset = cfg.pos_offset
         self.embed_positions = nn.Embedding(cfg.pos_rows, cfg.embed_dim)
-        rates = torch.linspace(0, cfg.drop_path_rate, cfg.depth).tolist() if cfg.depth > 1 else [0.0]
+        # linear stochastic-depth schedule, computed in Python so construction works on the meta device
+        rates = [cfg.drop_path_rate * i / max(cfg.depth - 1, 1) for i in range(cfg.depth)]
         self.layers = nn.ModuleList(EncoderLayer(cfg, rate) for rate in rates)
         self.layer_norm = nn.LayerNorm(cfg.embed_dim, eps=cfg.layernorm_eps)
 
@@ -350,17 +351,22 @@ class Beit3Retrieval(nn.Module):
         return self.cfg.embed_dim
 
     def init_weights(self) -> None:
-        """Official-style init: trunc-normal(0.02) Linear/Conv weights, zero biases, unit LayerNorms."""
-        for m in self.modules():
-            if isinstance(m, nn.Linear | nn.Conv2d):
-                nn.init.trunc_normal_(m.weight, std=0.02, a=-0.02, b=0.02)
-                if m.bias is not None:
+        """Official-style init: trunc-normal(0.02) Linear/Conv weights, zero biases, unit LayerNorms.
+
+        The tower is initialised before the heads, so a seed gives the same tower whatever the pooling.
+        """
+        for part in (self.beit3, self.vision_head, self.fc_norm):
+            for m in part.modules() if part is not None else ():
+                if isinstance(m, nn.Linear | nn.Conv2d):
+                    nn.init.trunc_normal_(m.weight, std=0.02, a=-0.02, b=0.02)
+                    if m.bias is not None:
+                        nn.init.zeros_(m.bias)
+                elif isinstance(m, nn.LayerNorm):
+                    nn.init.ones_(m.weight)
                     nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.LayerNorm):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-        nn.init.zeros_(self.beit3.vision_embed.cls_token)
-        nn.init.normal_(self.beit3.encoder.embed_positions.weight)
+            if part is self.beit3:
+                nn.init.zeros_(self.beit3.vision_embed.cls_token)
+                nn.init.normal_(self.beit3.encoder.embed_positions.weight)
 
     def forward_features(self, images: torch.Tensor) -> torch.Tensor:
         """images (B, 3, H, W) normalised -> encoder_out (B, P, C)."""
@@ -634,5 +640,7 @@ def create_model(variant: str, seed: int | None = None, **overrides: Any) -> Bei
     if seed is None:
         return Beit3Retrieval(cfg)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return Beit3Retrieval(cfg)
+        model = Beit3Retrieval(cfg)
+        torch.manual_seed(seed)  # re-seed after construction so the tower does not depend on the heads
+        model.init_weights()
+    return model
