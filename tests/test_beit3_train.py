@@ -1,0 +1,132 @@
+"""Contrastive fine-tuning of the BEiT-3 embedder on CPU: falling loss, resume, recipe pieces."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from roboeye.backends.beit3_embedder import Beit3Embedder
+from roboeye.models.beit3 import create_model
+from roboeye.models.beit3_train import (
+    TrainConfig,
+    add_train_embedder_arguments,
+    clip_loss,
+    lr_at,
+    param_groups_lrd,
+    run_train_embedder,
+    train_embedder,
+)
+
+torch.set_num_threads(2)
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+COIL = SHARED / "datasets" / "coil100"
+needs_coil = pytest.mark.skipif(not (COIL / "manifest.csv").exists(), reason=f"coil100 not found at {COIL}")
+
+
+def _cfg(out: Path, **kw) -> TrainConfig:
+    # 4 coil100 objects: catalog = pose 0, queries = the 71 other poses; tiny seeded model at 32 px.
+    base = dict(
+        data_root=str(COIL),
+        max_objects=4,
+        augment=False,
+        variant="beit3_tiny_patch16_32",
+        drop_path=0.0,
+        epochs=1,
+        batch_size=4,
+        lr=1e-3,
+        warmup_epochs=0.1,
+        output_dir=str(out),
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _params(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, map_location="cpu", weights_only=True)["model"]
+
+
+@needs_coil
+def test_finetuning_loss_falls_and_checkpoint_loads_in_backend(tmp_path: Path) -> None:
+    result = train_embedder(_cfg(tmp_path, stop_after_steps=30), log=lambda _: None)
+    assert len(result.losses) == 30 and result.step == 30
+    first, last = np.mean(result.losses[:5]), np.mean(result.losses[-5:])
+    assert result.losses[0] > 1.2  # about log(4) for 4 items at the start
+    assert last < 0.7 * first, f"loss did not fall: first {first:.3f}, last {last:.3f}"
+    assert result.checkpoint == tmp_path / "last.pt" and result.checkpoint.exists()
+    assert not (tmp_path / "last.pt.tmp").exists()  # atomic write leaves no temp file
+    emb = Beit3Embedder(result.checkpoint, variant="beit3_tiny_patch16_32")
+    out = emb.embed([np.zeros((20, 30, 3), np.uint8)])
+    assert out.shape == (1, 64)
+
+
+@needs_coil
+def test_finetuning_resumes_exactly(tmp_path: Path) -> None:
+    straight = train_embedder(_cfg(tmp_path / "a", stop_after_steps=12), log=lambda _: None)
+    part1 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=6), log=lambda _: None)
+    logs: list[str] = []
+    part2 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=6), log=logs.append)
+    assert part2.resumed_from_step == 6 and part2.step == 12
+    assert any("resumed" in m for m in logs)
+    assert np.allclose(part1.losses + part2.losses, straight.losses, atol=1e-5)
+    a, b = _params(tmp_path / "a" / "last.pt"), _params(tmp_path / "b" / "last.pt")
+    assert a.keys() == b.keys() and "logit_scale" in a
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6), k
+    # Without resume the run starts over from step 0.
+    fresh = train_embedder(_cfg(tmp_path / "b", stop_after_steps=1, resume=False), log=lambda _: None)
+    assert fresh.resumed_from_step == 0 and fresh.step == 1
+
+
+@needs_coil
+def test_cli_pair(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    add_train_embedder_arguments(parser)
+    common = ["--max-objects", "3", "--variant", "beit3_tiny_patch16_32", "--batch-size", "3"]
+    args = parser.parse_args(
+        ["--data-root", str(COIL), *common, "--output-dir", str(tmp_path), "--stop-after-steps", "2"]
+    )
+    assert args.layer_decay == 0.65 and args.weight_decay == 0.05 and args.lr == 2e-4
+    assert run_train_embedder(args) == 0
+    assert (tmp_path / "last.pt").exists()
+    bad = parser.parse_args(
+        ["--data-root", str(tmp_path / "nowhere"), *common, "--output-dir", str(tmp_path)]
+    )
+    assert run_train_embedder(bad) == 2
+
+
+def test_clip_loss_is_symmetric_infonce() -> None:
+    torch.manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(5, 8), dim=-1)
+    scale = torch.tensor(math.log(1 / 0.07))
+    perfect = clip_loss(q, q, scale)
+    shuffled = clip_loss(q, q[torch.randperm(5)], scale)
+    assert perfect < shuffled
+    logits = q @ q.t() / 0.07
+    expect = torch.nn.functional.cross_entropy(logits, torch.arange(5))
+    assert torch.allclose(perfect, expect, atol=1e-5)  # symmetric logits: both directions equal
+
+
+def test_layer_decay_groups_and_schedule() -> None:
+    model = create_model("beit3_tiny_patch16_32", seed=0)
+    named = list(model.named_parameters()) + [("logit_scale", torch.nn.Parameter(torch.tensor(1.0)))]
+    groups = param_groups_lrd(named, depth=2, weight_decay=0.05, layer_decay=0.65)
+    by_name = {n: g for g in groups for n in g["names"]}
+    assert sum(len(g["names"]) for g in groups) == len(named)
+    assert by_name["beit3.vision_embed.proj.weight"]["lr_scale"] == pytest.approx(0.65**3)
+    assert by_name["beit3.encoder.layers.0.ffn.fc1.weight"]["lr_scale"] == pytest.approx(0.65**2)
+    assert by_name["beit3.encoder.layers.1.ffn.fc1.weight"]["lr_scale"] == pytest.approx(0.65)
+    assert by_name["vision_head.weight"]["lr_scale"] == 1.0
+    for name in ("beit3.vision_embed.cls_token", "beit3.encoder.embed_positions.weight", "logit_scale"):
+        assert by_name[name]["weight_decay"] == 0.0, name
+    assert by_name["beit3.encoder.layers.0.ffn.fc1.bias"]["weight_decay"] == 0.0
+    assert by_name["beit3.encoder.layers.0.ffn.fc1.weight"]["weight_decay"] == 0.05
+    lrs = [lr_at(s, 100, 10, 1e-3, 1e-6) for s in range(100)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:], strict=False))
+    assert lrs[-1] < 1e-5
