@@ -257,6 +257,9 @@ class Beit3Embedder(GlobalEmbedder):
     def load(cls, directory: Path, config: dict[str, Any]) -> Beit3Embedder:
         """Rebuild from a bundle; ``config`` may add ``device`` (default: CUDA if available, else CPU).
 
+        ``config["checkpoint_path"]`` may point at a moved copy of the checkpoint; its sha256 must still equal
+        the one recorded in the bundle.
+
         Raises:
             BundleError: the bundle is not a beit3 bundle, or its stored config disagrees with ``config``.
             CheckpointError: the checkpoint is missing or its sha256 differs from the recorded one.
