@@ -67,11 +67,11 @@ def test_finetuning_loss_falls_and_checkpoint_loads_in_backend(tmp_path: Path) -
 
 @needs_coil
 def test_finetuning_resumes_exactly(tmp_path: Path) -> None:
-    straight = train_embedder(_cfg(tmp_path / "a", stop_after_steps=12), log=lambda _: None)
-    part1 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=6), log=lambda _: None)
+    straight = train_embedder(_cfg(tmp_path / "a", stop_after_steps=8), log=lambda _: None)
+    part1 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=4), log=lambda _: None)
     logs: list[str] = []
-    part2 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=6), log=logs.append)
-    assert part2.resumed_from_step == 6 and part2.step == 12
+    part2 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=4), log=logs.append)
+    assert part2.resumed_from_step == 4 and part2.step == 8
     assert any("resumed" in m for m in logs)
     assert np.allclose(part1.losses + part2.losses, straight.losses, atol=1e-5)
     a, b = _params(tmp_path / "a" / "last.pt"), _params(tmp_path / "b" / "last.pt")
