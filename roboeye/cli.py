@@ -10,14 +10,29 @@ import sys
 from pathlib import Path
 
 from roboeye.errors import RoboEyeError
+from roboeye.models import beit3_parity, beit3_train
+
+
+def _options(pairs: list[str]) -> dict:
+    """KEY=VALUE pairs; a VALUE that parses as JSON (numbers, true, lists) is taken as such."""
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"option {pair!r} is not KEY=VALUE")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
 
 
 def _cmd_index_build(args: argparse.Namespace) -> int:
     from indexer.build import build_bundle
     from roboeye.backends import embedder_class, scorer_class
 
-    embedder = embedder_class(args.embedder).from_config({})
-    scorer = scorer_class(args.scorer).from_config({})
+    embedder = embedder_class(args.embedder).from_config(_options(args.embedder_option))
+    scorer = scorer_class(args.scorer).from_config(_options(args.scorer_option))
     build_bundle(args.catalog, args.out, embedder, scorer, args.pool_size, args.fusion_weight)
     return 0
 
@@ -129,6 +144,16 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--out", type=Path, required=True, help="publish root (created if missing)")
     build.add_argument("--embedder", default="rootsift_vlad", help="2D backend id")
     build.add_argument("--scorer", default="sift_ransac", help="geometric backend id")
+    build.add_argument(
+        "--embedder-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="2D backend setting (repeat)",
+    )
+    build.add_argument(
+        "--scorer-option", action="append", default=[], metavar="KEY=VALUE", help="geometric backend setting"
+    )
     build.add_argument("--pool-size", type=int, default=16, help="K, the 2D candidates sent to re-ranking")
     build.add_argument(
         "--fusion-weight",
@@ -195,6 +220,21 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--items", type=int, default=40, help="number of catalog items")
     generate.add_argument("--seed", type=int, default=0, help="random seed")
     generate.set_defaults(func=_cmd_demo_generate)
+
+    parity = commands.add_parser("parity", help="check a model against official-code fixtures")
+    parity_models = parity.add_subparsers(dest="model", required=True)
+    beit3 = parity_models.add_parser(
+        "beit3", help="BEiT-3 vision path against a beit3_tiny.pt-format fixture"
+    )
+    beit3_parity.add_parity_arguments(beit3)
+    beit3.set_defaults(func=beit3_parity.run_parity)
+
+    train_models = commands.add_parser("train", help="fine-tune a deep backend").add_subparsers(
+        dest="model", required=True
+    )
+    embedder = train_models.add_parser("embedder", help="contrastive fine-tuning of the BEiT-3 embedder")
+    beit3_train.add_train_embedder_arguments(embedder)
+    embedder.set_defaults(func=beit3_train.run_train_embedder)
 
     protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")
     protocol.add_argument(

@@ -167,7 +167,7 @@ class IdentifyEngine:
         t = time.perf_counter()
         timings.decode_seconds = t - start
 
-        embedding = catalog.embedder.fuse_views(catalog.embedder.embed(views.images))  # (D,)
+        embedding = catalog.embedder.embed_views(views.images)  # (D,)
         timings.embed_seconds = time.perf_counter() - t
         t = time.perf_counter()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from roboeye.backends.base import GeometricScorer, GlobalEmbedder, ReferenceData
+from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
 from roboeye.backends.sift_ransac import SiftRansacScorer
 
@@ -16,7 +17,9 @@ __all__ = [
     "scorer_class",
 ]
 
-_EMBEDDERS: dict[str, type[GlobalEmbedder]] = {RootSiftVladEmbedder.backend_id: RootSiftVladEmbedder}
+_EMBEDDERS: dict[str, type[GlobalEmbedder]] = {
+    cls.backend_id: cls for cls in (RootSiftVladEmbedder, Beit3Embedder)
+}
 _SCORERS: dict[str, type[GeometricScorer]] = {SiftRansacScorer.backend_id: SiftRansacScorer}
 
 

@@ -37,6 +37,10 @@ class GlobalEmbedder(ABC):
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """Embed N images: returns (N, D) float32, each row of unit length."""
 
+    def embed_views(self, views: Sequence[np.ndarray]) -> np.ndarray:
+        """One query's S views -> one (D,) unit vector. Backends with a trained fusion head override this."""
+        return self.fuse_views(self.embed(views))
+
     def fuse_views(self, view_embeddings: np.ndarray) -> np.ndarray:
         """Combine the (S, D) embeddings of one query's views into one (D,) unit vector."""
         fused = view_embeddings.mean(axis=0)

@@ -18,7 +18,6 @@ Legend: N images, S views, C channels, D embedding dimension.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from roboeye.backends.base import GlobalEmbedder
+from roboeye.bundle import sha256_file
 from roboeye.errors import BundleError, CheckpointError, InvalidInputError
 from roboeye.models.beit3 import (
     LANGUAGE_ONLY_PATTERNS,
@@ -50,16 +50,12 @@ INPUT_STD = (0.5, 0.5, 0.5)
 _IDENTITY_FIELDS = ("variant", "pooling", "img_size", "fusion", "checkpoint_sha256", "dim")
 
 
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a checkpoint file; a missing file is a CheckpointError."""
     try:
-        with open(path, "rb") as f:
-            while block := f.read(chunk):
-                digest.update(block)
+        return sha256_file(Path(path))
     except FileNotFoundError as exc:
         raise CheckpointError(f"checkpoint file not found: {path}") from exc
-    return digest.hexdigest()
 
 
 def preprocess(images: Sequence[np.ndarray], img_size: int) -> torch.Tensor:
@@ -226,6 +222,14 @@ class Beit3Embedder(GlobalEmbedder):
         return super().fuse_views(view_embeddings)
 
     # ---------------------------------------------------------------------------------------------------
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> Beit3Embedder:
+        """Options as for ``__init__``; ``checkpoint`` is required (``--embedder-option checkpoint=PATH``)."""
+        if "checkpoint" not in config:
+            raise ValueError("the beit3 embedder needs a checkpoint path (option checkpoint=PATH)")
+        options = dict(config)
+        return cls(options.pop("checkpoint"), **options)
 
     def config(self) -> dict[str, Any]:
         return {
