@@ -8,6 +8,8 @@ the MRR after re-ranking beats the 2D MRR. Legend: B queries, D embedding dim.
 from __future__ import annotations
 
 import io
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,6 +105,18 @@ class TrainedGate:
         return cls(model, float(blob["threshold"]), dict(blob["stats"]))
 
 
+@contextmanager
+def _torch_threads(count: int) -> Iterator[None]:
+    """Tiny models train many times faster on one thread than with OpenMP workers waiting on a busy core."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+@_torch_threads(1)
 def train_gate(features: np.ndarray, labels: np.ndarray, config: GateTrainingConfig) -> TrainedGate:
     """AdamW on (B, D) features and (B,) 0/1 labels: class-weighted cross-entropy, shuffled mini-batches."""
     if len(features) != len(labels) or len(features) == 0:
