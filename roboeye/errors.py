@@ -35,3 +35,11 @@ class RerankFailedError(RoboEyeError):
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
         self.reason = reason  # e.g. "reranker_unavailable", "deadline", "catalog_mismatch"
+
+
+class DeadlineExceededError(RoboEyeError):
+    """The call's deadline passed before its work could run (maps to DEADLINE_EXCEEDED)."""
+
+
+class CancelledError(RoboEyeError):
+    """The caller cancelled the call; its work was dropped (maps to CANCELLED)."""

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import enum
 import logging
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,7 +19,7 @@ import numpy as np
 from roboeye.backends import GlobalEmbedder
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
-from roboeye.errors import CatalogMismatchError, InvalidInputError, RerankFailedError
+from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, TrainedGate
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import QueryViews, Reranker
@@ -157,7 +159,14 @@ class IdentifyEngine:
         ]
         return QueryViews(list(request.views), images)
 
-    def identify(self, request: IdentifyRequest) -> Identification:
+    def identify(
+        self,
+        request: IdentifyRequest,
+        embed: Callable[[list[np.ndarray]], np.ndarray] | None = None,
+        cancelled: threading.Event | None = None,
+    ) -> Identification:
+        """Answer one request. ``embed`` replaces the direct embedder call (the service batches it);
+        ``cancelled`` set by the caller stops the work before re-ranking."""
         start = time.perf_counter()
         timings = StageTimings()
         top_k = self.validate(request)
@@ -167,7 +176,7 @@ class IdentifyEngine:
         t = time.perf_counter()
         timings.decode_seconds = t - start
 
-        embedding = catalog.embedder.embed_views(views.images)  # (D,)
+        embedding = embed(views.images) if embed else catalog.embedder.embed_views(views.images)  # (D,)
         timings.embed_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
@@ -190,6 +199,8 @@ class IdentifyEngine:
 
         geometric: dict[int, float] = {}
         degraded_reason = ""
+        if cancelled is not None and cancelled.is_set():
+            raise CancelledError("the call was cancelled")
         if fire and len(ref_ids):
             geometric, degraded_reason = self._rerank(views, ref_ids[:pool], request.deadline)
         timings.rerank_seconds = time.perf_counter() - t

@@ -18,13 +18,15 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.embed_gate import server as embed_gate_server
 from services.embed_gate.client import IdentifierClient
+from services.embed_gate.server import EmbedGateConfig
 from services.geometric_rerank import server as rerank_server
+from services.geometric_rerank.server import RerankConfig
 
 
 @pytest.fixture(scope="module")
 def stack(coil_root):
-    reranker = rerank_server.create_server(coil_root)
-    embed_gate = embed_gate_server.create_server(coil_root, f"127.0.0.1:{reranker.port}")
+    reranker = rerank_server.create_server(RerankConfig(coil_root))
+    embed_gate = embed_gate_server.create_server(EmbedGateConfig(coil_root, f"127.0.0.1:{reranker.port}"))
     yield reranker, embed_gate
     embed_gate.stop(0)
     reranker.stop(0)
@@ -106,7 +108,9 @@ def test_oversized_message_is_refused_by_the_transport(stub):
 
 
 def test_reranker_down_gives_degraded_2d_answers(coil_root, test_queries):
-    lonely = embed_gate_server.create_server(coil_root, "127.0.0.1:1")  # nothing listens on port 1
+    lonely = embed_gate_server.create_server(
+        EmbedGateConfig(coil_root, "127.0.0.1:1")
+    )  # nothing listens on port 1
     try:
         client = IdentifierClient(f"127.0.0.1:{lonely.port}")
         answer = client.identify(IdentifyRequest(views=_views(test_queries[0]), policy=RerankPolicy.ALWAYS))
@@ -120,8 +124,8 @@ def test_reranker_down_gives_degraded_2d_answers(coil_root, test_queries):
 def test_reranker_on_another_catalog_version_is_not_trusted(coil_root, test_queries):
     current = resolve_bundle(coil_root)
     older = next(p for p in coil_root.iterdir() if p.is_dir() and p != current and not p.name.startswith("."))
-    stale = rerank_server.create_server(older)
-    gate = embed_gate_server.create_server(coil_root, f"127.0.0.1:{stale.port}")
+    stale = rerank_server.create_server(RerankConfig(older))
+    gate = embed_gate_server.create_server(EmbedGateConfig(coil_root, f"127.0.0.1:{stale.port}"))
     try:
         client = IdentifierClient(f"127.0.0.1:{gate.port}")
         answer = client.identify(IdentifyRequest(views=_views(test_queries[0]), policy=RerankPolicy.ALWAYS))

@@ -41,6 +41,14 @@ class GlobalEmbedder(ABC):
         """One query's S views -> one (D,) unit vector. Backends with a trained fusion head override this."""
         return self.fuse_views(self.embed(views))
 
+    def embed_queries(self, queries: Sequence[Sequence[np.ndarray]]) -> list[np.ndarray]:
+        """Several queries' views in one ``embed`` call (what micro-batching buys): B x (D,) unit vectors."""
+        if type(self).embed_views is not GlobalEmbedder.embed_views:  # a trained fusion head: per query
+            return [self.embed_views(views) for views in queries]
+        vectors = self.embed([image for views in queries for image in views])  # (sum S, D)
+        bounds = np.cumsum([0] + [len(views) for views in queries])
+        return [self.fuse_views(vectors[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
     def fuse_views(self, view_embeddings: np.ndarray) -> np.ndarray:
         """Combine the (S, D) embeddings of one query's views into one (D,) unit vector."""
         fused = view_embeddings.mean(axis=0)

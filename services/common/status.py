@@ -10,7 +10,9 @@ import grpc
 
 from roboeye.errors import (
     BundleError,
+    CancelledError,
     CatalogMismatchError,
+    DeadlineExceededError,
     InvalidInputError,
     OverloadedError,
     RoboEyeError,
@@ -25,6 +27,8 @@ _CODES: list[tuple[type[RoboEyeError], grpc.StatusCode]] = [
     (UnavailableError, grpc.StatusCode.UNAVAILABLE),
     (BundleError, grpc.StatusCode.UNAVAILABLE),
     (CatalogMismatchError, grpc.StatusCode.FAILED_PRECONDITION),
+    (DeadlineExceededError, grpc.StatusCode.DEADLINE_EXCEEDED),
+    (CancelledError, grpc.StatusCode.CANCELLED),
 ]
 
 

@@ -8,13 +8,16 @@ from roboeye.identify import Identification, IdentifyRequest
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert
-from services.common.server import MESSAGE_OPTIONS
+from services.common.server import client_options
+from services.common.tls import ChannelTls, secure_or_insecure_channel
 
 
 class IdentifierClient:
-    def __init__(self, target: str, timeout: float = 10.0) -> None:
+    def __init__(self, target: str, timeout: float = 10.0, tls: ChannelTls | None = None) -> None:
         self.timeout = timeout
-        self.channel = grpc.insecure_channel(target, options=MESSAGE_OPTIONS)
+        self.channel = secure_or_insecure_channel(
+            target, tls, client_options(pb.DESCRIPTOR.services_by_name["Identifier"].full_name)
+        )
         self.stub = pb_grpc.IdentifierStub(self.channel)
 
     def wait_ready(self, timeout: float = 30.0) -> None:

@@ -11,7 +11,10 @@ from roboeye.errors import CatalogMismatchError, RerankFailedError
 from roboeye.rerank import QueryViews
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common.server import MESSAGE_OPTIONS
+from services.common.server import client_options
+from services.common.tls import ChannelTls, secure_or_insecure_channel
+
+RERANKER_SERVICE = pb.DESCRIPTOR.services_by_name["Reranker"].full_name
 
 _REASONS = {
     grpc.StatusCode.UNAVAILABLE: "reranker_unavailable",
@@ -21,10 +24,10 @@ _REASONS = {
 
 
 class GrpcReranker:
-    def __init__(self, target: str, default_timeout: float = 5.0) -> None:
+    def __init__(self, target: str, default_timeout: float = 5.0, tls: ChannelTls | None = None) -> None:
         self.target = target
         self.default_timeout = default_timeout
-        self.channel = grpc.insecure_channel(target, options=MESSAGE_OPTIONS)
+        self.channel = secure_or_insecure_channel(target, tls, client_options(RERANKER_SERVICE))
         self.stub = pb_grpc.RerankerStub(self.channel)
 
     def rerank(

@@ -3,62 +3,177 @@
 from __future__ import annotations
 
 import logging
+import threading
+from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
 import grpc
+import numpy as np
 
-from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
+from roboeye.bundle import Manifest
+from roboeye.identify import (
+    IdentifyCatalog,
+    IdentifyEngine,
+    IdentifyRequest,
+    IdentifySettings,
+    RerankPolicy,
+    StageTimings,
+)
+from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common import convert
+from services.common import convert, metrics
+from services.common.admin import ADMIN_SERVICE, AdminServicer
+from services.common.batching import BatchingConfig, MicroBatcher
+from services.common.catalog_holder import CatalogHolder
 from services.common.server import RunningServer, start_server
+from services.common.tls import ChannelTls, ServerTls
 from services.embed_gate.remote_reranker import GrpcReranker
 
 log = logging.getLogger(__name__)
-SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Identifier"].full_name]
+SERVICE = "embed_gate"
+SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Identifier"].full_name, ADMIN_SERVICE]
+STAGES = ("decode", "embed", "search", "gate", "rerank", "total")
+
+
+@dataclass(frozen=True)
+class EmbedGateConfig:
+    bundle: Path  # bundle directory or publish root
+    reranker: str  # HOST:PORT of the re-ranking service
+    address: str = "127.0.0.1:0"
+    default_deadline_seconds: float = 2.0  # for calls that bring none
+    rerank_margin_seconds: float = 0.05  # kept back from the time left when calling the re-ranker
+    settings: IdentifySettings = IdentifySettings()
+    batching: BatchingConfig = BatchingConfig()
+    max_concurrent_rpcs: int = 64
+    watch_seconds: float | None = None  # poll the publish pointer this often; None = only Admin.Reload
+    tls: ServerTls | None = None
+    reranker_tls: ChannelTls | None = None
+    drain_seconds: float = 0.0
+    grace_seconds: float = 5.0
+
+
+@dataclass
+class ServedIdentify:
+    """One catalog version with its engine and its embedding batcher."""
+
+    engine: IdentifyEngine
+    batcher: MicroBatcher = field(repr=False)
+
+    @property
+    def manifest(self) -> Manifest:
+        return self.engine.catalog.manifest
+
+    def close(self) -> None:
+        self.batcher.close()
+
+
+def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
+    engine = IdentifyEngine(IdentifyCatalog.load(bundle), reranker, config.settings)
+    batcher = MicroBatcher(SERVICE, "embed", engine.catalog.embedder.embed_queries, config.batching)
+    served = ServedIdentify(engine, batcher)
+    warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
+    engine.identify(IdentifyRequest(views=[encode_image(warm)], policy=RerankPolicy.NEVER))  # warm-up
+    return served
+
+
+def _publish_catalog(served: ServedIdentify) -> None:
+    data = served.manifest.data
+    metrics.set_catalog(
+        SERVICE,
+        served.manifest.version,
+        data["embedder"]["backend"],
+        data["scorer"]["backend"],
+        served.engine.catalog.index.item_count,
+        datetime.fromisoformat(data["created_at"]).timestamp(),
+    )
+
+
+def _observe(timings: StageTimings, policy: RerankPolicy, fired: bool, reason: str) -> None:
+    for stage in STAGES:
+        metrics.STAGE_SECONDS.labels(SERVICE, stage).observe(getattr(timings, f"{stage}_seconds"))
+    metrics.GATE_DECISIONS.labels(policy.value, "rerank" if fired else "keep_2d").inc()
+    if reason:
+        metrics.DEGRADED.labels(reason).inc()
 
 
 class IdentifierServicer(pb_grpc.IdentifierServicer):
-    def __init__(self, engine: IdentifyEngine) -> None:
-        self.engine = engine
+    def __init__(self, holder: CatalogHolder[ServedIdentify], config: EmbedGateConfig) -> None:
+        self.holder = holder
+        self.config = config
 
     def Identify(self, request: pb.IdentifyRequest, context: grpc.ServicerContext) -> pb.IdentifyResponse:  # noqa: N802
-        domain_request = convert.from_proto_identify_request(request, context.time_remaining())
-        return convert.to_proto_identification(self.engine.identify(domain_request))
+        served = self.holder.current  # this call uses one catalog version throughout
+        left = context.time_remaining()
+        left = self.config.default_deadline_seconds if left is None or left > 1e6 else left
+        domain_request = convert.from_proto_identify_request(
+            request, left - self.config.rerank_margin_seconds
+        )
+        cancelled = threading.Event()
+        context.add_callback(cancelled.set)
+        answer = served.engine.identify(
+            domain_request,
+            embed=lambda images: served.batcher.submit(images, domain_request.deadline, cancelled),
+            cancelled=cancelled,
+        )
+        _observe(
+            answer.timings, domain_request.policy, answer.reranked or answer.degraded, answer.degraded_reason
+        )
+        return convert.to_proto_identification(answer)
 
     def CatalogInfo(  # noqa: N802
         self, request: pb.CatalogInfoRequest, context: grpc.ServicerContext
     ) -> pb.CatalogInfoResponse:
-        catalog = self.engine.catalog
-        data = catalog.manifest.data
+        engine = self.holder.current.engine
+        data = engine.catalog.manifest.data
         return pb.CatalogInfoResponse(
-            catalog_version=catalog.version,
+            catalog_version=engine.catalog.version,
             created_at=data["created_at"],
-            item_count=catalog.index.item_count,
+            item_count=engine.catalog.index.item_count,
             reference_count=data["reference_count"],
             embedder_backend=data["embedder"]["backend"],
             scorer_backend=data["scorer"]["backend"],
             dimension=data["dimension"],
-            gate_loaded=catalog.gate is not None,
-            rerank_pool_size=self.engine.pool_size,
+            gate_loaded=engine.catalog.gate is not None,
+            rerank_pool_size=engine.pool_size,
         )
 
 
-def create_server(
-    bundle: Path, reranker_target: str, address: str = "127.0.0.1:0", settings: IdentifySettings | None = None
-) -> RunningServer:
-    """Load the catalog, connect to the re-ranker, then start serving (SERVING once loaded)."""
-    engine = IdentifyEngine(IdentifyCatalog.load(bundle), GrpcReranker(reranker_target), settings)
-    running = start_server(
-        address,
-        lambda s: pb_grpc.add_IdentifierServicer_to_server(IdentifierServicer(engine), s),
-        SERVICE_NAMES,
+def create_server(config: EmbedGateConfig) -> RunningServer:
+    """Load and warm the catalog, connect to the re-ranker, then start serving (SERVING once ready)."""
+    reranker = GrpcReranker(config.reranker, tls=config.reranker_tls)
+    holder = CatalogHolder(
+        SERVICE, config.bundle, lambda b: _load(b, config, reranker), on_swap=_publish_catalog
     )
-    log.info("embed-gate serving catalog %s on port %d", engine.catalog.version, running.port)
+
+    def register(server: grpc.Server) -> None:
+        pb_grpc.add_IdentifierServicer_to_server(IdentifierServicer(holder, config), server)
+        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
+
+    running = start_server(
+        config.address,
+        register,
+        SERVICE_NAMES,
+        max_concurrent_rpcs=config.max_concurrent_rpcs,
+        tls=config.tls,
+    )
+    if config.watch_seconds:
+        holder.watch(config.watch_seconds)
+
+    def close() -> None:
+        holder.close()
+        reranker.close()
+
+    running.on_stop = close
+    log.info("embed-gate serving catalog %s on port %d", holder.version, running.port)
     return running
 
 
-def serve(bundle: Path, port: int, reranker_target: str, host: str = "127.0.0.1") -> None:
-    running = create_server(bundle, reranker_target, f"{host}:{port}")
-    print(f"embed-gate: serving catalog {Path(bundle)} on {host}:{running.port}", flush=True)
-    running.run_until_signalled()
+def serve(config: EmbedGateConfig, metrics_port: int | None = None) -> None:
+    running = create_server(config)
+    host = config.address.rpartition(":")[0]
+    if metrics_port is not None:
+        print(f"embed-gate: metrics on port {metrics.serve_metrics(metrics_port, host)}", flush=True)
+    print(f"embed-gate: serving catalog {config.bundle} on {host}:{running.port}", flush=True)
+    running.run_until_signalled(config.grace_seconds, config.drain_seconds)

@@ -1,44 +1,156 @@
-"""``roboeye serve rerank``: the Reranker servicer and its server."""
+"""``roboeye serve rerank``: the Reranker servicer and its server.
+
+It keeps the newest two catalog versions loaded, so during a catalog swap it
+still answers embed-gate instances that serve the previous version; a request
+for any other version is refused (FAILED_PRECONDITION), and embed-gate then
+answers from 2D with ``degraded_reason="catalog_mismatch"``.
+"""
 
 from __future__ import annotations
 
 import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
 import grpc
+import numpy as np
 
+from roboeye.bundle import Manifest
+from roboeye.errors import CatalogMismatchError, UnavailableError
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common import metrics
+from services.common.admin import ADMIN_SERVICE, AdminServicer
+from services.common.batching import BatchingConfig, MicroBatcher
+from services.common.catalog_holder import CatalogHolder
 from services.common.server import RunningServer, start_server
+from services.common.tls import ServerTls
 
 log = logging.getLogger(__name__)
-SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Reranker"].full_name]
+SERVICE = "geometric_rerank"
+SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Reranker"].full_name, ADMIN_SERVICE]
+
+
+@dataclass(frozen=True)
+class RerankConfig:
+    bundle: Path  # bundle directory or publish root
+    address: str = "127.0.0.1:0"
+    limits: ImageLimits = ImageLimits()
+    max_pairs: int = 64  # reference ids per call
+    batching: BatchingConfig = BatchingConfig(max_batch=4)
+    max_concurrent_rpcs: int = 64
+    watch_seconds: float | None = None
+    tls: ServerTls | None = None
+    drain_seconds: float = 0.0
+    grace_seconds: float = 5.0
+
+
+@dataclass
+class RerankJob:
+    images: list[np.ndarray]
+    reference_ids: list[int]
+
+
+@dataclass
+class ServedRerank:
+    engine: RerankEngine
+    batcher: MicroBatcher = field(repr=False)
+
+    @property
+    def manifest(self) -> Manifest:
+        return self.engine.catalog.manifest
+
+    def close(self) -> None:
+        self.batcher.close()
+
+
+def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | Exception]:
+    results: list[np.ndarray | Exception] = []
+    for job in jobs:
+        try:
+            results.append(engine.rerank(engine.catalog.version, job.images, job.reference_ids))
+        except Exception as exc:  # one bad call must not fail its batch-mates
+            results.append(exc)
+    return results
+
+
+def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
+    engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs)
+    batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), config.batching)
+    warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
+    engine.rerank(engine.catalog.version, [warm], [0])  # warm-up
+    return ServedRerank(engine, batcher)
+
+
+def _publish_catalog(served: ServedRerank) -> None:
+    data = served.manifest.data
+    metrics.set_catalog(
+        SERVICE,
+        served.manifest.version,
+        data["embedder"]["backend"],
+        data["scorer"]["backend"],
+        int(data["item_count"]),
+        datetime.fromisoformat(data["created_at"]).timestamp(),
+    )
 
 
 class RerankerServicer(pb_grpc.RerankerServicer):
-    def __init__(self, engine: RerankEngine, limits: ImageLimits | None = None) -> None:
-        self.engine = engine
-        self.limits = limits or ImageLimits()
+    def __init__(self, holder: CatalogHolder[ServedRerank], config: RerankConfig) -> None:
+        self.holder = holder
+        self.config = config
+
+    def _served(self, version: str) -> ServedRerank:
+        if not version:
+            return self.holder.current
+        try:
+            return self.holder.get(version)
+        except UnavailableError as exc:
+            raise CatalogMismatchError(str(exc)) from None
 
     def Rerank(self, request: pb.RerankRequest, context: grpc.ServicerContext) -> pb.RerankResponse:  # noqa: N802
-        images = [decode_image(v, self.limits, f"view {i + 1}") for i, v in enumerate(request.views)]
-        scores = self.engine.rerank(request.catalog_version, images, list(request.reference_ids))
-        return pb.RerankResponse(catalog_version=self.engine.catalog.version, scores=scores.tolist())
+        served = self._served(request.catalog_version)
+        images = [decode_image(v, self.config.limits, f"view {i + 1}") for i, v in enumerate(request.views)]
+        left = context.time_remaining()
+        deadline = None if left is None or left > 1e6 else time.monotonic() + left
+        cancelled = threading.Event()
+        context.add_callback(cancelled.set)
+        scores = served.batcher.submit(RerankJob(images, list(request.reference_ids)), deadline, cancelled)
+        return pb.RerankResponse(catalog_version=served.manifest.version, scores=scores.tolist())
 
 
-def create_server(bundle: Path, address: str = "127.0.0.1:0") -> RunningServer:
-    """Load the bundle's references, then start serving (SERVING once loaded)."""
-    engine = RerankEngine(RerankCatalog.load(bundle))
-    running = start_server(
-        address, lambda s: pb_grpc.add_RerankerServicer_to_server(RerankerServicer(engine), s), SERVICE_NAMES
+def create_server(config: RerankConfig) -> RunningServer:
+    """Load and warm the bundle's references, then start serving (SERVING once ready)."""
+    holder = CatalogHolder(
+        SERVICE, config.bundle, lambda b: _load(b, config), keep=2, on_swap=_publish_catalog
     )
-    log.info("re-ranker serving catalog %s on port %d", engine.catalog.version, running.port)
+
+    def register(server: grpc.Server) -> None:
+        pb_grpc.add_RerankerServicer_to_server(RerankerServicer(holder, config), server)
+        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
+
+    running = start_server(
+        config.address,
+        register,
+        SERVICE_NAMES,
+        max_concurrent_rpcs=config.max_concurrent_rpcs,
+        tls=config.tls,
+    )
+    if config.watch_seconds:
+        holder.watch(config.watch_seconds)
+    running.on_stop = holder.close
+    log.info("re-ranker serving catalog %s on port %d", holder.version, running.port)
     return running
 
 
-def serve(bundle: Path, port: int, host: str = "127.0.0.1") -> None:
-    running = create_server(bundle, f"{host}:{port}")
-    print(f"rerank: serving catalog {Path(bundle)} on {host}:{running.port}", flush=True)
-    running.run_until_signalled()
+def serve(config: RerankConfig, metrics_port: int | None = None) -> None:
+    running = create_server(config)
+    host = config.address.rpartition(":")[0]
+    if metrics_port is not None:
+        print(f"rerank: metrics on port {metrics.serve_metrics(metrics_port, host)}", flush=True)
+    print(f"rerank: serving catalog {config.bundle} on {host}:{running.port}", flush=True)
+    running.run_until_signalled(config.grace_seconds, config.drain_seconds)

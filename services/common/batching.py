@@ -1,0 +1,144 @@
+"""Micro-batching in the manner of Triton's dynamic batcher.
+
+Calls wait in a bounded queue; a worker takes up to ``max_batch`` of them, or
+whatever arrived within ``max_delay_seconds`` of the first, and runs them as
+one batch. A full queue refuses new calls at once (OverloadedError). Calls
+whose deadline passed or that were cancelled while queued are dropped before
+the batch runs.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+from roboeye.errors import CancelledError, DeadlineExceededError, OverloadedError, UnavailableError
+from services.common.metrics import BATCH_SIZE, QUEUE_DEPTH, REJECTED
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class BatchingConfig:
+    max_batch: int = 8
+    max_delay_seconds: float = 0.002
+    max_queue: int = 64
+    workers: int = 1
+
+
+@dataclass
+class _Pending(Generic[T, R]):
+    item: T
+    deadline: float | None
+    cancelled: threading.Event | None
+    future: Future = field(default_factory=Future)
+
+    def dropped(self) -> Exception | None:
+        if self.cancelled is not None and self.cancelled.is_set():
+            return CancelledError("the call was cancelled while queued")
+        if self.deadline is not None and time.monotonic() >= self.deadline:
+            return DeadlineExceededError("the deadline passed while the call was queued")
+        return None
+
+
+class MicroBatcher(Generic[T, R]):
+    """``run(items) -> results`` is called on worker threads with 1..max_batch items, in arrival order.
+
+    A result that is an exception instance fails only its own call.
+    """
+
+    def __init__(
+        self, service: str, name: str, run: Callable[[list[T]], list[R]], config: BatchingConfig
+    ) -> None:
+        if config.max_batch < 1 or config.max_queue < 1 or config.workers < 1:
+            raise ValueError(f"batching sizes must be at least 1, got {config}")
+        self.service, self.name, self.run, self.config = service, name, run, config
+        self._queue: queue.Queue[_Pending[T, R] | None] = queue.Queue(maxsize=config.max_queue)
+        self._closed = False
+        self._workers = [
+            threading.Thread(target=self._work, name=f"{name}-batcher-{i}", daemon=True)
+            for i in range(config.workers)
+        ]
+        for worker in self._workers:
+            worker.start()
+
+    @property
+    def queue_depth(self) -> int:
+        return self._queue.qsize()
+
+    def submit(self, item: T, deadline: float | None = None, cancelled: threading.Event | None = None) -> R:
+        """Queue one call and wait for its result (or its error) until ``deadline`` (time.monotonic())."""
+        if self._closed:
+            raise UnavailableError(f"the {self.name} batcher is shut down")
+        pending: _Pending[T, R] = _Pending(item, deadline, cancelled)
+        try:
+            self._queue.put_nowait(pending)
+        except queue.Full:
+            REJECTED.labels(self.service, "queue_full").inc()
+            raise OverloadedError(
+                f"{self.name} queue is full ({self.config.max_queue} calls waiting); retry later"
+            ) from None
+        QUEUE_DEPTH.labels(self.service, self.name).set(self._queue.qsize())
+        timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+        try:
+            return pending.future.result(timeout=timeout)
+        except TimeoutError:
+            pending.future.cancel()
+            raise DeadlineExceededError(f"the deadline passed waiting for {self.name}") from None
+
+    def _collect(self) -> list[_Pending[T, R]] | None:
+        first = self._queue.get()
+        if first is None:
+            return None
+        batch = [first]
+        until = time.monotonic() + self.config.max_delay_seconds
+        while len(batch) < self.config.max_batch:
+            try:
+                nxt = self._queue.get(timeout=max(until - time.monotonic(), 0.0))
+            except queue.Empty:
+                break
+            if nxt is None:
+                self._queue.put(None)  # let the other workers see the stop too
+                break
+            batch.append(nxt)
+        QUEUE_DEPTH.labels(self.service, self.name).set(self._queue.qsize())
+        return batch
+
+    def _work(self) -> None:
+        while (batch := self._collect()) is not None:
+            live = []
+            for pending in batch:
+                error = pending.dropped()
+                if not pending.future.set_running_or_notify_cancel():
+                    continue  # its caller gave up already
+                if error is not None:
+                    pending.future.set_exception(error)
+                else:
+                    live.append(pending)
+            if not live:
+                continue
+            BATCH_SIZE.labels(self.service, self.name).observe(len(live))
+            try:
+                results = self.run([p.item for p in live])
+            except Exception as exc:  # a failed batch fails each of its calls, not the worker
+                for pending in live:
+                    pending.future.set_exception(exc)
+                continue
+            for pending, result in zip(live, results, strict=True):
+                if isinstance(result, Exception):
+                    pending.future.set_exception(result)
+                else:
+                    pending.future.set_result(result)
+
+    def close(self) -> None:
+        """Stop the workers after the calls already queued."""
+        self._closed = True
+        self._queue.put(None)
+        for worker in self._workers:
+            worker.join(timeout=30)

@@ -1,0 +1,109 @@
+"""Prometheus metrics of both services (base units, ``_total`` counters, histograms) and their interceptor.
+
+Metrics are module-level so several servers in one process (tests) share one
+registry; the ``service`` label tells them apart.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import grpc
+from prometheus_client import Counter, Gauge, Histogram, start_http_server
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+
+GRPC_STARTED = Counter(
+    "grpc_server_started_total", "RPCs started on the server.", ["grpc_service", "grpc_method"]
+)
+GRPC_HANDLED = Counter(
+    "grpc_server_handled_total",
+    "RPCs completed on the server, by status code.",
+    ["grpc_service", "grpc_method", "grpc_code"],
+)
+GRPC_SECONDS = Histogram(
+    "grpc_server_handling_seconds",
+    "Time to handle an RPC, by method.",
+    ["grpc_service", "grpc_method"],
+    buckets=LATENCY_BUCKETS,
+)
+STAGE_SECONDS = Histogram(
+    "roboeye_stage_seconds", "Time spent per pipeline stage.", ["service", "stage"], buckets=LATENCY_BUCKETS
+)
+GATE_DECISIONS = Counter(
+    "roboeye_gate_decisions_total", "Re-rank decisions, by policy and outcome.", ["policy", "decision"]
+)
+DEGRADED = Counter("roboeye_degraded_answers_total", "Answers that fell back to the 2D ranking.", ["reason"])
+BATCH_SIZE = Histogram(
+    "roboeye_batch_size",
+    "Requests per micro-batch.",
+    ["service", "batcher"],
+    buckets=(1, 2, 4, 8, 16, 32, 64),
+)
+QUEUE_DEPTH = Gauge("roboeye_queue_depth", "Requests waiting in a micro-batch queue.", ["service", "batcher"])
+REJECTED = Counter("roboeye_rejected_calls_total", "Calls refused before any work.", ["service", "reason"])
+CATALOG_INFO = Gauge(
+    "roboeye_catalog_info",
+    "The catalog being served (value 1).",
+    ["service", "version", "embedder", "scorer"],
+)
+CATALOG_ITEMS = Gauge("roboeye_catalog_items", "Items in the served catalog.", ["service"])
+CATALOG_CREATED = Gauge(
+    "roboeye_catalog_created_timestamp_seconds", "Creation time of the served catalog.", ["service"]
+)
+RELOADS = Counter(
+    "roboeye_catalog_reloads_total", "Catalog reload attempts, by result.", ["service", "result"]
+)
+
+
+_catalog_labels: dict[str, tuple[str, str, str, str]] = {}
+
+
+def set_catalog(service: str, version: str, embedder: str, scorer: str, items: int, created: float) -> None:
+    """Publish the served catalog, replacing the previous version's info series."""
+    if service in _catalog_labels:
+        CATALOG_INFO.remove(*_catalog_labels[service])
+    _catalog_labels[service] = (service, version, embedder, scorer)
+    CATALOG_INFO.labels(*_catalog_labels[service]).set(1)
+    CATALOG_ITEMS.labels(service).set(items)
+    CATALOG_CREATED.labels(service).set(created)
+
+
+def serve_metrics(port: int, host: str = "127.0.0.1") -> int:
+    """Start the /metrics HTTP endpoint; returns the bound port (port 0 picks a free one)."""
+    server, _ = start_http_server(port, addr=host)
+    return server.server_port
+
+
+class MetricsInterceptor(grpc.ServerInterceptor):
+    """Counts and times every unary RPC by method and final status code."""
+
+    def intercept_service(self, continuation: Callable, handler_call_details: grpc.HandlerCallDetails) -> Any:
+        handler = continuation(handler_call_details)
+        if handler is None or handler.unary_unary is None:
+            return handler
+        _, service, method = handler_call_details.method.split("/")
+        behaviour = handler.unary_unary
+
+        def observed(request: Any, context: grpc.ServicerContext) -> Any:
+            GRPC_STARTED.labels(service, method).inc()
+            start = time.perf_counter()
+            code = grpc.StatusCode.UNKNOWN
+            try:
+                response = behaviour(request, context)
+                code = context.code() or grpc.StatusCode.OK
+                return response
+            except Exception:
+                code = context.code() or grpc.StatusCode.UNKNOWN
+                raise
+            finally:
+                GRPC_HANDLED.labels(service, method, code.name).inc()
+                GRPC_SECONDS.labels(service, method).observe(time.perf_counter() - start)
+
+        return grpc.unary_unary_rpc_method_handler(
+            observed,
+            request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer,
+        )

@@ -1,0 +1,125 @@
+import threading
+import time
+
+import pytest
+
+from roboeye.errors import CancelledError, DeadlineExceededError, OverloadedError
+from services.common.batching import BatchingConfig, MicroBatcher
+
+
+def _batcher(run, **config):
+    return MicroBatcher("test", "unit", run, BatchingConfig(**config))
+
+
+def test_concurrent_calls_are_grouped_and_answered_in_order():
+    sizes = []
+
+    def run(items):
+        sizes.append(len(items))
+        time.sleep(0.02)
+        return [i * 10 for i in items]
+
+    batcher = _batcher(run, max_batch=8, max_delay_seconds=0.05, max_queue=64)
+    results = {}
+    threads = [
+        threading.Thread(target=lambda i=i: results.__setitem__(i, batcher.submit(i))) for i in range(16)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    batcher.close()
+    assert results == {i: i * 10 for i in range(16)}
+    assert max(sizes) > 1 and max(sizes) <= 8 and sum(sizes) == 16
+
+
+def test_a_full_queue_refuses_at_once():
+    release, started = threading.Event(), threading.Event()
+
+    def run(items):
+        started.set()
+        return [release.wait(5) for _ in items]
+
+    batcher = _batcher(run, max_batch=1, max_queue=1)
+    threads = [
+        threading.Thread(target=batcher.submit, args=(i,)) for i in range(2)
+    ]  # one running, one queued
+    threads[0].start()
+    assert started.wait(5)
+    threads[1].start()
+    for _ in range(250):
+        if batcher.queue_depth == 1:
+            break
+        time.sleep(0.02)
+    start = time.monotonic()
+    with pytest.raises(OverloadedError, match="queue is full"):
+        batcher.submit(99)
+    assert time.monotonic() - start < 0.1
+    release.set()
+    for t in threads:
+        t.join()
+    batcher.close()
+
+
+def test_deadline_and_cancellation_drop_queued_calls():
+    release = threading.Event()
+    ran = []
+
+    def run(items):
+        release.wait(5)
+        ran.extend(items)
+        return items
+
+    batcher = _batcher(run, max_batch=1, max_queue=8)
+    blocker = threading.Thread(target=batcher.submit, args=("first",))
+    blocker.start()
+    time.sleep(0.1)
+    with pytest.raises(DeadlineExceededError):
+        batcher.submit("late", deadline=time.monotonic() + 0.1)
+    cancelled = threading.Event()
+    cancelled.set()
+    errors = []
+    canceller = threading.Thread(target=lambda: errors.append(_error(batcher, "gone", cancelled)))
+    canceller.start()
+    time.sleep(0.1)
+    release.set()
+    blocker.join()
+    canceller.join()
+    batcher.close()
+    assert ran == ["first"]
+    assert isinstance(errors[0], CancelledError)
+
+
+def _error(batcher, item, cancelled):
+    try:
+        batcher.submit(item, cancelled=cancelled)
+    except Exception as exc:
+        return exc
+    return None
+
+
+def test_one_failing_item_does_not_fail_its_batch_mates():
+    def run(items):
+        return [ValueError(f"bad {i}") if i == 3 else i for i in items]
+
+    batcher = _batcher(run, max_batch=8, max_delay_seconds=0.05)
+    outcomes = {}
+
+    def call(i):
+        try:
+            outcomes[i] = batcher.submit(i)
+        except ValueError as exc:
+            outcomes[i] = str(exc)
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    batcher.close()
+    assert outcomes == {0: 0, 1: 1, 2: 2, 3: "bad 3", 4: 4, 5: 5}
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="at least 1"):
+        _batcher(lambda items: items, max_queue=0)
