@@ -1,0 +1,1 @@
+"""Pieces of the VGGT iterative tracker (``BaseTrackerPredictor``), one concept per file."""
