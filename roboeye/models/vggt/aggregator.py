@@ -55,8 +55,18 @@ class Aggregator(nn.Module):
         self.register_token = nn.Parameter(torch.randn(1, 2, cfg.num_register_tokens, cfg.embed_dim) * 1e-6)
         self.patch_start_idx = 1 + cfg.num_register_tokens
         # float32-rounded constants, not weights
-        self.register_buffer("_resnet_mean", torch.tensor(_RESNET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor(_RESNET_STD).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_mean", torch.zeros(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_std", torch.ones(1, 1, 3, 1, 1), persistent=False)
+        self.reset_buffers()
+
+    def reset_buffers(self) -> None:
+        """(Re)write the normalisation constants, e.g. after building on ``meta`` and ``to_empty``."""
+        with torch.no_grad():
+            dev = self._resnet_mean.device
+            if dev.type == "meta":
+                return
+            self._resnet_mean.copy_(torch.tensor(_RESNET_MEAN, device=dev).view(1, 1, 3, 1, 1))
+            self._resnet_std.copy_(torch.tensor(_RESNET_STD, device=dev).view(1, 1, 3, 1, 1))
 
     def forward(self, images: torch.Tensor, layers: Iterable[int] | None = None
                 ) -> tuple[list[torch.Tensor | None], int]:

@@ -42,7 +42,7 @@ class BaseTrackerPredictor(nn.Module):
         self.ffeat_updater = nn.Sequential(nn.Linear(F_, F_), nn.GELU())
         self.vis_predictor = nn.Sequential(nn.Linear(F_, 1))
         self.conf_predictor = nn.Sequential(nn.Linear(F_, 1)) if cfg.predict_conf else None
-        self.adapter = make_adapter(adapter, F_)
+        self.adapter = make_adapter(adapter, F_, xavier_init=False)
 
     def forward(self, query_points: torch.Tensor, fmaps: torch.Tensor, iters: int = 4
                 ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor | None]:

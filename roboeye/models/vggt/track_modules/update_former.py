@@ -19,11 +19,13 @@ from ..config import AdapterConfig
 from ..layers import Adapter, Mlp
 
 
-def make_adapter(cfg: AdapterConfig | None, d_in: int, d_out: int | None = None) -> Adapter | None:
+def make_adapter(cfg: AdapterConfig | None, d_in: int, d_out: int | None = None,
+                 xavier_init: bool = True) -> Adapter | None:
+    """An ``Adapter`` when adapters are enabled, else None (the attribute then has no keys)."""
     if cfg is None or not cfg.enabled:
         return None
     return Adapter(d_in, d_out, bottleneck=cfg.bottleneck, scale=cfg.scale, dropout=cfg.dropout,
-                   dropout_in_eval=cfg.dropout_in_eval)
+                   dropout_in_eval=cfg.dropout_in_eval, xavier_init=xavier_init)
 
 
 class AttnBlock(nn.Module):
