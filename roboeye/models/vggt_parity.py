@@ -1,0 +1,165 @@
+"""``roboeye parity vggt --fixture FILE``: our aggregator + track head against the official outputs.
+
+The fixture format is ``shared/fixtures/vggt_tiny.pt`` (README section 2.3): seeded weights, inputs,
+and what the official code produced. Every stored case is run: the main non-square case, each
+``extra_cases`` entry, and ``float64_reference`` (model and inputs cast to float64). Tolerances are
+the README's (section 2.5): float32 tokens 2e-5, tracker iterations [1e-5, 1e-4, 1e-3, 5e-3] px,
+vis/conf 1e-3, DPT feature maps rtol 1e-5 + atol 1e-3; float64 1e-9 everywhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from roboeye.models.vggt.config import VGGTMatcherConfig, vggt_tiny
+from roboeye.models.vggt.model import VGGTMatcher
+
+TOKENS_ATOL = 2e-5
+COORDS_ATOL = (1e-5, 1e-4, 1e-3, 5e-3)
+VIS_CONF_ATOL = 1e-3
+FMAP_RTOL, FMAP_ATOL = 1e-5, 1e-3
+FLOAT64_ATOL = 1e-9
+
+
+@dataclass
+class Check:
+    name: str
+    max_abs: float
+    tol: float  # allowed max |ours - ref| (for fmaps: atol + rtol * max|ref|, elementwise)
+    ok: bool
+
+
+@dataclass
+class CaseReport:
+    case: str
+    dtype: str
+    checks: list[Check] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+
+def _check(name: str, ours: torch.Tensor, ref: torch.Tensor, atol: float, rtol: float = 0.0) -> Check:
+    if tuple(ours.shape) != tuple(ref.shape):
+        raise ValueError(f"{name}: our shape {tuple(ours.shape)} != fixture shape {tuple(ref.shape)}")
+    ours, ref = ours.detach().double(), ref.detach().double()
+    diff = (ours - ref).abs()
+    ok = bool((diff <= atol + rtol * ref.abs()).all())
+    return Check(name, float(diff.max()), atol + rtol * float(ref.abs().max()), ok)
+
+
+def config_from_fixture(cfg: dict[str, Any]) -> VGGTMatcherConfig:
+    """The tiny config, checked against the fixture's recorded hyper-parameters."""
+    ours = vggt_tiny()
+    agg, dino, th = cfg["aggregator"], cfg["dino_patch_embed"], cfg["track_head"]
+    a, t = ours.aggregator, ours.track_head
+    recorded = {
+        "embed_dim": (agg["embed_dim"], a.embed_dim), "depth": (agg["depth"], a.depth),
+        "num_heads": (agg["num_heads"], a.num_heads), "rope_freq": (agg["rope_freq"], a.rope_freq),
+        "dino.depth": (dino["depth"], a.dino.depth), "features": (th["features"], t.features),
+        "corr_levels": (th["corr_levels"], t.corr_levels), "hidden_size": (th["hidden_size"], t.hidden_size),
+        "dpt_out_channels": (list(th["dpt_out_channels"]), list(t.dpt_out_channels)),
+        "iters": (th["iters"], t.iters),
+    }
+    bad = {k: v for k, v in recorded.items() if v[0] != v[1]}
+    if bad:
+        raise ValueError(f"fixture config differs from vggt_tiny (fixture, ours): {bad}")
+    return ours
+
+
+@torch.no_grad()
+def run_case(model: VGGTMatcher, case: dict[str, Any], name: str, reference: dict[str, Any] | None = None,
+             float64: bool = False) -> CaseReport:
+    """Run one case. ``reference`` holds the expected outputs (defaults to ``case`` itself)."""
+    ref = case if reference is None else reference
+    dtype = torch.float64 if float64 else torch.float32
+    images = case["images"].to(dtype)
+    points = case["query_points"].to(dtype)
+    tok_tol = FLOAT64_ATOL if float64 else TOKENS_ATOL
+    rep = CaseReport(name, str(dtype).replace("torch.", ""))
+    H, W = images.shape[-2:]
+    tokens, psi = model.aggregator(images)
+    if psi != case.get("patch_start_idx", psi):
+        raise ValueError(f"patch_start_idx {psi} != fixture {case['patch_start_idx']}")
+    for i, (o, r) in enumerate(zip(tokens, ref["aggregated_tokens_list"], strict=True)):
+        rep.checks.append(_check(f"aggregated_tokens[{i}]", o, r, tok_tol))
+    inter = ref.get("intermediates", {})
+    if "dino_x_norm_patchtokens" in inter:
+        B, S = images.shape[:2]
+        x = (images - model.aggregator._resnet_mean) / model.aggregator._resnet_std
+        dino = model.aggregator.patch_embed(x.reshape(B * S, 3, H, W))
+        rep.checks.append(_check("dino_x_norm_patchtokens", dino, inter["dino_x_norm_patchtokens"], tok_tol))
+    if "track_feature_maps" in inter:  # DPT alone, from the fixture's tokens
+        fm = model.track_head.feature_extractor([t.to(dtype) for t in ref["aggregated_tokens_list"]], (H, W), psi)
+        rep.checks.append(_check("track_feature_maps (fixture tokens)", fm, inter["track_feature_maps"],
+                                 FMAP_ATOL, FMAP_RTOL))
+    coords, vis, conf, _ = model.track_head(tokens, (H, W), psi, points)
+    for k, (o, r) in enumerate(zip(coords, ref["track_coords"], strict=True)):
+        tol = FLOAT64_ATOL if float64 else COORDS_ATOL[min(k, len(COORDS_ATOL) - 1)]
+        rep.checks.append(_check(f"track_coords[iter {k}]", o, r, tol))
+    vc_tol = FLOAT64_ATOL if float64 else VIS_CONF_ATOL
+    rep.checks.append(_check("track_vis", vis, ref["track_vis"], vc_tol))
+    rep.checks.append(_check("track_conf", conf, ref["track_conf"], vc_tol))
+    return rep
+
+
+def run_fixture(path: str | Path) -> list[CaseReport]:
+    """All cases of a fixture file: main (float32), every extra case (float32), float64_reference."""
+    fx = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = config_from_fixture(fx["config"])
+    model = VGGTMatcher(cfg).eval()
+    model.load_state_dict(fx["state_dict"], strict=True)
+    reports = [run_case(model, fx, "main")]
+    for name, case in fx.get("extra_cases", {}).items():
+        reports.append(run_case(model, case, name))
+    if "float64_reference" in fx:
+        m64 = copy.deepcopy(model).double()
+        reports.append(run_case(m64, fx, "main", reference=fx["float64_reference"], float64=True))
+    return reports
+
+
+def format_reports(reports: list[CaseReport]) -> str:
+    lines = []
+    for rep in reports:
+        lines.append(f"== case {rep.case} ({rep.dtype}): {'PASS' if rep.ok else 'FAIL'}")
+        for c in rep.checks:
+            lines.append(f"  {c.name:<40s} max|diff| {c.max_abs:.3e}  tol {c.tol:.1e}  {'ok' if c.ok else 'FAIL'}")
+    return "\n".join(lines)
+
+
+def add_parity_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``roboeye parity vggt``."""
+    parser.add_argument("--fixture", required=True, type=Path,
+                        help="parity fixture in the format of shared/fixtures/vggt_tiny.pt")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+
+
+def run_parity(args: argparse.Namespace) -> int:
+    """Print max differences per output and tracker iteration; 0 if all within tolerance, else 1."""
+    if not args.fixture.is_file():
+        print(f"fixture not found: {args.fixture}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    reports = run_fixture(args.fixture)
+    print(format_reports(reports))
+    ok = all(r.ok for r in reports)
+    print("PARITY OK" if ok else "PARITY FAILED")
+    return 0 if ok else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_parity_arguments(parser)
+    return run_parity(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

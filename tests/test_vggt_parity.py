@@ -1,0 +1,85 @@
+"""Numerical parity of our VGGT aggregator + track head with the official outputs (vggt_tiny.pt)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+import torch
+
+from roboeye.models import vggt_parity
+from roboeye.models.vggt.layers import rope
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
+
+
+def require(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"shared data not found: {path} (needs the shared/ folder beside the checkout)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def reports() -> list[vggt_parity.CaseReport]:
+    require(VGGT_FIXTURE)
+    torch.set_num_threads(2)
+    return vggt_parity.run_fixture(VGGT_FIXTURE)
+
+
+def test_every_case_is_run(reports: list[vggt_parity.CaseReport]) -> None:
+    assert [(r.case, r.dtype) for r in reports] == [("main", "float32"), ("square_70x70", "float32"),
+                                                    ("main", "float64")]
+    for r in reports:
+        names = [c.name for c in r.checks]
+        assert sum(n.startswith("aggregated_tokens") for n in names) == 4
+        assert sum(n.startswith("track_coords") for n in names) == 4
+        assert "track_conf" in names and "track_vis" in names
+
+
+@pytest.mark.parametrize("case", ["main/float32", "square_70x70/float32", "main/float64"])
+def test_case_within_readme_tolerances(reports: list[vggt_parity.CaseReport], case: str) -> None:
+    name, dtype = case.split("/")
+    rep = next(r for r in reports if r.case == name and r.dtype == dtype)
+    failing = [(c.name, c.max_abs, c.tol) for c in rep.checks if not c.ok]
+    assert not failing, f"{case}: {failing}"
+
+
+def test_float64_is_strict(reports: list[vggt_parity.CaseReport]) -> None:
+    rep = next(r for r in reports if r.dtype == "float64")
+    assert max(c.max_abs for c in rep.checks) < 1e-9
+
+
+def test_negative_control_rope_base(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A flipped convention (RoPE base 10000 instead of 100) must break parity."""
+    require(VGGT_FIXTURE)
+    orig = rope.RotaryPositionEmbedding2D.__init__
+
+    def wrong_base(self: rope.RotaryPositionEmbedding2D, frequency: float = 100.0) -> None:
+        orig(self, 10000.0)
+
+    monkeypatch.setattr(rope.RotaryPositionEmbedding2D, "__init__", wrong_base)
+    fx = torch.load(VGGT_FIXTURE, weights_only=True)
+    model = vggt_parity.VGGTMatcher(vggt_parity.config_from_fixture(fx["config"])).eval()
+    model.load_state_dict(fx["state_dict"])
+    rep = vggt_parity.run_case(model, fx, "main")
+    assert not rep.ok
+    assert max(c.max_abs for c in rep.checks if c.name.startswith("aggregated")) > 0.1
+
+
+def test_cli_exit_codes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    require(VGGT_FIXTURE)
+    parser = argparse.ArgumentParser()
+    vggt_parity.add_parity_arguments(parser)
+    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(VGGT_FIXTURE)])) == 0
+    out = capsys.readouterr().out
+    assert "track_coords[iter 3]" in out and "PARITY OK" in out
+    # a fixture whose expected conf is shifted must fail with a non-zero exit code
+    fx = torch.load(VGGT_FIXTURE, weights_only=True)
+    fx["track_conf"] = fx["track_conf"] + 0.01
+    bad = tmp_path / "bad.pt"
+    torch.save(fx, bad)
+    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(bad)])) == 1
+    assert "PARITY FAILED" in capsys.readouterr().out
+    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(tmp_path / "missing.pt")])) == 2
