@@ -41,8 +41,10 @@ def _meta_keys(adapters: bool) -> dict[str, str]:
     return {k: str(tuple(v.shape)) for k, v in model.state_dict().items()}
 
 
-@pytest.mark.parametrize("adapters,tsv", [(False, "vggt_1b_state_dict_keys.tsv"),
-                                          (True, "roboeye_vggt_adapter_state_dict_keys.tsv")])
+@pytest.mark.parametrize(
+    "adapters,tsv",
+    [(False, "vggt_1b_state_dict_keys.tsv"), (True, "roboeye_vggt_adapter_state_dict_keys.tsv")],
+)
 def test_full_size_keys_and_shapes(adapters: bool, tsv: str) -> None:
     expected = _tsv(tsv)
     ours = _meta_keys(adapters)
@@ -101,8 +103,11 @@ def test_strict_load_unexpected_key(tiny_sd: dict[str, torch.Tensor]) -> None:
 def test_strict_load_wrong_shape(tiny_sd: dict[str, torch.Tensor]) -> None:
     sd = dict(tiny_sd)
     sd["aggregator.camera_token"] = torch.zeros(1, 2, 1, 64)
-    with pytest.raises(CheckpointError, match=r"aggregator\.camera_token: got \(1, 2, 1, 64\), expected "
-                                              r"\(1, 2, 1, 128\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"aggregator\.camera_token: got \(1, 2, 1, 64\), expected "
+        r"\(1, 2, 1, 128\)",
+    ):
         load_vggt_weights(VGGTMatcher(vggt_tiny()), sd)
 
 

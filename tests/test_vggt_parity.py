@@ -29,8 +29,11 @@ def reports() -> list[vggt_parity.CaseReport]:
 
 
 def test_every_case_is_run(reports: list[vggt_parity.CaseReport]) -> None:
-    assert [(r.case, r.dtype) for r in reports] == [("main", "float32"), ("square_70x70", "float32"),
-                                                    ("main", "float64")]
+    assert [(r.case, r.dtype) for r in reports] == [
+        ("main", "float32"),
+        ("square_70x70", "float32"),
+        ("main", "float64"),
+    ]
     for r in reports:
         names = [c.name for c in r.checks]
         assert sum(n.startswith("aggregated_tokens") for n in names) == 4

@@ -58,8 +58,8 @@ def test_preprocess_pad_geometry() -> None:
     assert padded.shape == (3, 518, 518) and padded.dtype == np.uint8
     assert (geo.new_w, geo.new_h) == (518, round(100 * 518 / 300 / 14) * 14) == (518, 168)
     assert geo.pad_top == (518 - 168) // 2 and geo.pad_left == 0
-    assert (padded[:, : geo.pad_top] == 255).all() and (padded[:, geo.pad_top + 168:] == 255).all()
-    assert (padded[:, geo.pad_top:geo.pad_top + 168] == 0).all()
+    assert (padded[:, : geo.pad_top] == 255).all() and (padded[:, geo.pad_top + 168 :] == 255).all()
+    assert (padded[:, geo.pad_top : geo.pad_top + 168] == 0).all()
     pts = geo.map_points(np.array([[0.0, 0.0], [300.0, 100.0]], np.float32))
     np.testing.assert_allclose(pts, [[0, geo.pad_top], [518, geo.pad_top + 168]], atol=1e-4)
     tall, g2 = preprocess_pad(np.zeros((300, 100, 3), np.uint8), 518)
@@ -119,8 +119,9 @@ def test_empty_inputs(scorer: VGGTScorer, refs: list[np.ndarray]) -> None:
     assert out.tolist() == [0.0]
 
 
-def test_config_records_checksums(ckpt: Path, scorer: VGGTScorer, tmp_path: Path, refs: list[np.ndarray]
-                                  ) -> None:
+def test_config_records_checksums(
+    ckpt: Path, scorer: VGGTScorer, tmp_path: Path, refs: list[np.ndarray]
+) -> None:
     cfg = scorer.config()
     assert cfg["backend_id"] == "vggt" and cfg["checkpoint_sha256"] == sha256_file(ckpt)
     assert cfg["adapters_sha256"] is None and cfg["variant"] == "vggt_tiny"

@@ -54,8 +54,9 @@ def _model(tiny_sd: dict[str, torch.Tensor]):
 
 
 def _cfg() -> TrainConfig:
-    return TrainConfig(epochs=EPOCHS, batch_size=2, lr=5e-3, warmup_epochs=0, cache_features=True,
-                       max_keypoints=8)
+    return TrainConfig(
+        epochs=EPOCHS, batch_size=2, lr=5e-3, warmup_epochs=0, cache_features=True, max_keypoints=8
+    )
 
 
 @pytest.fixture(scope="module")
@@ -116,12 +117,46 @@ def test_cli_one_epoch(tiny_sd, tmp_path: Path, capsys: pytest.CaptureFixture[st
     torch.save(tiny_sd, ckpt)
     parser = argparse.ArgumentParser()
     add_train_matcher_arguments(parser)
-    args = parser.parse_args(["--checkpoint", str(ckpt), "--variant", "vggt_tiny", "--out", str(tmp_path / "o"),
-                              "--coil100", str(require(COIL100)), "--objects", "5", "12", "40", "77",
-                              "--query-poses", "30", "--epochs", "1", "--batch-size", "4", "--device", "cpu"])
+    args = parser.parse_args(
+        [
+            "--checkpoint",
+            str(ckpt),
+            "--variant",
+            "vggt_tiny",
+            "--out",
+            str(tmp_path / "o"),
+            "--coil100",
+            str(require(COIL100)),
+            "--objects",
+            "5",
+            "12",
+            "40",
+            "77",
+            "--query-poses",
+            "30",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "4",
+            "--device",
+            "cpu",
+        ]
+    )
     assert run_train_matcher(args) == 0
     assert "epoch 0: mean loss" in capsys.readouterr().out
     assert (tmp_path / "o" / "adapters.pt").is_file()
-    bad = parser.parse_args(["--checkpoint", str(tmp_path / "nope.pt"), "--variant", "vggt_tiny",
-                             "--out", str(tmp_path / "o2"), "--coil100", str(COIL100), "--device", "cpu"])
+    bad = parser.parse_args(
+        [
+            "--checkpoint",
+            str(tmp_path / "nope.pt"),
+            "--variant",
+            "vggt_tiny",
+            "--out",
+            str(tmp_path / "o2"),
+            "--coil100",
+            str(COIL100),
+            "--device",
+            "cpu",
+        ]
+    )
     assert run_train_matcher(bad) == 1

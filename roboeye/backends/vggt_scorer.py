@@ -49,20 +49,29 @@ class VGGTScorer(GeometricScorer):
 
     backend_id = "vggt"
 
-    def __init__(self, checkpoint: str | Path, adapters: str | Path | None = None, variant: str = "vggt_1b",
-                 device: str = "auto", image_size: int | None = None, max_keypoints: int = 20,
-                 batch_size: int = 16, autocast: bool = True, store_reference_image: bool = True) -> None:
+    def __init__(
+        self,
+        checkpoint: str | Path,
+        adapters: str | Path | None = None,
+        variant: str = "vggt_1b",
+        device: str = "auto",
+        image_size: int | None = None,
+        max_keypoints: int = 20,
+        batch_size: int = 16,
+        autocast: bool = True,
+        store_reference_image: bool = True,
+    ) -> None:
         """Args:
-            checkpoint: official VGGT ``model.pt`` (or a state dict file with the same keys).
-            adapters: adapter file written by ``save_adapters`` (None: stock VGGT, no adapters).
-            variant: ``vggt_1b`` or ``vggt_tiny`` (tests).
-            device: ``auto``, ``cpu``, ``cuda``, ``cuda:1``...
-            image_size: padded square side; default the variant's ``img_size`` (518 for VGGT-1B).
-            max_keypoints: SIFT ``nfeatures`` and the cap on query points.
-            batch_size: pairs per forward; K references are scored in ceil(K / batch_size) forwards.
-            autocast: bf16 autocast on CUDA (ignored on CPU).
-            store_reference_image: ``precompute_reference`` returns the padded image (else {} and
-                ``ReferenceData.load_image`` is used at query time).
+        checkpoint: official VGGT ``model.pt`` (or a state dict file with the same keys).
+        adapters: adapter file written by ``save_adapters`` (None: stock VGGT, no adapters).
+        variant: ``vggt_1b`` or ``vggt_tiny`` (tests).
+        device: ``auto``, ``cpu``, ``cuda``, ``cuda:1``...
+        image_size: padded square side; default the variant's ``img_size`` (518 for VGGT-1B).
+        max_keypoints: SIFT ``nfeatures`` and the cap on query points.
+        batch_size: pairs per forward; K references are scored in ceil(K / batch_size) forwards.
+        autocast: bf16 autocast on CUDA (ignored on CPU).
+        store_reference_image: ``precompute_reference`` returns the padded image (else {} and
+            ``ReferenceData.load_image`` is used at query time).
         """
         if max_keypoints < 1 or batch_size < 1:
             raise ValueError(f"max_keypoints ({max_keypoints}) and batch_size ({batch_size}) must be >= 1")
@@ -73,8 +82,9 @@ class VGGTScorer(GeometricScorer):
         self.cfg = config_for(variant, adapters=self.adapters is not None)
         self.image_size = image_size or self.cfg.aggregator.img_size
         if self.image_size % self.cfg.aggregator.patch_size:
-            raise ValueError(f"image_size ({self.image_size}) must be a multiple of "
-                             f"{self.cfg.aggregator.patch_size}")
+            raise ValueError(
+                f"image_size ({self.image_size}) must be a multiple of {self.cfg.aggregator.patch_size}"
+            )
         self.max_keypoints = max_keypoints
         self.batch_size = batch_size
         self.autocast = autocast
@@ -100,11 +110,15 @@ class VGGTScorer(GeometricScorer):
         if arr is not None:
             expected = (3, self.image_size, self.image_size)
             if arr.shape != expected or arr.dtype != np.uint8:
-                raise InvalidInputError(f"reference {ref.reference_id}: stored {REFERENCE_ARRAY} is "
-                                        f"{arr.dtype} {arr.shape}, expected uint8 {expected}")
+                raise InvalidInputError(
+                    f"reference {ref.reference_id}: stored {REFERENCE_ARRAY} is "
+                    f"{arr.dtype} {arr.shape}, expected uint8 {expected}"
+                )
             return arr
         if ref.load_image is None:
-            raise InvalidInputError(f"reference {ref.reference_id} has neither {REFERENCE_ARRAY} nor load_image")
+            raise InvalidInputError(
+                f"reference {ref.reference_id} has neither {REFERENCE_ARRAY} nor load_image"
+            )
         return preprocess_pad(ref.load_image(), self.image_size, self.cfg.aggregator.patch_size)[0]
 
     def _amp(self) -> contextlib.AbstractContextManager[Any]:
@@ -121,10 +135,12 @@ class VGGTScorer(GeometricScorer):
         pts = torch.from_numpy(query.points).to(self.device)  # (N, 2)
         scores = []
         for start in range(0, K, self.batch_size):
-            chunk = references[start:start + self.batch_size]
+            chunk = references[start : start + self.batch_size]
             refs = torch.stack([torch.from_numpy(self._reference_image(r)) for r in chunk]).to(self.device)
             b = refs.shape[0]
-            images = torch.stack([q_img.expand(b, -1, -1, -1), refs], dim=1).float() / 255.0  # (b, 2, 3, S, S)
+            images = (
+                torch.stack([q_img.expand(b, -1, -1, -1), refs], dim=1).float() / 255.0
+            )  # (b, 2, 3, S, S)
             with self._amp():
                 out = self.model(images, pts.unsqueeze(0).expand(b, -1, -1))
             scores.append(out.score.float().cpu())
@@ -133,8 +149,10 @@ class VGGTScorer(GeometricScorer):
     # -- manifest -----------------------------------------------------------------------------
     def config(self) -> dict[str, Any]:
         if self._sha is None:
-            self._sha = {"checkpoint": sha256_file(self.checkpoint),
-                         "adapters": sha256_file(self.adapters) if self.adapters else None}
+            self._sha = {
+                "checkpoint": sha256_file(self.checkpoint),
+                "adapters": sha256_file(self.adapters) if self.adapters else None,
+            }
         return {
             "backend_id": self.backend_id,
             "variant": self.variant,
@@ -144,8 +162,12 @@ class VGGTScorer(GeometricScorer):
             "adapters_sha256": self._sha["adapters"],
             "image_size": self.image_size,
             "preprocess": "load_and_preprocess_images(mode='pad'): PIL bicubic, white centre padding",
-            "keypoints": {"detector": "sift", "nfeatures": self.max_keypoints, "contrastThreshold": 0.001,
-                          "rng_seed": 8},
+            "keypoints": {
+                "detector": "sift",
+                "nfeatures": self.max_keypoints,
+                "contrastThreshold": 0.001,
+                "rng_seed": 8,
+            },
             "score": "mean sigmoid conf of the reference frame over the query keypoints",
             "reference_array": REFERENCE_ARRAY if self.store_reference_image else None,
             "batch_size": self.batch_size,

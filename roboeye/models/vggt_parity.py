@@ -62,10 +62,14 @@ def config_from_fixture(cfg: dict[str, Any]) -> VGGTMatcherConfig:
     agg, dino, th = cfg["aggregator"], cfg["dino_patch_embed"], cfg["track_head"]
     a, t = ours.aggregator, ours.track_head
     recorded = {
-        "embed_dim": (agg["embed_dim"], a.embed_dim), "depth": (agg["depth"], a.depth),
-        "num_heads": (agg["num_heads"], a.num_heads), "rope_freq": (agg["rope_freq"], a.rope_freq),
-        "dino.depth": (dino["depth"], a.dino.depth), "features": (th["features"], t.features),
-        "corr_levels": (th["corr_levels"], t.corr_levels), "hidden_size": (th["hidden_size"], t.hidden_size),
+        "embed_dim": (agg["embed_dim"], a.embed_dim),
+        "depth": (agg["depth"], a.depth),
+        "num_heads": (agg["num_heads"], a.num_heads),
+        "rope_freq": (agg["rope_freq"], a.rope_freq),
+        "dino.depth": (dino["depth"], a.dino.depth),
+        "features": (th["features"], t.features),
+        "corr_levels": (th["corr_levels"], t.corr_levels),
+        "hidden_size": (th["hidden_size"], t.hidden_size),
         "dpt_out_channels": (list(th["dpt_out_channels"]), list(t.dpt_out_channels)),
         "iters": (th["iters"], t.iters),
     }
@@ -76,8 +80,13 @@ def config_from_fixture(cfg: dict[str, Any]) -> VGGTMatcherConfig:
 
 
 @torch.no_grad()
-def run_case(model: VGGTMatcher, case: dict[str, Any], name: str, reference: dict[str, Any] | None = None,
-             float64: bool = False) -> CaseReport:
+def run_case(
+    model: VGGTMatcher,
+    case: dict[str, Any],
+    name: str,
+    reference: dict[str, Any] | None = None,
+    float64: bool = False,
+) -> CaseReport:
     """Run one case. ``reference`` holds the expected outputs (defaults to ``case`` itself)."""
     ref = case if reference is None else reference
     dtype = torch.float64 if float64 else torch.float32
@@ -98,9 +107,14 @@ def run_case(model: VGGTMatcher, case: dict[str, Any], name: str, reference: dic
         dino = model.aggregator.patch_embed(x.reshape(B * S, 3, H, W))
         rep.checks.append(_check("dino_x_norm_patchtokens", dino, inter["dino_x_norm_patchtokens"], tok_tol))
     if "track_feature_maps" in inter:  # DPT alone, from the fixture's tokens
-        fm = model.track_head.feature_extractor([t.to(dtype) for t in ref["aggregated_tokens_list"]], (H, W), psi)
-        rep.checks.append(_check("track_feature_maps (fixture tokens)", fm, inter["track_feature_maps"],
-                                 FMAP_ATOL, FMAP_RTOL))
+        fm = model.track_head.feature_extractor(
+            [t.to(dtype) for t in ref["aggregated_tokens_list"]], (H, W), psi
+        )
+        rep.checks.append(
+            _check(
+                "track_feature_maps (fixture tokens)", fm, inter["track_feature_maps"], FMAP_ATOL, FMAP_RTOL
+            )
+        )
     coords, vis, conf, _ = model.track_head(tokens, (H, W), psi, points)
     for k, (o, r) in enumerate(zip(coords, ref["track_coords"], strict=True)):
         tol = FLOAT64_ATOL if float64 else COORDS_ATOL[min(k, len(COORDS_ATOL) - 1)]
@@ -131,14 +145,20 @@ def format_reports(reports: list[CaseReport]) -> str:
     for rep in reports:
         lines.append(f"== case {rep.case} ({rep.dtype}): {'PASS' if rep.ok else 'FAIL'}")
         for c in rep.checks:
-            lines.append(f"  {c.name:<40s} max|diff| {c.max_abs:.3e}  tol {c.tol:.1e}  {'ok' if c.ok else 'FAIL'}")
+            lines.append(
+                f"  {c.name:<40s} max|diff| {c.max_abs:.3e}  tol {c.tol:.1e}  {'ok' if c.ok else 'FAIL'}"
+            )
     return "\n".join(lines)
 
 
 def add_parity_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``roboeye parity vggt``."""
-    parser.add_argument("--fixture", required=True, type=Path,
-                        help="parity fixture in the format of shared/fixtures/vggt_tiny.pt")
+    parser.add_argument(
+        "--fixture",
+        required=True,
+        type=Path,
+        help="parity fixture in the format of shared/fixtures/vggt_tiny.pt",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
 
 

@@ -93,8 +93,9 @@ def select_pairs(sample: TrainSample) -> list[int] | None:
     return [pos, *neg]
 
 
-def prepare_samples(samples: Sequence[TrainSample], image_size: int, patch: int = 14,
-                    max_keypoints: int = 20) -> tuple[list[_Prepared], int]:
+def prepare_samples(
+    samples: Sequence[TrainSample], image_size: int, patch: int = 14, max_keypoints: int = 20
+) -> tuple[list[_Prepared], int]:
     """Preprocess once: pad-mode images and query SIFT points. Returns (prepared, number skipped)."""
     out, skipped = [], 0
     for s in samples:
@@ -124,8 +125,13 @@ def _collate(batch: Sequence[_Prepared]) -> tuple[torch.Tensor, torch.Tensor, to
     return images, torch.cat(pts), torch.cat(mask)
 
 
-def pair_scores(model: VGGTMatcher, images: torch.Tensor, points: torch.Tensor, mask: torch.Tensor,
-                fmaps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def pair_scores(
+    model: VGGTMatcher,
+    images: torch.Tensor,
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    fmaps: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Scores (P,) of P pairs with grads through the tracker only; also returns the frozen fmaps."""
     H, W = images.shape[-2:]
     if fmaps is None:
@@ -165,9 +171,15 @@ def _atomic_save(obj: Any, path: Path) -> None:
         raise
 
 
-def train_matcher(model: VGGTMatcher, samples: Sequence[TrainSample], cfg: TrainConfig, out_dir: str | Path,
-                  resume: bool = True, image_size: int | None = None, max_steps: int | None = None
-                  ) -> TrainResult:
+def train_matcher(
+    model: VGGTMatcher,
+    samples: Sequence[TrainSample],
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    resume: bool = True,
+    image_size: int | None = None,
+    max_steps: int | None = None,
+) -> TrainResult:
     """Train the adapters of ``model`` in place; returns the loss history (including resumed steps).
 
     ``max_steps`` stops early (after that many total steps), e.g. to simulate an interrupted run.
@@ -178,15 +190,21 @@ def train_matcher(model: VGGTMatcher, samples: Sequence[TrainSample], cfg: Train
     out_dir = Path(out_dir)
     device = next(iter(params.values())).device
     image_size = image_size or model.cfg.aggregator.img_size
-    prepared, skipped = prepare_samples(samples, image_size, model.cfg.aggregator.patch_size, cfg.max_keypoints)
+    prepared, skipped = prepare_samples(
+        samples, image_size, model.cfg.aggregator.patch_size, cfg.max_keypoints
+    )
     if not prepared:
-        raise ValueError(f"no usable training sample ({skipped} skipped: each needs a correct candidate, "
-                         f"{NUM_NEGATIVES} wrong ones and at least one SIFT keypoint)")
+        raise ValueError(
+            f"no usable training sample ({skipped} skipped: each needs a correct candidate, "
+            f"{NUM_NEGATIVES} wrong ones and at least one SIFT keypoint)"
+        )
     steps_per_epoch = math.ceil(len(prepared) / cfg.batch_size)
     decay = [p for n, p in params.items() if p.ndim >= 2]
     no_decay = [p for n, p in params.items() if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    opt = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.lr,
+    )
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg, steps_per_epoch))
     use_amp = device.type == "cuda" and cfg.amp != "off"
     amp_dtype = torch.float16 if cfg.amp == "fp16" else torch.bfloat16
@@ -206,10 +224,19 @@ def train_matcher(model: VGGTMatcher, samples: Sequence[TrainSample], cfg: Train
         result = TrainResult(**st["result"])
 
     def save_state() -> None:
-        _atomic_save({"adapters": adapter_state_dict(model), "optimizer": opt.state_dict(),
-                      "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
-                      "rng": torch.get_rng_state(), "result": asdict(result), "config": asdict(cfg),
-                      "model_config": model.cfg.to_dict()}, state_path)
+        _atomic_save(
+            {
+                "adapters": adapter_state_dict(model),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "scaler": scaler.state_dict(),
+                "rng": torch.get_rng_state(),
+                "result": asdict(result),
+                "config": asdict(cfg),
+                "model_config": model.cfg.to_dict(),
+            },
+            state_path,
+        )
         save_adapters(model, out_dir / "adapters.pt", extra={"step": result.step, "epoch": result.epoch})
 
     cache: dict[int, torch.Tensor] = {}
@@ -225,18 +252,21 @@ def train_matcher(model: VGGTMatcher, samples: Sequence[TrainSample], cfg: Train
             if max_steps is not None and result.step >= max_steps:
                 save_state()
                 return result
-            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
             images, points, mask = _collate([prepared[i] for i in idx])
             images, points, mask = images.to(device), points.to(device), mask.to(device)
-            fmaps = torch.cat([cache[i] for i in idx]).to(device) if cfg.cache_features and all(
-                i in cache for i in idx) else None
+            fmaps = (
+                torch.cat([cache[i] for i in idx]).to(device)
+                if cfg.cache_features and all(i in cache for i in idx)
+                else None
+            )
             with torch.autocast("cuda", dtype=amp_dtype, enabled=use_amp):
                 scores, fm = pair_scores(model, images, points, mask, fmaps)
                 logits = scores.float().view(len(idx), 4)  # (B, 4): [positive, 3 negatives]
                 loss = F.cross_entropy(logits, torch.zeros(len(idx), dtype=torch.long, device=device))
             if cfg.cache_features and fmaps is None:
                 for j, i in enumerate(idx):
-                    cache[i] = fm[4 * j:4 * j + 4].detach().cpu()
+                    cache[i] = fm[4 * j : 4 * j + 4].detach().cpu()
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
@@ -247,7 +277,7 @@ def train_matcher(model: VGGTMatcher, samples: Sequence[TrainSample], cfg: Train
             epoch_losses.append(float(loss.detach()))
             if cfg.save_every and result.step % cfg.save_every == 0:
                 save_state()
-        done = result.losses[result.epoch * steps_per_epoch:(result.epoch + 1) * steps_per_epoch]
+        done = result.losses[result.epoch * steps_per_epoch : (result.epoch + 1) * steps_per_epoch]
         result.epoch_losses.append(float(np.mean(done)) if done else float("nan"))
         result.epoch += 1
         save_state()
@@ -259,9 +289,14 @@ def train_matcher(model: VGGTMatcher, samples: Sequence[TrainSample], cfg: Train
 _COIL_NAME = re.compile(r"^obj(\d+)__(\d+)\.(?:png|jpg)$")
 
 
-def coil100_samples(root: str | Path, objects: Sequence[int], query_poses: Sequence[int],
-                    catalog_poses: Sequence[int] = (0, 90, 180, 270), num_candidates: int = 8,
-                    seed: int = 0) -> list[TrainSample]:
+def coil100_samples(
+    root: str | Path,
+    objects: Sequence[int],
+    query_poses: Sequence[int],
+    catalog_poses: Sequence[int] = (0, 90, 180, 270),
+    num_candidates: int = 8,
+    seed: int = 0,
+) -> list[TrainSample]:
     """Queries = ``query_poses`` of each object; candidates = catalog poses of the same object (correct,
     nearest pose first) and of other objects (wrong), mixed in a seeded order standing in for 2D top K."""
     import cv2
@@ -288,12 +323,16 @@ def coil100_samples(root: str | Path, objects: Sequence[int], query_poses: Seque
             q = load(obj, pose)
             if q is None:
                 continue
-            own = sorted((c for c in catalog_poses if catalog[(obj, c)] is not None),
-                         key=lambda c: min(abs(c - pose), 360 - abs(c - pose)))
-            others = [(o, c) for o in objects if o != obj for c in catalog_poses if catalog[(o, c)] is not None]
+            own = sorted(
+                (c for c in catalog_poses if catalog[(obj, c)] is not None),
+                key=lambda c: min(abs(c - pose), 360 - abs(c - pose)),
+            )
+            others = [
+                (o, c) for o in objects if o != obj for c in catalog_poses if catalog[(o, c)] is not None
+            ]
             rng.shuffle(others)
             cands = [Candidate(catalog[(obj, c)], True) for c in own[:2]]
-            cands += [Candidate(catalog[k], False) for k in others[:max(0, num_candidates - len(cands))]]
+            cands += [Candidate(catalog[k], False) for k in others[: max(0, num_candidates - len(cands))]]
             rng.shuffle(cands)
             samples.append(TrainSample(q, cands))
     return samples
@@ -302,19 +341,30 @@ def coil100_samples(root: str | Path, objects: Sequence[int], query_poses: Seque
 # -- CLI -------------------------------------------------------------------------------------------
 def add_train_matcher_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``roboeye train matcher``."""
-    parser.add_argument("--checkpoint", required=True, type=Path, help="official VGGT model.pt (or same keys)")
+    parser.add_argument(
+        "--checkpoint", required=True, type=Path, help="official VGGT model.pt (or same keys)"
+    )
     parser.add_argument("--variant", default="vggt_1b", help="vggt_1b (default) or vggt_tiny")
     parser.add_argument("--out", required=True, type=Path, help="folder for train_state.pt and adapters.pt")
     parser.add_argument("--coil100", type=Path, help="COIL-100 folder to build training samples from")
-    parser.add_argument("--objects", type=int, nargs="+", default=list(range(2, 12)), help="COIL-100 object ids")
-    parser.add_argument("--query-poses", type=int, nargs="+", default=[30, 60, 120, 150],
-                        help="COIL-100 poses used as queries")
+    parser.add_argument(
+        "--objects", type=int, nargs="+", default=list(range(2, 12)), help="COIL-100 object ids"
+    )
+    parser.add_argument(
+        "--query-poses",
+        type=int,
+        nargs="+",
+        default=[30, 60, 120, 150],
+        help="COIL-100 poses used as queries",
+    )
     parser.add_argument("--image-size", type=int, help="padded image side (default: the variant's img_size)")
     parser.add_argument("--epochs", type=int, default=30, help="training epochs")
     parser.add_argument("--batch-size", type=int, default=8, help="queries per step (4 pairs each)")
     parser.add_argument("--lr", type=float, default=5e-5, help="peak learning rate (AdamW)")
     parser.add_argument("--warmup-epochs", type=int, default=3, help="linear warmup epochs")
-    parser.add_argument("--amp", choices=["bf16", "fp16", "off"], default="bf16", help="mixed precision on CUDA")
+    parser.add_argument(
+        "--amp", choices=["bf16", "fp16", "off"], default="bf16", help="mixed precision on CUDA"
+    )
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:i]")
     parser.add_argument("--no-resume", action="store_true", help="start afresh even if train_state.pt exists")
     parser.add_argument("--cache-features", action="store_true", help="cache frozen DPT maps across epochs")
@@ -323,8 +373,10 @@ def add_train_matcher_arguments(parser: argparse.ArgumentParser) -> None:
 def run_train_matcher(args: argparse.Namespace) -> int:
     """Build samples, train the adapters, write ``<out>/adapters.pt``. Returns a process exit code."""
     if args.coil100 is None:
-        print("no training data: pass --coil100 (pipeline-fed 2D top-K samples use train_matcher())",
-              file=sys.stderr)
+        print(
+            "no training data: pass --coil100 (pipeline-fed 2D top-K samples use train_matcher())",
+            file=sys.stderr,
+        )
         return 2
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     try:
@@ -333,8 +385,14 @@ def run_train_matcher(args: argparse.Namespace) -> int:
         print(f"checkpoint error: {exc}", file=sys.stderr)
         return 1
     samples = coil100_samples(args.coil100, args.objects, args.query_poses)
-    cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      warmup_epochs=args.warmup_epochs, amp=args.amp, cache_features=args.cache_features)
+    cfg = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_epochs=args.warmup_epochs,
+        amp=args.amp,
+        cache_features=args.cache_features,
+    )
     res = train_matcher(model, samples, cfg, args.out, resume=not args.no_resume, image_size=args.image_size)
     for e, loss in enumerate(res.epoch_losses):
         print(f"epoch {e}: mean loss {loss:.4f}")

@@ -38,16 +38,32 @@ class Aggregator(nn.Module):
         self.patch_size = cfg.patch_size
         self.depth = cfg.depth
         self.patch_embed = DinoVisionTransformer(
-            img_size=d.pretrain_img_size, patch_size=cfg.patch_size, embed_dim=d.embed_dim, depth=d.depth,
-            num_heads=d.num_heads, mlp_ratio=d.mlp_ratio, num_register_tokens=d.num_register_tokens,
-            init_values=d.init_values, norm_eps=d.norm_eps, interpolate_antialias=d.interpolate_antialias,
+            img_size=d.pretrain_img_size,
+            patch_size=cfg.patch_size,
+            embed_dim=d.embed_dim,
+            depth=d.depth,
+            num_heads=d.num_heads,
+            mlp_ratio=d.mlp_ratio,
+            num_register_tokens=d.num_register_tokens,
+            init_values=d.init_values,
+            norm_eps=d.norm_eps,
+            interpolate_antialias=d.interpolate_antialias,
         )
         self.rope = RotaryPositionEmbedding2D(cfg.rope_freq) if cfg.rope_freq > 0 else None
 
         def make_block() -> Block:
-            return Block(cfg.embed_dim, cfg.num_heads, cfg.mlp_ratio, qkv_bias=cfg.qkv_bias,
-                         proj_bias=cfg.proj_bias, ffn_bias=cfg.ffn_bias, init_values=cfg.init_values,
-                         norm_eps=cfg.norm_eps, qk_norm=cfg.qk_norm, rope=self.rope)
+            return Block(
+                cfg.embed_dim,
+                cfg.num_heads,
+                cfg.mlp_ratio,
+                qkv_bias=cfg.qkv_bias,
+                proj_bias=cfg.proj_bias,
+                ffn_bias=cfg.ffn_bias,
+                init_values=cfg.init_values,
+                norm_eps=cfg.norm_eps,
+                qk_norm=cfg.qk_norm,
+                rope=self.rope,
+            )
 
         self.frame_blocks = nn.ModuleList([make_block() for _ in range(cfg.depth)])
         self.global_blocks = nn.ModuleList([make_block() for _ in range(cfg.depth)])
@@ -68,8 +84,9 @@ class Aggregator(nn.Module):
             self._resnet_mean.copy_(torch.tensor(_RESNET_MEAN, device=dev).view(1, 1, 3, 1, 1))
             self._resnet_std.copy_(torch.tensor(_RESNET_STD, device=dev).view(1, 1, 3, 1, 1))
 
-    def forward(self, images: torch.Tensor, layers: Iterable[int] | None = None
-                ) -> tuple[list[torch.Tensor | None], int]:
+    def forward(
+        self, images: torch.Tensor, layers: Iterable[int] | None = None
+    ) -> tuple[list[torch.Tensor | None], int]:
         """Run the aggregator, keeping only the requested layer outputs.
 
         Args:
@@ -99,16 +116,19 @@ class Aggregator(nn.Module):
         P = tokens.shape[1]
         pos = None
         if self.rope is not None:
-            pos = patch_positions(B * S, H // self.patch_size, W // self.patch_size, self.patch_start_idx,
-                                  images.device)  # (B*S, P, 2)
+            pos = patch_positions(
+                B * S, H // self.patch_size, W // self.patch_size, self.patch_start_idx, images.device
+            )  # (B*S, P, 2)
 
         outputs: list[torch.Tensor | None] = [None] * self.depth
         for i in range(last + 1):
-            tokens = self.frame_blocks[i](tokens.reshape(B * S, P, C),
-                                          pos=None if pos is None else pos.reshape(B * S, P, 2))
+            tokens = self.frame_blocks[i](
+                tokens.reshape(B * S, P, C), pos=None if pos is None else pos.reshape(B * S, P, 2)
+            )
             frame_out = tokens.reshape(B, S, P, C)  # (B, S, P, C)
-            tokens = self.global_blocks[i](tokens.reshape(B, S * P, C),
-                                           pos=None if pos is None else pos.reshape(B, S * P, 2))
+            tokens = self.global_blocks[i](
+                tokens.reshape(B, S * P, C), pos=None if pos is None else pos.reshape(B, S * P, 2)
+            )
             global_out = tokens.reshape(B, S, P, C)  # (B, S, P, C)
             if i in wanted:
                 outputs[i] = torch.cat([frame_out, global_out], dim=-1)  # (B, S, P, 2C)

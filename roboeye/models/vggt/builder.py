@@ -25,9 +25,12 @@ def config_for(variant: str, adapters: bool = False) -> VGGTMatcherConfig:
     return VARIANTS[variant](adapters=adapters)
 
 
-def build_matcher(cfg: VGGTMatcherConfig, checkpoint: str | os.PathLike[str] | Mapping[str, Any] | None = None,
-                  adapters: str | os.PathLike[str] | None = None, device: str | torch.device = "cpu"
-                  ) -> VGGTMatcher:
+def build_matcher(
+    cfg: VGGTMatcherConfig,
+    checkpoint: str | os.PathLike[str] | Mapping[str, Any] | None = None,
+    adapters: str | os.PathLike[str] | None = None,
+    device: str | torch.device = "cpu",
+) -> VGGTMatcher:
     """Matcher in eval mode with all parameters frozen except the adapters.
 
     Without ``checkpoint`` the weights are PyTorch's random init (benchmarks, tests).

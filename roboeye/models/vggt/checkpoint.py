@@ -54,7 +54,7 @@ def checkpoint_filter_fn(state_dict: Mapping[str, Any]) -> dict[str, torch.Tenso
     for key, value in sd.items():
         for prefix in ("module.", "vggt."):
             if key.startswith(prefix):
-                key = key[len(prefix):]
+                key = key[len(prefix) :]
         if key.startswith(IGNORED_PREFIXES):
             continue
         if not isinstance(value, torch.Tensor):
@@ -63,21 +63,27 @@ def checkpoint_filter_fn(state_dict: Mapping[str, Any]) -> dict[str, torch.Tenso
     return out
 
 
-def check_state_dict(expected: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor],
-                     what: str = "checkpoint") -> None:
+def check_state_dict(
+    expected: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor], what: str = "checkpoint"
+) -> None:
     """Raise ``CheckpointError`` on missing, unexpected or wrongly shaped keys (first few named)."""
     missing = sorted(set(expected) - set(given))
     unexpected = sorted(set(given) - set(expected))
-    wrong = [(k, tuple(given[k].shape), tuple(expected[k].shape))
-             for k in expected if k in given and tuple(given[k].shape) != tuple(expected[k].shape)]
+    wrong = [
+        (k, tuple(given[k].shape), tuple(expected[k].shape))
+        for k in expected
+        if k in given and tuple(given[k].shape) != tuple(expected[k].shape)
+    ]
     problems = []
     if missing:
         problems.append(f"{len(missing)} missing key(s), e.g. {missing[:5]}")
     if unexpected:
         problems.append(f"{len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}")
     if wrong:
-        problems.append(f"{len(wrong)} shape mismatch(es), e.g. "
-                        + ", ".join(f"{k}: got {g}, expected {e}" for k, g, e in wrong[:5]))
+        problems.append(
+            f"{len(wrong)} shape mismatch(es), e.g. "
+            + ", ".join(f"{k}: got {g}, expected {e}" for k, g, e in wrong[:5])
+        )
     if problems:
         raise CheckpointError(f"{what} does not match the model: " + "; ".join(problems))
 
@@ -111,15 +117,21 @@ def adapter_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone() for k, v in model.state_dict().items() if is_adapter_key(k)}
 
 
-def save_adapters(model: nn.Module, path: str | os.PathLike[str], extra: Mapping[str, Any] | None = None) -> None:
+def save_adapters(
+    model: nn.Module, path: str | os.PathLike[str], extra: Mapping[str, Any] | None = None
+) -> None:
     """Write only the adapter tensors to ``path`` atomically (temp file in the same folder + os.replace)."""
     sd = adapter_state_dict(model)
     if not sd:
         raise CheckpointError("the model has no adapters to save (adapters disabled in its config)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": ADAPTER_FILE_FORMAT, "version": ADAPTER_FILE_VERSION, "state_dict": sd,
-               "extra": dict(extra or {})}
+    payload = {
+        "format": ADAPTER_FILE_FORMAT,
+        "version": ADAPTER_FILE_VERSION,
+        "state_dict": sd,
+        "extra": dict(extra or {}),
+    }
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -146,8 +158,10 @@ def load_adapters(model: nn.Module, path: str | os.PathLike[str]) -> dict[str, A
         raise CheckpointError(f"{path} is not a {ADAPTER_FILE_FORMAT} file")
     expected = {k: v for k, v in model.state_dict().items() if is_adapter_key(k)}
     if not expected:
-        raise CheckpointError("the model has no adapters (adapters disabled in its config) but an adapter "
-                              f"file was given: {path}")
+        raise CheckpointError(
+            "the model has no adapters (adapters disabled in its config) but an adapter "
+            f"file was given: {path}"
+        )
     check_state_dict(expected, payload["state_dict"], f"adapter file {path}")
     model.load_state_dict(payload["state_dict"], strict=False)
     return dict(payload.get("extra", {}))

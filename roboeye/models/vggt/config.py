@@ -97,19 +97,27 @@ class VGGTMatcherConfig:
     def __post_init__(self) -> None:
         agg, th = self.aggregator, self.track_head
         if th.dim_in != 2 * agg.embed_dim:
-            raise ValueError(f"track_head.dim_in ({th.dim_in}) must be 2 * aggregator.embed_dim ({agg.embed_dim})")
+            raise ValueError(
+                f"track_head.dim_in ({th.dim_in}) must be 2 * aggregator.embed_dim ({agg.embed_dim})"
+            )
         bad = [i for i in th.intermediate_layer_idx if not 0 <= i < agg.depth]
         if bad:
-            raise ValueError(f"intermediate_layer_idx {list(th.intermediate_layer_idx)} out of range for "
-                             f"aggregator depth {agg.depth}")
+            raise ValueError(
+                f"intermediate_layer_idx {list(th.intermediate_layer_idx)} out of range for "
+                f"aggregator depth {agg.depth}"
+            )
         if agg.embed_dim % agg.num_heads:
             raise ValueError(f"embed_dim ({agg.embed_dim}) must be divisible by num_heads ({agg.num_heads})")
         if (agg.embed_dim // agg.num_heads) % 4 and agg.rope_freq > 0:
-            raise ValueError(f"head_dim ({agg.embed_dim // agg.num_heads}) must be divisible by 4 for 2D RoPE")
+            raise ValueError(
+                f"head_dim ({agg.embed_dim // agg.num_heads}) must be divisible by 4 for 2D RoPE"
+            )
         if agg.dino.embed_dim != agg.embed_dim:
             raise ValueError(f"dino.embed_dim ({agg.dino.embed_dim}) must equal embed_dim ({agg.embed_dim})")
         if th.hidden_size % th.num_heads:
-            raise ValueError(f"hidden_size ({th.hidden_size}) must be divisible by num_heads ({th.num_heads})")
+            raise ValueError(
+                f"hidden_size ({th.hidden_size}) must be divisible by num_heads ({th.num_heads})"
+            )
         if th.features % 4:
             raise ValueError(f"features ({th.features}) must be divisible by 4 (flow embedding)")
 
@@ -123,8 +131,11 @@ class VGGTMatcherConfig:
         th = dict(d["track_head"])
         th["dpt_out_channels"] = tuple(th["dpt_out_channels"])
         th["intermediate_layer_idx"] = tuple(th["intermediate_layer_idx"])
-        return cls(aggregator=AggregatorConfig(**agg), track_head=TrackHeadConfig(**th),
-                   adapters=AdapterConfig(**d.get("adapters", {})))
+        return cls(
+            aggregator=AggregatorConfig(**agg),
+            track_head=TrackHeadConfig(**th),
+            adapters=AdapterConfig(**d.get("adapters", {})),
+        )
 
 
 def vggt_1b(adapters: bool = False) -> VGGTMatcherConfig:
@@ -136,12 +147,19 @@ def vggt_tiny(adapters: bool = False) -> VGGTMatcherConfig:
     """The seeded tiny structure of ``shared/fixtures/vggt_tiny.pt`` (README section 2.2)."""
     return VGGTMatcherConfig(
         aggregator=AggregatorConfig(
-            img_size=70, embed_dim=128, depth=4, num_heads=4,
+            img_size=70,
+            embed_dim=128,
+            depth=4,
+            num_heads=4,
             dino=DinoConfig(embed_dim=128, depth=2, num_heads=4, pretrain_img_size=70),
         ),
         track_head=TrackHeadConfig(
-            dim_in=256, features=32, dpt_out_channels=(16, 32, 64, 64), intermediate_layer_idx=(0, 1, 2, 3),
-            corr_levels=4, hidden_size=32,
+            dim_in=256,
+            features=32,
+            dpt_out_channels=(16, 32, 64, 64),
+            intermediate_layer_idx=(0, 1, 2, 3),
+            corr_levels=4,
+            hidden_size=32,
         ),
         adapters=AdapterConfig(enabled=adapters),
     )

@@ -42,8 +42,9 @@ class FeatureFusionBlock(nn.Module):
         self.resConfUnit2 = ResidualConvUnit(features)
         self.out_conv = nn.Conv2d(features, features, kernel_size=1)
 
-    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None,
-                size: Sequence[int] | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, skip: torch.Tensor | None = None, size: Sequence[int] | None = None
+    ) -> torch.Tensor:
         if self.resConfUnit1 is not None:
             if skip is None:
                 raise ValueError("this fusion block has a residual branch and needs a skip input")
@@ -56,7 +57,10 @@ class FeatureFusionBlock(nn.Module):
 
 
 class _Scratch(nn.Module):
-    """Container so keys read ``scratch.layer{1..4}_rn``, ``scratch.refinenet{1..4}``, ``scratch.output_conv1``."""
+    """Submodule container, so keys read ``scratch.layer{1..4}_rn``, ``scratch.refinenet{1..4}`` and
+
+    ``scratch.output_conv1``.
+    """
 
     def __init__(self, in_channels: Sequence[int], features: int) -> None:
         super().__init__()
@@ -74,28 +78,42 @@ class _Scratch(nn.Module):
 class DPTFeatureExtractor(nn.Module):
     """Four aggregator layers -> one (B, S, features, H/down, W/down) feature map per frame."""
 
-    def __init__(self, dim_in: int, patch_size: int = 14, features: int = 128,
-                 out_channels: Sequence[int] = (256, 512, 1024, 1024),
-                 intermediate_layer_idx: Sequence[int] = (4, 11, 17, 23), down_ratio: int = 2) -> None:
+    def __init__(
+        self,
+        dim_in: int,
+        patch_size: int = 14,
+        features: int = 128,
+        out_channels: Sequence[int] = (256, 512, 1024, 1024),
+        intermediate_layer_idx: Sequence[int] = (4, 11, 17, 23),
+        down_ratio: int = 2,
+    ) -> None:
         super().__init__()
         if len(out_channels) != 4 or len(intermediate_layer_idx) != 4:
-            raise ValueError(f"need 4 out_channels and 4 layers, got {list(out_channels)} and "
-                             f"{list(intermediate_layer_idx)}")
+            raise ValueError(
+                f"need 4 out_channels and 4 layers, got {list(out_channels)} and "
+                f"{list(intermediate_layer_idx)}"
+            )
         self.patch_size = patch_size
         self.down_ratio = down_ratio
         self.intermediate_layer_idx = tuple(intermediate_layer_idx)
         self.norm = nn.LayerNorm(dim_in)
         self.projects = nn.ModuleList([nn.Conv2d(dim_in, oc, kernel_size=1) for oc in out_channels])
-        self.resize_layers = nn.ModuleList([
-            nn.ConvTranspose2d(out_channels[0], out_channels[0], kernel_size=4, stride=4),  # x4
-            nn.ConvTranspose2d(out_channels[1], out_channels[1], kernel_size=2, stride=2),  # x2
-            nn.Identity(),  # x1
-            nn.Conv2d(out_channels[3], out_channels[3], kernel_size=3, stride=2, padding=1),  # x1/2
-        ])
+        self.resize_layers = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(out_channels[0], out_channels[0], kernel_size=4, stride=4),  # x4
+                nn.ConvTranspose2d(out_channels[1], out_channels[1], kernel_size=2, stride=2),  # x2
+                nn.Identity(),  # x1
+                nn.Conv2d(out_channels[3], out_channels[3], kernel_size=3, stride=2, padding=1),  # x1/2
+            ]
+        )
         self.scratch = _Scratch(out_channels, features)
 
-    def forward(self, aggregated_tokens_list: Sequence[torch.Tensor | None], image_hw: tuple[int, int],
-                patch_start_idx: int) -> torch.Tensor:
+    def forward(
+        self,
+        aggregated_tokens_list: Sequence[torch.Tensor | None],
+        image_hw: tuple[int, int],
+        patch_start_idx: int,
+    ) -> torch.Tensor:
         """Args: aggregator outputs (each (B, S, P, 2C)); image (H, W); index of the first patch token.
 
         Returns (B, S, features, H/down_ratio, W/down_ratio).
@@ -114,8 +132,12 @@ class DPTFeatureExtractor(nn.Module):
             x = self.projects[j](x)  # (B*S, out_j, h, w)
             levels.append(self.resize_layers[j](x))
         sc = self.scratch
-        l1, l2, l3, l4 = (sc.layer1_rn(levels[0]), sc.layer2_rn(levels[1]), sc.layer3_rn(levels[2]),
-                          sc.layer4_rn(levels[3]))
+        l1, l2, l3, l4 = (
+            sc.layer1_rn(levels[0]),
+            sc.layer2_rn(levels[1]),
+            sc.layer3_rn(levels[2]),
+            sc.layer4_rn(levels[3]),
+        )
         out = sc.refinenet4(l4, size=l3.shape[2:])
         out = sc.refinenet3(out, l3, size=l2.shape[2:])
         out = sc.refinenet2(out, l2, size=l1.shape[2:])

@@ -43,22 +43,28 @@ class VGGTMatcher(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.aggregator = Aggregator(cfg.aggregator)
-        self.track_head = TrackHead(cfg.track_head, patch_size=cfg.aggregator.patch_size,
-                                    adapter=cfg.adapters if cfg.adapters.enabled else None)
+        self.track_head = TrackHead(
+            cfg.track_head,
+            patch_size=cfg.aggregator.patch_size,
+            adapter=cfg.adapters if cfg.adapters.enabled else None,
+        )
 
     def adapter_parameters(self) -> dict[str, nn.Parameter]:
         """Name -> parameter of every adapter tensor (empty when adapters are off)."""
         return {n: p for n, p in self.named_parameters() if ".adapter." in f".{n}"}
 
-    def forward(self, images: torch.Tensor, query_points: torch.Tensor,
-                point_mask: torch.Tensor | None = None) -> MatcherOutput:
+    def forward(
+        self, images: torch.Tensor, query_points: torch.Tensor, point_mask: torch.Tensor | None = None
+    ) -> MatcherOutput:
         """Args:
-            images: (B, S, 3, H, W) in [0, 1], frame 0 the query.
-            query_points: (B, N, 2) pixel (x, y) in frame 0.
-            point_mask: optional (B, N) bool, True for real points (for padded keypoint sets).
+        images: (B, S, 3, H, W) in [0, 1], frame 0 the query.
+        query_points: (B, N, 2) pixel (x, y) in frame 0.
+        point_mask: optional (B, N) bool, True for real points (for padded keypoint sets).
         """
         if query_points.dim() != 3 or query_points.shape[0] != images.shape[0]:
-            raise ValueError(f"query_points must be (B={images.shape[0]}, N, 2), got {tuple(query_points.shape)}")
+            raise ValueError(
+                f"query_points must be (B={images.shape[0]}, N, 2), got {tuple(query_points.shape)}"
+            )
         H, W = images.shape[-2:]
         tokens, psi = self.aggregator(images, layers=self.track_head.layers_used)
         coords, vis, conf, _ = self.track_head(tokens, (H, W), psi, query_points)

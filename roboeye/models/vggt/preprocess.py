@@ -48,7 +48,10 @@ def _to_rgb_uint8(image: np.ndarray) -> np.ndarray:
 
 
 def preprocess_pad(image: np.ndarray, target: int = 518, patch: int = 14) -> tuple[np.ndarray, PadGeometry]:
-    """RGB(A) uint8 (H, W, 3|4) -> padded (3, target, target) uint8 (divide by 255 for [0, 1]) and geometry."""
+    """RGB(A) uint8 (H, W, 3|4) -> padded (3, target, target) uint8 and its geometry.
+
+    Divide by 255 for the [0, 1] values the model takes (exact: PIL's bicubic output is uint8).
+    """
     rgb = _to_rgb_uint8(image)
     h, w = rgb.shape[:2]
     if h < 1 or w < 1:
@@ -63,14 +66,18 @@ def preprocess_pad(image: np.ndarray, target: int = 518, patch: int = 14) -> tup
     resized = np.asarray(Image.fromarray(rgb).resize((new_w, new_h), Image.Resampling.BICUBIC))
     pad_top, pad_left = (target - new_h) // 2, (target - new_w) // 2
     out = np.full((target, target, 3), 255, dtype=np.uint8)
-    out[pad_top:pad_top + new_h, pad_left:pad_left + new_w] = resized
+    out[pad_top : pad_top + new_h, pad_left : pad_left + new_w] = resized
     geo = PadGeometry(orig_h=h, orig_w=w, new_h=new_h, new_w=new_w, pad_top=pad_top, pad_left=pad_left)
     return np.ascontiguousarray(out.transpose(2, 0, 1)), geo  # (3, target, target)
 
 
-def sift_keypoints(image: np.ndarray, max_points: int = 20, contrast_threshold: float = 0.001,
-                   seed: int = 8) -> np.ndarray:
-    """Up to ``max_points`` SIFT keypoints (x, y) of the full-resolution image: (N, 2) float32, N <= max_points."""
+def sift_keypoints(
+    image: np.ndarray, max_points: int = 20, contrast_threshold: float = 0.001, seed: int = 8
+) -> np.ndarray:
+    """Up to ``max_points`` SIFT keypoints (x, y) of the full-resolution image.
+
+    Returns (N, 2) float32 with N <= max_points (possibly 0).
+    """
     rgb = _to_rgb_uint8(image)
     cv2.setRNGSeed(seed)
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)

@@ -10,6 +10,13 @@ from .patch_embed import PatchEmbed
 from .rope import RotaryPositionEmbedding2D, patch_positions
 
 __all__ = [
-    "Adapter", "Attention", "Block", "DinoVisionTransformer", "LayerScale", "Mlp", "PatchEmbed",
-    "RotaryPositionEmbedding2D", "patch_positions",
+    "Adapter",
+    "Attention",
+    "Block",
+    "DinoVisionTransformer",
+    "LayerScale",
+    "Mlp",
+    "PatchEmbed",
+    "RotaryPositionEmbedding2D",
+    "patch_positions",
 ]

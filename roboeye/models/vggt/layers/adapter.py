@@ -17,8 +17,16 @@ from torch import nn
 
 
 class Adapter(nn.Module):
-    def __init__(self, d_in: int, d_out: int | None = None, bottleneck: int = 64, scale: float = 0.6,
-                 dropout: float = 0.1, dropout_in_eval: bool = False, xavier_init: bool = True) -> None:
+    def __init__(
+        self,
+        d_in: int,
+        d_out: int | None = None,
+        bottleneck: int = 64,
+        scale: float = 0.6,
+        dropout: float = 0.1,
+        dropout_in_eval: bool = False,
+        xavier_init: bool = True,
+    ) -> None:
         super().__init__()
         self.xavier_init = xavier_init
         self.adapter_layer_norm = nn.LayerNorm(d_in)

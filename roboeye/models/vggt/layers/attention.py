@@ -1,4 +1,6 @@
-"""Multi-head self-attention with optional qk-norm and 2D RoPE (keys ``qkv``, ``q_norm``, ``k_norm``, ``proj``).
+"""Multi-head self-attention with optional qk-norm and 2D RoPE.
+
+Keys: ``qkv``, ``q_norm``, ``k_norm``, ``proj``.
 
 Used by the DINOv2 blocks (no qk-norm, no RoPE) and the aggregator's frame/global blocks
 (qk-norm over ``head_dim`` applied before RoPE). Attention is ``F.scaled_dot_product_attention``
@@ -15,9 +17,16 @@ from .rope import RotaryPositionEmbedding2D
 
 
 class Attention(nn.Module):
-    def __init__(self, dim: int, num_heads: int, qkv_bias: bool = True, proj_bias: bool = True,
-                 qk_norm: bool = False, norm_eps: float = 1e-5, rope: RotaryPositionEmbedding2D | None = None
-                 ) -> None:
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        qkv_bias: bool = True,
+        proj_bias: bool = True,
+        qk_norm: bool = False,
+        norm_eps: float = 1e-5,
+        rope: RotaryPositionEmbedding2D | None = None,
+    ) -> None:
         super().__init__()
         if dim % num_heads:
             raise ValueError(f"dim ({dim}) must be divisible by num_heads ({num_heads})")

@@ -14,14 +14,24 @@ from .rope import RotaryPositionEmbedding2D
 class Block(nn.Module):
     """``x + ls1(attn(norm1(x)))`` then ``x + ls2(mlp(norm2(x)))``."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, qkv_bias: bool = True,
-                 proj_bias: bool = True, ffn_bias: bool = True, init_values: float = 1.0,
-                 norm_eps: float = 1e-5, qk_norm: bool = False, rope: RotaryPositionEmbedding2D | None = None
-                 ) -> None:
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        mlp_ratio: float = 4.0,
+        qkv_bias: bool = True,
+        proj_bias: bool = True,
+        ffn_bias: bool = True,
+        init_values: float = 1.0,
+        norm_eps: float = 1e-5,
+        qk_norm: bool = False,
+        rope: RotaryPositionEmbedding2D | None = None,
+    ) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
-        self.attn = Attention(dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm,
-                              rope=rope)  # qk-norm eps stays at the LayerNorm default 1e-5
+        self.attn = Attention(
+            dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm, rope=rope
+        )  # qk-norm eps stays at the LayerNorm default 1e-5
         self.ls1 = LayerScale(dim, init_values)
         self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
         self.mlp = Mlp(dim, int(dim * mlp_ratio), bias=ffn_bias)

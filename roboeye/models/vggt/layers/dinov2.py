@@ -20,9 +20,19 @@ from .patch_embed import PatchEmbed
 
 
 class DinoVisionTransformer(nn.Module):
-    def __init__(self, img_size: int = 518, patch_size: int = 14, embed_dim: int = 1024, depth: int = 24,
-                 num_heads: int = 16, mlp_ratio: float = 4.0, num_register_tokens: int = 4,
-                 init_values: float = 1.0, norm_eps: float = 1e-6, interpolate_antialias: bool = True) -> None:
+    def __init__(
+        self,
+        img_size: int = 518,
+        patch_size: int = 14,
+        embed_dim: int = 1024,
+        depth: int = 24,
+        num_heads: int = 16,
+        mlp_ratio: float = 4.0,
+        num_register_tokens: int = 4,
+        init_values: float = 1.0,
+        norm_eps: float = 1e-6,
+        interpolate_antialias: bool = True,
+    ) -> None:
         super().__init__()
         self.patch_size = patch_size
         self.num_register_tokens = num_register_tokens
@@ -31,18 +41,24 @@ class DinoVisionTransformer(nn.Module):
         self.patch_embed = PatchEmbed(patch_size, 3, embed_dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + grid * grid, embed_dim))
-        self.register_tokens = (nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim))
-                                if num_register_tokens else None)
+        self.register_tokens = (
+            nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim)) if num_register_tokens else None
+        )
         self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # DINO pre-training only; unused here
         self.mask_token.requires_grad_(False)
-        self.blocks = nn.ModuleList([
-            Block(embed_dim, num_heads, mlp_ratio, init_values=init_values, norm_eps=norm_eps)
-            for _ in range(depth)
-        ])
+        self.blocks = nn.ModuleList(
+            [
+                Block(embed_dim, num_heads, mlp_ratio, init_values=init_values, norm_eps=norm_eps)
+                for _ in range(depth)
+            ]
+        )
         self.norm = nn.LayerNorm(embed_dim, eps=norm_eps)
 
     def interpolate_pos_encoding(self, h: int, w: int, dtype: torch.dtype) -> torch.Tensor:
-        """Pos embed for an (h, w) patch grid: (1, 1 + h*w, C). Interpolated in float32 unless square and equal."""
+        """Pos embed for an (h, w) patch grid: (1, 1 + h*w, C).
+
+        Interpolated (in float32) unless the grid is square and equal to the stored one.
+        """
         n = self.pos_embed.shape[1] - 1
         m = int(math.sqrt(n))
         if m * m != n:
@@ -61,11 +77,13 @@ class DinoVisionTransformer(nn.Module):
         B, _, H, W = x.shape
         tokens = self.patch_embed(x)  # (B, h*w, C)
         tokens = torch.cat([self.cls_token.expand(B, -1, -1).to(tokens.dtype), tokens], dim=1)  # (B, 1+hw, C)
-        tokens = tokens + self.interpolate_pos_encoding(H // self.patch_size, W // self.patch_size, tokens.dtype)
+        tokens = tokens + self.interpolate_pos_encoding(
+            H // self.patch_size, W // self.patch_size, tokens.dtype
+        )
         if self.register_tokens is not None:
             regs = self.register_tokens.expand(B, -1, -1).to(tokens.dtype)
             tokens = torch.cat([tokens[:, :1], regs, tokens[:, 1:]], dim=1)  # (B, 1+R+hw, C)
         for blk in self.blocks:
             tokens = blk(tokens)
         tokens = self.norm(tokens)
-        return tokens[:, 1 + self.num_register_tokens:]  # (B, h*w, C)
+        return tokens[:, 1 + self.num_register_tokens :]  # (B, h*w, C)

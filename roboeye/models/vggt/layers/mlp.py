@@ -7,8 +7,9 @@ from torch import nn
 
 
 class Mlp(nn.Module):
-    def __init__(self, in_features: int, hidden_features: int, out_features: int | None = None,
-                 bias: bool = True) -> None:
+    def __init__(
+        self, in_features: int, hidden_features: int, out_features: int | None = None, bias: bool = True
+    ) -> None:
         super().__init__()
         self.fc1 = nn.Linear(in_features, hidden_features, bias=bias)
         self.act = nn.GELU()

@@ -12,7 +12,9 @@ import torch
 from torch import nn
 
 
-def patch_positions(batch: int, grid_h: int, grid_w: int, num_special: int, device: torch.device) -> torch.Tensor:
+def patch_positions(
+    batch: int, grid_h: int, grid_w: int, num_special: int, device: torch.device
+) -> torch.Tensor:
     """Integer (y, x) positions for ``[special tokens, patches (row-major)]``.
 
     Patches get ``(y, x) + 1``; special tokens (camera, registers) get (0, 0), an identity rotation.
@@ -33,10 +35,11 @@ class RotaryPositionEmbedding2D(nn.Module):
         super().__init__()
         self.frequency = frequency
 
-    def _cos_sin(self, dim: int, max_pos: int, device: torch.device,
-                 dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    def _cos_sin(
+        self, dim: int, max_pos: int, device: torch.device, dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         exponents = torch.arange(0, dim, 2, device=device).float() / dim
-        inv_freq = 1.0 / (self.frequency ** exponents)  # (dim/2,) float32
+        inv_freq = 1.0 / (self.frequency**exponents)  # (dim/2,) float32
         positions = torch.arange(max_pos, device=device, dtype=torch.float32)
         angles = torch.outer(positions, inv_freq).to(dtype)  # (max_pos, dim/2), float32 island
         angles = torch.cat([angles, angles], dim=-1)  # (max_pos, dim)

@@ -20,7 +20,7 @@ def get_2d_embedding(xy: torch.Tensor, C: int) -> torch.Tensor:
     div_term = (torch.arange(0, C, 2, device=xy.device, dtype=torch.float32) * (1000.0 / C)).reshape(1, 1, -1)
     out = []
     for axis in (0, 1):
-        arg = xy[:, :, axis:axis + 1] * div_term  # (B, N, C/2)
+        arg = xy[:, :, axis : axis + 1] * div_term  # (B, N, C/2)
         pe = torch.zeros(B, N, C, device=xy.device, dtype=torch.float32)
         pe[:, :, 0::2] = torch.sin(arg)
         pe[:, :, 1::2] = torch.cos(arg)
@@ -42,8 +42,9 @@ def get_2d_sincos_pos_embed(embed_dim: int, grid_size: tuple[int, int]) -> torch
     if embed_dim % 4:
         raise ValueError(f"embed_dim ({embed_dim}) must be divisible by 4")
     H, W = grid_size
-    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
-                            indexing="ij")  # (H, W) each
+    ys, xs = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )  # (H, W) each
     emb_x = _sincos_1d(embed_dim // 2, xs.reshape(-1))  # (H*W, D/2)
     emb_y = _sincos_1d(embed_dim // 2, ys.reshape(-1))
     emb = torch.cat([emb_x, emb_y], dim=1).float()  # (H*W, D)

@@ -34,9 +34,15 @@ class BaseTrackerPredictor(nn.Module):
         self.corr_mlp = Mlp(cfg.corr_levels * (2 * cfg.corr_radius + 1) ** 2, cfg.hidden_size, F_)
         self.query_ref_token = nn.Parameter(torch.randn(1, 2, self.transformer_dim))
         self.updateformer = EfficientUpdateFormer(
-            depth=cfg.depth, input_dim=self.transformer_dim, hidden_size=cfg.hidden_size,
-            num_heads=cfg.num_heads, output_dim=F_ + 2, mlp_ratio=cfg.mlp_ratio,
-            num_virtual_tracks=cfg.num_virtual_tracks, adapter=adapter)
+            depth=cfg.depth,
+            input_dim=self.transformer_dim,
+            hidden_size=cfg.hidden_size,
+            num_heads=cfg.num_heads,
+            output_dim=F_ + 2,
+            mlp_ratio=cfg.mlp_ratio,
+            num_virtual_tracks=cfg.num_virtual_tracks,
+            adapter=adapter,
+        )
         self.fmap_norm = nn.LayerNorm(F_)
         self.ffeat_norm = nn.GroupNorm(1, F_)
         self.ffeat_updater = nn.Sequential(nn.Linear(F_, F_), nn.GELU())
@@ -44,8 +50,9 @@ class BaseTrackerPredictor(nn.Module):
         self.conf_predictor = nn.Sequential(nn.Linear(F_, 1)) if cfg.predict_conf else None
         self.adapter = make_adapter(adapter, F_, xavier_init=False)
 
-    def forward(self, query_points: torch.Tensor, fmaps: torch.Tensor, iters: int = 4
-                ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self, query_points: torch.Tensor, fmaps: torch.Tensor, iters: int = 4
+    ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor | None]:
         """Track the query points through every frame.
 
         Args:
@@ -65,13 +72,16 @@ class BaseTrackerPredictor(nn.Module):
         fmaps = self.fmap_norm(fmaps.permute(0, 1, 3, 4, 2)).permute(0, 1, 4, 2, 3)  # (B, S, F, H, W)
         q = query_points / float(self.stride)  # (B, N, 2) in feature-map pixels
         coords = q.reshape(B, 1, N, 2).repeat(1, S, 1, 1)  # (B, S, N, 2)
-        track_feats = sample_features4d(fmaps[:, 0], coords[:, 0]).unsqueeze(1).repeat(1, S, 1, 1)  # (B,S,N,F)
+        track_feats = (
+            sample_features4d(fmaps[:, 0], coords[:, 0]).unsqueeze(1).repeat(1, S, 1, 1)
+        )  # (B,S,N,F)
         corr_fn = CorrBlock(fmaps, num_levels=self.corr_fn_levels, radius=self.corr_radius)
         pos_table = get_2d_sincos_pos_embed(self.transformer_dim, (HH, WW)).to(fmaps.device)  # (1, D, H, W)
         pos_emb = sample_features4d(pos_table.expand(B, -1, -1, -1), coords[:, 0])  # (B, N, D) float32
         pos_emb = pos_emb.reshape(B * N, 1, -1)  # (B*N, 1, D)
-        qr = torch.cat([self.query_ref_token[:, 0:1], self.query_ref_token[:, 1:2].expand(-1, S - 1, -1)],
-                       dim=1)  # (1, S, D)
+        qr = torch.cat(
+            [self.query_ref_token[:, 0:1], self.query_ref_token[:, 1:2].expand(-1, S - 1, -1)], dim=1
+        )  # (1, S, D)
 
         coord_preds = []
         for _ in range(iters):
@@ -80,8 +90,9 @@ class BaseTrackerPredictor(nn.Module):
             fcorrs = self.corr_mlp(fcorrs.permute(0, 2, 1, 3).reshape(B * N, S, -1))  # (B*N, S, F)
             flows = (coords - coords[:, 0:1]).permute(0, 2, 1, 3).reshape(B * N, S, 2)  # (B*N, S, 2)
             flows_emb = get_2d_embedding(flows, self.flows_emb_dim)  # (B*N, S, F) float32
-            flows_emb = torch.cat([flows_emb.to(flows.dtype), flows / self.max_scale, flows / self.max_scale],
-                                  dim=-1)  # (B*N, S, F+4)
+            flows_emb = torch.cat(
+                [flows_emb.to(flows.dtype), flows / self.max_scale, flows / self.max_scale], dim=-1
+            )  # (B*N, S, F+4)
             feats = track_feats.permute(0, 2, 1, 3).reshape(B * N, S, F_)  # (B*N, S, F)
             x = torch.cat([flows_emb, fcorrs.to(flows_emb.dtype), feats.to(flows_emb.dtype)], dim=2)
             x = x + pos_emb.to(x.dtype)
@@ -99,6 +110,9 @@ class BaseTrackerPredictor(nn.Module):
 
         flat = track_feats.reshape(B * S * N, F_)
         vis = torch.sigmoid(self.vis_predictor(flat).reshape(B, S, N))
-        conf = (torch.sigmoid(self.conf_predictor(flat).reshape(B, S, N))
-                if self.conf_predictor is not None else None)
+        conf = (
+            torch.sigmoid(self.conf_predictor(flat).reshape(B, S, N))
+            if self.conf_predictor is not None
+            else None
+        )
         return coord_preds, vis, conf

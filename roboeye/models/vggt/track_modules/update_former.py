@@ -19,18 +19,27 @@ from ..config import AdapterConfig
 from ..layers import Adapter, Mlp
 
 
-def make_adapter(cfg: AdapterConfig | None, d_in: int, d_out: int | None = None,
-                 xavier_init: bool = True) -> Adapter | None:
+def make_adapter(
+    cfg: AdapterConfig | None, d_in: int, d_out: int | None = None, xavier_init: bool = True
+) -> Adapter | None:
     """An ``Adapter`` when adapters are enabled, else None (the attribute then has no keys)."""
     if cfg is None or not cfg.enabled:
         return None
-    return Adapter(d_in, d_out, bottleneck=cfg.bottleneck, scale=cfg.scale, dropout=cfg.dropout,
-                   dropout_in_eval=cfg.dropout_in_eval, xavier_init=xavier_init)
+    return Adapter(
+        d_in,
+        d_out,
+        bottleneck=cfg.bottleneck,
+        scale=cfg.scale,
+        dropout=cfg.dropout,
+        dropout_in_eval=cfg.dropout_in_eval,
+        xavier_init=xavier_init,
+    )
 
 
 class AttnBlock(nn.Module):
-    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0,
-                 adapter: AdapterConfig | None = None) -> None:
+    def __init__(
+        self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0, adapter: AdapterConfig | None = None
+    ) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(hidden_size)
         self.norm2 = nn.LayerNorm(hidden_size)
@@ -48,8 +57,9 @@ class AttnBlock(nn.Module):
 
 
 class CrossAttnBlock(nn.Module):
-    def __init__(self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0,
-                 adapter: AdapterConfig | None = None) -> None:
+    def __init__(
+        self, hidden_size: int, num_heads: int, mlp_ratio: float = 4.0, adapter: AdapterConfig | None = None
+    ) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(hidden_size)
         self.norm_context = nn.LayerNorm(hidden_size)
@@ -71,9 +81,17 @@ class CrossAttnBlock(nn.Module):
 class EfficientUpdateFormer(nn.Module):
     """Time attention over frames interleaved with space attention through learned virtual tracks."""
 
-    def __init__(self, depth: int = 6, input_dim: int = 388, hidden_size: int = 384, num_heads: int = 8,
-                 output_dim: int = 130, mlp_ratio: float = 4.0, num_virtual_tracks: int = 64,
-                 adapter: AdapterConfig | None = None) -> None:
+    def __init__(
+        self,
+        depth: int = 6,
+        input_dim: int = 388,
+        hidden_size: int = 384,
+        num_heads: int = 8,
+        output_dim: int = 130,
+        mlp_ratio: float = 4.0,
+        num_virtual_tracks: int = 64,
+        adapter: AdapterConfig | None = None,
+    ) -> None:
         super().__init__()
         self.num_virtual_tracks = num_virtual_tracks
         self.input_norm = nn.LayerNorm(input_dim)
@@ -82,13 +100,17 @@ class EfficientUpdateFormer(nn.Module):
         self.flow_head = nn.Linear(hidden_size, output_dim)
         self.virual_tracks = nn.Parameter(torch.randn(1, num_virtual_tracks, 1, hidden_size))  # (sic)
         self.time_blocks = nn.ModuleList(
-            [AttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)])
+            [AttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)]
+        )
         self.space_virtual_blocks = nn.ModuleList(
-            [AttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)])
+            [AttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)]
+        )
         self.space_point2virtual_blocks = nn.ModuleList(
-            [CrossAttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)])
+            [CrossAttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)]
+        )
         self.space_virtual2point_blocks = nn.ModuleList(
-            [CrossAttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)])
+            [CrossAttnBlock(hidden_size, num_heads, mlp_ratio, adapter) for _ in range(depth)]
+        )
         self.adapter = make_adapter(adapter, hidden_size, output_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
