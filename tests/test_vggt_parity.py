@@ -80,6 +80,7 @@ def test_cli_exit_codes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "track_coords[iter 3]" in out and "PARITY OK" in out
     # a fixture whose expected conf is shifted must fail with a non-zero exit code
     fx = torch.load(VGGT_FIXTURE, weights_only=True)
+    fx.pop("extra_cases"), fx.pop("float64_reference")  # main case only, to keep the test short
     fx["track_conf"] = fx["track_conf"] + 0.01
     bad = tmp_path / "bad.pt"
     torch.save(fx, bad)

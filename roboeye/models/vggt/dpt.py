@@ -58,7 +58,6 @@ class FeatureFusionBlock(nn.Module):
 
 class _Scratch(nn.Module):
     """Submodule container, so keys read ``scratch.layer{1..4}_rn``, ``scratch.refinenet{1..4}`` and
-
     ``scratch.output_conv1``.
     """
 
