@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from roboeye.errors import RoboEyeError
-from roboeye.models import beit3_parity, beit3_train
+from roboeye.models import beit3_parity, beit3_train, vggt_parity, vggt_train
 from services.common.batching import BatchingConfig
 from services.common.tls import ChannelTls, ServerTls
 
@@ -290,6 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     beit3_parity.add_parity_arguments(beit3)
     beit3.set_defaults(func=beit3_parity.run_parity)
+    vggt = parity_models.add_parser(
+        "vggt", help="VGGT aggregator + track head against a vggt_tiny.pt fixture"
+    )
+    vggt_parity.add_parity_arguments(vggt)
+    vggt.set_defaults(func=vggt_parity.run_parity)
 
     train_models = commands.add_parser("train", help="fine-tune a deep backend").add_subparsers(
         dest="model", required=True
@@ -297,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     embedder = train_models.add_parser("embedder", help="contrastive fine-tuning of the BEiT-3 embedder")
     beit3_train.add_train_embedder_arguments(embedder)
     embedder.set_defaults(func=beit3_train.run_train_embedder)
+    matcher = train_models.add_parser("matcher", help="train the VGGT matcher's bottleneck adapters")
+    vggt_train.add_train_matcher_arguments(matcher)
+    matcher.set_defaults(func=vggt_train.run_train_matcher)
 
     protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")
     protocol.add_argument(

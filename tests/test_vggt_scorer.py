@@ -11,8 +11,9 @@ import torch
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
 from roboeye.backends.vggt_scorer import REFERENCE_ARRAY, VGGTScorer
+from roboeye.bundle import sha256_file
 from roboeye.models.vggt.builder import build_matcher
-from roboeye.models.vggt.checkpoint import save_adapters, sha256_file
+from roboeye.models.vggt.checkpoint import save_adapters
 from roboeye.models.vggt.config import vggt_tiny
 from roboeye.models.vggt.preprocess import preprocess_pad, sift_keypoints
 

@@ -6,6 +6,7 @@ from roboeye.backends.base import GeometricScorer, GlobalEmbedder, ReferenceData
 from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
 from roboeye.backends.sift_ransac import SiftRansacScorer
+from roboeye.backends.vggt_scorer import VGGTScorer
 
 __all__ = [
     "GeometricScorer",
@@ -20,7 +21,7 @@ __all__ = [
 _EMBEDDERS: dict[str, type[GlobalEmbedder]] = {
     cls.backend_id: cls for cls in (RootSiftVladEmbedder, Beit3Embedder)
 }
-_SCORERS: dict[str, type[GeometricScorer]] = {SiftRansacScorer.backend_id: SiftRansacScorer}
+_SCORERS: dict[str, type[GeometricScorer]] = {cls.backend_id: cls for cls in (SiftRansacScorer, VGGTScorer)}
 
 
 def embedder_class(backend_id: str) -> type[GlobalEmbedder]:

@@ -21,9 +21,9 @@ import numpy as np
 import torch
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
-from roboeye.errors import InvalidInputError
+from roboeye.bundle import sha256_file
+from roboeye.errors import CheckpointError, InvalidInputError
 from roboeye.models.vggt.builder import build_matcher, config_for
-from roboeye.models.vggt.checkpoint import sha256_file
 from roboeye.models.vggt.preprocess import PadGeometry, preprocess_pad, sift_keypoints
 
 REFERENCE_ARRAY = "vggt_image"  # (3, S, S) uint8 padded reference, exact (PIL bicubic output is uint8)
@@ -147,6 +147,35 @@ class VGGTScorer(GeometricScorer):
         return torch.cat(scores).clamp_(0.0, 1.0).numpy().astype(np.float32)  # (K,)
 
     # -- manifest -----------------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> VGGTScorer:
+        """Build from CLI options or from a bundle's recorded ``config()``.
+
+        A recorded config carries checksums: the files found now must match them,
+        so a re-ranker never scores a catalog with weights it was not built with.
+        """
+        if "checkpoint" not in config:
+            raise ValueError("the vggt scorer needs a checkpoint path (option checkpoint=PATH)")
+        keypoints = config.get("keypoints") or {}
+        scorer = cls(
+            checkpoint=config["checkpoint"],
+            adapters=config.get("adapters"),
+            variant=config.get("variant", "vggt_1b"),
+            device=config.get("device", "auto"),
+            image_size=config.get("image_size"),
+            max_keypoints=int(config.get("max_keypoints", keypoints.get("nfeatures", 20))),
+            batch_size=int(config.get("batch_size", 16)),
+            store_reference_image=config.get("reference_array", REFERENCE_ARRAY) is not None,
+        )
+        found = scorer.config()
+        for key in ("checkpoint_sha256", "adapters_sha256"):
+            if key in config and config[key] != found[key]:
+                raise CheckpointError(
+                    f"{key.split('_')[0]} file has sha256 {found[key]}, "
+                    f"the bundle was built with {config[key]}"
+                )
+        return scorer
+
     def config(self) -> dict[str, Any]:
         if self._sha is None:
             self._sha = {

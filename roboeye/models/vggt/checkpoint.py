@@ -8,7 +8,6 @@ an unexpected key or a wrong shape raises ``CheckpointError`` naming the key.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import tempfile
 from collections.abc import Mapping
@@ -28,14 +27,6 @@ ADAPTER_FILE_VERSION = 1
 
 def is_adapter_key(key: str) -> bool:
     return ".adapter." in f".{key}"
-
-
-def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def checkpoint_filter_fn(state_dict: Mapping[str, Any]) -> dict[str, torch.Tensor]:
