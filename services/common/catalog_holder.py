@@ -1,7 +1,8 @@
 """Catalog swaps without downtime: load a new bundle beside the served one, validate, warm, swap.
 
-Each call takes the served object once (``current``) and uses it to the end,
-so every answer comes from exactly one catalog version. A bundle that fails to
+Each call leases the served object once (``lease``) and uses it to the end,
+so every answer comes from exactly one catalog version; a replaced version is
+closed only when its last lease ends. A bundle that fails to
 load, validate or warm is refused and the old one keeps serving. The publish
 pointer can be watched so a new publication is picked up by itself.
 """
@@ -11,12 +12,13 @@ from __future__ import annotations
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
 from roboeye.bundle import Manifest, read_manifest, resolve_bundle
-from roboeye.errors import BundleError, RoboEyeError, UnavailableError
+from roboeye.errors import BundleError, CatalogMismatchError, RoboEyeError
 from services.common.metrics import RELOADS
 
 log = logging.getLogger(__name__)
@@ -57,6 +59,9 @@ class CatalogHolder(Generic[S]):
         self.service, self.source, self._load, self.keep, self._on_swap = service, source, load, keep, on_swap
         self._lock = threading.Lock()  # one reload at a time
         self._served: OrderedDict[str, S] = OrderedDict()  # version -> object, newest last
+        self._leases: dict[int, int] = {}  # id(object) -> calls using it
+        self._retired: dict[int, S] = {}  # replaced, closed when its last lease ends
+        self._lease_lock = threading.Lock()
         first = load(source)
         self.identity = backend_identity(first.manifest)
         self._install(first)
@@ -71,21 +76,40 @@ class CatalogHolder(Generic[S]):
     def version(self) -> str:
         return self.current.manifest.version
 
-    def get(self, version: str) -> S:
-        served = self._served.get(version)
-        if served is None:
-            raise UnavailableError(
-                f"catalog {version} is not loaded here (serving {', '.join(self._served)})"
-            )
-        return served
+    @contextmanager
+    def lease(self, version: str = "") -> Iterator[S]:
+        """The current object (or the one serving ``version``), kept open until the block ends."""
+        with self._lease_lock:
+            if version:
+                served = self._served.get(version)
+                if served is None:
+                    raise CatalogMismatchError(
+                        f"catalog {version} is not loaded here (serving {', '.join(self._served)})"
+                    )
+            else:
+                served = self.current
+            self._leases[id(served)] = self._leases.get(id(served), 0) + 1
+        try:
+            yield served
+        finally:
+            with self._lease_lock:
+                self._leases[id(served)] -= 1
+                if self._leases[id(served)] == 0:
+                    del self._leases[id(served)]
+                    if id(served) in self._retired:
+                        self._retired.pop(id(served)).close()
 
     def _install(self, served: S) -> None:
-        versions = self._served.copy()
-        versions[served.manifest.version] = served
-        while len(versions) > self.keep:
-            _, old = versions.popitem(last=False)
-            old.close()
-        self._served = versions  # one assignment: readers see the old or the new mapping
+        with self._lease_lock:
+            versions = self._served.copy()
+            versions[served.manifest.version] = served
+            while len(versions) > self.keep:
+                _, old = versions.popitem(last=False)
+                if id(old) in self._leases:
+                    self._retired[id(old)] = old
+                else:
+                    old.close()
+            self._served = versions
         self._on_swap(served)
 
     def reload(self, bundle: Path | None = None) -> tuple[str, str, bool]:
@@ -129,5 +153,6 @@ class CatalogHolder(Generic[S]):
         self._stop.set()
         if self._watcher is not None:
             self._watcher.join(timeout=5)
-        for served in self._served.values():
-            served.close()
+        with self._lease_lock:
+            for served in [*self._served.values(), *self._retired.values()]:
+                served.close()

@@ -48,7 +48,15 @@ def client_options(service: str, attempts: int = 3) -> list[tuple[str, object]]:
             }
         ]
     }
-    return [*MESSAGE_OPTIONS, ("grpc.enable_retries", 1), ("grpc.service_config", json.dumps(retry))]
+    return [
+        *MESSAGE_OPTIONS,
+        ("grpc.enable_retries", 1),
+        ("grpc.service_config", json.dumps(retry)),
+        # Reconnect to a restarted peer within a second, not gRPC's default of up to two minutes.
+        ("grpc.initial_reconnect_backoff_ms", 100),
+        ("grpc.min_reconnect_backoff_ms", 100),
+        ("grpc.max_reconnect_backoff_ms", 1000),
+    ]
 
 
 @dataclass

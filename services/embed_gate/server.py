@@ -104,7 +104,6 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
         self.config = config
 
     def Identify(self, request: pb.IdentifyRequest, context: grpc.ServicerContext) -> pb.IdentifyResponse:  # noqa: N802
-        served = self.holder.current  # this call uses one catalog version throughout
         left = context.time_remaining()
         left = self.config.default_deadline_seconds if left is None or left > 1e6 else left
         domain_request = convert.from_proto_identify_request(
@@ -112,11 +111,12 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
         )
         cancelled = threading.Event()
         context.add_callback(cancelled.set)
-        answer = served.engine.identify(
-            domain_request,
-            embed=lambda images: served.batcher.submit(images, domain_request.deadline, cancelled),
-            cancelled=cancelled,
-        )
+        with self.holder.lease() as served:  # one catalog version throughout
+            answer = served.engine.identify(
+                domain_request,
+                embed=lambda images: served.batcher.submit(images, domain_request.deadline, cancelled),
+                cancelled=cancelled,
+            )
         _observe(
             answer.timings, domain_request.policy, answer.reranked or answer.degraded, answer.degraded_reason
         )
@@ -125,7 +125,8 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
     def CatalogInfo(  # noqa: N802
         self, request: pb.CatalogInfoRequest, context: grpc.ServicerContext
     ) -> pb.CatalogInfoResponse:
-        engine = self.holder.current.engine
+        with self.holder.lease() as served:
+            engine = served.engine
         data = engine.catalog.manifest.data
         return pb.CatalogInfoResponse(
             catalog_version=engine.catalog.version,

@@ -19,7 +19,6 @@ import grpc
 import numpy as np
 
 from roboeye.bundle import Manifest
-from roboeye.errors import CatalogMismatchError, UnavailableError
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
@@ -104,22 +103,16 @@ class RerankerServicer(pb_grpc.RerankerServicer):
         self.holder = holder
         self.config = config
 
-    def _served(self, version: str) -> ServedRerank:
-        if not version:
-            return self.holder.current
-        try:
-            return self.holder.get(version)
-        except UnavailableError as exc:
-            raise CatalogMismatchError(str(exc)) from None
-
     def Rerank(self, request: pb.RerankRequest, context: grpc.ServicerContext) -> pb.RerankResponse:  # noqa: N802
-        served = self._served(request.catalog_version)
         images = [decode_image(v, self.config.limits, f"view {i + 1}") for i, v in enumerate(request.views)]
         left = context.time_remaining()
         deadline = None if left is None or left > 1e6 else time.monotonic() + left
         cancelled = threading.Event()
         context.add_callback(cancelled.set)
-        scores = served.batcher.submit(RerankJob(images, list(request.reference_ids)), deadline, cancelled)
+        with self.holder.lease(request.catalog_version) as served:  # another version: CatalogMismatchError
+            scores = served.batcher.submit(
+                RerankJob(images, list(request.reference_ids)), deadline, cancelled
+            )
         return pb.RerankResponse(catalog_version=served.manifest.version, scores=scores.tolist())
 
 
