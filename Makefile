@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STUBS := roboeye/v1/roboeye_pb2.py
 
-.PHONY: install proto run test lint clean
+.PHONY: install proto run test lint clean bench
 
 install: $(STAMP) $(STUBS)
 
@@ -33,3 +33,6 @@ lint: install
 
 clean:
 	rm -rf $(VENV) roboeye/v1 demo .pytest_cache
+
+bench: install
+	$(PY) -m bench.run $(if $(QUICK),--quick,)

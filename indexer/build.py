@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import faiss
@@ -35,6 +37,25 @@ def load_catalog_images(catalog_csv: Path) -> tuple[list[str], list[str], list[b
     return item_ids, names, blobs, images
 
 
+_shared: dict[str, object] = {}  # what forked workers inherit: the fitted backends and the images
+
+
+def _embed_chunk(bounds: tuple[int, int]) -> np.ndarray:
+    return _shared["embedder"].embed(_shared["images"][bounds[0] : bounds[1]])
+
+
+def _reference_features(index: int) -> dict[str, np.ndarray]:
+    return _shared["scorer"].precompute_reference(_shared["images"][index])
+
+
+def _map(fn: Callable, items: list, workers: int) -> list:
+    """``fn`` over ``items`` here, or in ``workers`` forked processes that share the fitted backends."""
+    if workers <= 1:
+        return [fn(item) for item in items]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        return list(pool.map(fn, items, chunksize=max(1, len(items) // (4 * workers))))
+
+
 def build_bundle(
     catalog_csv: Path,
     out_root: Path,
@@ -43,8 +64,12 @@ def build_bundle(
     pool_size: int = 16,
     fusion_weight: float = 0.5,
     progress: Callable[[str], None] = print,
+    workers: int = 1,
 ) -> Manifest:
-    """Fit and run the embedder, precompute re-ranking features, write a bundle version and publish it."""
+    """Fit and run the embedder, precompute re-ranking features, write a bundle version and publish it.
+
+    With ``workers`` > 1, embedding and feature extraction run in that many forked processes.
+    """
     start = time.perf_counter()
     item_ids, names, blobs, images = load_catalog_images(catalog_csv)
     progress(f"read {len(images)} reference images of {len(set(item_ids))} items")

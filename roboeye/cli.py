@@ -35,7 +35,9 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
 
     embedder = embedder_class(args.embedder).from_config(_options(args.embedder_option))
     scorer = scorer_class(args.scorer).from_config(_options(args.scorer_option))
-    build_bundle(args.catalog, args.out, embedder, scorer, args.pool_size, args.fusion_weight)
+    build_bundle(
+        args.catalog, args.out, embedder, scorer, args.pool_size, args.fusion_weight, workers=args.workers
+    )
     return 0
 
 
@@ -198,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.5,
         help="w in score = (1-w)*2D + w*geometric after re-ranking",
+    )
+    build.add_argument(
+        "--workers", type=int, default=1, help="processes for embedding and feature extraction"
     )
     build.set_defaults(func=_cmd_index_build)
 

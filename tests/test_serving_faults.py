@@ -84,6 +84,16 @@ def load_run(
     return sorted(outcomes, key=lambda o: o.started)
 
 
+def report(name: str, outcomes: list[Outcome]) -> None:
+    """One line of figures per fault run (shown with pytest -s; quoted in the closing notes)."""
+    ok = [o.seconds for o in outcomes if o.code == grpc.StatusCode.OK]
+    codes = sorted({o.code.name for o in outcomes})
+    p50, p99 = (np.percentile(ok, 50) * 1000, np.percentile(ok, 99) * 1000) if ok else (float("nan"),) * 2
+    print(
+        f"\n[{name}] tried {len(outcomes)}, OK {len(ok)}, codes {codes}, p50 {p50:.0f} ms, p99 {p99:.0f} ms"
+    )
+
+
 def health(target: str, service: str = "") -> int:
     with grpc.insecure_channel(target) as channel:
         return (
@@ -249,6 +259,9 @@ def test_reranker_killed_mid_load_degrades_then_recovers(stack, coil_root, query
     finally:
         revived.stop(0)
     outcomes = before + during + after
+    report("reranker killed: before", before)
+    report("reranker killed: during", during)
+    report("reranker killed: after restart", after)
     assert all(o.code == grpc.StatusCode.OK for o in outcomes), [o.code for o in outcomes]
     assert not any(o.response.degraded for o in before)
     assert all(o.response.degraded and o.response.degraded_reason == "reranker_unavailable" for o in during)
@@ -284,6 +297,7 @@ def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, qu
             assert (response.previous_version, response.catalog_version, response.changed) == (old, new, True)
     swapped = time.monotonic()
     runner.join()
+    report("catalog swap", outcomes)
     assert all(o.code == grpc.StatusCode.OK for o in outcomes)
     assert not any(o.response.degraded for o in outcomes)
     assert {o.response.catalog_version for o in outcomes} == {old, new}
@@ -391,6 +405,7 @@ def test_sigterm_under_load_drops_no_call_in_flight(coil_root, query_request):
         code = service.process.wait(timeout=30)
     finally:
         reranker.stop(0)
+    report("SIGTERM under load", outcomes)
     assert code == 0
     assert status_during_drain == health_pb2.HealthCheckResponse.NOT_SERVING
     started_before = [o for o in outcomes if o.started < sigterm_at + 0.9]
@@ -406,6 +421,8 @@ def test_overload_is_refused_fast_while_admitted_calls_keep_their_latency(stack,
     request = pb.IdentifyRequest(views=query_request.views, rerank_policy=pb.RERANK_POLICY_NEVER)
     alone = load_run(target, request, 6, 1)
     flood = load_run(target, request, 48, 16)
+    report("overload: alone", alone)
+    report("overload: flood", flood)
     refused = [o for o in flood if o.code == grpc.StatusCode.RESOURCE_EXHAUSTED]
     admitted = [o for o in flood if o.code == grpc.StatusCode.OK]
     assert refused and admitted and len(refused) + len(admitted) == len(flood)

@@ -1,0 +1,154 @@
+"""Shared benchmark plumbing: pinned threads, interleaved timing with warm-up, medians and spreads."""
+
+from __future__ import annotations
+
+import csv
+import os
+import platform
+import random
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import faiss
+import torch
+
+from indexer.build import build_bundle
+from indexer.csv_files import read_queries_csv, write_csv
+from indexer.evaluate import local_engine
+from indexer.gate_train import train_and_publish
+from indexer.protocols import write_protocol
+from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.gate import GateTrainingConfig
+
+THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
+
+
+def pin_threads(threads: int = THREADS) -> dict[str, int]:
+    """Pin every library's thread pool, so variants compare like for like; returns what was set."""
+    torch.set_num_threads(threads)
+    faiss.omp_set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    return {
+        "torch": torch.get_num_threads(),
+        "faiss": faiss.omp_get_max_threads(),
+        "opencv": cv2.getNumThreads(),
+    }
+
+
+def machine() -> dict[str, object]:
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "faiss": faiss.__version__,
+        "opencv": cv2.__version__,
+        "threads": pin_threads(),
+    }
+
+
+@dataclass
+class Timing:
+    median: float
+    p25: float
+    p75: float
+    samples: list[float]
+
+    @property
+    def spread(self) -> float:
+        return self.p75 - self.p25
+
+    def as_dict(self) -> dict[str, float]:
+        return {"median_s": self.median, "p25_s": self.p25, "p75_s": self.p75, "n": len(self.samples)}
+
+
+def _timing(samples: list[float]) -> Timing:
+    q = statistics.quantiles(samples, n=4) if len(samples) > 1 else [samples[0]] * 3
+    return Timing(statistics.median(samples), q[0], q[2], samples)
+
+
+def interleaved(
+    variants: dict[str, Callable[[], object]], repeats: int, warmup: int = 1
+) -> dict[str, Timing]:
+    """Run each variant ``warmup`` times, then ``repeats`` rounds of every variant in turn."""
+    for fn in variants.values():
+        for _ in range(warmup):
+            fn()
+    samples: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(repeats):
+        for name, fn in variants.items():
+            start = time.perf_counter()
+            fn()
+            samples[name].append(time.perf_counter() - start)
+    return {name: _timing(s) for name, s in samples.items()}
+
+
+def ms(seconds: float) -> str:
+    return f"{seconds * 1000:.2f}"
+
+
+def shared_datasets() -> Path:
+    path = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
+    if not (path / "coil100" / "manifest.csv").is_file():
+        raise SystemExit(f"benchmarks need the real photos in {path}")
+    return path
+
+
+def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed: int = 0) -> dict[str, Path]:
+    """A seeded subset of a development protocol: ``items`` catalog items, their references, some queries."""
+    full = out / "full"
+    write_protocol(name, shared_datasets(), full)
+    catalog = list(csv.DictReader(open(full / "catalog.csv", newline="")))
+    rng = random.Random(seed)
+    chosen = set(rng.sample(sorted({r["item_id"] for r in catalog}), items))
+    paths = {"catalog": out / "catalog.csv"}
+    write_csv(
+        paths["catalog"],
+        ["item_id", "image"],
+        [[r["item_id"], r["image"]] for r in catalog if r["item_id"] in chosen],
+    )
+    for split in ("train", "val"):
+        rows = [
+            r
+            for r in csv.DictReader(open(full / f"queries_{split}.csv", newline=""))
+            if r["item_id"] in chosen
+        ]
+        by_item: dict[str, list[dict[str, str]]] = {}
+        for r in rows:
+            by_item.setdefault(r["item_id"], []).append(r)
+        picked = [
+            r
+            for item in sorted(by_item)
+            for r in rng.sample(by_item[item], min(queries_per_item, len(by_item[item])))
+        ]
+        paths[split] = out / f"queries_{split}.csv"
+        write_csv(
+            paths[split],
+            ["query_id", "item_id", "image"],
+            [[r["query_id"], r["item_id"], r["image"]] for r in picked],
+        )
+    return paths
+
+
+def built_bundle(
+    workdir: Path, name: str = "coil100", items: int = 30, queries_per_item: int = 2
+) -> tuple[Path, dict[str, Path]]:
+    """A published root with a trained gate over a small real-photo protocol (built once per workdir)."""
+    root = workdir / f"{name}-{items}" / "root"
+    paths = small_protocol(name, workdir / f"{name}-{items}", items, queries_per_item)
+    if not (root / "CURRENT").exists():
+        build_bundle(
+            paths["catalog"], root, RootSiftVladEmbedder(), SiftRansacScorer(), progress=lambda _: None
+        )
+        train_and_publish(
+            root,
+            read_queries_csv(paths["train"]),
+            local_engine(root).identify,
+            GateTrainingConfig(),
+            progress=lambda _: None,
+        )
+    return root, paths

@@ -1,0 +1,214 @@
+"""Pipeline cost per policy, gRPC overhead, and micro-batching, on a real-photo catalog (coil100 subset)."""
+
+from __future__ import annotations
+
+import io
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import grpc
+import numpy as np
+from PIL import Image
+
+from bench.common import built_bundle, interleaved, ms
+from indexer.csv_files import read_queries_csv
+from indexer.evaluate import local_engine
+from roboeye.identify import IdentifyRequest, RerankPolicy
+from roboeye.v1 import roboeye_pb2 as pb
+from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common.batching import BatchingConfig
+from services.common.server import client_options
+from services.embed_gate.client import IdentifierClient
+from services.embed_gate.server import EmbedGateConfig
+from services.embed_gate.server import create_server as create_embed_gate
+from services.geometric_rerank.server import RerankConfig
+from services.geometric_rerank.server import create_server as create_reranker
+
+POLICIES = (RerankPolicy.NEVER, RerankPolicy.ALWAYS, RerankPolicy.AUTO)
+STAGES = ("decode", "embed", "search", "gate", "rerank")
+
+
+class Stack:
+    """Both services in this process on free loopback ports."""
+
+    def __init__(self, root: Path, batching: BatchingConfig | None = None) -> None:
+        options = {"batching": batching} if batching else {}
+        self.reranker = create_reranker(RerankConfig(root, **options))
+        self.embed_gate = create_embed_gate(
+            EmbedGateConfig(root, f"127.0.0.1:{self.reranker.port}", **options)
+        )
+        self.target = f"127.0.0.1:{self.embed_gate.port}"
+        self.reranker_target = f"127.0.0.1:{self.reranker.port}"
+
+    def close(self) -> None:
+        self.embed_gate.stop(0)
+        self.reranker.stop(0)
+
+
+def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
+    """Seconds per query for NEVER, ALWAYS and AUTO, in process and through gRPC, policies interleaved."""
+    engine = local_engine(root)
+    client = IdentifierClient(stack.target)
+    results: dict[str, dict] = {}
+    for where, identify in (("in_process", engine.identify), ("grpc", client.identify)):
+        seconds = {p: [] for p in POLICIES}
+        hits = {p: 0 for p in POLICIES}
+        fired = {p: 0 for p in POLICIES}
+        stages = {p: dict.fromkeys(STAGES, 0.0) for p in POLICIES}
+        identify(IdentifyRequest(views=[queries[0].images[0].read_bytes()]))  # warm-up
+        for query in queries:
+            views = [p.read_bytes() for p in query.images]
+            for policy in POLICIES:
+                start = time.perf_counter()
+                answer = identify(IdentifyRequest(views=views, policy=policy))
+                seconds[policy].append(time.perf_counter() - start)
+                hits[policy] += answer.matches[0].item_id == query.item_id
+                fired[policy] += answer.reranked
+                for stage in STAGES:
+                    stages[policy][stage] += getattr(answer.timings, f"{stage}_seconds") / len(queries)
+        mean = {p: float(np.mean(seconds[p])) for p in POLICIES}
+        results[where] = {
+            p.value: {
+                "seconds_per_query": mean[p],
+                "median_s": float(np.median(seconds[p])),
+                "p95_s": float(np.percentile(seconds[p], 95)),
+                "recall@1": hits[p] / len(queries),
+                "fire_rate": fired[p] / len(queries),
+                "stage_seconds": stages[p],
+            }
+            for p in POLICIES
+        }
+        results[where]["auto_over_never"] = mean[RerankPolicy.AUTO] / mean[RerankPolicy.NEVER]
+        results[where]["always_over_never"] = mean[RerankPolicy.ALWAYS] / mean[RerankPolicy.NEVER]
+        results[where]["fire_rate"] = fired[RerankPolicy.AUTO] / len(queries)
+    client.close()
+    lines = [
+        "| where | policy | s/query | p95 s | R@1 | fire | decode | embed | search | gate | rerank (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for where in ("in_process", "grpc"):
+        for p in POLICIES:
+            r = results[where][p.value]
+            st = r["stage_seconds"]
+            stage_ms = " | ".join(ms(st[s]) for s in STAGES)
+            lines.append(
+                f"| {where} | {p.value} | {r['seconds_per_query']:.4f} | {r['p95_s']:.4f} | "
+                f"{r['recall@1']:.3f} | {r['fire_rate']:.2f} | {stage_ms} |"
+            )
+        lines.append(
+            f"| {where} | ratios | AUTO/NEVER {results[where]['auto_over_never']:.2f}, "
+            f"ALWAYS/NEVER {results[where]['always_over_never']:.2f} | | | | | | | | |"
+        )
+    return results, lines
+
+
+def _jpeg_of_size(image: np.ndarray, target_bytes: int) -> bytes:
+    """Re-encode ``image`` scaled so its JPEG is close to ``target_bytes``."""
+    best = b""
+    for side in (96, 160, 256, 400, 640, 1024, 1600, 2400):
+        buffer = io.BytesIO()
+        Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC).save(buffer, "JPEG", quality=95)
+        best = buffer.getvalue()
+        if len(best) >= target_bytes:
+            break
+    return best
+
+
+def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tuple[dict, list[str]]:
+    """The same NEVER Identify in process and through the service: 1 and 3 views, 20 KB to 2 MB views."""
+    engine = local_engine(root)
+    client = IdentifierClient(stack.target)
+    image = np.asarray(Image.open(queries[0].images[0]).convert("RGB"))
+    results, lines = (
+        {},
+        ["| views | view bytes | in-process ms | gRPC ms | overhead ms |", "|---|---|---|---|---|"],
+    )
+    for target in (20_000, 50_000, 200_000, 2_000_000):
+        data = _jpeg_of_size(image, target)
+        for count in (1, 3):
+            request = IdentifyRequest(views=[data] * count, policy=RerankPolicy.NEVER)
+            t = interleaved(
+                {
+                    "in_process": lambda r=request: engine.identify(r),
+                    "grpc": lambda r=request: client.identify(r),
+                },
+                repeats=repeats,
+            )
+            overhead = t["grpc"].median - t["in_process"].median
+            key = f"{count}x{len(data) // 1000}KB"
+            results[key] = {
+                "view_bytes": len(data),
+                "in_process": t["in_process"].as_dict(),
+                "grpc": t["grpc"].as_dict(),
+                "overhead_s": overhead,
+            }
+            lines.append(
+                f"| {count} | {len(data):,} | {ms(t['in_process'].median)} | {ms(t['grpc'].median)} | "
+                f"{ms(overhead)} |"
+            )
+    client.close()
+    return results, lines
+
+
+def _load(call, concurrency: int, count: int) -> tuple[float, float]:
+    """Throughput (calls/s) and p99 latency (s) of ``count`` calls from ``concurrency`` threads."""
+
+    def timed(_: int) -> float:
+        start = time.perf_counter()
+        call()
+        return time.perf_counter() - start
+
+    start = time.perf_counter()
+    with ThreadPoolExecutor(concurrency) as pool:
+        latencies = list(pool.map(timed, range(count)))
+    return count / (time.perf_counter() - start), float(np.percentile(latencies, 99))
+
+
+def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
+    """Throughput and p99 at concurrency 1..64, with micro-batching (8, 2 ms) and without (batch 1)."""
+    results: dict[str, dict] = {}
+    lines = ["| service | batching | concurrency | calls/s | p99 ms |", "|---|---|---|---|---|"]
+    views = [queries[0].images[0].read_bytes()]
+    levels = (1, 4, 16) if quick else (1, 4, 16, 64)
+    for label, config in (("on", BatchingConfig(8, 0.002, 256)), ("off", BatchingConfig(1, 0.0, 256))):
+        stack = Stack(root, config)
+        with (
+            grpc.insecure_channel(stack.target, options=client_options("roboeye.v1.Identifier")) as channel,
+            grpc.insecure_channel(
+                stack.reranker_target, options=client_options("roboeye.v1.Reranker")
+            ) as rchan,
+        ):
+            identify = pb_grpc.IdentifierStub(channel).Identify
+            rerank = pb_grpc.RerankerStub(rchan).Rerank
+            id_request = pb.IdentifyRequest(views=views, rerank_policy=pb.RERANK_POLICY_NEVER)
+            rr_request = pb.RerankRequest(views=views, reference_ids=list(range(4)))
+            calls = {
+                "embed_gate": lambda f=identify, r=id_request: f(r, timeout=60),
+                "geometric_rerank": lambda f=rerank, r=rr_request: f(r, timeout=60),
+            }
+            for service, call in calls.items():
+                call()
+                for concurrency in levels:
+                    qps, p99 = _load(
+                        call, concurrency, max(8, 2 * concurrency) if quick else max(16, 3 * concurrency)
+                    )
+                    results[f"{service}/{label}/c{concurrency}"] = {"calls_per_s": qps, "p99_s": p99}
+                    lines.append(f"| {service} | {label} | {concurrency} | {qps:.1f} | {p99 * 1000:.0f} |")
+        stack.close()
+    return results, lines
+
+
+def run(quick: bool, workdir: Path) -> dict[str, tuple[dict, list[str]]]:
+    root, paths = built_bundle(workdir, items=20 if quick else 40)
+    queries = read_queries_csv(paths["val"])[: 8 if quick else 60]
+    stack = Stack(root)
+    try:
+        out = {
+            "pipeline": pipeline(root, queries, stack),
+            "grpc": grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
+        }
+    finally:
+        stack.close()
+    out["batching"] = batching(root, queries, quick)
+    return out
