@@ -14,11 +14,15 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
 from roboeye.bundle import Manifest, read_manifest, resolve_bundle
 from roboeye.errors import BundleError, CatalogMismatchError, RoboEyeError
+from services.common import metrics
+from services.common.batching import MicroBatcher
 from services.common.metrics import RELOADS
 
 log = logging.getLogger(__name__)
@@ -31,6 +35,35 @@ class Served(Protocol):
 
 
 S = TypeVar("S", bound=Served)
+E = TypeVar("E")
+
+
+@dataclass
+class ServedEngine(Generic[E]):
+    """One catalog version as a service holds it: its domain engine and the micro-batcher in front of it."""
+
+    engine: E
+    batcher: MicroBatcher = field(repr=False)
+
+    @property
+    def manifest(self) -> Manifest:
+        return self.engine.catalog.manifest
+
+    def close(self) -> None:
+        self.batcher.close()
+
+
+def publish_catalog_metrics(service: str, served: Served) -> None:
+    """The catalog-info gauges for the version just swapped in."""
+    data = served.manifest.data
+    metrics.set_catalog(
+        service,
+        served.manifest.version,
+        data["embedder"]["backend"],
+        data["scorer"]["backend"],
+        int(data["item_count"]),
+        datetime.fromisoformat(data["created_at"]).timestamp(),
+    )
 
 
 def backend_identity(manifest: Manifest) -> dict[str, Any]:

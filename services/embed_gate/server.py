@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass, field
-from datetime import datetime
+from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
 import numpy as np
 
-from roboeye.bundle import Manifest
 from roboeye.identify import (
     IdentifyCatalog,
     IdentifyEngine,
@@ -26,7 +24,7 @@ from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert, metrics
 from services.common.admin import ADMIN_SERVICE, AdminServicer
 from services.common.batching import BatchingConfig, MicroBatcher
-from services.common.catalog_holder import CatalogHolder
+from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
 from services.common.server import RunningServer, start_server
 from services.common.tls import ChannelTls, ServerTls
 from services.embed_gate.remote_reranker import GrpcReranker
@@ -54,19 +52,7 @@ class EmbedGateConfig:
     grace_seconds: float = 5.0
 
 
-@dataclass
-class ServedIdentify:
-    """One catalog version with its engine and its embedding batcher."""
-
-    engine: IdentifyEngine
-    batcher: MicroBatcher = field(repr=False)
-
-    @property
-    def manifest(self) -> Manifest:
-        return self.engine.catalog.manifest
-
-    def close(self) -> None:
-        self.batcher.close()
+ServedIdentify = ServedEngine[IdentifyEngine]
 
 
 def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
@@ -76,18 +62,6 @@ def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> Serv
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.identify(IdentifyRequest(views=[encode_image(warm)], policy=RerankPolicy.NEVER))  # warm-up
     return served
-
-
-def _publish_catalog(served: ServedIdentify) -> None:
-    data = served.manifest.data
-    metrics.set_catalog(
-        SERVICE,
-        served.manifest.version,
-        data["embedder"]["backend"],
-        data["scorer"]["backend"],
-        served.engine.catalog.index.item_count,
-        datetime.fromisoformat(data["created_at"]).timestamp(),
-    )
 
 
 def _observe(timings: StageTimings, policy: RerankPolicy, fired: bool, reason: str) -> None:
@@ -145,7 +119,10 @@ def create_server(config: EmbedGateConfig) -> RunningServer:
     """Load and warm the catalog, connect to the re-ranker, then start serving (SERVING once ready)."""
     reranker = GrpcReranker(config.reranker, tls=config.reranker_tls)
     holder = CatalogHolder(
-        SERVICE, config.bundle, lambda b: _load(b, config, reranker), on_swap=_publish_catalog
+        SERVICE,
+        config.bundle,
+        lambda b: _load(b, config, reranker),
+        on_swap=lambda served: publish_catalog_metrics(SERVICE, served),
     )
 
     def register(server: grpc.Server) -> None:

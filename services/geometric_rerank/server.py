@@ -11,14 +11,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
-from datetime import datetime
+from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
 import numpy as np
 
-from roboeye.bundle import Manifest
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
@@ -26,7 +24,7 @@ from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import metrics
 from services.common.admin import ADMIN_SERVICE, AdminServicer
 from services.common.batching import BatchingConfig, MicroBatcher
-from services.common.catalog_holder import CatalogHolder
+from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
 from services.common.server import RunningServer, start_server
 from services.common.tls import ServerTls
 
@@ -55,17 +53,7 @@ class RerankJob:
     reference_ids: list[int]
 
 
-@dataclass
-class ServedRerank:
-    engine: RerankEngine
-    batcher: MicroBatcher = field(repr=False)
-
-    @property
-    def manifest(self) -> Manifest:
-        return self.engine.catalog.manifest
-
-    def close(self) -> None:
-        self.batcher.close()
+ServedRerank = ServedEngine[RerankEngine]
 
 
 def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | Exception]:
@@ -84,18 +72,6 @@ def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.rerank(engine.catalog.version, [warm], [0])  # warm-up
     return ServedRerank(engine, batcher)
-
-
-def _publish_catalog(served: ServedRerank) -> None:
-    data = served.manifest.data
-    metrics.set_catalog(
-        SERVICE,
-        served.manifest.version,
-        data["embedder"]["backend"],
-        data["scorer"]["backend"],
-        int(data["item_count"]),
-        datetime.fromisoformat(data["created_at"]).timestamp(),
-    )
 
 
 class RerankerServicer(pb_grpc.RerankerServicer):
@@ -119,7 +95,11 @@ class RerankerServicer(pb_grpc.RerankerServicer):
 def create_server(config: RerankConfig) -> RunningServer:
     """Load and warm the bundle's references, then start serving (SERVING once ready)."""
     holder = CatalogHolder(
-        SERVICE, config.bundle, lambda b: _load(b, config), keep=2, on_swap=_publish_catalog
+        SERVICE,
+        config.bundle,
+        lambda b: _load(b, config),
+        keep=2,
+        on_swap=lambda served: publish_catalog_metrics(SERVICE, served),
     )
 
     def register(server: grpc.Server) -> None:
