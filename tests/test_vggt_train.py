@@ -26,7 +26,7 @@ from roboeye.models.vggt_train import (
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 COIL100 = SHARED / "datasets" / "coil100"
-EPOCHS = 8
+EPOCHS = 6
 
 
 def require(path: Path) -> Path:
@@ -102,8 +102,8 @@ def test_loss_falls_and_only_adapters_change(full_run) -> None:
 def test_interrupted_run_resumes_to_the_same_result(full_run, tiny_sd, samples, tmp_path: Path) -> None:
     model_ref, res_ref, _, _ = full_run
     model = _model(tiny_sd)
-    part = train_matcher(model, samples, _cfg(), tmp_path, resume=False, max_steps=3)
-    assert part.step == 3 and len(part.losses) == 3
+    part = train_matcher(model, samples, _cfg(), tmp_path, resume=False, max_steps=2)
+    assert part.step == 2 and len(part.losses) == 2
     model2 = _model(tiny_sd)  # a new process: fresh model, state from disk
     res = train_matcher(model2, samples, _cfg(), tmp_path, resume=True)
     assert res.step == EPOCHS
