@@ -1,0 +1,244 @@
+# promtool test rules rules_test.yml  (run by `make test-deploy`, tests/deploy/test_deploy_prometheus.py)
+rule_files:
+  - rules.yml
+evaluation_interval: 1m
+
+tests:
+  # Slow answers: every Identify lands in the 0.5-1 s bucket, 10 per minute. Fast answers: 10-25 ms.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="0.025"}'
+        values: '0x30'
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="0.5"}'
+        values: '0x30'
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="1"}'
+        values: '0+10x30'
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="+Inf"}'
+        values: '0+10x30'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: RoboEyeIdentifyLatencyP99High
+        exp_alerts: []   # pending: not yet 10 minutes
+      - eval_time: 20m
+        alertname: RoboEyeIdentifyLatencyP99High
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "Identify p99 latency is 995ms (limit 500 ms)"
+              description: >
+                The 99th percentile of the embed-gate's total Identify time has been above 0.5 s for 10
+                minutes. Check the per-stage panels: re-rank time (re-ranker pool saturated, scale it or check
+                its queue depth), embed time (CPU pool saturated), or a high gate fire rate after a new catalog.
+    promql_expr_test:
+      - expr: roboeye:identify_seconds:p99_5m
+        eval_time: 20m
+        exp_samples:
+          - labels: 'roboeye:identify_seconds:p99_5m'
+            value: 0.995
+
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="0.025"}'
+        values: '0+10x30'
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="0.5"}'
+        values: '0+10x30'
+      - series: 'roboeye_stage_seconds_bucket{service="embed_gate", stage="total", le="+Inf"}'
+        values: '0+10x30'
+    alert_rule_test:
+      - eval_time: 25m
+        alertname: RoboEyeIdentifyLatencyP99High
+        exp_alerts: []
+
+  # 10% of answers degraded because the re-ranker is unreachable; its target is down.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_gate_decisions_total{job="roboeye-embed-gate", policy="auto", decision="rerank"}'
+        values: '0+60x40'
+      - series: 'roboeye_gate_decisions_total{job="roboeye-embed-gate", policy="auto", decision="keep_2d"}'
+        values: '0+540x40'
+      - series: 'roboeye_degraded_answers_total{job="roboeye-embed-gate", reason="reranker_unavailable"}'
+        values: '0+60x40'
+      - series: 'up{job="roboeye-reranker", instance="10.0.0.7:9100"}'
+        values: '1 1 1 0x37'
+      - series: 'up{job="roboeye-embed-gate", instance="10.0.0.5:9100"}'
+        values: '1x40'
+    alert_rule_test:
+      - eval_time: 20m
+        alertname: RoboEyeDegradedAnswersHigh
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "10% of Identify answers fell back to the 2D ranking"
+              description: >
+                More than 5% of answers are degraded (re-ranker unreachable, overloaded, out of time, or
+                serving another catalog version). The reason label of roboeye_degraded_answers_total says which.
+      - eval_time: 20m
+        alertname: RoboEyeRerankerUnavailable
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+            exp_annotations:
+              summary: "No re-ranker instance is up"
+              description: >
+                Prometheus reaches no re-ranker /metrics endpoint. Identify still answers, from the 2D ranking
+                only (degraded): Recall@1 drops to the 2D-only figure. Check the GPU node pool and the pods.
+      - eval_time: 20m
+        alertname: RoboEyeRerankerUnreachableFromEmbedGate
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "embed-gate cannot reach the re-ranker (1 degraded answers/s)"
+              description: >
+                Calls from embed-gate to the re-ranker fail with UNAVAILABLE although re-ranking was wanted.
+                Check the NetworkPolicy, the re-ranker Service endpoints and TLS settings.
+      - eval_time: 2m
+        alertname: RoboEyeRerankerUnavailable
+        exp_alerts: []
+    promql_expr_test:
+      - expr: roboeye:degraded_answers:ratio_rate5m
+        eval_time: 20m
+        exp_samples:
+          - labels: 'roboeye:degraded_answers:ratio_rate5m'
+            value: 0.1
+
+  # The re-ranker job vanished altogether (no pods, no series): still unavailable.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="roboeye-embed-gate", instance="10.0.0.5:9100"}'
+        values: '1x10'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: RoboEyeRerankerUnavailable
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+            exp_annotations:
+              summary: "No re-ranker instance is up"
+              description: >
+                Prometheus reaches no re-ranker /metrics endpoint. Identify still answers, from the 2D ranking
+                only (degraded): Recall@1 drops to the 2D-only figure. Check the GPU node pool and the pods.
+
+  # 1 in 100 healthy answers degraded, one re-ranker of two down: no degraded alert, no unavailable alert.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_gate_decisions_total{policy="auto", decision="keep_2d"}'
+        values: '0+100x30'
+      - series: 'roboeye_degraded_answers_total{reason="deadline"}'
+        values: '0+1x30'
+      - series: 'up{job="roboeye-reranker", instance="10.0.0.7:9100"}'
+        values: '0x30'
+      - series: 'up{job="roboeye-reranker", instance="10.0.0.8:9100"}'
+        values: '1x30'
+    alert_rule_test:
+      - eval_time: 20m
+        alertname: RoboEyeDegradedAnswersHigh
+        exp_alerts: []
+      - eval_time: 20m
+        alertname: RoboEyeRerankerUnavailable
+        exp_alerts: []
+
+  # Identify: 5% UNAVAILABLE, 20% INVALID_ARGUMENT (client errors: no alert for those); health checks
+  # are not counted in the denominator.
+  - interval: 1m
+    input_series:
+      - series: 'grpc_server_handled_total{grpc_service="roboeye.v1.Identifier", grpc_method="Identify", grpc_code="OK"}'
+        values: '0+75x20'
+      - series: 'grpc_server_handled_total{grpc_service="roboeye.v1.Identifier", grpc_method="Identify", grpc_code="UNAVAILABLE"}'
+        values: '0+5x20'
+      - series: 'grpc_server_handled_total{grpc_service="roboeye.v1.Identifier", grpc_method="Identify", grpc_code="INVALID_ARGUMENT"}'
+        values: '0+20x20'
+      - series: 'grpc_server_handled_total{grpc_service="grpc.health.v1.Health", grpc_method="Check", grpc_code="OK"}'
+        values: '0+10000x20'
+      - series: 'grpc_server_handled_total{grpc_service="roboeye.v1.Reranker", grpc_method="Rerank", grpc_code="OK"}'
+        values: '0+100x20'
+    alert_rule_test:
+      - eval_time: 15m
+        alertname: RoboEyeErrorRateHigh
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              grpc_service: roboeye.v1.Identifier
+              grpc_code: UNAVAILABLE
+            exp_annotations:
+              summary: "roboeye.v1.Identifier: 5% of calls end in UNAVAILABLE"
+              description: >
+                More than 1% of calls to roboeye.v1.Identifier ended with UNAVAILABLE for 5
+                minutes (client errors INVALID_ARGUMENT / NOT_FOUND and client cancellations are left out).
+
+  # Queue rejections: 1/s on the re-ranker's batcher.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_rejected_calls_total{service="geometric_rerank", reason="queue_full"}'
+        values: '0+60x20'
+      - series: 'roboeye_rejected_calls_total{service="embed_gate", reason="queue_full"}'
+        values: '0+1x20'
+    alert_rule_test:
+      - eval_time: 15m
+        alertname: RoboEyeCallsRejected
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              service: geometric_rerank
+              reason: queue_full
+            exp_annotations:
+              summary: "geometric_rerank refuses 1 calls/s (queue_full)"
+              description: >
+                Micro-batch queues are full, so calls get RESOURCE_EXHAUSTED before any work. Scale the pool
+                (the HPA may be at maxReplicas) or raise --max-queue if latency allows.
+
+  # Catalog built at t=0 and never replaced: stale after 2 days (+15 m for); fresh at 1 day. The
+  # re-ranker has a new version from 48 h on: version skew with the embed-gate, and a refused reload.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_catalog_created_timestamp_seconds{service="embed_gate"}'
+        values: '0x3100'
+      - series: 'roboeye_catalog_info{service="embed_gate", version="20261201T000000Z-aaaaaa", embedder="rootsift_vlad", scorer="sift_ransac"}'
+        values: '1x3100'
+      - series: 'roboeye_catalog_info{service="geometric_rerank", version="20261201T000000Z-aaaaaa", embedder="rootsift_vlad", scorer="sift_ransac"}'
+        values: '1x2879 _x221'
+      - series: 'roboeye_catalog_info{service="geometric_rerank", version="20261203T000000Z-bbbbbb", embedder="rootsift_vlad", scorer="sift_ransac"}'
+        values: '_x2880 1x220'
+      - series: 'roboeye_catalog_reloads_total{service="embed_gate", result="refused"}'
+        values: '0x2880 1x220'
+    alert_rule_test:
+      - eval_time: 24h
+        alertname: RoboEyeCatalogStale
+        exp_alerts: []
+      - eval_time: 24h
+        alertname: RoboEyeCatalogVersionSkew
+        exp_alerts: []
+      - eval_time: 50h
+        alertname: RoboEyeCatalogStale
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              service: embed_gate
+            exp_annotations:
+              summary: "embed_gate serves a catalog built 2d 2h 0m 0s ago"
+              description: >
+                The served catalog is older than 2 days: the re-index CronJob has not published (see its last
+                Job's logs) or the services do not pick new versions up (--watch-seconds, volume mount).
+      - eval_time: 50h
+        alertname: RoboEyeCatalogVersionSkew
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "2 catalog versions are served at once"
+              description: >
+                Pods serve different catalog versions for more than 15 minutes. The re-ranker refuses calls for
+                another version, so such answers are degraded. Check roboeye_catalog_reloads_total{result="refused"}.
+      - eval_time: 2890m
+        alertname: RoboEyeCatalogReloadRefused
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              service: embed_gate
+            exp_annotations:
+              summary: "embed_gate refused a newly published catalog"
+              description: >
+                A published catalog failed validation (checksums, dimension, backend) and the service kept the
+                old one. The service log names the version and the reason.
