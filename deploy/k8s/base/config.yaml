@@ -1,0 +1,33 @@
+# Tuning both services read as $(VARIABLE)s in their args. --drain-seconds and --grace-seconds are not
+# here: they are written next to the preStop hook and terminationGracePeriodSeconds they must agree with.
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: roboeye-serving
+data:
+  WATCH_SECONDS: "30"          # poll /catalog/CURRENT this often; a new version is loaded, checked, swapped
+  EG_MAX_BATCH: "8"
+  EG_MAX_DELAY_MS: "2"
+  EG_MAX_QUEUE: "64"
+  EG_MAX_CONCURRENT_RPCS: "64"
+  EG_DEADLINE_SECONDS: "2"     # deadline of Identify calls that carry none
+  RR_MAX_BATCH: "16"
+  RR_MAX_DELAY_MS: "5"
+  RR_MAX_QUEUE: "64"
+  RR_MAX_CONCURRENT_RPCS: "64"
+---
+# What the re-index CronJob builds: the catalog and training queries CSVs on the source volume, and the
+# backends (rootsift_vlad / sift_ransac need no weights; deep backends read /models checkpoints).
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: roboeye-reindex
+data:
+  CATALOG_CSV: /source/catalog.csv        # item_id,image (paths relative to the CSV)
+  QUERIES_CSV: /source/queries_train.csv  # query_id,item_id,image: labelled queries for the gate
+  MAX_QUERIES: "2000"
+  EMBEDDER: rootsift_vlad
+  SCORER: sift_ransac
+  POOL_SIZE: "16"
+  FUSION_WEIGHT: "0.5"
+  KEEP_VERSIONS: "5"                      # published versions kept on the volume (CURRENT always kept)

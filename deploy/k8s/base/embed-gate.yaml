@@ -1,0 +1,214 @@
+# embed-gate: the Identifier service on CPU nodes, scaled on CPU.
+# Shutdown: the preStop sleep (5 s) lets endpoint removal reach every client while the pod still
+# serves; SIGTERM then starts the service's own --drain-seconds=5 (health NOT_SERVING, still serving),
+# then --grace-seconds=10 for calls in flight. terminationGracePeriodSeconds 30 > 5 + 5 + 10.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: roboeye-embed-gate
+  labels:
+    app.kubernetes.io/name: roboeye-embed-gate
+    app.kubernetes.io/component: embed-gate
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-embed-gate
+      app.kubernetes.io/component: embed-gate
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      maxSurge: 25%
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: roboeye-embed-gate
+        app.kubernetes.io/component: embed-gate
+    spec:
+      serviceAccountName: roboeye
+      automountServiceAccountToken: false
+      terminationGracePeriodSeconds: 30
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      affinity:
+        nodeAffinity:
+          # Keep CPU work off the GPU pool when other nodes have room.
+          preferredDuringSchedulingIgnoredDuringExecution:
+            - weight: 100
+              preference:
+                matchExpressions:
+                  - key: nvidia.com/gpu.present
+                    operator: DoesNotExist
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: roboeye-embed-gate
+      containers:
+        - name: embed-gate
+          image: roboeye/embed-gate
+          imagePullPolicy: IfNotPresent
+          command: [roboeye, serve, embed-gate]
+          args:
+            - --bundle=/catalog
+            - --host=0.0.0.0
+            - --port=50051
+            - --metrics-port=9100
+            # Headless Service: DNS gives every re-ranker pod, gRPC reconnects to a live one.
+            - --reranker=dns:///roboeye-reranker:50052
+            - --watch-seconds=$(WATCH_SECONDS)
+            - --max-batch=$(EG_MAX_BATCH)
+            - --max-delay-ms=$(EG_MAX_DELAY_MS)
+            - --max-queue=$(EG_MAX_QUEUE)
+            - --max-concurrent-rpcs=$(EG_MAX_CONCURRENT_RPCS)
+            - --deadline-seconds=$(EG_DEADLINE_SECONDS)
+            - --drain-seconds=5
+            - --grace-seconds=10
+          envFrom:
+            - configMapRef:
+                name: roboeye-serving
+          env:
+            - name: HOME
+              value: /tmp
+            - name: OMP_NUM_THREADS
+              valueFrom:
+                resourceFieldRef:
+                  resource: limits.cpu
+                  divisor: "1"
+          ports:
+            - name: grpc
+              containerPort: 50051
+            - name: metrics
+              containerPort: 9100
+          startupProbe:
+            # Loading and checking a large catalog takes a while: up to 10 minutes before liveness counts.
+            grpc:
+              port: 50051
+              service: roboeye.v1.Identifier
+            periodSeconds: 5
+            failureThreshold: 120
+          readinessProbe:
+            grpc:
+              port: 50051
+              service: roboeye.v1.Identifier
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 1
+          livenessProbe:
+            # The whole server (""). It is NOT_SERVING during the 5 s drain too: 3 x 10 s outlasts it.
+            grpc:
+              port: 50051
+              service: ""
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          lifecycle:
+            preStop:
+              exec:
+                command: [sleep, "5"]
+          resources:
+            requests:
+              cpu: "1"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 4Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: [ALL]
+          volumeMounts:
+            - name: catalog
+              mountPath: /catalog
+              readOnly: true
+            - name: models
+              mountPath: /models
+              readOnly: true
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: catalog
+          persistentVolumeClaim:
+            claimName: roboeye-catalog
+            readOnly: true
+        - name: models
+          persistentVolumeClaim:
+            claimName: roboeye-models
+            readOnly: true
+        - name: tmp
+          emptyDir:
+            sizeLimit: 1Gi
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: roboeye-embed-gate
+  labels:
+    app.kubernetes.io/name: roboeye-embed-gate
+    app.kubernetes.io/component: embed-gate
+spec:
+  type: ClusterIP
+  selector:
+    app.kubernetes.io/name: roboeye-embed-gate
+    app.kubernetes.io/component: embed-gate
+  ports:
+    - name: grpc
+      port: 50051
+      targetPort: grpc
+      appProtocol: grpc
+    - name: metrics
+      port: 9100
+      targetPort: metrics
+---
+apiVersion: autoscaling/v2
+kind: HorizontalPodAutoscaler
+metadata:
+  name: roboeye-embed-gate
+spec:
+  scaleTargetRef:
+    apiVersion: apps/v1
+    kind: Deployment
+    name: roboeye-embed-gate
+  minReplicas: 2
+  maxReplicas: 10
+  metrics:
+    - type: Resource
+      resource:
+        name: cpu
+        target:
+          type: Utilization
+          averageUtilization: 70
+  behavior:
+    scaleUp:
+      stabilizationWindowSeconds: 0
+      policies:
+        - type: Percent
+          value: 100
+          periodSeconds: 30
+    scaleDown:
+      stabilizationWindowSeconds: 300
+      policies:
+        - type: Pods
+          value: 1
+          periodSeconds: 60
+---
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: roboeye-embed-gate
+spec:
+  minAvailable: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-embed-gate
+      app.kubernetes.io/component: embed-gate

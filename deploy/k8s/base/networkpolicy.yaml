@@ -1,0 +1,61 @@
+# Only embed-gate may call the re-ranker; only the monitoring namespace may scrape /metrics; nothing may
+# reach the re-index job's pods. (kubelet probes come from the node and are not subject to these.)
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: roboeye-reranker
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-reranker
+  policyTypes: [Ingress]
+  ingress:
+    - from:
+        - podSelector:
+            matchLabels:
+              app.kubernetes.io/name: roboeye-embed-gate
+      ports:
+        - port: 50052
+          protocol: TCP
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              kubernetes.io/metadata.name: monitoring
+      ports:
+        - port: 9100
+          protocol: TCP
+---
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: roboeye-embed-gate
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-embed-gate
+  policyTypes: [Ingress]
+  ingress:
+    # Identify callers: any pod in the cluster here; the prod overlay narrows this to labelled namespaces.
+    - from:
+        - namespaceSelector: {}
+      ports:
+        - port: 50051
+          protocol: TCP
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              kubernetes.io/metadata.name: monitoring
+      ports:
+        - port: 9100
+          protocol: TCP
+---
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: roboeye-reindex
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-reindex
+  policyTypes: [Ingress]
+  ingress: []

@@ -1,0 +1,25 @@
+# Only namespaces labelled roboeye.io/identify-client=true (warehouse control software) may call Identify.
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: roboeye-embed-gate
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-embed-gate
+  policyTypes: [Ingress]
+  ingress:
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              roboeye.io/identify-client: "true"
+      ports:
+        - port: 50051
+          protocol: TCP
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              kubernetes.io/metadata.name: monitoring
+      ports:
+        - port: 9100
+          protocol: TCP
