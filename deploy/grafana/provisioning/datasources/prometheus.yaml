@@ -1,0 +1,11 @@
+# Grafana provisioning: the local stack's Prometheus (deploy/compose.yaml) as the default data source.
+apiVersion: 1
+datasources:
+  - name: Prometheus
+    uid: prometheus
+    type: prometheus
+    access: proxy
+    url: http://prometheus:9090
+    isDefault: true
+    jsonData:
+      timeInterval: 5s
