@@ -263,3 +263,15 @@ def test_publish_script_promotes_a_gated_version_atomically(coil_root, tmp_path)
     assert run("clean", f"--staging={staging}").returncode == 0
     failed = run("promote", f"--staging={staging}", f"--root={root}")
     assert failed.returncode != 0 and resolve_bundle(root).name == staged_version
+
+
+def test_prometheus_adapter_serves_the_metric_the_hpa_asks_for():
+    yaml = require_module("yaml")
+    values = yaml.safe_load((DEPLOY / "k8s" / "addons" / "prometheus-adapter-values.yaml").read_text())
+    (rule,) = values["rules"]["custom"]
+    hpa = by_kind(render(DEPLOY / "k8s" / "base"), "HorizontalPodAutoscaler")["roboeye-reranker"]
+    metric = hpa["spec"]["metrics"][0]["pods"]["metric"]
+    assert rule["name"]["as"] == metric["name"] and rule["seriesQuery"].startswith(metric["name"] + "{")
+    relabel = (DEPLOY / "prometheus" / "prometheus-kubernetes.yml").read_text()
+    for label in rule["resources"]["overrides"]:
+        assert f"target_label: {label}" in relabel, f"scrape config must add the {label} label"

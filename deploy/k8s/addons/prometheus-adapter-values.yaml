@@ -15,4 +15,4 @@ rules:
       name:
         matches: ^roboeye_queue_depth$
         as: roboeye_queue_depth
-      metricsQuery: max_over_time(<<.Series>>{<<.LabelMatchers>>}[1m])
+      metricsQuery: max by (<<.GroupBy>>) (max_over_time(<<.Series>>{<<.LabelMatchers>>}[1m]))
