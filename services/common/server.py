@@ -35,6 +35,7 @@ def client_options(service: str, attempts: int = 3) -> list[tuple[str, object]]:
     gRPC keeps retries within the call's deadline.
     """
     retry = {
+        "loadBalancingConfig": [{"round_robin": {}}],  # spread over every resolved peer, not the first
         "methodConfig": [
             {
                 "name": [{"service": service}],
