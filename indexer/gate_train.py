@@ -1,4 +1,4 @@
-"""``roboeye gate train``: label training queries by the M3AT rule, train the gate, publish a new version."""
+"""``roboeye gate train``: label training queries (M3AT MRR rule or the top-3 score rule), train, publish."""
 
 from __future__ import annotations
 
@@ -10,20 +10,35 @@ from pathlib import Path
 import numpy as np
 
 from indexer.csv_files import LabelledQuery
-from indexer.evaluate import IdentifyFn, run_queries
+from indexer.evaluate import Galleries, IdentifyFn, run_queries
 from roboeye.bundle import Manifest, publish, publish_root_of, read_manifest, staged_version, write_manifest
-from roboeye.gate import GATE_FILE, GateTrainingConfig, TrainedGate, mrr_label, train_gate
+from roboeye.gate import GATE_FILE, LABEL_RULES, GateTrainingConfig, TrainedGate, train_gate
 from roboeye.identify import RerankPolicy
 
 
-def label_queries(identify: IdentifyFn, queries: Sequence[LabelledQuery]) -> tuple[np.ndarray, np.ndarray]:
-    """Features (B, D) = fused query embeddings; labels (B,) = 1 where re-ranking raises the MRR."""
-    outcomes = run_queries(identify, queries, RerankPolicy.ALWAYS)
+def label_queries(
+    identify: IdentifyFn,
+    queries: Sequence[LabelledQuery],
+    rule: str = "mrr",
+    galleries: Galleries | None = None,
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Re-rank every query once (ALWAYS) and label it.
+
+    Returns features (B, D) = fused query embeddings; labels (B,) = 1 where
+    re-ranking helps by ``rule`` ("mrr" or "topk"); and (hit@1 2D, hit@1
+    re-ranked), each (B,) 0/1, for choosing the threshold.
+    """
+    if rule not in LABEL_RULES:
+        raise ValueError(f"unknown label rule {rule!r}; known: {sorted(LABEL_RULES)}")
+    outcomes = run_queries(identify, queries, RerankPolicy.ALWAYS, galleries=galleries)
     features = np.stack([o.answer.embedding for o in outcomes])
     labels = np.array(
-        [mrr_label(o.answer.ranking_2d, o.ranked_items, o.query.item_id) for o in outcomes], dtype=np.int64
+        [LABEL_RULES[rule](o.answer.ranking_2d, o.ranked_items, o.query.item_id) for o in outcomes],
+        dtype=np.int64,
     )
-    return features, labels
+    hit_2d = np.array([o.answer.ranking_2d[:1] == [o.query.item_id] for o in outcomes], np.int64)
+    hit_reranked = np.array([o.ranked_items[:1] == [o.query.item_id] for o in outcomes], np.int64)
+    return features, labels, (hit_2d, hit_reranked)
 
 
 def _link_or_copy(source: Path, target: Path) -> None:
@@ -62,14 +77,19 @@ def train_and_publish(
     identify: IdentifyFn,
     config: GateTrainingConfig,
     progress: Callable[[str], None] = print,
+    galleries: Galleries | None = None,
 ) -> Manifest:
     bundle = read_manifest(bundle_path)
-    features, labels = label_queries(identify, queries)
-    progress(f"labelled {len(labels)} queries: {int(labels.sum())} gain from re-ranking")
-    gate = train_gate(features, labels, config)
+    features, labels, hits = label_queries(identify, queries, config.label_rule, galleries)
     progress(
-        f"trained the gate: loss {gate.stats['loss_first']:.3f} -> {gate.stats['loss_last']:.3f}, "
-        f"fires on {gate.stats['train_fire_rate']:.0%} of training queries"
+        f"labelled {len(labels)} queries ({config.label_rule} rule): {int(labels.sum())} gain from re-ranking; "
+        f"Recall@1 2D {hits[0].mean():.3f}, re-ranked {hits[1].mean():.3f}"
+    )
+    gate = train_gate(features, labels, config, hits)
+    progress(
+        f"trained the gate: {gate.stats['epochs_run']} epochs (best {gate.stats['best_epoch']}), "
+        f"loss {gate.stats['loss_first']:.3f} -> {gate.stats['loss_last']:.3f}; threshold "
+        f"{gate.threshold:.3f} {gate.stats['threshold_selection']}"
     )
     manifest = publish_with_gate(bundle, gate, {"queries": len(labels), "config": vars(config)})
     progress(f"published {manifest.directory}")

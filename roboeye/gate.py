@@ -2,7 +2,12 @@
 
 From the query's 2D embedding it predicts whether geometric re-ranking of the
 2D top K will improve the answer. Labels follow the M3AT rule: positive when
-the MRR after re-ranking beats the 2D MRR. Legend: B queries, D embedding dim.
+the MRR after re-ranking beats the 2D MRR (the paper); the published code's
+variant scores each ranking by 0.5*hit@1 + 0.3*hit@2 + 0.2*hit@3 and is
+positive when re-ranking raises that by more than 0.01. Training holds out
+part of the queries for early stopping and for choosing the decision
+threshold that maximises Recall@1 within a fire-rate budget.
+Legend: B queries, D embedding dim.
 """
 
 from __future__ import annotations
@@ -53,14 +58,60 @@ def mrr_label(ranked_2d: list[str], ranked_reranked: list[str], true_item: str) 
     return int(reciprocal_rank(ranked_reranked, true_item) > reciprocal_rank(ranked_2d, true_item))
 
 
+def topk_score(ranked_items: list[str], true_item: str) -> float:
+    """The published code's per-query score: 0.5*hit@1 + 0.3*hit@2 + 0.2*hit@3 (hit@k = in the first k)."""
+    return sum(w for k, w in ((1, 0.5), (2, 0.3), (3, 0.2)) if true_item in ranked_items[:k])
+
+
+def topk_label(ranked_2d: list[str], ranked_reranked: list[str], true_item: str, margin: float = 0.01) -> int:
+    """Published-code rule: 1 when re-ranking raises ``topk_score`` by more than ``margin``."""
+    return int(topk_score(ranked_reranked, true_item) - topk_score(ranked_2d, true_item) > margin)
+
+
+LABEL_RULES = {"mrr": mrr_label, "topk": topk_label}
+
+
+def choose_threshold(
+    probabilities: np.ndarray, hit_never: np.ndarray, hit_always: np.ndarray, max_fire_rate: float
+) -> tuple[float, dict[str, float]]:
+    """The threshold maximising Recall@1 of the gated policy with fire rate <= ``max_fire_rate``.
+
+    ``hit_never`` / ``hit_always``: (B,) 0/1, the true item is first without / with re-ranking.
+    Ties go to the lower fire rate (cheaper). Returns the threshold and its figures on these queries.
+    """
+    p = np.asarray(probabilities, np.float64)
+    never, always = np.asarray(hit_never, bool), np.asarray(hit_always, bool)
+    best: tuple[float, float, float] | None = None  # (recall@1, -fire rate, threshold)
+    for t in np.unique(np.concatenate([p, [1.0 + 1e-6]])):
+        fire = p >= t
+        if fire.mean() > max_fire_rate + 1e-9:
+            continue
+        candidate = (float(np.where(fire, always, never).mean()), -float(fire.mean()), float(t))
+        if best is None or candidate[:2] > best[:2]:
+            best = candidate
+    assert best is not None  # the never-fire threshold always fits the budget
+    recall, neg_fire, threshold = best
+    return threshold, {
+        "recall@1": recall,
+        "fire_rate": -neg_fire,
+        "recall@1_never": float(never.mean()),
+        "recall@1_always": float(always.mean()),
+    }
+
+
 @dataclass
 class GateTrainingConfig:
     positive_weight: float = 4.0  # class weights [1, positive_weight]
     hidden: int = 64
-    epochs: int = 30
+    epochs: int = 60  # upper bound; early stopping on the held-out queries ends it sooner
+    patience: int = 8  # epochs without a better held-out loss before stopping
+    holdout_share: float = 0.25  # training queries held out for early stopping and the threshold
+    min_holdout: int = 20  # fewer held-out queries than this: no hold-out, threshold chosen in-sample
+    max_fire_rate: float = 0.5  # the threshold keeps the fire rate at most this
     batch_size: int = 32
     learning_rate: float = 1e-3
     weight_decay: float = 0.05
+    label_rule: str = "mrr"  # "mrr" (the paper) or "topk" (the published code)
     seed: int = 0
 
 
@@ -116,24 +167,49 @@ def _torch_threads(count: int) -> Iterator[None]:
         torch.set_num_threads(previous)
 
 
+def _split(count: int, config: GateTrainingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded train / held-out index split; held-out empty when it would be smaller than ``min_holdout``."""
+    order = np.random.default_rng(config.seed).permutation(count)
+    held = int(round(count * config.holdout_share))
+    if held < config.min_holdout or count - held < 1:
+        return np.sort(order), np.zeros(0, np.int64)
+    return np.sort(order[held:]), np.sort(order[:held])
+
+
 @_torch_threads(1)
-def train_gate(features: np.ndarray, labels: np.ndarray, config: GateTrainingConfig) -> TrainedGate:
-    """AdamW on (B, D) features and (B,) 0/1 labels: class-weighted cross-entropy, shuffled mini-batches."""
+def train_gate(
+    features: np.ndarray,
+    labels: np.ndarray,
+    config: GateTrainingConfig,
+    hits: tuple[np.ndarray, np.ndarray] | None = None,
+) -> TrainedGate:
+    """AdamW on (B, D) features and (B,) 0/1 labels: class-weighted cross-entropy, shuffled mini-batches.
+
+    A seeded share of the queries is held out: training stops when their weighted
+    loss has not improved for ``patience`` epochs (the best epoch's weights are
+    kept), and, given ``hits`` = (hit@1 without, hit@1 with re-ranking) per query,
+    the threshold is the one maximising their Recall@1 within ``max_fire_rate``.
+    Without hits the threshold is 0.5.
+    """
     if len(features) != len(labels) or len(features) == 0:
         raise ValueError(
             f"need matching non-empty features and labels, got {len(features)} and {len(labels)}"
         )
     torch.manual_seed(config.seed)
-    x = torch.from_numpy(np.ascontiguousarray(features, np.float32))
-    y = torch.from_numpy(np.asarray(labels, np.int64))
+    x_all = torch.from_numpy(np.ascontiguousarray(features, np.float32))
+    y_all = torch.from_numpy(np.asarray(labels, np.int64))
+    train_idx, held_idx = _split(len(x_all), config)
+    x, y = x_all[train_idx], y_all[train_idx]
     model = Gate(x.shape[1], config.hidden)
     loss_fn = nn.CrossEntropyLoss(weight=torch.tensor([1.0, config.positive_weight]))
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
     generator = torch.Generator().manual_seed(config.seed)
-    losses = []
-    for _ in range(config.epochs):
+    losses, held_losses = [], []
+    best_state, best_loss, best_epoch = None, float("inf"), 0
+    for epoch in range(config.epochs):
+        model.train()
         epoch_loss = 0.0
         for batch in torch.randperm(len(x), generator=generator).split(config.batch_size):
             optimiser.zero_grad()
@@ -142,17 +218,48 @@ def train_gate(features: np.ndarray, labels: np.ndarray, config: GateTrainingCon
             optimiser.step()
             epoch_loss += loss.item() * len(batch)
         losses.append(epoch_loss / len(x))
+        if len(held_idx):
+            model.eval()
+            with torch.inference_mode():
+                held_losses.append(float(loss_fn(model(x_all[held_idx]), y_all[held_idx])))
+            if held_losses[-1] < best_loss - 1e-4:
+                best_loss, best_epoch = held_losses[-1], epoch
+                best_state = {k: v.clone() for k, v in model.state_dict().items()}
+            elif epoch - best_epoch >= config.patience:
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
     model.eval()
     with torch.inference_mode():
-        fire = torch.softmax(model(x), dim=-1)[:, 1].numpy() >= 0.5
-    positives = labels.astype(bool)
+        probabilities = torch.softmax(model(x_all), dim=-1)[:, 1].numpy()
+    threshold, selection = 0.5, {}
+    if hits is not None:
+        chosen = held_idx if len(held_idx) else np.arange(len(x_all))
+        threshold, selection = choose_threshold(
+            probabilities[chosen], hits[0][chosen], hits[1][chosen], config.max_fire_rate
+        )
+        selection["on"] = "held_out" if len(held_idx) else "training (too few queries to hold out)"
+    fire = probabilities[train_idx] >= threshold
+    positives = np.asarray(labels, bool)[train_idx]
     stats = {
         "queries": int(len(labels)),
-        "positives": int(positives.sum()),
+        "held_out": int(len(held_idx)),
+        "positives": int(np.asarray(labels, bool).sum()),
+        "label_rule": config.label_rule,
+        "epochs_run": len(losses),
+        "best_epoch": best_epoch + 1 if len(held_idx) else len(losses),
         "loss_first": losses[0],
         "loss_last": losses[-1],
+        "held_out_loss_best": best_loss if len(held_idx) else None,
         "train_fire_rate": float(fire.mean()),
         "train_precision": float((fire & positives).sum() / max(fire.sum(), 1)),
         "train_recall": float((fire & positives).sum() / max(positives.sum(), 1)),
+        "threshold_selection": selection,
     }
-    return TrainedGate(model, 0.5, stats)
+    if len(held_idx):
+        held_fire = probabilities[held_idx] >= threshold
+        held_pos = np.asarray(labels, bool)[held_idx]
+        stats["held_out_fire_rate"] = float(held_fire.mean())
+        stats["held_out_precision"] = float((held_fire & held_pos).sum() / max(held_fire.sum(), 1))
+        stats["held_out_recall"] = float((held_fire & held_pos).sum() / max(held_pos.sum(), 1))
+    return TrainedGate(model, float(threshold), stats)

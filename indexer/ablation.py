@@ -1,0 +1,289 @@
+"""The paper's ablation on real photos, from one pass of evidence per query.
+
+For every query we embed once, search the (global or container) gallery once,
+and compute the geometric score of each (query, reference) pair once, for the
+2D top ``max(pool sizes)`` references, or for every reference when the gallery
+is small enough for the "geometric only" row to cover it. Every row of the
+table (2D only; geometric only; re-rank top K by geometric score; re-rank top K
+by the fused score; gated; the pool-size sweep) is then a re-ordering of the
+same numbers, so the whole table costs about one ALWAYS run at the largest K.
+
+The orderings reproduce ``IdentifyEngine._merge`` exactly: an item's score is
+the best over its references of ``(1-w)*s2D + w*geo`` (geo = 0 outside the
+pool), ties keep the 2D order. ``tests/test_eval_ablation.py`` checks the
+NEVER / ALWAYS / AUTO rows against the engine itself.
+
+Legend: R references searched for a query, G references with a geometric score.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from indexer.csv_files import LabelledQuery
+from indexer.evaluate import Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
+from roboeye.gate import LABEL_RULES, topk_score
+from roboeye.identify import IdentifyCatalog
+from roboeye.images import ImageLimits, decode_image
+from roboeye.rerank import RerankCatalog
+
+POOL_SIZES = (4, 8, 16, 32, 64)
+GEO_ALL_MAX_REFERENCES = 128  # galleries up to this many references get geometric scores for all of them
+
+
+@dataclass
+class QueryEvidence:
+    """Everything the table needs about one query, computed once."""
+
+    query: LabelledQuery
+    embedding: np.ndarray  # (D,) fused query embedding
+    ref_ids: np.ndarray  # (R,) int64, references in 2D order
+    ref_scores: np.ndarray  # (R,) float32 2D scores, descending
+    geo: np.ndarray  # (G,) float32 geometric scores of ref_ids[:G], mean over views
+    gate_probability: float | None
+    embed_seconds: float
+    search_seconds: float
+    gate_seconds: float
+    prepare_seconds: float  # geometric per-view preparation (once per query)
+    pair_seconds: float  # mean geometric seconds per (query, reference) pair
+    inliers: dict[int, np.ndarray] = field(default_factory=dict)  # ref id -> (M, 4) pairs, when kept
+
+    @property
+    def truth(self) -> str:
+        return self.query.item_id
+
+
+def collect_evidence(
+    catalog: IdentifyCatalog,
+    rerank: RerankCatalog,
+    queries: Sequence[LabelledQuery],
+    geo_depth: int = max(POOL_SIZES),
+    galleries: Galleries | None = None,
+    geo_all_max: int = GEO_ALL_MAX_REFERENCES,
+    progress: Callable[[str], None] | None = None,
+) -> list[QueryEvidence]:
+    """Embed, search and geometrically score each query once (see the module docstring for the depth)."""
+    scorer = rerank.scorer
+    limits = ImageLimits()  # what IdentifySettings uses by default
+    evidence = []
+    start = time.perf_counter()
+    for n, query in enumerate(queries, start=1):
+        images = [
+            decode_image(p.read_bytes(), limits, f"{query.query_id} view {i + 1}")
+            for i, p in enumerate(query.images)
+        ]
+        t = time.perf_counter()
+        embedding = catalog.embedder.embed_views(images)
+        embed_seconds = time.perf_counter() - t
+        t = time.perf_counter()
+        candidates = (galleries or {}).get(query.query_id, ())
+        scores, ids = catalog.index.search(embedding, catalog.index.index.ntotal, candidates)
+        search_seconds = time.perf_counter() - t
+        t = time.perf_counter()
+        probability = catalog.gate.probability(embedding) if catalog.gate else None
+        gate_seconds = time.perf_counter() - t
+        depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
+        references = [rerank.store.reference(int(r)) for r in ids[:depth]]
+        t = time.perf_counter()
+        prepared = [scorer.prepare_query(image) for image in images]
+        prepare_seconds = time.perf_counter() - t
+        t = time.perf_counter()
+        per_view = [scorer.score(p, references) for p in prepared]  # S x (G,)
+        pair_seconds = (time.perf_counter() - t) / max(depth, 1)
+        geo = np.mean(per_view, axis=0).astype(np.float32) if depth else np.zeros(0, np.float32)
+        evidence.append(
+            QueryEvidence(
+                query, embedding, ids, scores, geo, probability,
+                embed_seconds, search_seconds, gate_seconds, prepare_seconds, pair_seconds,
+            )
+        )  # fmt: skip
+        if progress and (n % 50 == 0 or n == len(queries)):
+            progress(f"evidence for {n}/{len(queries)} queries ({time.perf_counter() - start:.0f} s)")
+    return evidence
+
+
+def ranking(
+    ev: QueryEvidence, item_of_reference: np.ndarray, pool: int = 0, weight: float = 0.0
+) -> list[str]:
+    """Items in the order the engine answers: best fused score over references, ties in 2D order.
+
+    ``pool`` = how many top-2D references carry their geometric score (0 = 2D only);
+    ``weight`` = w of the fusion (1 = geometric score only inside the pool).
+    """
+    if pool > len(ev.geo) and pool < len(ev.ref_ids):
+        raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
+    pool = min(pool, len(ev.geo))
+    geo = np.zeros(len(ev.ref_ids), np.float64)
+    geo[:pool] = ev.geo[:pool]
+    w = weight if pool else 0.0
+    fused = (1 - w) * ev.ref_scores.astype(np.float64) + w * geo
+    best: dict[str, float] = {}
+    order_2d: list[str] = []
+    for score, ref in zip(fused.tolist(), ev.ref_ids.tolist(), strict=True):
+        item = item_of_reference[ref]
+        if item not in best:
+            order_2d.append(item)
+            best[item] = score
+        elif score > best[item]:
+            best[item] = score
+    return sorted(order_2d, key=lambda item: -best[item])  # sorted is stable: 2D order on ties
+
+
+def pool_items(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int) -> set[str]:
+    return {item_of_reference[r] for r in ev.ref_ids[:pool].tolist()}
+
+
+@dataclass
+class AblationRow:
+    name: str
+    pool: int | None
+    recall: tuple[float, float, float]  # Recall@1, @2, @3
+    mrr: float
+    ceiling: float | None  # stage-one ceiling Recall@K: true item among the pool's items
+    fire_rate: float
+    seconds_per_query: float  # estimated from the measured per-stage costs
+    gate_precision: float | None = None
+    gate_recall: float | None = None
+
+    def as_dict(self) -> dict[str, float | int | str | None]:
+        return {
+            "row": self.name,
+            "K": self.pool,
+            "recall@1": self.recall[0],
+            "recall@2": self.recall[1],
+            "recall@3": self.recall[2],
+            "mrr": self.mrr,
+            "ceiling_recall@K": self.ceiling,
+            "fire_rate": self.fire_rate,
+            "gate_precision": self.gate_precision,
+            "gate_recall": self.gate_recall,
+            "seconds_per_query": self.seconds_per_query,
+        }
+
+
+@dataclass
+class Ablation:
+    rows: list[AblationRow]
+    queries: int
+    gallery: str
+    fusion_weight: float
+    bundle_pool: int
+    label_rule: str
+    rankings: dict[str, list[list[str]]]  # row name -> per-query item rankings (for reports)
+    fired: list[bool]  # the gate's decision per query (all False without a gate)
+
+
+def _label(before: list[str], after: list[str], truth: str, rule: str) -> int:
+    return LABEL_RULES[rule](before, after, truth)
+
+
+def ablation_table(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    fusion_weight: float,
+    bundle_pool: int,
+    threshold: float | None,
+    pool_sizes: Sequence[int] = POOL_SIZES,
+    label_rule: str = "mrr",
+    gallery: str = "global",
+) -> Ablation:
+    """All rows from the evidence; gate precision/recall are against its own labels (``label_rule``)."""
+    if not evidence:
+        raise ValueError("no queries to tabulate")
+    truths = [e.truth for e in evidence]
+    base = np.array([e.embed_seconds + e.search_seconds for e in evidence])
+    prep = np.array([e.prepare_seconds for e in evidence])
+    pair = np.array([e.pair_seconds for e in evidence])
+    gate_cost = np.array([e.gate_seconds for e in evidence])
+    rows: list[AblationRow] = []
+    rankings: dict[str, list[list[str]]] = {}
+
+    def add(name: str, ranked: list[list[str]], pool: int | None, fired: np.ndarray, seconds: np.ndarray,
+            precision: float | None = None, recall: float | None = None) -> None:  # fmt: skip
+        rankings[name] = ranked
+        ceiling = None
+        if pool is not None:
+            ceiling = float(np.mean([e.truth in pool_items(e, item_of_reference, pool) for e in evidence]))
+        rows.append(
+            AblationRow(
+                name, pool, tuple(recall_at_k(ranked, truths, k) for k in (1, 2, 3)),
+                mean_reciprocal_rank(ranked, truths), ceiling, float(np.mean(fired)),
+                float(np.mean(seconds)), precision, recall,
+            )
+        )  # fmt: skip
+
+    none, every = np.zeros(len(evidence), bool), np.ones(len(evidence), bool)
+    two_d = [ranking(e, item_of_reference) for e in evidence]
+    add("2D only", two_d, None, none, base)
+
+    all_geo = all(len(e.geo) == len(e.ref_ids) for e in evidence)
+    geo_depth = min(len(e.geo) for e in evidence)
+    geo_pool = max(len(e.ref_ids) for e in evidence) if all_geo else geo_depth
+    name = "geometric only, whole gallery" if all_geo else f"geometric only, 2D top {geo_pool}"
+    add(name, [ranking(e, item_of_reference, geo_pool, 1.0) for e in evidence], geo_pool, every,
+        base + prep + pair * np.array([min(geo_pool, len(e.ref_ids)) for e in evidence]))  # fmt: skip
+
+    sizes = [k for k in pool_sizes if k <= geo_depth or all_geo]
+    for k in sizes:
+        cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+        add(f"always re-rank top {k}, geometric order", [ranking(e, item_of_reference, k, 1.0) for e in evidence],
+            k, every, cost)  # fmt: skip
+    for k in sizes:
+        cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+        add(f"always re-rank top {k}, fused w={fusion_weight:g}",
+            [ranking(e, item_of_reference, k, fusion_weight) for e in evidence], k, every, cost)  # fmt: skip
+
+    k = bundle_pool
+    always = [ranking(e, item_of_reference, k, fusion_weight) for e in evidence]
+    labels = np.array(
+        [_label(b, a, t, label_rule) for b, a, t in zip(two_d, always, truths, strict=True)], bool
+    )
+    oracle = [a if lab else b for a, b, lab in zip(always, two_d, labels, strict=True)]
+    cost_k = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+    fired = none
+    if threshold is not None and all(e.gate_probability is not None for e in evidence):
+        fired = np.array([e.gate_probability >= threshold for e in evidence])
+        gated = [a if f else b for a, b, f in zip(always, two_d, fired, strict=True)]
+        precision, recall = precision_recall(fired, labels)
+        add(f"gated, top {k} fused", gated, k, fired, base + gate_cost + np.where(fired, cost_k - base, 0.0),
+            precision, recall)  # fmt: skip
+    add(f"oracle gate ({label_rule} labels), top {k} fused", oracle, k, labels,
+        base + np.where(labels, cost_k - base, 0.0))  # fmt: skip
+    return Ablation(
+        rows, len(evidence), gallery, fusion_weight, bundle_pool, label_rule, rankings, fired.tolist()
+    )
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_table(ablation: Ablation, title: str = "") -> str:
+    """The table ``roboeye eval --ablation`` prints."""
+    lines = []
+    if title:
+        lines += [f"### {title}", ""]
+    lines += [
+        f"{ablation.queries} queries, {ablation.gallery} gallery, bundle K={ablation.bundle_pool}, "
+        f"fusion w={ablation.fusion_weight:g}, gate labels: {ablation.label_rule}; seconds are "
+        "per query on this machine, estimated from the measured per-stage costs.",
+        "",
+        "| configuration | K | R@1 | R@2 | R@3 | MRR | ceiling R@K | fire rate | gate P | gate R | s/query |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in ablation.rows:
+        lines.append(
+            f"| {r.name} | {r.pool if r.pool is not None else '-'} | {_fmt(r.recall[0])} | {_fmt(r.recall[1])} "
+            f"| {_fmt(r.recall[2])} | {_fmt(r.mrr)} | {_fmt(r.ceiling)} | {_fmt(r.fire_rate, 2)} "
+            f"| {_fmt(r.gate_precision, 2)} | {_fmt(r.gate_recall, 2)} | {_fmt(r.seconds_per_query, 3)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def topk_scores(rankings: Sequence[list[str]], truths: Sequence[str]) -> np.ndarray:
+    """Per-query published-code scores (for reports)."""
+    return np.array([topk_score(r, t) for r, t in zip(rankings, truths, strict=True)])
