@@ -230,8 +230,8 @@ def ablation_table(
     sizes = [k for k in pool_sizes if k <= geo_depth or all_geo]
     for k in sizes:
         cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
-        add(f"always re-rank top {k}, geometric order", [ranking(e, item_of_reference, k, 1.0) for e in evidence],
-            k, every, cost)  # fmt: skip
+        ranked = [ranking(e, item_of_reference, k, 1.0) for e in evidence]
+        add(f"always re-rank top {k}, geometric order", ranked, k, every, cost)
     for k in sizes:
         cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
         add(f"always re-rank top {k}, fused w={fusion_weight:g}",
@@ -277,7 +277,8 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
     ]
     for r in ablation.rows:
         lines.append(
-            f"| {r.name} | {r.pool if r.pool is not None else '-'} | {_fmt(r.recall[0])} | {_fmt(r.recall[1])} "
+            f"| {r.name} | {r.pool if r.pool is not None else '-'} "
+            f"| {_fmt(r.recall[0])} | {_fmt(r.recall[1])} "
             f"| {_fmt(r.recall[2])} | {_fmt(r.mrr)} | {_fmt(r.ceiling)} | {_fmt(r.fire_rate, 2)} "
             f"| {_fmt(r.gate_precision, 2)} | {_fmt(r.gate_recall, 2)} | {_fmt(r.seconds_per_query, 3)} |"
         )

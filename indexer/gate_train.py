@@ -82,7 +82,8 @@ def train_and_publish(
     bundle = read_manifest(bundle_path)
     features, labels, hits = label_queries(identify, queries, config.label_rule, galleries)
     progress(
-        f"labelled {len(labels)} queries ({config.label_rule} rule): {int(labels.sum())} gain from re-ranking; "
+        f"labelled {len(labels)} queries ({config.label_rule} rule): "
+        f"{int(labels.sum())} gain from re-ranking; "
         f"Recall@1 2D {hits[0].mean():.3f}, re-ranked {hits[1].mean():.3f}"
     )
     gate = train_gate(features, labels, config, hits)
