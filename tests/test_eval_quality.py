@@ -1,0 +1,245 @@
+"""Evaluation: metrics, label rules, threshold choice, containers, the ablation table and the report."""
+
+import re
+
+import numpy as np
+import pytest
+
+from indexer.ablation import QueryEvidence, ablation_table, collect_evidence, markdown_table, ranking
+from indexer.csv_files import LabelledQuery, read_queries_csv
+from indexer.evaluate import (
+    container_galleries,
+    local_engine,
+    mean_reciprocal_rank,
+    precision_recall,
+    random_galleries,
+    read_containers_csv,
+    recall_at_k,
+    request_for,
+)
+from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
+from roboeye.identify import RerankPolicy
+from roboeye.rerank import RerankCatalog
+
+# ---------------------------------------------------------------- metrics and labels, by hand
+
+RANKINGS = [["a", "b", "c"], ["b", "a", "c"], ["c", "b", "a"], ["x", "y", "z"]]
+TRUTHS = ["a", "a", "a", "a"]  # true item at rank 1, 2, 3, absent
+
+
+def test_recall_and_mrr_on_a_hand_computed_case():
+    assert recall_at_k(RANKINGS, TRUTHS, 1) == pytest.approx(1 / 4)
+    assert recall_at_k(RANKINGS, TRUTHS, 2) == pytest.approx(2 / 4)
+    assert recall_at_k(RANKINGS, TRUTHS, 3) == pytest.approx(3 / 4)
+    assert mean_reciprocal_rank(RANKINGS, TRUTHS) == pytest.approx((1 + 1 / 2 + 1 / 3 + 0) / 4)
+    with pytest.raises(ValueError, match="matching non-empty"):
+        recall_at_k(RANKINGS, TRUTHS[:2], 1)
+
+
+def test_precision_recall_of_gate_decisions():
+    fired = [True, True, False, False, True]
+    helps = [True, False, True, False, True]
+    assert precision_recall(fired, helps) == pytest.approx((2 / 3, 2 / 3))
+    assert precision_recall([False, False], [True, False]) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    "ranked, score",
+    [(["a", "b"], 1.0), (["b", "a"], 0.5), (["b", "c", "a"], 0.2), (["b", "c", "d", "a"], 0.0)],
+)
+def test_topk_score(ranked, score):
+    assert topk_score(ranked, "a") == pytest.approx(score)
+
+
+@pytest.mark.parametrize(
+    "before, after, label",
+    [
+        (["b", "a"], ["a", "b"], 1),  # 0.5 -> 1.0
+        (["a", "b"], ["b", "a"], 0),  # worse
+        (["b", "c", "d", "a"], ["b", "c", "a", "d"], 1),  # 0 -> 0.2
+        (
+            ["b", "c", "d", "e", "a"],
+            ["b", "c", "d", "a", "e"],
+            0,
+        ),  # rank 5 -> 4: MRR gains, this rule does not
+        (["a", "b"], ["a", "b"], 0),  # unchanged
+    ],
+)
+def test_topk_label_rule(before, after, label):
+    assert topk_label(before, after, "a") == label
+
+
+def test_threshold_maximises_recall_within_the_fire_budget():
+    p = np.array([0.9, 0.8, 0.7, 0.2, 0.1])
+    never = np.array([0, 0, 1, 1, 1])
+    always = np.array([1, 1, 0, 1, 1])  # re-ranking fixes the two most confident, breaks the third
+    threshold, figures = choose_threshold(p, never, always, max_fire_rate=0.5)
+    assert threshold == pytest.approx(0.8)
+    assert figures["recall@1"] == pytest.approx(1.0) and figures["fire_rate"] == pytest.approx(0.4)
+    threshold, figures = choose_threshold(p, never, always, max_fire_rate=0.2)  # only one may fire
+    assert threshold == pytest.approx(0.9) and figures["recall@1"] == pytest.approx(0.8)
+    threshold, _ = choose_threshold(p, always, never, max_fire_rate=1.0)  # re-ranking only hurts: never fire
+    assert threshold > 1.0
+
+
+def test_gate_training_holds_out_stops_early_and_picks_a_threshold():
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(200, 8)).astype(np.float32)
+    helps = features[:, 0] > 0.5
+    never = (~helps).astype(np.int64)  # where re-ranking helps, 2D was wrong and re-ranking is right
+    always = np.ones(200, np.int64)
+    always[~helps & (features[:, 1] > 0)] = 0  # and it breaks some of the others
+    config = GateTrainingConfig(epochs=200, patience=5, max_fire_rate=0.5)
+    gate = train_gate(features, helps.astype(np.int64), config, (never, always))
+    stats = gate.stats
+    assert stats["held_out"] == 50 and stats["epochs_run"] < 200
+    assert stats["threshold_selection"]["on"] == "held_out"
+    assert stats["threshold_selection"]["fire_rate"] <= 0.5
+    assert stats["threshold_selection"]["recall@1"] >= max(
+        stats["threshold_selection"]["recall@1_never"], stats["threshold_selection"]["recall@1_always"]
+    )
+
+
+# ---------------------------------------------------------------- containers
+
+
+def _queries(*items):
+    return [LabelledQuery(f"q{i}", item, [], container_id=f"c{i % 2}") for i, item in enumerate(items)]
+
+
+def test_random_containers_hold_the_true_item_and_are_seeded():
+    catalog = [f"item{i}" for i in range(20)]
+    queries = _queries("item3", "item7", "item3")
+    galleries = random_galleries(queries, catalog, 5, seed=1)
+    for q in queries:
+        assert len(galleries[q.query_id]) == 5 == len(set(galleries[q.query_id]))
+        assert q.item_id in galleries[q.query_id] and set(galleries[q.query_id]) <= set(catalog)
+    assert galleries == random_galleries(queries, catalog, 5, seed=1)
+    assert galleries != random_galleries(queries, catalog, 5, seed=2)
+    with pytest.raises(ValueError, match=r"must be in \[1, 20\]"):
+        random_galleries(queries, catalog, 21, seed=0)
+
+
+def test_container_csv_restricts_each_query(tmp_path):
+    path = tmp_path / "containers.csv"
+    path.write_text("container_id,item_id\nc0,a\nc0,b\nc1,b\nc1,c\nc1,c\n")
+    containers = read_containers_csv(path)
+    assert containers == {"c0": ["a", "b"], "c1": ["b", "c"]}
+    assert container_galleries(_queries("a", "c"), containers) == {"q0": ["a", "b"], "q1": ["b", "c"]}
+    with pytest.raises(ValueError, match="does not hold its item 'c'"):
+        container_galleries(_queries("c"), containers)
+    with pytest.raises(ValueError, match="has no container_id"):
+        container_galleries([LabelledQuery("q", "a", [])], containers)
+
+
+# ---------------------------------------------------------------- the ablation
+
+
+def _evidence(item_of_reference, scores, geo, truth):
+    ids = np.argsort(-np.asarray(scores), kind="stable")
+    return QueryEvidence(
+        LabelledQuery("q", truth, []), np.zeros(2, np.float32), ids, np.asarray(scores, np.float32)[ids],
+        np.asarray(geo, np.float32)[ids], 0.9, 0.1, 0.01, 0.001, 0.05, 0.02,
+    )  # fmt: skip
+
+
+def test_fused_ranking_by_hand():
+    items = np.array(["a", "a", "b", "c"], dtype=object)  # item a has two references
+    ev = _evidence(items, [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2], truth="b")
+    assert ranking(ev, items) == ["a", "b", "c"]
+    # top 2 refs (a#0, b) get geo: a = max(0.45, 0.05) , b = 0.85, c = 0.35 (no geo)
+    assert ranking(ev, items, pool=2, weight=0.5) == ["b", "a", "c"]
+    # geometric order inside the pool of 3 refs: b 0.9, c 0.2, a 0.0 (its second ref is outside)
+    assert ranking(ev, items, pool=3, weight=1.0) == ["b", "c", "a"]
+    # whole gallery: a's second reference has geo 1.0
+    assert ranking(ev, items, pool=4, weight=1.0) == ["a", "b", "c"]
+    table = ablation_table([ev], items, 0.5, bundle_pool=2, threshold=0.5, pool_sizes=(2, 4))
+    rows = {r.name: r for r in table.rows}
+    assert rows["2D only"].recall[0] == 0.0 and rows["2D only"].mrr == pytest.approx(0.5)
+    assert rows["gated, top 2 fused"].recall[0] == 1.0 and rows["gated, top 2 fused"].fire_rate == 1.0
+    assert rows["always re-rank top 2, fused w=0.5"].ceiling == 1.0
+    assert rows["gated, top 2 fused"].gate_precision == 1.0
+
+
+@pytest.fixture(scope="module")
+def coil_evidence(coil_root, coil_protocol):
+    engine = local_engine(coil_root)
+    queries = read_queries_csv(coil_protocol[2])[::4]  # 6 of the 24 test queries
+    evidence = collect_evidence(engine.catalog, RerankCatalog.load(coil_root), queries)
+    return engine, queries, evidence
+
+
+def test_ablation_rows_match_the_engine(coil_evidence):
+    engine, queries, evidence = coil_evidence
+    catalog = engine.catalog
+    assert all(len(e.geo) == len(e.ref_ids) == 32 for e in evidence)  # small gallery: every pair scored
+    table = ablation_table(
+        evidence,
+        catalog.index.item_of_reference,
+        catalog.fusion_weight,
+        catalog.pool_size,
+        catalog.gate.threshold,
+    )
+    k = catalog.pool_size
+    expected = {
+        RerankPolicy.NEVER: "2D only",
+        RerankPolicy.ALWAYS: f"always re-rank top {k}, fused w={catalog.fusion_weight:g}",
+        RerankPolicy.AUTO: f"gated, top {k} fused",
+    }
+    for policy, name in expected.items():
+        for q, ranked in zip(queries, table.rankings[name], strict=True):
+            answer = engine.identify(request_for(q, policy, top_k=8))
+            assert [m.item_id for m in answer.matches] == ranked[:8], (policy, q.query_id)
+    markdown = markdown_table(table, "coil subset")
+    assert markdown.count("\n| ") == len(table.rows) + 2  # header, rule, one line per row
+    for name in (
+        "2D only",
+        "geometric only, whole gallery",
+        "always re-rank top 64, geometric order",
+        "oracle",
+    ):
+        assert name in markdown
+    assert re.search(r"\| gated, top 8 fused \| 8 \| [01]\.\d{3} ", markdown)
+
+
+def test_container_evidence_searches_only_the_container(coil_evidence):
+    engine, queries, _ = coil_evidence
+    catalog = engine.catalog
+    items = sorted(set(catalog.index.item_of_reference))
+    galleries = random_galleries(queries[:2], items, 3, seed=0)
+    evidence = collect_evidence(
+        catalog, RerankCatalog.load(catalog.manifest.directory), queries[:2], galleries=galleries
+    )
+    for ev in evidence:
+        assert {catalog.index.item_of_reference[r] for r in ev.ref_ids} == set(galleries[ev.query.query_id])
+        answer = engine.identify(request_for(ev.query, RerankPolicy.NEVER, 3, galleries[ev.query.query_id]))
+        assert [m.item_id for m in answer.matches] == ranking(ev, catalog.index.item_of_reference)
+
+
+def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
+    from indexer.report import write_report
+
+    engine, _, evidence = coil_evidence
+    catalog = engine.catalog
+    table = ablation_table(
+        evidence,
+        catalog.index.item_of_reference,
+        catalog.fusion_weight,
+        catalog.pool_size,
+        catalog.gate.threshold,
+    )
+    page = write_report(
+        tmp_path / "report",
+        catalog,
+        RerankCatalog.load(catalog.manifest.directory),
+        evidence,
+        table,
+        "t",
+        samples=2,
+    )
+    text = page.read_text()
+    images = re.findall(r'src="([^"]+)"', text)
+    assert "recall_at_k.png" in images and len(images) == 1 + 2 * 3
+    for name in images:
+        assert (page.parent / name).stat().st_size > 1000
+    assert "<table>" in text and "2D only" in text
