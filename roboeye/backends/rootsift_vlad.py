@@ -34,6 +34,8 @@ class VladConfig:
     codebook_size: int = 64  # VLAD words
     codebook_sample: int = 200_000  # descriptors sampled from the catalog to fit the codebook
     pca_dim: int = 256  # upper bound; a small catalog gets at most (references - 1)
+    pca_eigen_power: float = -0.5  # -0.5 = whitening, 0 = plain PCA rotation
+    whitening_shrink: float = 1.0  # epsilon = shrink * mean eigenvalue added before whitening
     # colour
     colour_weight: float = 0.3  # share of the squared norm given to the colour histogram
     hue_bins: int = 12
@@ -119,11 +121,11 @@ class RootSiftVladEmbedder(GlobalEmbedder):
 
     def _fit_pca(self, vectors: np.ndarray) -> faiss.PCAMatrix:
         d_out = min(self.cfg.pca_dim, len(vectors) - 1)
-        pca = faiss.PCAMatrix(vectors.shape[1], d_out, -0.5)  # eigen_power -0.5 = whitening
+        pca = faiss.PCAMatrix(vectors.shape[1], d_out, self.cfg.pca_eigen_power)
         # Shrink the whitening towards the mean eigenvalue, so directions a small
         # catalog barely spans are not blown up into noise.
         centred = vectors - vectors.mean(axis=0)
-        pca.epsilon = float((centred**2).sum(axis=1).mean()) / d_out
+        pca.epsilon = self.cfg.whitening_shrink * float((centred**2).sum(axis=1).mean()) / d_out
         pca.train(np.ascontiguousarray(vectors))
         return pca
 
