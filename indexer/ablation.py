@@ -190,6 +190,7 @@ def ablation_table(
     pool_sizes: Sequence[int] = POOL_SIZES,
     label_rule: str = "mrr",
     gallery: str = "global",
+    fusion_weights: Sequence[float] = (),
 ) -> Ablation:
     """All rows from the evidence; gate precision/recall are against its own labels (``label_rule``)."""
     if not evidence:
@@ -238,6 +239,11 @@ def ablation_table(
             [ranking(e, item_of_reference, k, fusion_weight) for e in evidence], k, every, cost)  # fmt: skip
 
     k = bundle_pool
+    for w in fusion_weights:
+        if w != fusion_weight:
+            cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+            ranked = [ranking(e, item_of_reference, k, w) for e in evidence]
+            add(f"always re-rank top {k}, fused w={w:g}", ranked, k, every, cost)
     always = [ranking(e, item_of_reference, k, fusion_weight) for e in evidence]
     labels = np.array(
         [_label(b, a, t, label_rule) for b, a, t in zip(two_d, always, truths, strict=True)], bool

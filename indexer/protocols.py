@@ -9,6 +9,9 @@ Protocols (see ../shared/datasets/README.md):
   train = poses 5, 50, 95, ... (every 45 degrees from 5).
 - eth80: catalog = views 000-000, 090-000, 090-090, 090-180, 090-270; the other 36
   views alternate between train and val.
+- coil100_mv: the coil100 catalog; each query is three views 30 degrees apart
+  (p, p+30, p+60), none of them a catalog pose: val starts at 15 and 45 (+ multiples
+  of 90), train starts at 5 + multiples of 45.
 """
 
 from __future__ import annotations
@@ -51,8 +54,40 @@ def _eth80_split(row: dict[str, str], index: int) -> str | None:
     return "train" if index % 2 == 0 else "val"
 
 
+def _coil_multiview(folder: Path, out: Path) -> dict[str, int]:
+    """coil100 with 3-view queries (p, p+30, p+60 degrees); rows of a query share its query_id."""
+    poses: dict[str, dict[int, str]] = {}
+    for row in _manifest(folder):
+        poses.setdefault(row["object_id"], {})[int(row["view_or_role"].split(":")[1])] = str(
+            folder / row["path"]
+        )
+    catalog, queries = [], {"train": [], "val": []}
+    counts = {"train": 0, "val": 0}
+    for obj, by_pose in poses.items():
+        catalog += [[obj, by_pose[p]] for p in sorted(by_pose) if p % 90 == 0]
+        starts = {
+            "val": [s for s in range(0, 360, 15) if s % 90 in (15, 45)],
+            "train": list(range(5, 360, 45)),
+        }
+        for part, part_starts in starts.items():
+            for start in part_starts:
+                views = [(start + d) % 360 for d in (0, 30, 60)]
+                if any(v % 90 == 0 or v not in by_pose for v in views):
+                    continue
+                qid = f"{part}-mv-{counts[part]:05d}"
+                counts[part] += 1
+                queries[part] += [[qid, obj, by_pose[v]] for v in views]
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
+    for part, part_rows in queries.items():
+        write_csv(out / f"queries_{part}.csv", ["query_id", "item_id", "image"], part_rows)
+    return {"catalog": len(catalog), **counts}
+
+
 def write_protocol(name: str, datasets: Path, out: Path) -> dict[str, int]:
     """Write ``catalog.csv``, ``queries_train.csv`` and ``queries_val.csv``; returns the row counts."""
+    if name == "coil100_mv":
+        return _coil_multiview((datasets / "coil100").resolve(), out)
     folders = {
         "grocery": "grocery_store",
         "grocery_packages": "grocery_store",

@@ -127,6 +127,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
         pool_sizes,
         args.label_rule,
         gallery,
+        args.fusion_weights,
     )
     title = f"{args.queries} on {catalog.version}"
     if args.json:
@@ -273,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--label-rule", choices=["mrr", "topk"], default="mrr", help="gate labels for precision/recall"
     )
+    evaluate.add_argument(
+        "--fusion-weights", type=float, nargs="*", default=[], help="extra fusion weights w to tabulate at K"
+    )
     evaluate.add_argument("--report", type=Path, help="also write an HTML report (with images) to DIR")
     evaluate.set_defaults(func=_cmd_eval)
 
@@ -323,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")
     protocol.add_argument(
-        "name", choices=["grocery", "grocery_packages", "coil100", "eth80"], help="protocol"
+        "name", choices=["grocery", "grocery_packages", "coil100", "coil100_mv", "eth80"], help="protocol"
     )
     protocol.add_argument("--datasets", type=Path, default=Path("../shared/datasets"), help="datasets folder")
     protocol.add_argument("--out", type=Path, required=True, help="output folder for the CSVs")

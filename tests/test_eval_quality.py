@@ -243,3 +243,16 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
     for name in images:
         assert (page.parent / name).stat().st_size > 1000
     assert "<table>" in text and "2D only" in text
+
+
+def test_coil_multiview_protocol_has_three_views_30_degrees_apart(tmp_path):
+    from conftest import require_datasets
+    from indexer.protocols import write_protocol
+
+    counts = write_protocol("coil100_mv", require_datasets(), tmp_path)
+    assert counts["catalog"] == 4 * 99 and counts["val"] > 0 and counts["train"] > 0
+    for part in ("train", "val"):
+        for q in read_queries_csv(tmp_path / f"queries_{part}.csv"):
+            poses = [int(p.stem.split("__")[1]) for p in q.images]
+            assert len(poses) == 3 and [(p - poses[0]) % 360 for p in poses] == [0, 30, 60]
+            assert all(p % 90 for p in poses)  # never a catalog pose
