@@ -247,6 +247,7 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
 
 def test_coil_multiview_protocol_has_three_views_30_degrees_apart(tmp_path):
     from conftest import require_datasets
+
     from indexer.protocols import write_protocol
 
     counts = write_protocol("coil100_mv", require_datasets(), tmp_path)

@@ -31,13 +31,13 @@ class VladConfig:
     # local features
     sift: SiftSettings = SiftSettings()
     # aggregation
-    codebook_size: int = 64  # VLAD words
+    codebook_size: int = 128  # VLAD words (64 -> 128: grocery 2D R@1 0.142 -> 0.230, packages 0.36 -> 0.56)
     codebook_sample: int = 200_000  # descriptors sampled from the catalog to fit the codebook
     pca_dim: int = 256  # upper bound; a small catalog gets at most (references - 1)
     pca_eigen_power: float = -0.5  # -0.5 = whitening, 0 = plain PCA rotation
     whitening_shrink: float = 1.0  # epsilon = shrink * mean eigenvalue added before whitening
     # colour
-    colour_weight: float = 0.3  # share of the squared norm given to the colour histogram
+    colour_weight: float = 0.5  # share of the squared norm for colour (0.3 -> 0.5: eth80 +0.07)
     hue_bins: int = 12
     saturation_bins: int = 3
     value_bins: int = 3
