@@ -26,8 +26,8 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
-from roboeye.gate import LABEL_RULES, topk_score
-from roboeye.identify import IdentifyCatalog
+from roboeye.gate import LABEL_RULES, gate_input, topk_score
+from roboeye.identify import IdentifyCatalog, rank_items
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog
 
@@ -84,7 +84,12 @@ def collect_evidence(
         scores, ids = catalog.index.search(embedding, catalog.index.index.ntotal, candidates)
         search_seconds = time.perf_counter() - t
         t = time.perf_counter()
-        probability = catalog.gate.probability(embedding) if catalog.gate else None
+        probability = None
+        if catalog.gate is not None:
+            item_scores = [score for _, _, score in rank_items(scores, ids, catalog.index.item_of_reference)]
+            probability = catalog.gate.probability(
+                gate_input(catalog.gate.input_kind, embedding, item_scores)
+            )
         gate_seconds = time.perf_counter() - t
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
         references = [rerank.store.reference(int(r)) for r in ids[:depth]]

@@ -12,7 +12,7 @@ import numpy as np
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries, IdentifyFn, run_queries
 from roboeye.bundle import Manifest, publish, publish_root_of, read_manifest, staged_version, write_manifest
-from roboeye.gate import GATE_FILE, LABEL_RULES, GateTrainingConfig, TrainedGate, train_gate
+from roboeye.gate import GATE_FILE, LABEL_RULES, GateTrainingConfig, TrainedGate, gate_input, train_gate
 from roboeye.identify import RerankPolicy
 
 
@@ -21,17 +21,18 @@ def label_queries(
     queries: Sequence[LabelledQuery],
     rule: str = "mrr",
     galleries: Galleries | None = None,
+    input_kind: str = "embedding",
 ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """Re-rank every query once (ALWAYS) and label it.
 
-    Returns features (B, D) = fused query embeddings; labels (B,) = 1 where
+    Returns features (B, D') = the gate's ``input_kind`` input per query; labels (B,) = 1 where
     re-ranking helps by ``rule`` ("mrr" or "topk"); and (hit@1 2D, hit@1
     re-ranked), each (B,) 0/1, for choosing the threshold.
     """
     if rule not in LABEL_RULES:
         raise ValueError(f"unknown label rule {rule!r}; known: {sorted(LABEL_RULES)}")
     outcomes = run_queries(identify, queries, RerankPolicy.ALWAYS, galleries=galleries)
-    features = np.stack([o.answer.embedding for o in outcomes])
+    features = np.stack([gate_input(input_kind, o.answer.embedding, o.answer.scores_2d) for o in outcomes])
     labels = np.array(
         [LABEL_RULES[rule](o.answer.ranking_2d, o.ranked_items, o.query.item_id) for o in outcomes],
         dtype=np.int64,
@@ -80,7 +81,7 @@ def train_and_publish(
     galleries: Galleries | None = None,
 ) -> Manifest:
     bundle = read_manifest(bundle_path)
-    features, labels, hits = label_queries(identify, queries, config.label_rule, galleries)
+    features, labels, hits = label_queries(identify, queries, config.label_rule, galleries, config.input_kind)
     progress(
         f"labelled {len(labels)} queries ({config.label_rule} rule): "
         f"{int(labels.sum())} gain from re-ranking; "

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from roboeye.errors import RoboEyeError
+from roboeye.gate import GATE_INPUTS
 from roboeye.models import beit3_parity, beit3_train, vggt_parity, vggt_train
 from services.common.batching import BatchingConfig
 from services.common.tls import ChannelTls, ServerTls
@@ -55,7 +56,12 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
 
     queries = _sample(read_queries_csv(args.queries), args.max_queries, args.seed)
     engine = local_engine(args.bundle)
-    config = GateTrainingConfig(seed=args.seed, label_rule=args.label_rule, max_fire_rate=args.max_fire_rate)
+    config = GateTrainingConfig(
+        seed=args.seed,
+        label_rule=args.label_rule,
+        max_fire_rate=args.max_fire_rate,
+        input_kind=args.gate_input,
+    )
     train_and_publish(args.bundle, queries, engine.identify, config)
     return 0
 
@@ -285,6 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--max-fire-rate", type=float, default=0.5, help="the threshold keeps the fire rate at most this"
+    )
+    train.add_argument(
+        "--gate-input",
+        choices=list(GATE_INPUTS),
+        default="embedding+margin",
+        help="embedding: the paper's gate input; embedding+margin adds the top 2D score and its lead",
     )
     train.set_defaults(func=_cmd_gate_train)
 

@@ -13,7 +13,7 @@ Legend: B queries, D embedding dim.
 from __future__ import annotations
 
 import io
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,6 +99,28 @@ def choose_threshold(
     }
 
 
+GATE_INPUTS = ("embedding", "embedding+margin")
+
+
+def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]) -> np.ndarray:
+    """What the gate sees for one query.
+
+    "embedding" is the paper's input, the fused query embedding (D,).
+    "embedding+margin" appends stage-one evidence, the top item's 2D score and
+    its lead over the second, scaled x10 to the embedding's range: (D + 2,).
+    """
+    if kind == "embedding":
+        return np.asarray(embedding, np.float32)
+    if kind != "embedding+margin":
+        raise ValueError(f"unknown gate input {kind!r}; known: {GATE_INPUTS}")
+    top = [*item_scores_2d[:2], 0.0, 0.0]
+    return np.concatenate([embedding, [10 * top[0], 10 * (top[0] - top[1])]]).astype(np.float32)
+
+
+def gate_input_dim(kind: str, embedding_dim: int) -> int:
+    return embedding_dim + (2 if kind == "embedding+margin" else 0)
+
+
 @dataclass
 class GateTrainingConfig:
     positive_weight: float = 4.0  # class weights [1, positive_weight]
@@ -112,6 +134,7 @@ class GateTrainingConfig:
     learning_rate: float = 1e-3
     weight_decay: float = 0.05
     label_rule: str = "mrr"  # "mrr" (the paper) or "topk" (the published code)
+    input_kind: str = "embedding+margin"  # or "embedding", the paper's input alone (see gate_input)
     seed: int = 0
 
 
@@ -120,10 +143,12 @@ class TrainedGate:
     model: Gate
     threshold: float  # fire when P(re-rank) >= threshold
     stats: dict[str, Any]
+    input_kind: str = "embedding"
 
-    def probability(self, embedding: np.ndarray) -> float:
+    def probability(self, features: np.ndarray) -> float:
+        """P(re-rank helps) for one query's ``gate_input`` features."""
         with torch.inference_mode():
-            logits = self.model(torch.from_numpy(np.ascontiguousarray(embedding, np.float32)).reshape(1, -1))
+            logits = self.model(torch.from_numpy(np.ascontiguousarray(features, np.float32)).reshape(1, -1))
             return float(torch.softmax(logits, dim=-1)[0, 1])
 
     def to_bytes(self) -> bytes:
@@ -135,25 +160,28 @@ class TrainedGate:
                 "hidden": self.model.classifier[0].out_features,
                 "threshold": self.threshold,
                 "stats": self.stats,
+                "input_kind": self.input_kind,
             },
             buffer,
         )
         return buffer.getvalue()
 
     @classmethod
-    def load(cls, path: Path, expected_dim: int) -> TrainedGate:
+    def load(cls, path: Path, embedding_dim: int) -> TrainedGate:
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)
             model = Gate(int(blob["dim"]), int(blob["hidden"]))
             model.load_state_dict(blob["state_dict"])
         except (OSError, RuntimeError, KeyError) as exc:
             raise BundleError(f"cannot load the gate from {path}: {exc}") from None
-        if int(blob["dim"]) != expected_dim:
+        kind = str(blob.get("input_kind", "embedding"))
+        if kind not in GATE_INPUTS or int(blob["dim"]) != gate_input_dim(kind, embedding_dim):
             raise BundleError(
-                f"the gate in {path} takes {blob['dim']}-d input, the catalog embeds {expected_dim}-d"
+                f"the gate in {path} takes {blob['dim']}-d {kind!r} input, "
+                f"the catalog embeds {embedding_dim}-d"
             )
         model.eval()
-        return cls(model, float(blob["threshold"]), dict(blob["stats"]))
+        return cls(model, float(blob["threshold"]), dict(blob["stats"]), kind)
 
 
 @contextmanager
@@ -246,6 +274,7 @@ def train_gate(
         "held_out": int(len(held_idx)),
         "positives": int(np.asarray(labels, bool).sum()),
         "label_rule": config.label_rule,
+        "input_kind": config.input_kind,
         "epochs_run": len(losses),
         "best_epoch": best_epoch + 1 if len(held_idx) else len(losses),
         "loss_first": losses[0],
@@ -262,4 +291,4 @@ def train_gate(
         stats["held_out_fire_rate"] = float(held_fire.mean())
         stats["held_out_precision"] = float((held_fire & held_pos).sum() / max(held_fire.sum(), 1))
         stats["held_out_recall"] = float((held_fire & held_pos).sum() / max(held_pos.sum(), 1))
-    return TrainedGate(model, float(threshold), stats)
+    return TrainedGate(model, float(threshold), stats, config.input_kind)

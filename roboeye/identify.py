@@ -20,7 +20,7 @@ from roboeye.backends import GlobalEmbedder
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
-from roboeye.gate import GATE_FILE, TrainedGate
+from roboeye.gate import GATE_FILE, TrainedGate, gate_input
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import QueryViews, Reranker
 
@@ -83,6 +83,7 @@ class Identification:
     timings: StageTimings
     embedding: np.ndarray  # (D,) the fused query embedding the gate saw
     ranking_2d: list[str]  # every searched item in stage-one order
+    scores_2d: list[float]  # their stage-one scores
 
 
 @dataclass
@@ -116,7 +117,7 @@ class IdentifyCatalog:
         return cls(manifest, embedder, load_index(manifest, store.item_ids), store, gate)
 
 
-def _rank_items(
+def rank_items(
     ref_scores: np.ndarray, ref_ids: np.ndarray, item_of_reference: np.ndarray
 ) -> list[tuple[str, int, float]]:
     """Items in order of their best reference: (item_id, best ref id, best score); input sorted by score."""
@@ -183,11 +184,15 @@ class IdentifyEngine:
         pool = self.pool_size
         depth = max(pool, top_k * catalog.index.max_references_per_item)
         ref_scores, ref_ids = catalog.index.search(embedding, depth, request.candidate_item_ids)
-        ranking = _rank_items(ref_scores, ref_ids, catalog.index.item_of_reference)
+        ranking = rank_items(ref_scores, ref_ids, catalog.index.item_of_reference)
         timings.search_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        gate_probability = catalog.gate.probability(embedding) if catalog.gate else None
+        scores_2d = [score for _, _, score in ranking]
+        gate_probability = None
+        if catalog.gate is not None:
+            features = gate_input(catalog.gate.input_kind, embedding, scores_2d)
+            gate_probability = catalog.gate.probability(features)
         if request.policy is RerankPolicy.ALWAYS:
             fire = True
         elif request.policy is RerankPolicy.AUTO and catalog.gate is not None:
@@ -217,6 +222,7 @@ class IdentifyEngine:
             timings=timings,
             embedding=embedding,
             ranking_2d=[item for item, _, _ in ranking],
+            scores_2d=scores_2d,
         )
 
     def _rerank(

@@ -3,7 +3,15 @@ import pytest
 import torch
 
 from roboeye.errors import BundleError
-from roboeye.gate import Gate, GateTrainingConfig, TrainedGate, mrr_label, reciprocal_rank, train_gate
+from roboeye.gate import (
+    Gate,
+    GateTrainingConfig,
+    TrainedGate,
+    gate_input,
+    mrr_label,
+    reciprocal_rank,
+    train_gate,
+)
 
 
 def test_gate_architecture_matches_the_paper():
@@ -46,7 +54,7 @@ def test_training_separates_a_learnable_rule_and_round_trips(tmp_path):
     rng = np.random.default_rng(0)
     features = rng.normal(size=(300, 16)).astype(np.float32)
     labels = (features[:, 0] > 0.8).astype(np.int64)  # a minority class, as re-rank gains are
-    gate = train_gate(features, labels, GateTrainingConfig(epochs=40))
+    gate = train_gate(features, labels, GateTrainingConfig(epochs=40, input_kind="embedding"))
     probabilities = np.array([gate.probability(f) for f in features])
     fire = probabilities >= gate.threshold
     assert gate.stats["loss_last"] < gate.stats["loss_first"]
@@ -54,12 +62,23 @@ def test_training_separates_a_learnable_rule_and_round_trips(tmp_path):
     assert fire[labels == 0].mean() < 0.3
     path = tmp_path / "gate.pt"
     path.write_bytes(gate.to_bytes())
-    loaded = TrainedGate.load(path, expected_dim=16)
+    loaded = TrainedGate.load(path, embedding_dim=16)
     assert loaded.probability(features[0]) == pytest.approx(gate.probability(features[0]), abs=1e-6)
-    with pytest.raises(BundleError, match="takes 16-d input"):
-        TrainedGate.load(path, expected_dim=32)
+    with pytest.raises(BundleError, match="takes 16-d .embedding. input"):
+        TrainedGate.load(path, embedding_dim=32)
 
 
 def test_training_refuses_mismatched_inputs():
     with pytest.raises(ValueError, match="matching non-empty"):
         train_gate(np.zeros((3, 4), np.float32), np.zeros(2, np.int64), GateTrainingConfig())
+
+
+def test_gate_input_kinds():
+    embedding = np.array([0.6, 0.8], np.float32)
+    assert gate_input("embedding", embedding, [0.9, 0.5]).tolist() == pytest.approx([0.6, 0.8])
+    assert gate_input("embedding+margin", embedding, [0.9, 0.5]).tolist() == pytest.approx(
+        [0.6, 0.8, 9.0, 4.0]
+    )
+    assert gate_input("embedding+margin", embedding, [0.9]).tolist() == pytest.approx([0.6, 0.8, 9.0, 9.0])
+    with pytest.raises(ValueError, match="unknown gate input"):
+        gate_input("pixels", embedding, [])

@@ -86,4 +86,5 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
         timings=StageTimings(**{name: getattr(message.timings, name) for name in _TIMING_FIELDS}),
         embedding=np.zeros(0, np.float32),
         ranking_2d=[m.item_id for m in sorted(message.matches, key=lambda m: m.rank_2d)],
+        scores_2d=sorted((m.score_2d for m in message.matches), reverse=True),
     )

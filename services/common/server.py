@@ -47,7 +47,7 @@ def client_options(service: str, attempts: int = 3) -> list[tuple[str, object]]:
                     "retryableStatusCodes": ["UNAVAILABLE"],
                 },
             }
-        ]
+        ],
     }
     return [
         *MESSAGE_OPTIONS,
