@@ -53,7 +53,7 @@ class ShortListIndex:
         quantizer = faiss.IndexFlatIP(vectors.shape[1])
         self.index = faiss.IndexIVFPQ(quantizer, vectors.shape[1], nlist, m, 8, faiss.METRIC_INNER_PRODUCT)
         train = vectors[
-            np.random.default_rng(1).choice(len(vectors), min(len(vectors), 50 * nlist), replace=False)
+            np.random.default_rng(1).choice(len(vectors), min(len(vectors), 30 * nlist), replace=False)
         ]
         self.index.train(train)
         self.index.add(vectors)
@@ -171,7 +171,7 @@ def _row(catalog: str, name: str, r: dict) -> str:
 
 
 def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
-    sizes = [100_000] if quick else [100_000, 1_000_000]
+    sizes = [50_000] if quick else [100_000, 1_000_000]
     results: dict[str, dict] = {}
     lines = [
         "| catalog | index | recall@16 | qps b=1 | qps b=32 | B/vector | build s | speed-up b=1 | memory |",

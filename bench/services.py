@@ -104,44 +104,57 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
 
 
 def _jpeg_of_size(image: np.ndarray, target_bytes: int) -> bytes:
-    """Re-encode ``image`` scaled so its JPEG is close to ``target_bytes``."""
-    best = b""
-    for side in (96, 160, 256, 400, 640, 1024, 1600, 2400):
+    """Re-encode ``image``, scaled up with sensor-like noise, until its JPEG reaches ``target_bytes``."""
+    rng = np.random.default_rng(0)
+    data = b""
+    for side in (96, 128, 160, 200, 256, 320, 400, 512, 640, 800, 1024, 1280, 1600, 2000, 2400):
+        scaled = np.asarray(Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC), np.float32)
+        noisy = np.clip(scaled + rng.normal(0, 12, scaled.shape), 0, 255).astype(np.uint8)
         buffer = io.BytesIO()
-        Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC).save(buffer, "JPEG", quality=95)
-        best = buffer.getvalue()
-        if len(best) >= target_bytes:
+        Image.fromarray(noisy).save(buffer, "JPEG", quality=92)
+        data = buffer.getvalue()
+        if len(data) >= target_bytes:
             break
-    return best
+    return data
 
 
 def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tuple[dict, list[str]]:
-    """The same NEVER Identify in process and through the service: 1 and 3 views, 20 KB to 2 MB views."""
+    """The same NEVER Identify in process and through the service: 1 and 3 views, 20 KB to 2 MB views.
+
+    The overhead is measured per call as the client's latency minus the server's own
+    total time for that call (transport, serialisation, interceptors), which the
+    embedding's run-to-run noise does not blur; the difference of medians is shown too.
+    """
     engine = local_engine(root)
     client = IdentifierClient(stack.target)
     image = np.asarray(Image.open(queries[0].images[0]).convert("RGB"))
-    results, lines = (
-        {},
-        ["| views | view bytes | in-process ms | gRPC ms | overhead ms |", "|---|---|---|---|---|"],
-    )
+    results = {}
+    lines = [
+        "| views | view bytes | in-process ms | gRPC ms | overhead ms (per call) |",
+        "|---|---|---|---|---|",
+    ]
     for target in (20_000, 50_000, 200_000, 2_000_000):
         data = _jpeg_of_size(image, target)
         for count in (1, 3):
             request = IdentifyRequest(views=[data] * count, policy=RerankPolicy.NEVER)
+            per_call: list[float] = []
+
+            def through_grpc(r: IdentifyRequest = request, out: list[float] = per_call) -> None:
+                start = time.perf_counter()
+                answer = client.identify(r)
+                out.append(time.perf_counter() - start - answer.timings.total_seconds)
+
             t = interleaved(
-                {
-                    "in_process": lambda r=request: engine.identify(r),
-                    "grpc": lambda r=request: client.identify(r),
-                },
-                repeats=repeats,
+                {"in_process": lambda r=request: engine.identify(r), "grpc": through_grpc}, repeats=repeats
             )
-            overhead = t["grpc"].median - t["in_process"].median
+            overhead = float(np.median(per_call[1:]))  # the first call was the warm-up
             key = f"{count}x{len(data) // 1000}KB"
             results[key] = {
                 "view_bytes": len(data),
                 "in_process": t["in_process"].as_dict(),
                 "grpc": t["grpc"].as_dict(),
                 "overhead_s": overhead,
+                "difference_of_medians_s": t["grpc"].median - t["in_process"].median,
             }
             lines.append(
                 f"| {count} | {len(data):,} | {ms(t['in_process'].median)} | {ms(t['grpc'].median)} | "
