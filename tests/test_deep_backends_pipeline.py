@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import SHARED
+from shared_data import SHARED
 
 from indexer.evaluate import local_engine
 from roboeye import cli

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import require_datasets
+from shared_data import require_datasets
 
 from roboeye.backends import ReferenceData, RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.backends.rootsift_vlad import VladConfig

@@ -246,7 +246,7 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
 
 
 def test_coil_multiview_protocol_has_three_views_30_degrees_apart(tmp_path):
-    from conftest import require_datasets
+    from shared_data import require_datasets
 
     from indexer.protocols import write_protocol
 
