@@ -26,7 +26,7 @@ from roboeye.models.vggt_train import (
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 COIL100 = SHARED / "datasets" / "coil100"
-EPOCHS = 6
+EPOCHS = 8
 
 
 def require(path: Path) -> Path:
