@@ -33,7 +33,9 @@ class Stack:
     """Both services in this process on free loopback ports."""
 
     def __init__(self, root: Path, batching: BatchingConfig | None = None) -> None:
-        options = {"batching": batching} if batching else {}
+        options: dict = {"max_concurrent_rpcs": 256}
+        if batching:
+            options["batching"] = batching
         self.reranker = create_reranker(RerankConfig(root, **options))
         self.embed_gate = create_embed_gate(
             EmbedGateConfig(root, f"127.0.0.1:{self.reranker.port}", **options)
@@ -181,7 +183,7 @@ def _load(call, concurrency: int, count: int) -> tuple[float, float]:
 def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
     """Throughput and p99 at concurrency 1..64, with micro-batching (8, 2 ms) and without (batch 1)."""
     results: dict[str, dict] = {}
-    lines = ["| service | batching | concurrency | calls/s | p99 ms |", "|---|---|---|---|---|"]
+    lines = ["| service | batching | concurrency | calls/s | p99 ms | refused |", "|---|---|---|---|---|---|"]
     views = [queries[0].images[0].read_bytes()]
     levels = (1, 4, 16) if quick else (1, 4, 16, 64)
     for label, config in (("on", BatchingConfig(8, 0.002, 256)), ("off", BatchingConfig(1, 0.0, 256))):

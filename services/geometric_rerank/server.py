@@ -21,11 +21,10 @@ from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common import metrics
-from services.common.admin import ADMIN_SERVICE, AdminServicer
 from services.common.batching import BatchingConfig, MicroBatcher
 from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
-from services.common.server import RunningServer, start_server
+from services.common.catalog_service import ADMIN_SERVICE, serve_until_signalled, start_catalog_service
+from services.common.server import RunningServer
 from services.common.tls import ServerTls
 
 log = logging.getLogger(__name__)
@@ -101,29 +100,25 @@ def create_server(config: RerankConfig) -> RunningServer:
         keep=2,
         on_swap=lambda served: publish_catalog_metrics(SERVICE, served),
     )
-
-    def register(server: grpc.Server) -> None:
-        pb_grpc.add_RerankerServicer_to_server(RerankerServicer(holder, config), server)
-        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
-
-    running = start_server(
+    return start_catalog_service(
+        holder,
         config.address,
-        register,
+        lambda server: pb_grpc.add_RerankerServicer_to_server(RerankerServicer(holder, config), server),
         SERVICE_NAMES,
         max_concurrent_rpcs=config.max_concurrent_rpcs,
         tls=config.tls,
+        watch_seconds=config.watch_seconds,
     )
-    if config.watch_seconds:
-        holder.watch(config.watch_seconds)
-    running.on_stop = holder.close
-    log.info("re-ranker serving catalog %s on port %d", holder.version, running.port)
-    return running
 
 
 def serve(config: RerankConfig, metrics_port: int | None = None) -> None:
     running = create_server(config)
-    host = config.address.rpartition(":")[0]
-    if metrics_port is not None:
-        print(f"rerank: metrics on port {metrics.serve_metrics(metrics_port, host)}", flush=True)
-    print(f"rerank: serving catalog {config.bundle} on {host}:{running.port}", flush=True)
-    running.run_until_signalled(config.grace_seconds, config.drain_seconds)
+    serve_until_signalled(
+        "rerank",
+        running,
+        config.bundle,
+        config.address,
+        metrics_port,
+        config.grace_seconds,
+        config.drain_seconds,
+    )
