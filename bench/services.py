@@ -166,18 +166,24 @@ def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tupl
     return results, lines
 
 
-def _load(call, concurrency: int, count: int) -> tuple[float, float]:
-    """Throughput (calls/s) and p99 latency (s) of ``count`` calls from ``concurrency`` threads."""
+def _load(call, concurrency: int, count: int) -> tuple[float, float, int]:
+    """Answered calls/s, p99 latency (s) and refused calls, for ``count`` calls on ``concurrency`` threads."""
 
-    def timed(_: int) -> float:
+    def timed(_: int) -> float | None:
         start = time.perf_counter()
-        call()
+        try:
+            call()
+        except grpc.RpcError:
+            return None  # refused (RESOURCE_EXHAUSTED) or failed: counted, not timed
         return time.perf_counter() - start
 
     start = time.perf_counter()
     with ThreadPoolExecutor(concurrency) as pool:
         latencies = list(pool.map(timed, range(count)))
-    return count / (time.perf_counter() - start), float(np.percentile(latencies, 99))
+    elapsed = time.perf_counter() - start
+    answered = [s for s in latencies if s is not None]
+    p99 = float(np.percentile(answered, 99)) if answered else float("nan")
+    return len(answered) / elapsed, p99, len(latencies) - len(answered)
 
 
 def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
@@ -205,11 +211,13 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
             for service, call in calls.items():
                 call()
                 for concurrency in levels:
-                    qps, p99 = _load(
-                        call, concurrency, max(8, 2 * concurrency) if quick else max(16, 3 * concurrency)
+                    count = max(8, 2 * concurrency) if quick else max(16, 3 * concurrency)
+                    qps, p99, refused = _load(call, concurrency, count)
+                    key = f"{service}/{label}/c{concurrency}"
+                    results[key] = {"calls_per_s": qps, "p99_s": p99, "refused": refused}
+                    lines.append(
+                        f"| {service} | {label} | {concurrency} | {qps:.1f} | {p99 * 1000:.0f} | {refused} |"
                     )
-                    results[f"{service}/{label}/c{concurrency}"] = {"calls_per_s": qps, "p99_s": p99}
-                    lines.append(f"| {service} | {label} | {concurrency} | {qps:.1f} | {p99 * 1000:.0f} |")
         stack.close()
     return results, lines
 
