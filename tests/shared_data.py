@@ -11,6 +11,13 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DATASETS = SHARED / "datasets"
 
 
+def require(path: Path) -> Path:
+    """``path`` under ../shared, or skip the test saying what is missing."""
+    if not path.exists():
+        pytest.skip(f"shared data not found: {path} (needs the shared/ folder beside the checkout)")
+    return path
+
+
 def require_datasets() -> Path:
     if not (DATASETS / "coil100" / "manifest.csv").is_file():
         pytest.skip(f"real photos not found: {DATASETS} is absent (the shared folder beside the repo)")

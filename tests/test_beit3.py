@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from shared_data import SHARED
 
 from roboeye.backends.beit3_embedder import Beit3Embedder, file_sha256, preprocess
 from roboeye.errors import BundleError, CheckpointError, InvalidInputError
@@ -30,7 +31,6 @@ from roboeye.models.beit3_parity import add_parity_arguments, compare_to_fixture
 
 torch.set_num_threads(2)
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 FIXTURE = SHARED / "fixtures" / "beit3_tiny.pt"
 KEYS_DIR = SHARED / "fixtures" / "keys"
 needs_shared = pytest.mark.skipif(not FIXTURE.exists(), reason=f"shared fixtures not found at {SHARED}")

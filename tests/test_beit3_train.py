@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shared_data import SHARED
 
 from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.models.beit3 import create_model
@@ -24,7 +25,6 @@ from roboeye.models.beit3_train import (
 
 torch.set_num_threads(2)
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 COIL = SHARED / "datasets" / "coil100"
 needs_coil = pytest.mark.skipif(not (COIL / "manifest.csv").exists(), reason=f"coil100 not found at {COIL}")
 

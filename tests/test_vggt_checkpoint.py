@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from shared_data import SHARED, require
 
 from roboeye.errors import CheckpointError
 from roboeye.models.vggt.builder import build_matcher
@@ -18,15 +19,8 @@ from roboeye.models.vggt.checkpoint import (
 from roboeye.models.vggt.config import vggt_1b, vggt_tiny
 from roboeye.models.vggt.model import VGGTMatcher
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 KEYS_DIR = SHARED / "fixtures" / "keys"
-
-
-def require(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"shared data not found: {path} (needs the shared/ folder beside the checkout)")
-    return path
 
 
 def _tsv(name: str) -> dict[str, str]:

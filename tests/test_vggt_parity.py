@@ -3,22 +3,15 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import pytest
 import torch
+from shared_data import SHARED, require
 
 from roboeye.models import vggt_parity
 from roboeye.models.vggt.layers import rope
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
-
-
-def require(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"shared data not found: {path} (needs the shared/ folder beside the checkout)")
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from shared_data import SHARED, require
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
 from roboeye.backends.vggt_scorer import REFERENCE_ARRAY, VGGTScorer
@@ -17,15 +18,8 @@ from roboeye.models.vggt.checkpoint import save_adapters
 from roboeye.models.vggt.config import vggt_tiny
 from roboeye.models.vggt.preprocess import preprocess_pad, sift_keypoints
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 COIL100 = SHARED / "datasets" / "coil100" / "images"
-
-
-def require(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"shared data not found: {path} (needs the shared/ folder beside the checkout)")
-    return path
 
 
 def _img(name: str) -> np.ndarray:

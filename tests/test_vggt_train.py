@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shared_data import SHARED, require
 
 from roboeye.models.vggt.builder import build_matcher
 from roboeye.models.vggt.checkpoint import load_adapters
@@ -23,16 +24,9 @@ from roboeye.models.vggt_train import (
     train_matcher,
 )
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 COIL100 = SHARED / "datasets" / "coil100"
 EPOCHS = 8
-
-
-def require(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"shared data not found: {path} (needs the shared/ folder beside the checkout)")
-    return path
 
 
 @pytest.fixture(scope="module")

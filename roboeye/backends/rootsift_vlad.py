@@ -18,7 +18,7 @@ import faiss
 import numpy as np
 
 from roboeye.backends.base import GlobalEmbedder
-from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift
+from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift, with_sift_settings
 from roboeye.errors import BundleError
 from roboeye.images import resize_long_side
 
@@ -45,9 +45,7 @@ class VladConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> VladConfig:
-        values = dict(values)
-        values["sift"] = SiftSettings(**values.get("sift", {}))
-        return cls(**values)
+        return cls(**with_sift_settings(values))
 
 
 def vlad(descriptors: np.ndarray, centroids: np.ndarray) -> np.ndarray:

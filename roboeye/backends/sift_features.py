@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -15,6 +16,11 @@ class SiftSettings:
     long_side: int = 480  # images are resized to this long side before detection
     max_keypoints: int = 1000
     contrast_threshold: float = 0.02  # below OpenCV's 0.04: packaging is low-contrast print
+
+
+def with_sift_settings(values: dict[str, Any]) -> dict[str, Any]:
+    """A recorded backend config with its nested ``sift`` dict turned back into SiftSettings."""
+    return {**values, "sift": SiftSettings(**values.get("sift", {}))}
 
 
 def detect_sift(rgb: np.ndarray, settings: SiftSettings) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
-from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift
+from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift, with_sift_settings
 
 
 @dataclass(frozen=True)
@@ -30,9 +30,7 @@ class SiftRansacConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> SiftRansacConfig:
-        values = dict(values)
-        values["sift"] = SiftSettings(**values.get("sift", {}))
-        return cls(**values)
+        return cls(**with_sift_settings(values))
 
 
 @dataclass

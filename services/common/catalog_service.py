@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import grpc
 
@@ -53,18 +54,13 @@ def start_catalog_service(
     return running
 
 
-def serve_until_signalled(
-    label: str,
-    running: RunningServer,
-    bundle: Path,
-    address: str,
-    metrics_port: int | None,
-    grace: float,
-    drain: float,
-) -> None:
-    """``roboeye serve ...``: optional /metrics, the line scripts wait for, then run until SIGTERM."""
-    host = address.rpartition(":")[0]
+def serve_until_signalled(label: str, running: RunningServer, config: Any, metrics_port: int | None) -> None:
+    """``roboeye serve ...``: optional /metrics, the line scripts wait for, then run until SIGTERM.
+
+    ``config`` is either service's config (bundle, address, grace_seconds, drain_seconds).
+    """
+    host = config.address.rpartition(":")[0]
     if metrics_port is not None:
         print(f"{label}: metrics on port {metrics.serve_metrics(metrics_port, host)}", flush=True)
-    print(f"{label}: serving catalog {bundle} on {host}:{running.port}", flush=True)
-    running.run_until_signalled(grace, drain)
+    print(f"{label}: serving catalog {config.bundle} on {host}:{running.port}", flush=True)
+    running.run_until_signalled(config.grace_seconds, config.drain_seconds)

@@ -143,13 +143,4 @@ def create_server(config: EmbedGateConfig) -> RunningServer:
 
 
 def serve(config: EmbedGateConfig, metrics_port: int | None = None) -> None:
-    running = create_server(config)
-    serve_until_signalled(
-        "embed-gate",
-        running,
-        config.bundle,
-        config.address,
-        metrics_port,
-        config.grace_seconds,
-        config.drain_seconds,
-    )
+    serve_until_signalled("embed-gate", create_server(config), config, metrics_port)

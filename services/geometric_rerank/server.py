@@ -112,13 +112,4 @@ def create_server(config: RerankConfig) -> RunningServer:
 
 
 def serve(config: RerankConfig, metrics_port: int | None = None) -> None:
-    running = create_server(config)
-    serve_until_signalled(
-        "rerank",
-        running,
-        config.bundle,
-        config.address,
-        metrics_port,
-        config.grace_seconds,
-        config.drain_seconds,
-    )
+    serve_until_signalled("rerank", create_server(config), config, metrics_port)
