@@ -18,7 +18,6 @@ import torch
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv, write_csv
-from indexer.evaluate import local_engine
 from indexer.gate_train import train_and_publish
 from indexer.protocols import write_protocol
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
@@ -147,7 +146,6 @@ def built_bundle(
         train_and_publish(
             root,
             read_queries_csv(paths["train"]),
-            local_engine(root).identify,
             GateTrainingConfig(),
             progress=lambda _: None,
         )

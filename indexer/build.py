@@ -5,14 +5,14 @@ from __future__ import annotations
 import multiprocessing
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import faiss
 import numpy as np
 
-from indexer.csv_files import read_catalog_csv
+from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
 from roboeye.bundle import Manifest, publish, staged_version, write_manifest
 from roboeye.catalog import INDEX_FILE, build_flat_index, write_reference_files
@@ -35,6 +35,22 @@ def load_catalog_images(catalog_csv: Path) -> tuple[list[str], list[str], list[b
         names.append(os.path.relpath(row.image, catalog_csv.parent))
         blobs.append(blob)
     return item_ids, names, blobs, images
+
+
+def load_training_photos(queries: Sequence[LabelledQuery]) -> list[tuple[np.ndarray, str]]:
+    """Every view of every labelled training query, decoded, as (photo, item id)."""
+    photos = []
+    for query in queries:
+        for i, path in enumerate(query.images):
+            try:
+                blob = path.read_bytes()
+            except OSError as exc:
+                raise ValueError(
+                    f"training query {query.query_id}: cannot read {path}: {exc.strerror}"
+                ) from None
+            label = f"training query {query.query_id} view {i + 1} ({path.name})"
+            photos.append((decode_image(blob, CATALOG_IMAGE_LIMITS, label), query.item_id))
+    return photos
 
 
 _shared: dict[str, object] = {}  # what forked workers inherit: the fitted backends and the images
@@ -65,15 +81,21 @@ def build_bundle(
     fusion_weight: float = 0.5,
     progress: Callable[[str], None] = print,
     workers: int = 1,
+    training_queries: Sequence[LabelledQuery] = (),
 ) -> Manifest:
     """Fit and run the embedder, precompute re-ranking features, write a bundle version and publish it.
 
-    With ``workers`` > 1, embedding and feature extraction run in that many forked processes.
+    ``training_queries``: labelled photos the embedder may learn from (recorded in the manifest,
+    so that gate training leaves them out). With ``workers`` > 1, embedding and feature
+    extraction run in that many forked processes.
     """
     start = time.perf_counter()
     item_ids, names, blobs, images = load_catalog_images(catalog_csv)
     progress(f"read {len(images)} reference images of {len(set(item_ids))} items")
-    embedder.fit(images)
+    training = load_training_photos(training_queries)
+    if training:
+        progress(f"read {len(training)} photos of {len(training_queries)} training queries")
+    embedder.fit(images, item_ids, training)
     progress(f"fitted the {embedder.backend_id} embedder ({time.perf_counter() - start:.1f} s)")
     vectors = np.concatenate([embedder.embed(images[i : i + 64]) for i in range(0, len(images), 64)])
     progress(
@@ -90,7 +112,11 @@ def build_bundle(
             staging,
             version,
             {
-                "embedder": {"backend": embedder.backend_id, "config": embedder.config()},
+                "embedder": {
+                    "backend": embedder.backend_id,
+                    "config": embedder.config(),
+                    "fitted_on_queries": sorted(q.query_id for q in training_queries),
+                },
                 "scorer": {"backend": scorer.backend_id, "config": scorer.config()},
                 "dimension": int(vectors.shape[1]),
                 "metric": "inner_product",

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from roboeye.errors import RoboEyeError
-from roboeye.gate import GATE_INPUTS
+from roboeye.gate import GATE_INPUTS, GateTrainingConfig
 from roboeye.models import beit3_parity, beit3_train, vggt_parity, vggt_train
 from services.common.batching import BatchingConfig
 from services.common.tls import ChannelTls, ServerTls
@@ -32,12 +32,23 @@ def _options(pairs: list[str]) -> dict:
 
 def _cmd_index_build(args: argparse.Namespace) -> int:
     from indexer.build import build_bundle
+    from indexer.csv_files import read_queries_csv
     from roboeye.backends import embedder_class, scorer_class
 
     embedder = embedder_class(args.embedder).from_config(_options(args.embedder_option))
     scorer = scorer_class(args.scorer).from_config(_options(args.scorer_option))
+    training = []
+    if args.train_queries:
+        training = _sample(read_queries_csv(args.train_queries), args.max_train_queries, args.seed)
     build_bundle(
-        args.catalog, args.out, embedder, scorer, args.pool_size, args.fusion_weight, workers=args.workers
+        args.catalog,
+        args.out,
+        embedder,
+        scorer,
+        args.pool_size,
+        args.fusion_weight,
+        workers=args.workers,
+        training_queries=training,
     )
     return 0
 
@@ -50,19 +61,20 @@ def _sample(queries: list, limit: int | None, seed: int) -> list:
 
 def _cmd_gate_train(args: argparse.Namespace) -> int:
     from indexer.csv_files import read_queries_csv
-    from indexer.evaluate import local_engine
-    from indexer.gate_train import train_and_publish
-    from roboeye.gate import GateTrainingConfig
+    from indexer.gate_train import train_and_publish, unseen_queries
+    from roboeye.bundle import read_manifest
 
-    queries = _sample(read_queries_csv(args.queries), args.max_queries, args.seed)
-    engine = local_engine(args.bundle)
+    queries = unseen_queries(read_manifest(args.bundle), read_queries_csv(args.queries))
+    queries = _sample(queries, args.max_queries, args.seed)
     config = GateTrainingConfig(
         seed=args.seed,
         label_rule=args.label_rule,
         max_fire_rate=args.max_fire_rate,
         input_kind=args.gate_input,
+        pool_sizes=tuple(args.pool_sizes),
+        fusion_weights=tuple(args.fusion_weights),
     )
-    train_and_publish(args.bundle, queries, engine.identify, config)
+    train_and_publish(args.bundle, queries, config)
     return 0
 
 
@@ -264,6 +276,17 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument(
         "--scorer-option", action="append", default=[], metavar="KEY=VALUE", help="geometric backend setting"
     )
+    build.add_argument(
+        "--train-queries",
+        type=Path,
+        help="labelled query CSV the embedder learns from (VLAD: learned whitening); the gate skips them",
+    )
+    build.add_argument(
+        "--max-train-queries",
+        type=int,
+        help="learn from a seeded random sample of this many training queries",
+    )
+    build.add_argument("--seed", type=int, default=0, help="seed for sampling the training queries")
     build.add_argument("--pool-size", type=int, default=16, help="K, the 2D candidates sent to re-ranking")
     build.add_argument(
         "--fusion-weight",
@@ -297,6 +320,20 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(GATE_INPUTS),
         default="embedding+margin",
         help="embedding: the paper's gate input; embedding+margin adds the top 2D score and its lead",
+    )
+    train.add_argument(
+        "--pool-sizes",
+        type=int,
+        nargs="+",
+        default=list(GateTrainingConfig.pool_sizes),
+        help="candidate K (2D top references re-ranked); the best by ALWAYS Recall@1 is kept",
+    )
+    train.add_argument(
+        "--fusion-weights",
+        type=float,
+        nargs="+",
+        default=list(GateTrainingConfig.fusion_weights),
+        help="candidate w of the fused score (1-w)*2D + w*geometric, chosen with K",
     )
     train.set_defaults(func=_cmd_gate_train)
 

@@ -22,7 +22,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv
-from indexer.evaluate import local_engine, run_queries, summarise
+from indexer.evaluate import run_queries, summarise
 from indexer.gate_train import train_and_publish
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.demo import DemoConfig, generate_demo
@@ -116,7 +116,6 @@ def main(argv: list[str] | None = None) -> int:
     train_and_publish(
         root,
         train_queries,
-        local_engine(root).identify,
         GateTrainingConfig(),
         progress=lambda m: print("  ", m),
     )

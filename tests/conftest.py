@@ -31,7 +31,6 @@ def coil_root(tmp_path_factory: pytest.TempPathFactory, coil_protocol: tuple[Pat
     """A published root over the coil subset, with a gate trained on its training queries."""
     from indexer.build import build_bundle
     from indexer.csv_files import read_queries_csv
-    from indexer.evaluate import local_engine
     from indexer.gate_train import train_and_publish
     from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
     from roboeye.gate import GateTrainingConfig
@@ -44,7 +43,6 @@ def coil_root(tmp_path_factory: pytest.TempPathFactory, coil_protocol: tuple[Pat
     train_and_publish(
         root,
         read_queries_csv(train),
-        local_engine(root).identify,
         GateTrainingConfig(),
         progress=lambda _: None,
     )

@@ -4,8 +4,11 @@ import json
 import pytest
 
 from indexer.csv_files import read_catalog_csv, read_queries_csv
+from indexer.evaluate import local_engine, request_for
 from roboeye import cli
+from roboeye.bundle import read_manifest
 from roboeye.demo import DemoConfig, generate_demo
+from roboeye.identify import RerankPolicy
 
 
 def _digest(folder):
@@ -82,3 +85,28 @@ def test_eval_json_on_the_coil_bundle(coil_root, coil_protocol, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["queries"] == 24 and summary["fire_rate"] == 0.0
     assert 0.7 <= summary["recall@1"] <= summary["recall@2"] <= summary["recall@3"] <= 1.0
+
+
+def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_rest(
+    tmp_path, coil_protocol, capsys
+):
+    catalog, train, test = coil_protocol
+    root = tmp_path / "root"
+    options = ["--embedder-option", "codebook_size=16", "--embedder-option", "min_training_photos=8"]
+    build = ["index", "build", "--catalog", str(catalog), "--out", str(root), *options]
+    assert cli.main([*build, "--train-queries", str(train), "--max-train-queries", "12"]) == 0
+    fitted = read_manifest(root).data["embedder"]["fitted_on_queries"]
+    train_ids = {q.query_id for q in read_queries_csv(train)}
+    assert len(fitted) == 12 and set(fitted) < train_ids
+    assert "vlad_learned_whitening.faiss" in read_manifest(root).data["files"]
+
+    assert cli.main(["gate", "train", "--bundle", str(root), "--queries", str(train)]) == 0
+    gate = read_manifest(root).data["gate"]
+    assert gate["stats"]["queries"] == len(train_ids) - 12  # only the queries the embedder never saw
+    answer = local_engine(root).identify(request_for(read_queries_csv(test)[0], RerankPolicy.AUTO))
+    assert answer.matches and answer.catalog_version == read_manifest(root).version
+
+    everything = ["index", "build", "--catalog", str(catalog), "--out", str(tmp_path / "all"), *options]
+    assert cli.main([*everything, "--train-queries", str(train)]) == 0
+    assert cli.main(["gate", "train", "--bundle", str(tmp_path / "all"), "--queries", str(train)]) == 2
+    assert "all 16 training queries were used to fit the embedder" in capsys.readouterr().err

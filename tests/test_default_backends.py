@@ -8,7 +8,7 @@ import pytest
 from shared_data import require_datasets
 
 from roboeye.backends import ReferenceData, RootSiftVladEmbedder, SiftRansacScorer
-from roboeye.backends.rootsift_vlad import VladConfig
+from roboeye.backends.rootsift_vlad import LEARNED_WHITENING_FILE, VladConfig, learned_whitening
 from roboeye.images import ImageLimits, decode_image
 
 
@@ -78,3 +78,66 @@ def test_vlad_embedder_refuses_a_bad_config_and_too_few_images():
         RootSiftVladEmbedder(VladConfig(colour_weight=2.0))
     with pytest.raises(ValueError, match="at least 2 catalog images"):
         RootSiftVladEmbedder().fit([np.zeros((64, 64, 3), np.uint8)])
+
+
+def test_learned_whitening_suppresses_what_varies_between_a_photo_and_its_catalog_image():
+    rng = np.random.default_rng(0)
+    items, dim = 40, 24
+    catalog = rng.normal(size=(items, dim))  # item identity lives in every direction ...
+    nuisance = np.zeros(dim)
+    nuisance[:3] = 1.0  # ... but photos swing hard along three of them (lighting, clutter)
+    owners = rng.integers(0, items, 400)
+    photos = (
+        catalog[owners]
+        + rng.normal(scale=6.0, size=(400, 1)) * nuisance
+        + rng.normal(scale=0.3, size=(400, dim))
+    )
+    pairs = np.stack([np.arange(400), owners], axis=1)
+    transform = learned_whitening(
+        catalog[:, :], photos[:200], pairs[:200], pre_dim=dim, out_dim=16, ridge=0.1
+    )
+    assert (transform.d_in, transform.d_out) == (dim, 16)
+
+    def accuracy(project):
+        c, q = project(catalog), project(photos[200:])
+        c /= np.linalg.norm(c, axis=1, keepdims=True)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        return np.mean(np.argmax(q @ c.T, axis=1) == owners[200:])
+
+    raw = accuracy(lambda x: x - catalog.mean(axis=0))
+    learned = accuracy(lambda x: transform.apply(np.ascontiguousarray(x, np.float32)))
+    assert learned > 0.9 and learned > raw + 0.2
+
+
+def _coil_images(csv_path):
+    with open(csv_path) as handle:
+        return [(r["item_id"], _load(Path(r["image"]))) for r in csv.DictReader(handle)]
+
+
+def test_vlad_learned_whitening_on_real_photos_round_trips(tmp_path, coil_protocol):
+    catalog, train, test = (_coil_images(p) for p in coil_protocol)
+    embedder = RootSiftVladEmbedder(VladConfig(codebook_size=16, min_training_photos=8))
+    embedder.fit([image for _, image in catalog], [item for item, _ in catalog], [(i, t) for t, i in train])
+    assert embedder.learned is not None and embedder.pca is None
+    references = embedder.embed([image for _, image in catalog])
+    assert references.shape == (len(catalog), embedder.dim) and embedder.dim <= len(catalog) + len(train) - 1
+    vectors = embedder.embed([image for _, image in test])
+    best = np.argmax(vectors @ references.T, axis=1)
+    assert np.mean([catalog[b][0] == item for b, (item, _) in zip(best, test, strict=True)]) >= 0.8
+    files = embedder.save(tmp_path)
+    assert sorted(files) == sorted(p.name for p in tmp_path.iterdir()) and LEARNED_WHITENING_FILE in files
+    loaded = RootSiftVladEmbedder.load(tmp_path, embedder.config())
+    assert loaded.learned is not None
+    assert np.allclose(loaded.embed([test[0][1]]), vectors[:1], atol=1e-5)
+
+
+def test_vlad_learned_whitening_refuses_too_few_or_unknown_training_photos(coil_protocol):
+    catalog = _coil_images(coil_protocol[0])
+    images, item_ids = [image for _, image in catalog], [item for item, _ in catalog]
+    photo = catalog[0][1]
+    with pytest.raises(ValueError, match="at least 50 training photos, got 3"):
+        RootSiftVladEmbedder(VladConfig(codebook_size=16)).fit(images, item_ids, [(photo, item_ids[0])] * 3)
+    with pytest.raises(ValueError, match="not in the catalog: \\['nope'\\]"):
+        RootSiftVladEmbedder(VladConfig(codebook_size=16, min_training_photos=1)).fit(
+            images, item_ids, [(photo, "nope")]
+        )

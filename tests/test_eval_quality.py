@@ -17,6 +17,8 @@ from indexer.evaluate import (
     recall_at_k,
     request_for,
 )
+from indexer.gate_train import choose_rerank_settings, label_evidence
+from roboeye.bundle import read_manifest
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
 from roboeye.identify import RerankPolicy
 from roboeye.rerank import RerankCatalog
@@ -161,6 +163,33 @@ def test_fused_ranking_by_hand():
     assert rows["gated, top 2 fused"].gate_precision == 1.0
 
 
+def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool():
+    items = np.array(["a", "a", "b", "c"], dtype=object)
+    scores, geo = [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2]
+    wants_b, wants_a = _evidence(items, scores, geo, truth="b"), _evidence(items, scores, geo, truth="a")
+    # only the whole-gallery geometric order puts a (its second reference has geo 1.0) first
+    best, grid = choose_rerank_settings([wants_a], items, (2, 4), (0.5, 1.0))
+    assert (best.pool_size, best.fusion_weight, best.recall_at_1) == (4, 1.0, 1.0) and len(grid) == 4
+    # K=2 (any w) and K=4, w=0.5 all reach 2/3 with the same MRR: the smaller pool wins
+    best, _ = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4, 2), (1.0, 0.5))
+    assert (best.pool_size, best.fusion_weight) == (2, 0.5)
+    assert best.recall_at_1 == pytest.approx(2 / 3) and best.mrr == pytest.approx((1 + 1 + 0.5) / 3)
+    features, labels, (hit_2d, hit_reranked) = label_evidence(
+        [wants_b, wants_a], items, best, "mrr", "embedding+margin"
+    )
+    assert features.shape == (2, 4)  # 2-d embedding + top score and lead
+    assert features[0, 2:] == pytest.approx([9.0, 1.0])  # x10: item a 0.9, lead over b 0.1
+    assert labels.tolist() == [1, 0] and hit_2d.tolist() == [0, 1] and hit_reranked.tolist() == [1, 0]
+
+
+def test_gate_training_publishes_the_chosen_pool_and_weight(coil_root):
+    manifest = read_manifest(coil_root)
+    grid = manifest.data["gate"]["training"]["rerank_grid"]
+    best = max(grid, key=lambda c: (c["recall_at_1"], c["mrr"], -c["pool_size"]))
+    assert manifest.data["rerank"] == {"pool_size": best["pool_size"], "fusion_weight": best["fusion_weight"]}
+    assert {c["pool_size"] for c in grid} == set(GateTrainingConfig().pool_sizes)
+
+
 @pytest.fixture(scope="module")
 def coil_evidence(coil_root, coil_protocol):
     engine = local_engine(coil_root)
@@ -199,7 +228,7 @@ def test_ablation_rows_match_the_engine(coil_evidence):
         "oracle",
     ):
         assert name in markdown
-    assert re.search(r"\| gated, top 8 fused \| 8 \| [01]\.\d{3} ", markdown)
+    assert re.search(rf"\| gated, top {k} fused \| {k} \| [01]\.\d{{3}} ", markdown)
 
 
 def test_container_evidence_searches_only_the_container(coil_evidence):

@@ -30,8 +30,17 @@ class GlobalEmbedder(ABC):
     def dim(self) -> int:
         """D, the length of each embedding."""
 
-    def fit(self, images: Sequence[np.ndarray]) -> None:  # noqa: B027 (optional hook, not abstract)
-        """Learn catalog-specific parts from the reference images (default: nothing to learn)."""
+    def fit(  # noqa: B027 (optional hook, not abstract)
+        self,
+        images: Sequence[np.ndarray],
+        item_ids: Sequence[str] = (),
+        training: Sequence[tuple[np.ndarray, str]] = (),
+    ) -> None:
+        """Learn catalog-specific parts from the reference images (default: nothing to learn).
+
+        ``item_ids`` name each image's item; ``training`` = (photo, item id) pairs of labelled
+        query photos, for backends that learn from them (the VLAD embedder's learned whitening).
+        """
 
     @abstractmethod
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:

@@ -1,9 +1,14 @@
-"""Default 2D backend: RootSIFT aggregated by VLAD, PCA-whitened, fused with a colour histogram.
+"""Default 2D backend: RootSIFT aggregated by VLAD, whitened, fused with a colour histogram.
 
-The codebook and the PCA-whitening are learned from the catalog at index time
-(Jegou et al. 2010, "Aggregating local descriptors into a compact image
-representation"; Arandjelovic and Zisserman 2013, "All about VLAD"). No
-pretrained weights are involved.
+The codebook is learned from the catalog at index time (Jegou et al. 2010,
+"Aggregating local descriptors into a compact image representation";
+Arandjelovic and Zisserman 2013, "All about VLAD"). The whitening is either
+PCA-whitening of the catalog's VLADs, with the colour histogram appended
+after it, or, given labelled training photos, learned whitening of the joint
+VLAD+colour vector (Radenovic et al. 2016, "CNN image retrieval learns from
+BoW"): whiten by the covariance of (photo - its item's catalog image)
+differences, then rotate by PCA, one affine map in all. No pretrained weights
+are involved.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from roboeye.images import resize_long_side
 
 CODEBOOK_FILE = "vlad_codebook.npy"
 PCA_FILE = "vlad_pca.faiss"
+LEARNED_WHITENING_FILE = "vlad_learned_whitening.faiss"
 
 
 @dataclass(frozen=True)
@@ -36,6 +42,10 @@ class VladConfig:
     pca_dim: int = 256  # upper bound; a small catalog gets at most (references - 1)
     pca_eigen_power: float = -0.5  # -0.5 = whitening, 0 = plain PCA rotation
     whitening_shrink: float = 1.0  # epsilon = shrink * mean eigenvalue added before whitening
+    # learned whitening, when training photos are given
+    learned_pre_dim: int = 1024  # plain PCA of catalog + training vectors before learning
+    learned_ridge: float = 0.1  # added to the matching-difference covariance, x its mean eigenvalue
+    min_training_photos: int = 50
     # colour
     colour_weight: float = 0.5  # share of the squared norm for colour (0.3 -> 0.5: eth80 +0.07)
     hue_bins: int = 12
@@ -63,6 +73,50 @@ def vlad(descriptors: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     return flat / max(float(np.linalg.norm(flat)), 1e-12)
 
 
+def pca_affine(vectors: np.ndarray, d_out: int) -> tuple[np.ndarray, np.ndarray]:
+    """Plain PCA of (N, D) vectors to ``d_out`` dims as y = A x + b: A (d_out, D), b (d_out,)."""
+    pca = faiss.PCAMatrix(vectors.shape[1], d_out, 0.0)
+    pca.train(np.ascontiguousarray(vectors, np.float32))
+    a = faiss.vector_to_array(pca.A).reshape(d_out, vectors.shape[1]).astype(np.float64)
+    return a, faiss.vector_to_array(pca.b).astype(np.float64)
+
+
+def learned_whitening(
+    catalog: np.ndarray,
+    photos: np.ndarray,
+    pairs: np.ndarray,
+    pre_dim: int,
+    out_dim: int,
+    ridge: float,
+) -> faiss.LinearTransform:
+    """The affine map y = A x + b of Radenovic et al.'s learned whitening.
+
+    catalog (C, D) and photos (P, D) vectors; pairs (M, 2) = (photo row, catalog row) of the
+    same item. Plain PCA of both to ``pre_dim``; whiten by the covariance of the pairs'
+    differences (plus ``ridge`` x its mean eigenvalue); rotate by the PCA of the whitened
+    vectors and keep ``out_dim`` directions.
+    """
+    both = np.concatenate([catalog, photos])
+    d0 = min(pre_dim, len(both) - 1)
+    a0, b0 = pca_affine(both, d0)
+    pre_catalog, pre_photos = catalog @ a0.T + b0, photos @ a0.T + b0
+    diff = pre_photos[pairs[:, 0]] - pre_catalog[pairs[:, 1]]
+    match_cov = diff.T @ diff / len(diff)
+    match_cov += ridge * np.trace(match_cov) / d0 * np.eye(d0)
+    values, vectors = np.linalg.eigh(match_cov)
+    whiten = vectors @ np.diag(values**-0.5) @ vectors.T  # (d0, d0), symmetric
+    mean = pre_catalog.mean(axis=0)
+    whitened = (np.concatenate([pre_catalog, pre_photos]) - mean) @ whiten.T
+    values, vectors = np.linalg.eigh(whitened.T @ whitened / len(whitened))
+    rotate = vectors[:, np.argsort(values)[::-1][: min(out_dim, d0)]].T  # (d, d0)
+    a, b = rotate @ whiten @ a0, rotate @ whiten @ (b0 - mean)
+    transform = faiss.LinearTransform(a.shape[1], a.shape[0], True)
+    faiss.copy_array_to_vector(np.ascontiguousarray(a, np.float32).ravel(), transform.A)
+    faiss.copy_array_to_vector(np.ascontiguousarray(b, np.float32), transform.b)
+    transform.is_trained = True
+    return transform
+
+
 def colour_histogram(rgb: np.ndarray, config: VladConfig) -> np.ndarray:
     """Joint HSV histogram, square-rooted (Hellinger) and L2-normalised."""
     hsv = cv2.cvtColor(resize_long_side(rgb, 160), cv2.COLOR_RGB2HSV)
@@ -73,7 +127,7 @@ def colour_histogram(rgb: np.ndarray, config: VladConfig) -> np.ndarray:
 
 
 class RootSiftVladEmbedder(GlobalEmbedder):
-    """Fit on the catalog with ``fit``; then ``embed`` gives unit vectors of ``dim`` dimensions."""
+    """Fit on the catalog (and training photos) with ``fit``; then ``embed`` gives unit vectors."""
 
     backend_id = "rootsift_vlad"
 
@@ -82,10 +136,13 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         if not 0.0 <= self.cfg.colour_weight <= 1.0:
             raise ValueError(f"colour_weight must be in [0, 1], got {self.cfg.colour_weight}")
         self.centroids: np.ndarray | None = None  # (W, 128)
-        self.pca: faiss.VectorTransform | None = None
+        self.pca: faiss.VectorTransform | None = None  # catalog PCA-whitening of the VLAD part
+        self.learned: faiss.LinearTransform | None = None  # or learned whitening of VLAD + colour
 
     @property
     def dim(self) -> int:
+        if self.learned is not None:
+            return self.learned.d_out
         if self.pca is None:
             raise RuntimeError("the VLAD embedder is not fitted")
         return self.pca.d_out + self._colour_dim
@@ -98,9 +155,25 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         _, descriptors = detect_sift(rgb, self.cfg.sift)
         return root_sift(descriptors)
 
-    def fit(self, images: Sequence[np.ndarray]) -> None:
+    def _joint(self, vlads: np.ndarray, images: Sequence[np.ndarray]) -> np.ndarray:
+        """VLAD and colour side by side, weighted by share of the squared norm: (N, W*128 + colour)."""
+        colour = np.stack([colour_histogram(rgb, self.cfg) for rgb in images])
+        w = self.cfg.colour_weight
+        return np.concatenate([vlads * np.sqrt(1 - w), colour * np.sqrt(w)], axis=1).astype(np.float32)
+
+    def fit(
+        self,
+        images: Sequence[np.ndarray],
+        item_ids: Sequence[str] = (),
+        training: Sequence[tuple[np.ndarray, str]] = (),
+    ) -> None:
         if len(images) < 2:
             raise ValueError(f"the VLAD embedder needs at least 2 catalog images to fit, got {len(images)}")
+        if training and len(training) < self.cfg.min_training_photos:
+            raise ValueError(
+                f"learned whitening needs at least {self.cfg.min_training_photos} training photos, "
+                f"got {len(training)}; give none to whiten by the catalog alone"
+            )
         per_image = [self._local_descriptors(rgb) for rgb in images]
         pooled = np.concatenate([d for d in per_image if len(d)] or [np.zeros((0, 128), np.float32)])
         if len(pooled) < self.cfg.codebook_size:
@@ -115,7 +188,37 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         kmeans.train(np.ascontiguousarray(pooled))
         self.centroids = kmeans.centroids.astype(np.float32)
         vectors = np.stack([vlad(d, self.centroids) for d in per_image])  # (N, W*128)
-        self.pca = self._fit_pca(vectors)
+        if not training:
+            self.pca, self.learned = self._fit_pca(vectors), None
+            return
+        self.pca, self.learned = None, self._fit_learned(vectors, images, item_ids, training)
+
+    def _fit_learned(
+        self,
+        catalog_vlads: np.ndarray,
+        images: Sequence[np.ndarray],
+        item_ids: Sequence[str],
+        training: Sequence[tuple[np.ndarray, str]],
+    ) -> faiss.LinearTransform:
+        if len(item_ids) != len(images):
+            raise ValueError(f"got {len(item_ids)} item ids for {len(images)} catalog images")
+        rows_of_item: dict[str, list[int]] = {}
+        for row, item in enumerate(item_ids):
+            rows_of_item.setdefault(item, []).append(row)
+        unknown = sorted({item for _, item in training} - set(rows_of_item))
+        if unknown:
+            raise ValueError(f"training photos of items not in the catalog: {unknown[:5]}")
+        photos = [image for image, _ in training]
+        photo_vlads = np.stack([vlad(self._local_descriptors(rgb), self.centroids) for rgb in photos])
+        pairs = np.array([(p, row) for p, (_, item) in enumerate(training) for row in rows_of_item[item]])
+        return learned_whitening(
+            self._joint(catalog_vlads, images),
+            self._joint(photo_vlads, photos),
+            pairs,
+            self.cfg.learned_pre_dim,
+            self.cfg.pca_dim,
+            self.cfg.learned_ridge,
+        )
 
     def _fit_pca(self, vectors: np.ndarray) -> faiss.PCAMatrix:
         d_out = min(self.cfg.pca_dim, len(vectors) - 1)
@@ -128,14 +231,13 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         return pca
 
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
-        if self.centroids is None or self.pca is None:
+        if self.centroids is None or (self.pca is None and self.learned is None):
             raise RuntimeError("the VLAD embedder is not fitted")
         vlads = np.stack([vlad(self._local_descriptors(rgb), self.centroids) for rgb in images])
-        local = self.pca.apply(np.ascontiguousarray(vlads))  # (N, d_out)
-        local /= np.maximum(np.linalg.norm(local, axis=1, keepdims=True), 1e-12)
-        colour = np.stack([colour_histogram(rgb, self.cfg) for rgb in images])
-        w = self.cfg.colour_weight
-        return np.concatenate([local * np.sqrt(1 - w), colour * np.sqrt(w)], axis=1).astype(np.float32)
+        if self.learned is not None:
+            return _unit_rows(self.learned.apply(self._joint(vlads, images)))
+        local = _unit_rows(self.pca.apply(np.ascontiguousarray(vlads)))  # (N, d_out)
+        return self._joint(local, images)
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> RootSiftVladEmbedder:
@@ -145,18 +247,24 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         return asdict(self.cfg)
 
     def save(self, directory: Path) -> list[str]:
-        if self.centroids is None or self.pca is None:
+        if self.centroids is None or (self.pca is None and self.learned is None):
             raise RuntimeError("the VLAD embedder is not fitted")
         np.save(directory / CODEBOOK_FILE, self.centroids)
-        faiss.write_VectorTransform(self.pca, str(directory / PCA_FILE))
-        return [CODEBOOK_FILE, PCA_FILE]
+        name, transform = (
+            (PCA_FILE, self.pca) if self.learned is None else (LEARNED_WHITENING_FILE, self.learned)
+        )
+        faiss.write_VectorTransform(transform, str(directory / name))
+        return [CODEBOOK_FILE, name]
 
     @classmethod
     def load(cls, directory: Path, config: dict[str, Any]) -> RootSiftVladEmbedder:
         embedder = cls(VladConfig.from_dict(config))
+        learned = (directory / LEARNED_WHITENING_FILE).exists()
         try:
             embedder.centroids = np.load(directory / CODEBOOK_FILE)
-            embedder.pca = faiss.read_VectorTransform(str(directory / PCA_FILE))
+            transform = faiss.read_VectorTransform(
+                str(directory / (LEARNED_WHITENING_FILE if learned else PCA_FILE))
+            )
         except (OSError, RuntimeError, ValueError) as exc:
             raise BundleError(f"cannot read the VLAD embedder from {directory}: {exc}") from None
         if embedder.centroids.shape != (embedder.cfg.codebook_size, 128):
@@ -164,4 +272,17 @@ class RootSiftVladEmbedder(GlobalEmbedder):
                 f"VLAD codebook in {directory} has shape {embedder.centroids.shape}, "
                 f"expected ({embedder.cfg.codebook_size}, 128)"
             )
+        expected_in = embedder.cfg.codebook_size * 128 + (embedder._colour_dim if learned else 0)
+        if transform.d_in != expected_in:
+            raise BundleError(
+                f"the VLAD whitening in {directory} takes {transform.d_in}-d input, expected {expected_in}"
+            )
+        if learned:
+            embedder.learned = transform
+        else:
+            embedder.pca = transform
         return embedder
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    return (x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)).astype(np.float32)
