@@ -164,7 +164,11 @@ def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:
 
 
 def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, float | int]:
-    """The figures ``roboeye eval --json`` prints (the exact stage-one ceiling is in ``indexer.ablation``)."""
+    """The figures ``roboeye eval --json`` prints.
+
+    The stage-one ceiling (the true item among the items of the K references re-ranking
+    sees) needs the full 2D ranking, so it is there only for in-process runs.
+    """
     if not outcomes:
         raise ValueError("no queries were evaluated")
     truths = [o.query.item_id for o in outcomes]
@@ -181,6 +185,10 @@ def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, float | int]:
         "recall@3": recall_at(outcomes, 3),
         "mrr": mean_reciprocal_rank([o.ranked_items for o in outcomes], truths),
     }
+    if all(o.answer.pool_items for o in outcomes):
+        summary["ceiling_recall@K"] = float(
+            np.mean([o.query.item_id in o.answer.ranking_2d[: o.answer.pool_items] for o in outcomes])
+        )
     summary.update(
         {
             "fire_rate": float(np.mean(fired)),

@@ -84,6 +84,7 @@ class Identification:
     embedding: np.ndarray  # (D,) the fused query embedding the gate saw
     ranking_2d: list[str]  # every searched item in stage-one order
     scores_2d: list[float]  # their stage-one scores
+    pool_items: int = 0  # how many of ranking_2d the K re-ranked references cover (0 = unknown)
 
 
 @dataclass
@@ -223,6 +224,7 @@ class IdentifyEngine:
             embedding=embedding,
             ranking_2d=[item for item, _, _ in ranking],
             scores_2d=scores_2d,
+            pool_items=len({catalog.index.item_of_reference[r] for r in ref_ids[:pool].tolist()}),
         )
 
     def _rerank(

@@ -85,6 +85,7 @@ def test_eval_json_on_the_coil_bundle(coil_root, coil_protocol, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["queries"] == 24 and summary["fire_rate"] == 0.0
     assert 0.7 <= summary["recall@1"] <= summary["recall@2"] <= summary["recall@3"] <= 1.0
+    assert summary["recall@1"] <= summary["ceiling_recall@K"] <= 1.0
 
 
 def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_rest(

@@ -16,6 +16,8 @@ from indexer.evaluate import (
     read_containers_csv,
     recall_at_k,
     request_for,
+    run_queries,
+    summarise,
 )
 from indexer.gate_train import choose_rerank_settings, label_evidence
 from roboeye.bundle import read_manifest
@@ -219,6 +221,9 @@ def test_ablation_rows_match_the_engine(coil_evidence):
         for q, ranked in zip(queries, table.rankings[name], strict=True):
             answer = engine.identify(request_for(q, policy, top_k=8))
             assert [m.item_id for m in answer.matches] == ranked[:8], (policy, q.query_id)
+    always = summarise(run_queries(engine.identify, queries, RerankPolicy.ALWAYS))
+    row = next(r for r in table.rows if r.name == expected[RerankPolicy.ALWAYS])
+    assert always["ceiling_recall@K"] == pytest.approx(row.ceiling) and always["recall@1"] == row.recall[0]
     markdown = markdown_table(table, "coil subset")
     assert markdown.count("\n| ") == len(table.rows) + 2  # header, rule, one line per row
     for name in (
