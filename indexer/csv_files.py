@@ -8,6 +8,7 @@ in order). Image paths are relative to the CSV's folder (absolute paths work too
 from __future__ import annotations
 
 import csv
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,6 +65,24 @@ def read_queries_csv(path: Path) -> list[LabelledQuery]:
             raise ValueError(f"{path}:{line}: query {qid} has rows for items {query.item_id!r} and {item!r}")
         query.images.append(base / row["image"].strip())
     return list(queries.values())
+
+
+def first_share_per_item(queries: Sequence[LabelledQuery], share: float) -> list[LabelledQuery]:
+    """Per item, the first ``share`` of its queries in file order (all but one at most, one at least).
+
+    Photos shot in sequence are near-duplicates of their neighbours, so a random split
+    would leave the rest near copies of what was learned from; a cut in file order does not.
+    """
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f"the share of training queries must be in (0, 1], got {share}")
+    by_item: dict[str, list[LabelledQuery]] = {}
+    for query in queries:
+        by_item.setdefault(query.item_id, []).append(query)
+    keep = set()
+    for group in by_item.values():
+        count = len(group) if share == 1.0 else max(1, min(round(share * len(group)), len(group) - 1))
+        keep.update(q.query_id for q in group[:count])
+    return [q for q in queries if q.query_id in keep]
 
 
 def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:

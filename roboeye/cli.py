@@ -32,14 +32,14 @@ def _options(pairs: list[str]) -> dict:
 
 def _cmd_index_build(args: argparse.Namespace) -> int:
     from indexer.build import build_bundle
-    from indexer.csv_files import read_queries_csv
+    from indexer.csv_files import first_share_per_item, read_queries_csv
     from roboeye.backends import embedder_class, scorer_class
 
     embedder = embedder_class(args.embedder).from_config(_options(args.embedder_option))
     scorer = scorer_class(args.scorer).from_config(_options(args.scorer_option))
     training = []
     if args.train_queries:
-        training = _sample(read_queries_csv(args.train_queries), args.max_train_queries, args.seed)
+        training = first_share_per_item(read_queries_csv(args.train_queries), args.train_share)
     build_bundle(
         args.catalog,
         args.out,
@@ -282,11 +282,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="labelled query CSV the embedder learns from (VLAD: learned whitening); the gate skips them",
     )
     build.add_argument(
-        "--max-train-queries",
-        type=int,
-        help="learn from a seeded random sample of this many training queries",
+        "--train-share",
+        type=float,
+        default=0.75,
+        help="per item, learn from the first SHARE of its training queries in file order; the rest are "
+        "left for gate training (a random split would leave near-duplicates of the learned photos)",
     )
-    build.add_argument("--seed", type=int, default=0, help="seed for sampling the training queries")
     build.add_argument("--pool-size", type=int, default=16, help="K, the 2D candidates sent to re-ranking")
     build.add_argument(
         "--fusion-weight",

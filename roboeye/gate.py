@@ -137,7 +137,7 @@ class GateTrainingConfig:
     input_kind: str = "embedding+margin"  # or "embedding", the paper's input alone (see gate_input)
     # the re-ranking settings gate training chooses first, by ALWAYS Recall@1 on the same queries
     pool_sizes: tuple[int, ...] = (4, 8, 16, 32)
-    fusion_weights: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)
+    fusion_weights: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
     seed: int = 0
 
 

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from indexer.csv_files import read_catalog_csv, read_queries_csv
+from indexer.csv_files import LabelledQuery, first_share_per_item, read_catalog_csv, read_queries_csv
 from indexer.evaluate import local_engine, request_for
 from roboeye import cli
 from roboeye.bundle import read_manifest
@@ -59,6 +59,16 @@ def test_queries_with_conflicting_labels_are_refused(tmp_path):
         read_queries_csv(tmp_path / "q.csv")
 
 
+def test_training_share_cuts_each_item_in_file_order():
+    queries = [LabelledQuery(f"q{i}", item, []) for i, item in enumerate("aaaabbbc")]
+    assert [q.query_id for q in first_share_per_item(queries, 0.5)] == ["q0", "q1", "q4", "q5", "q7"]
+    # one query of c: kept (at least one); 3 of b at 0.9: 2 (all but one are left for the gate)
+    assert [q.query_id for q in first_share_per_item(queries, 0.9)] == ["q0", "q1", "q2", "q4", "q5", "q7"]
+    assert len(first_share_per_item(queries, 1.0)) == 8
+    with pytest.raises(ValueError, match="must be in"):
+        first_share_per_item(queries, 0.0)
+
+
 def test_multi_view_rows_group_in_order(tmp_path):
     (tmp_path / "q.csv").write_text("query_id,item_id,image\nq1,a,1.jpg\nq2,b,3.jpg\nq1,a,2.jpg\n")
     queries = read_queries_csv(tmp_path / "q.csv")
@@ -95,19 +105,19 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     root = tmp_path / "root"
     options = ["--embedder-option", "codebook_size=16", "--embedder-option", "min_training_photos=8"]
     build = ["index", "build", "--catalog", str(catalog), "--out", str(root), *options]
-    assert cli.main([*build, "--train-queries", str(train), "--max-train-queries", "12"]) == 0
+    assert cli.main([*build, "--train-queries", str(train), "--train-share", "0.5"]) == 0
     fitted = read_manifest(root).data["embedder"]["fitted_on_queries"]
     train_ids = {q.query_id for q in read_queries_csv(train)}
-    assert len(fitted) == 12 and set(fitted) < train_ids
+    assert len(fitted) == 8 and set(fitted) < train_ids  # the first of each item's two poses
     assert "vlad_learned_whitening.faiss" in read_manifest(root).data["files"]
 
     assert cli.main(["gate", "train", "--bundle", str(root), "--queries", str(train)]) == 0
     gate = read_manifest(root).data["gate"]
-    assert gate["stats"]["queries"] == len(train_ids) - 12  # only the queries the embedder never saw
+    assert gate["stats"]["queries"] == len(train_ids) - 8  # only the queries the embedder never saw
     answer = local_engine(root).identify(request_for(read_queries_csv(test)[0], RerankPolicy.AUTO))
     assert answer.matches and answer.catalog_version == read_manifest(root).version
 
     everything = ["index", "build", "--catalog", str(catalog), "--out", str(tmp_path / "all"), *options]
-    assert cli.main([*everything, "--train-queries", str(train)]) == 0
+    assert cli.main([*everything, "--train-queries", str(train), "--train-share", "1"]) == 0
     assert cli.main(["gate", "train", "--bundle", str(tmp_path / "all"), "--queries", str(train)]) == 2
     assert "all 16 training queries were used to fit the embedder" in capsys.readouterr().err
