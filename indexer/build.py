@@ -89,6 +89,8 @@ def build_bundle(
     so that gate training leaves them out). With ``workers`` > 1, embedding and feature
     extraction run in that many forked processes.
     """
+    if training_queries and not embedder.learns_from_photos:
+        raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
     start = time.perf_counter()
     item_ids, names, blobs, images = load_catalog_images(catalog_csv)
     progress(f"read {len(images)} reference images of {len(set(item_ids))} items")

@@ -3,9 +3,11 @@ import json
 
 import pytest
 
+from indexer.build import build_bundle
 from indexer.csv_files import LabelledQuery, first_share_per_item, read_catalog_csv, read_queries_csv
 from indexer.evaluate import local_engine, request_for
 from roboeye import cli
+from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.demo import DemoConfig, generate_demo
 from roboeye.identify import RerankPolicy
@@ -121,3 +123,15 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     assert cli.main([*everything, "--train-queries", str(train), "--train-share", "1"]) == 0
     assert cli.main(["gate", "train", "--bundle", str(tmp_path / "all"), "--queries", str(train)]) == 2
     assert "all 16 training queries were used to fit the embedder" in capsys.readouterr().err
+
+    class PhotoBlindEmbedder(RootSiftVladEmbedder):  # as the deep backends are
+        learns_from_photos = False
+
+    with pytest.raises(ValueError, match="does not learn from training queries"):
+        build_bundle(
+            catalog,
+            tmp_path / "x",
+            PhotoBlindEmbedder(),
+            SiftRansacScorer(),
+            training_queries=read_queries_csv(train),
+        )

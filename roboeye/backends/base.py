@@ -24,6 +24,7 @@ class GlobalEmbedder(ABC):
     """
 
     backend_id: ClassVar[str]
+    learns_from_photos: ClassVar[bool] = False  # whether ``fit`` uses labelled training photos
 
     @property
     @abstractmethod

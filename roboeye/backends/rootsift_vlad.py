@@ -130,6 +130,7 @@ class RootSiftVladEmbedder(GlobalEmbedder):
     """Fit on the catalog (and training photos) with ``fit``; then ``embed`` gives unit vectors."""
 
     backend_id = "rootsift_vlad"
+    learns_from_photos = True
 
     def __init__(self, config: VladConfig | None = None) -> None:
         self.cfg = config or VladConfig()
