@@ -3,6 +3,7 @@
 import csv
 from pathlib import Path
 
+import faiss
 import numpy as np
 import pytest
 from shared_data import require_datasets
@@ -107,6 +108,9 @@ def test_learned_whitening_suppresses_what_varies_between_a_photo_and_its_catalo
     raw = accuracy(lambda x: x - catalog.mean(axis=0))
     learned = accuracy(lambda x: transform.apply(np.ascontiguousarray(x, np.float32)))
     assert learned > 0.9 and learned > raw + 0.2
+    # photos identical to their catalog images: nothing to whiten, but still a finite map
+    same = learned_whitening(catalog, catalog, np.stack([np.arange(items)] * 2, axis=1), dim, 16, 0.1)
+    assert np.isfinite(faiss.vector_to_array(same.A)).all()
 
 
 def _coil_images(csv_path):

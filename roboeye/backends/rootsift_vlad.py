@@ -104,7 +104,7 @@ def learned_whitening(
     match_cov = diff.T @ diff / len(diff)
     match_cov += ridge * np.trace(match_cov) / d0 * np.eye(d0)
     values, vectors = np.linalg.eigh(match_cov)
-    whiten = vectors @ np.diag(values**-0.5) @ vectors.T  # (d0, d0), symmetric
+    whiten = vectors @ np.diag(np.maximum(values, 1e-12) ** -0.5) @ vectors.T  # (d0, d0), symmetric
     mean = pre_catalog.mean(axis=0)
     whitened = (np.concatenate([pre_catalog, pre_photos]) - mean) @ whiten.T
     values, vectors = np.linalg.eigh(whitened.T @ whitened / len(whitened))
