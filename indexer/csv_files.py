@@ -8,6 +8,7 @@ in order). Image paths are relative to the CSV's folder (absolute paths work too
 from __future__ import annotations
 
 import csv
+import random
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,13 @@ def read_queries_csv(path: Path) -> list[LabelledQuery]:
             raise ValueError(f"{path}:{line}: query {qid} has rows for items {query.item_id!r} and {item!r}")
         query.images.append(base / row["image"].strip())
     return list(queries.values())
+
+
+def seeded_sample(queries: Sequence[LabelledQuery], limit: int | None, seed: int) -> list[LabelledQuery]:
+    """``limit`` queries drawn with ``seed``, in file order (all of them when ``limit`` is None or larger)."""
+    if limit is None or limit >= len(queries):
+        return list(queries)
+    return [queries[i] for i in sorted(random.Random(seed).sample(range(len(queries)), limit))]
 
 
 def first_share_per_item(queries: Sequence[LabelledQuery], share: float) -> list[LabelledQuery]:

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from indexer.ablation import QueryEvidence, collect_evidence, ranking
-from indexer.csv_files import LabelledQuery
+from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
-from roboeye.bundle import Manifest, publish, publish_root_of, read_manifest, staged_version, write_manifest
+from roboeye.bundle import Manifest, publish, publish_root_of, staged_version, write_manifest
 from roboeye.gate import GATE_FILE, LABEL_RULES, GateTrainingConfig, TrainedGate, gate_input, train_gate
 from roboeye.identify import IdentifyCatalog, rank_items
 from roboeye.rerank import RerankCatalog
@@ -137,13 +137,16 @@ def train_and_publish(
     config: GateTrainingConfig,
     progress: Callable[[str], None] = print,
     galleries: Galleries | None = None,
+    max_queries: int | None = None,
 ) -> Manifest:
-    bundle = read_manifest(bundle_path)
+    """Train on the queries the embedder was not fitted on (a ``config.seed`` sample of ``max_queries``)."""
+    catalog = IdentifyCatalog.load(bundle_path)
+    bundle = catalog.manifest
+    rerank = RerankCatalog.load(bundle.directory)
     unseen = unseen_queries(bundle, queries)
     if len(unseen) < len(queries):
         progress(f"left out {len(queries) - len(unseen)} queries the embedder was fitted on")
-    queries = unseen
-    catalog, rerank = IdentifyCatalog.load(bundle.directory), RerankCatalog.load(bundle.directory)
+    queries = seeded_sample(unseen, max_queries, config.seed)
     evidence = collect_evidence(
         catalog, rerank, queries, max(config.pool_sizes), galleries, geo_all_max=0, progress=progress
     )

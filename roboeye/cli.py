@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import random
 import sys
 from pathlib import Path
 
@@ -53,19 +52,10 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sample(queries: list, limit: int | None, seed: int) -> list:
-    if limit is None or limit >= len(queries):
-        return queries
-    return sorted(random.Random(seed).sample(queries, limit), key=queries.index)
-
-
 def _cmd_gate_train(args: argparse.Namespace) -> int:
     from indexer.csv_files import read_queries_csv
-    from indexer.gate_train import train_and_publish, unseen_queries
-    from roboeye.bundle import read_manifest
+    from indexer.gate_train import train_and_publish
 
-    queries = unseen_queries(read_manifest(args.bundle), read_queries_csv(args.queries))
-    queries = _sample(queries, args.max_queries, args.seed)
     config = GateTrainingConfig(
         seed=args.seed,
         label_rule=args.label_rule,
@@ -74,7 +64,7 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         pool_sizes=tuple(args.pool_sizes),
         fusion_weights=tuple(args.fusion_weights),
     )
-    train_and_publish(args.bundle, queries, config)
+    train_and_publish(args.bundle, read_queries_csv(args.queries), config, max_queries=args.max_queries)
     return 0
 
 
@@ -101,11 +91,11 @@ def _galleries(args: argparse.Namespace, queries: list) -> tuple[dict | None, st
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from indexer.csv_files import read_queries_csv
+    from indexer.csv_files import read_queries_csv, seeded_sample
     from indexer.evaluate import run_queries, summarise
     from roboeye.identify import RerankPolicy
 
-    queries = _sample(read_queries_csv(args.queries), args.max_queries, args.seed)
+    queries = seeded_sample(read_queries_csv(args.queries), args.max_queries, args.seed)
     galleries, gallery = _galleries(args, queries)
     if args.ablation or args.report:
         if args.server:

@@ -4,7 +4,13 @@ import json
 import pytest
 
 from indexer.build import build_bundle
-from indexer.csv_files import LabelledQuery, first_share_per_item, read_catalog_csv, read_queries_csv
+from indexer.csv_files import (
+    LabelledQuery,
+    first_share_per_item,
+    read_catalog_csv,
+    read_queries_csv,
+    seeded_sample,
+)
 from indexer.evaluate import local_engine, request_for
 from roboeye import cli
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
@@ -69,6 +75,15 @@ def test_training_share_cuts_each_item_in_file_order():
     assert len(first_share_per_item(queries, 1.0)) == 8
     with pytest.raises(ValueError, match="must be in"):
         first_share_per_item(queries, 0.0)
+
+
+def test_seeded_sample_keeps_file_order_and_repeats_with_its_seed():
+    queries = [LabelledQuery(f"q{i}", "a", []) for i in range(20)]
+    picked = [q.query_id for q in seeded_sample(queries, 5, seed=3)]
+    assert len(set(picked)) == 5 and picked == sorted(picked, key=lambda q: int(q[1:]))
+    assert picked == [q.query_id for q in seeded_sample(queries, 5, seed=3)]
+    assert picked != [q.query_id for q in seeded_sample(queries, 5, seed=4)]
+    assert seeded_sample(queries, None, 0) == queries and seeded_sample(queries, 50, 0) == queries
 
 
 def test_multi_view_rows_group_in_order(tmp_path):
