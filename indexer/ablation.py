@@ -4,14 +4,13 @@ For every query we embed once, search the (global or container) gallery once,
 and compute the geometric score of each (query, reference) pair once, for the
 2D top ``max(pool sizes)`` references, or for every reference when the gallery
 is small enough for the "geometric only" row to cover it. Every row of the
-table (2D only; geometric only; re-rank top K by geometric score; re-rank top K
-by the fused score; gated; the pool-size sweep) is then a re-ordering of the
-same numbers, so the whole table costs about one ALWAYS run at the largest K.
+table (2D only; geometric only; re-rank top K by each fusion; gated; the
+pool-size sweep) is then a re-ordering of the same numbers, so the whole table
+costs about one ALWAYS run at the largest K.
 
-The orderings reproduce ``IdentifyEngine._merge`` exactly: an item's score is
-the best over its references of ``(1-w)*s2D + w*geo`` (geo = 0 outside the
-pool), ties keep the 2D order. ``tests/test_eval_ablation.py`` checks the
-NEVER / ALWAYS / AUTO rows against the engine itself.
+Stage one, the gate decision and the orderings are the engine's own
+(``IdentifyCatalog.stage_one``, ``gate_decision``, ``roboeye.ranking.rank_items``),
+so each row is what serving would answer with those settings.
 
 Legend: R references searched for a query, G references with a geometric score.
 """
@@ -19,20 +18,31 @@ Legend: R references searched for a query, G references with a geometric score.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
-from roboeye.gate import LABEL_RULES, gate_input, topk_score
-from roboeye.identify import IdentifyCatalog, rank_items
+from roboeye.gate import LABEL_RULES, topk_score
+from roboeye.identify import IdentifyCatalog, RerankPolicy, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
+from roboeye.ranking import Fusion, rank_items
 from roboeye.rerank import RerankCatalog
 
 POOL_SIZES = (4, 8, 16, 32, 64)
 GEO_ALL_MAX_REFERENCES = 128  # galleries up to this many references get geometric scores for all of them
+GEOMETRIC_ORDER = Fusion("linear", weight=1.0)
+
+
+@dataclass
+class EmbeddedQuery:
+    """A query's fused embedding and what decoding and embedding it cost."""
+
+    query: LabelledQuery
+    embedding: np.ndarray  # (D,)
+    embed_seconds: float
 
 
 @dataclass
@@ -40,10 +50,9 @@ class QueryEvidence:
     """Everything the table needs about one query, computed once."""
 
     query: LabelledQuery
-    embedding: np.ndarray  # (D,) fused query embedding
-    ref_ids: np.ndarray  # (R,) int64, references in 2D order
-    ref_scores: np.ndarray  # (R,) float32 2D scores, descending
-    geo: np.ndarray  # (G,) float32 geometric scores of ref_ids[:G], mean over views
+    stage: StageOne  # the whole searched gallery in 2D order
+    geo: np.ndarray  # (G,) float32 geometric scores of stage.ref_ids[:G], mean over views
+    gate_fired: bool | None  # the bundle gate's AUTO decision (None without a gate)
     gate_probability: float | None
     embed_seconds: float
     search_seconds: float
@@ -56,41 +65,67 @@ class QueryEvidence:
     def truth(self) -> str:
         return self.query.item_id
 
+    @property
+    def ref_ids(self) -> np.ndarray:
+        return self.stage.ref_ids
+
+    @property
+    def ref_scores(self) -> np.ndarray:
+        return self.stage.ref_scores
+
+
+def _decode(query: LabelledQuery) -> list[np.ndarray]:
+    limits = ImageLimits()  # what IdentifySettings uses by default
+    return [
+        decode_image(p.read_bytes(), limits, f"{query.query_id} view {i + 1}")
+        for i, p in enumerate(query.images)
+    ]
+
+
+def embed_queries(
+    catalog: IdentifyCatalog, queries: Sequence[LabelledQuery], progress: Callable[[str], None] | None = None
+) -> list[EmbeddedQuery]:
+    """Decode and embed every query once."""
+    embedded, start = [], time.perf_counter()
+    for n, query in enumerate(queries, start=1):
+        images = _decode(query)
+        t = time.perf_counter()
+        embedded.append(EmbeddedQuery(query, catalog.embedder.embed_views(images), time.perf_counter() - t))
+        if progress and (n % 100 == 0 or n == len(queries)):
+            progress(f"embedded {n}/{len(queries)} queries ({time.perf_counter() - start:.0f} s)")
+    return embedded
+
 
 def collect_evidence(
     catalog: IdentifyCatalog,
     rerank: RerankCatalog,
-    queries: Sequence[LabelledQuery],
+    queries: Sequence[LabelledQuery] | Sequence[EmbeddedQuery],
     geo_depth: int = max(POOL_SIZES),
     galleries: Galleries | None = None,
     geo_all_max: int = GEO_ALL_MAX_REFERENCES,
     progress: Callable[[str], None] | None = None,
 ) -> list[QueryEvidence]:
-    """Embed, search and geometrically score each query once (see the module docstring for the depth)."""
+    """Search and geometrically score each query once (see the module docstring for the depth).
+
+    ``queries`` may come embedded already (``embed_queries``, or re-weighted embeddings of them).
+    """
     scorer = rerank.scorer
-    limits = ImageLimits()  # what IdentifySettings uses by default
     evidence = []
     start = time.perf_counter()
-    for n, query in enumerate(queries, start=1):
-        images = [
-            decode_image(p.read_bytes(), limits, f"{query.query_id} view {i + 1}")
-            for i, p in enumerate(query.images)
-        ]
+    for n, entry in enumerate(queries, start=1):
+        if isinstance(entry, LabelledQuery):
+            entry = embed_queries(catalog, [entry])[0]
+        query, embedding = entry.query, entry.embedding
+        images = _decode(query)
         t = time.perf_counter()
-        embedding = catalog.embedder.embed_views(images)
-        embed_seconds = time.perf_counter() - t
-        t = time.perf_counter()
-        candidates = (galleries or {}).get(query.query_id, ())
-        scores, ids = catalog.index.search(embedding, catalog.index.index.ntotal, candidates)
+        stage = catalog.stage_one(
+            embedding, catalog.index.index.ntotal, (galleries or {}).get(query.query_id, ())
+        )
         search_seconds = time.perf_counter() - t
         t = time.perf_counter()
-        probability = None
-        if catalog.gate is not None:
-            item_scores = [score for _, _, score in rank_items(scores, ids, catalog.index.item_of_reference)]
-            probability = catalog.gate.probability(
-                gate_input(catalog.gate.input_kind, embedding, item_scores)
-            )
+        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO)
         gate_seconds = time.perf_counter() - t
+        ids = stage.ref_ids
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
         references = [rerank.store.reference(int(r)) for r in ids[:depth]]
         t = time.perf_counter()
@@ -102,8 +137,8 @@ def collect_evidence(
         geo = np.mean(per_view, axis=0).astype(np.float32) if depth else np.zeros(0, np.float32)
         evidence.append(
             QueryEvidence(
-                query, embedding, ids, scores, geo, probability,
-                embed_seconds, search_seconds, gate_seconds, prepare_seconds, pair_seconds,
+                query, stage, geo, fired if catalog.gate is not None else None, probability,
+                entry.embed_seconds, search_seconds, gate_seconds, prepare_seconds, pair_seconds,
             )
         )  # fmt: skip
         if progress and (n % 50 == 0 or n == len(queries)):
@@ -112,30 +147,16 @@ def collect_evidence(
 
 
 def ranking(
-    ev: QueryEvidence, item_of_reference: np.ndarray, pool: int = 0, weight: float = 0.0
+    ev: QueryEvidence, item_of_reference: np.ndarray, pool: int = 0, fusion: Fusion | None = None
 ) -> list[str]:
-    """Items in the order the engine answers: best fused score over references, ties in 2D order.
+    """Items in the order the engine answers when the 2D top ``pool`` references are re-ranked.
 
-    ``pool`` = how many top-2D references carry their geometric score (0 = 2D only);
-    ``weight`` = w of the fusion (1 = geometric score only inside the pool).
+    ``pool`` = 0 is the 2D order; ``fusion`` defaults to the geometric order within the pool.
     """
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
-    pool = min(pool, len(ev.geo))
-    geo = np.zeros(len(ev.ref_ids), np.float64)
-    geo[:pool] = ev.geo[:pool]
-    w = weight if pool else 0.0
-    fused = (1 - w) * ev.ref_scores.astype(np.float64) + w * geo
-    best: dict[str, float] = {}
-    order_2d: list[str] = []
-    for score, ref in zip(fused.tolist(), ev.ref_ids.tolist(), strict=True):
-        item = item_of_reference[ref]
-        if item not in best:
-            order_2d.append(item)
-            best[item] = score
-        elif score > best[item]:
-            best[item] = score
-    return sorted(order_2d, key=lambda item: -best[item])  # sorted is stable: 2D order on ties
+    fused = rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion or GEOMETRIC_ORDER)
+    return [item.item_id for item in fused]
 
 
 def pool_items(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int) -> set[str]:
@@ -175,11 +196,15 @@ class Ablation:
     rows: list[AblationRow]
     queries: int
     gallery: str
-    fusion_weight: float
+    fusion: Fusion
     bundle_pool: int
     label_rule: str
     rankings: dict[str, list[list[str]]]  # row name -> per-query item rankings (for reports)
     fired: list[bool]  # the gate's decision per query (all False without a gate)
+
+    @property
+    def always_name(self) -> str:
+        return f"always re-rank top {self.bundle_pool}, {self.fusion.describe()}"
 
 
 def _label(before: list[str], after: list[str], truth: str, rule: str) -> int:
@@ -189,15 +214,19 @@ def _label(before: list[str], after: list[str], truth: str, rule: str) -> int:
 def ablation_table(
     evidence: Sequence[QueryEvidence],
     item_of_reference: np.ndarray,
-    fusion_weight: float,
+    fusion: Fusion,
     bundle_pool: int,
-    threshold: float | None,
     pool_sizes: Sequence[int] = POOL_SIZES,
     label_rule: str = "mrr",
     gallery: str = "global",
     fusion_weights: Sequence[float] = (),
+    other_fusions: Mapping[str, Fusion] = {},  # noqa: B006 (read only)
 ) -> Ablation:
-    """All rows from the evidence; gate precision/recall are against its own labels (``label_rule``)."""
+    """All rows from the evidence; gate precision/recall are against its own labels (``label_rule``).
+
+    Per K: the geometric order and the bundle's fusion; at the bundle's K also linear fusions
+    with each of ``fusion_weights``, reciprocal-rank fusion and ``other_fusions`` (name -> fusion).
+    """
     if not evidence:
         raise ValueError("no queries to tabulate")
     truths = [e.truth for e in evidence]
@@ -210,6 +239,8 @@ def ablation_table(
 
     def add(name: str, ranked: list[list[str]], pool: int | None, fired: np.ndarray, seconds: np.ndarray,
             precision: float | None = None, recall: float | None = None) -> None:  # fmt: skip
+        if name in rankings:
+            return
         rankings[name] = ranked
         ceiling = None
         if pool is not None:
@@ -222,6 +253,14 @@ def ablation_table(
             )
         )  # fmt: skip
 
+    def cost(k: int) -> np.ndarray:
+        return base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+
+    def always(k: int, f: Fusion, name: str | None = None) -> list[list[str]]:
+        ranked = [ranking(e, item_of_reference, k, f) for e in evidence]
+        add(name or f"always re-rank top {k}, {f.describe()}", ranked, k, every, cost(k))
+        return ranked
+
     none, every = np.zeros(len(evidence), bool), np.ones(len(evidence), bool)
     two_d = [ranking(e, item_of_reference) for e in evidence]
     add("2D only", two_d, None, none, base)
@@ -230,43 +269,33 @@ def ablation_table(
     geo_depth = min(len(e.geo) for e in evidence)
     geo_pool = max(len(e.ref_ids) for e in evidence) if all_geo else geo_depth
     name = "geometric only, whole gallery" if all_geo else f"geometric only, 2D top {geo_pool}"
-    add(name, [ranking(e, item_of_reference, geo_pool, 1.0) for e in evidence], geo_pool, every,
-        base + prep + pair * np.array([min(geo_pool, len(e.ref_ids)) for e in evidence]))  # fmt: skip
+    add(name, [ranking(e, item_of_reference, geo_pool) for e in evidence], geo_pool, every, cost(geo_pool))
 
     sizes = [k for k in pool_sizes if k <= geo_depth or all_geo]
-    for k in sizes:
-        cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
-        ranked = [ranking(e, item_of_reference, k, 1.0) for e in evidence]
-        add(f"always re-rank top {k}, geometric order", ranked, k, every, cost)
-    for k in sizes:
-        cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
-        add(f"always re-rank top {k}, fused w={fusion_weight:g}",
-            [ranking(e, item_of_reference, k, fusion_weight) for e in evidence], k, every, cost)  # fmt: skip
-
+    for f in (GEOMETRIC_ORDER, fusion):
+        for k in sizes:
+            always(k, f)
     k = bundle_pool
     for w in fusion_weights:
-        if w != fusion_weight:
-            cost = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
-            ranked = [ranking(e, item_of_reference, k, w) for e in evidence]
-            add(f"always re-rank top {k}, fused w={w:g}", ranked, k, every, cost)
-    always = [ranking(e, item_of_reference, k, fusion_weight) for e in evidence]
+        always(k, Fusion("linear", weight=w))
+    always(k, Fusion("rrf"))
+    for label, f in other_fusions.items():
+        always(k, f, f"always re-rank top {k}, {label}")
+    after = always(k, fusion)
     labels = np.array(
-        [_label(b, a, t, label_rule) for b, a, t in zip(two_d, always, truths, strict=True)], bool
+        [_label(b, a, t, label_rule) for b, a, t in zip(two_d, after, truths, strict=True)], bool
     )
-    oracle = [a if lab else b for a, b, lab in zip(always, two_d, labels, strict=True)]
-    cost_k = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+    oracle = [a if lab else b for a, b, lab in zip(after, two_d, labels, strict=True)]
     fired = none
-    if threshold is not None and all(e.gate_probability is not None for e in evidence):
-        fired = np.array([e.gate_probability >= threshold for e in evidence])
-        gated = [a if f else b for a, b, f in zip(always, two_d, fired, strict=True)]
+    if all(e.gate_fired is not None for e in evidence):
+        fired = np.array([e.gate_fired for e in evidence])
+        gated = [a if f else b for a, b, f in zip(after, two_d, fired, strict=True)]
         precision, recall = precision_recall(fired, labels)
-        add(f"gated, top {k} fused", gated, k, fired, base + gate_cost + np.where(fired, cost_k - base, 0.0),
-            precision, recall)  # fmt: skip
-    add(f"oracle gate ({label_rule} labels), top {k} fused", oracle, k, labels,
-        base + np.where(labels, cost_k - base, 0.0))  # fmt: skip
-    return Ablation(
-        rows, len(evidence), gallery, fusion_weight, bundle_pool, label_rule, rankings, fired.tolist()
-    )
+        add(f"gated, top {k} {fusion.describe()}", gated, k, fired,
+            base + gate_cost + np.where(fired, cost(k) - base, 0.0), precision, recall)  # fmt: skip
+    add(f"oracle gate ({label_rule} labels), top {k} {fusion.describe()}", oracle, k, labels,
+        base + np.where(labels, cost(k) - base, 0.0))  # fmt: skip
+    return Ablation(rows, len(evidence), gallery, fusion, bundle_pool, label_rule, rankings, fired.tolist())
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -280,7 +309,7 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
         lines += [f"### {title}", ""]
     lines += [
         f"{ablation.queries} queries, {ablation.gallery} gallery, bundle K={ablation.bundle_pool}, "
-        f"fusion w={ablation.fusion_weight:g}, gate labels: {ablation.label_rule}; seconds are "
+        f"fusion {ablation.fusion.describe()}, gate labels: {ablation.label_rule}; seconds are "
         "per query on this machine, estimated from the measured per-stage costs.",
         "",
         "| configuration | K | R@1 | R@2 | R@3 | MRR | ceiling R@K | fire rate | gate P | gate R | s/query |",

@@ -17,6 +17,7 @@ from roboeye.backends import GeometricScorer, GlobalEmbedder
 from roboeye.bundle import Manifest, publish, staged_version, write_manifest
 from roboeye.catalog import INDEX_FILE, build_flat_index, write_reference_files
 from roboeye.images import ImageLimits, decode_image
+from roboeye.ranking import Fusion
 
 CATALOG_IMAGE_LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000, max_side=16384)
 
@@ -105,6 +106,7 @@ def build_bundle(
     )
     features = [scorer.precompute_reference(image) for image in images]
     progress(f"precomputed {scorer.backend_id} reference features ({time.perf_counter() - start:.1f} s)")
+    fusion = Fusion("linear", weight=fusion_weight)
 
     with staged_version(out_root) as (staging, version):
         embedder.save(staging)
@@ -125,7 +127,7 @@ def build_bundle(
                 "reference_count": len(item_ids),
                 "item_count": len(set(item_ids)),
                 "index": {"type": "IndexIDMap2(IndexFlatIP)", "params": {}},
-                "rerank": {"pool_size": pool_size, "fusion_weight": fusion_weight},
+                "rerank": {"pool_size": pool_size, "fusion": fusion.as_dict()},
                 "gate": None,
                 "source": str(catalog_csv),
             },

@@ -1,13 +1,18 @@
-"""``roboeye gate train``: choose K and w, label the training queries, train the gate, publish.
+"""``roboeye gate train``: calibrate stage one and re-ranking, train the gate, publish.
 
-One pass of evidence per training query (2D ranking and the geometric score of
-the 2D top max(K) references, as the ablation collects it) serves three uses:
-1. the re-ranking settings, pool size K and fusion weight w, are chosen by the
-   ALWAYS policy's Recall@1 over a small grid (ties: higher MRR, then smaller K);
-2. each query is labelled by the M3AT MRR rule (or the published top-3 rule)
-   with those settings;
-3. the gate is trained on the labels, and its threshold chosen on a held-out part.
-The new version's manifest carries the chosen K and w and the whole grid.
+On calibration queries (photos whose 2D errors look like production's, see
+``indexer/calibration.py``), one pass of evidence per query (2D ranking and the
+geometric score of the 2D top max(K) references, as the ablation collects it):
+1. stage one's part weights (colour) are chosen by 2D Recall@1;
+2. the pool size K and the fusion by the ALWAYS policy's Recall@1 (ties: higher
+   MRR, then smaller K);
+3. each query is labelled by the M3AT MRR rule (or the published top-3 rule) with
+   those settings, and the gate trained on the labels, its threshold chosen on
+   held-out (or cross-fitted) queries within the fire budget.
+When the evidence cannot teach a gate (2D already near perfect, or too few queries
+whose answer re-ranking changes), the stated fallback is published instead: the
+label-free margin rule, firing on the ``fallback_fire_rate`` least certain queries.
+The new version's manifest carries every choice and the figures it was made by.
 """
 
 from __future__ import annotations
@@ -15,46 +20,36 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
+import faiss
 import numpy as np
 
-from indexer.ablation import QueryEvidence, collect_evidence, ranking
+from indexer.ablation import QueryEvidence, collect_evidence, embed_queries, ranking
+from indexer.calibration import (
+    RerankChoice,
+    cannot_teach,
+    choose_part_weights,
+    choose_rerank_settings,
+)
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
 from roboeye.bundle import Manifest, publish, publish_root_of, staged_version, write_manifest
-from roboeye.gate import GATE_FILE, LABEL_RULES, GateTrainingConfig, TrainedGate, gate_input, train_gate
-from roboeye.identify import IdentifyCatalog, rank_items
+from roboeye.catalog import INDEX_FILE
+from roboeye.gate import (
+    GATE_FILE,
+    LABEL_RULES,
+    GateTrainingConfig,
+    MarginRule,
+    TrainedGate,
+    gate_input,
+    margin_2d,
+    train_gate,
+)
+from roboeye.identify import IdentifyCatalog
+from roboeye.ranking import Fusion
 from roboeye.rerank import RerankCatalog
-
-
-@dataclass(frozen=True)
-class RerankChoice:
-    pool_size: int
-    fusion_weight: float
-    recall_at_1: float
-    mrr: float
-
-
-def choose_rerank_settings(
-    evidence: Sequence[QueryEvidence],
-    item_of_reference: np.ndarray,
-    pool_sizes: Sequence[int],
-    fusion_weights: Sequence[float],
-) -> tuple[RerankChoice, list[RerankChoice]]:
-    """The (K, w) whose ALWAYS ranking has the best Recall@1, then MRR, then the smallest K; and the grid."""
-    if not evidence or not pool_sizes or not fusion_weights:
-        raise ValueError("need queries, pool sizes and fusion weights to choose the re-ranking settings")
-    truths = [e.truth for e in evidence]
-    grid = []
-    for k in sorted(set(pool_sizes)):
-        for w in sorted(set(fusion_weights)):
-            ranked = [ranking(e, item_of_reference, k, w) for e in evidence]
-            recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
-            grid.append(RerankChoice(k, w, recall, mrr))
-    best = max(grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), -c.pool_size))
-    return best, grid
 
 
 def label_evidence(
@@ -75,14 +70,22 @@ def label_evidence(
     features, labels, hit_2d, hit_reranked = [], [], [], []
     for ev in evidence:
         before = ranking(ev, item_of_reference)
-        after = ranking(ev, item_of_reference, choice.pool_size, choice.fusion_weight)
-        item_scores = [score for _, _, score in rank_items(ev.ref_scores, ev.ref_ids, item_of_reference)]
-        features.append(gate_input(input_kind, ev.embedding, item_scores))
+        after = ranking(ev, item_of_reference, choice.pool_size, choice.fusion)
+        features.append(gate_input(input_kind, ev.stage.embedding, ev.stage.scores_2d))
         labels.append(LABEL_RULES[rule](before, after, ev.truth))
         hit_2d.append(before[:1] == [ev.truth])
         hit_reranked.append(after[:1] == [ev.truth])
     hits = (np.array(hit_2d, np.int64), np.array(hit_reranked, np.int64))
     return np.stack(features), np.array(labels, np.int64), hits
+
+
+def margin_rule(evidence: Sequence[QueryEvidence], fire_rate: float, reason: str) -> MarginRule:
+    """Fire on the ``fire_rate`` share of the queries whose 2D top item leads by the least."""
+    margins = np.array([margin_2d(ev.stage.scores_2d) for ev in evidence])
+    max_margin = float(np.quantile(margins, fire_rate)) if fire_rate > 0 else -1.0
+    fired = margins <= max_margin
+    stats = {"reason": reason, "fire_rate": float(fired.mean()), "queries": len(evidence)}
+    return MarginRule(max_margin, stats)
 
 
 def unseen_queries(bundle: Manifest, queries: Sequence[LabelledQuery]) -> list[LabelledQuery]:
@@ -91,8 +94,8 @@ def unseen_queries(bundle: Manifest, queries: Sequence[LabelledQuery]) -> list[L
     unseen = [q for q in queries if q.query_id not in fitted]
     if not unseen:
         raise ValueError(
-            f"all {len(queries)} training queries were used to fit the embedder; "
-            "train the gate on others (index build --max-train-queries keeps some back)"
+            f"all {len(queries)} queries were used to fit the embedder; calibrate on others, "
+            "ideally photos from another capture session (roboeye protocol writes queries_calib.csv)"
         )
     return unseen
 
@@ -106,29 +109,47 @@ def _link_or_copy(source: Path, target: Path) -> None:
 
 
 def publish_with_gate(
-    bundle: Manifest, gate: TrainedGate, training: dict, rerank: RerankChoice | None = None
+    bundle: Manifest,
+    gate: TrainedGate | MarginRule,
+    training: dict,
+    rerank: RerankChoice | None = None,
+    catalog: IdentifyCatalog | None = None,
 ) -> Manifest:
-    """A new version = the old bundle's files plus ``gate.pt`` (and the chosen K and w); the old stays."""
+    """A new version = the old bundle's files plus the gate (and the chosen K and fusion, and, given
+    ``catalog``, its embedder settings and index); the old version stays as it was."""
     root = publish_root_of(bundle.directory)
     content = {
         k: v for k, v in bundle.data.items() if k not in ("format_version", "version", "created_at", "files")
     }
     if rerank is not None:
-        content["rerank"] = {"pool_size": rerank.pool_size, "fusion_weight": rerank.fusion_weight}
-    content["gate"] = {
-        "threshold": gate.threshold,
-        "stats": gate.stats,
-        "training": training,
-        "parent": bundle.version,
-    }
+        content["rerank"] = {"pool_size": rerank.pool_size, "fusion": rerank.fusion.as_dict()}
+    content["gate"] = {"stats": gate.stats, "training": training, "parent": bundle.version}
+    if isinstance(gate, TrainedGate):
+        content["gate"]["threshold"] = gate.threshold
+    else:
+        content["gate"]["margin_rule"] = {"max_margin": gate.max_margin, "stats": gate.stats}
+    replaced = {GATE_FILE}
+    if catalog is not None:
+        content["embedder"] = {**content["embedder"], "config": catalog.embedder.config()}
+        replaced.add(INDEX_FILE)
     with staged_version(root) as (staging, version):
         for name in bundle.data["files"]:
-            if name != GATE_FILE:
+            if name not in replaced:
                 _link_or_copy(bundle.directory / name, staging / name)
-        (staging / GATE_FILE).write_bytes(gate.to_bytes())
+        if isinstance(gate, TrainedGate):
+            (staging / GATE_FILE).write_bytes(gate.to_bytes())
+        if catalog is not None:
+            faiss.write_index(catalog.index.index, str(staging / INDEX_FILE))
         data = write_manifest(staging, version, content)
     publish(root, version)
     return Manifest(root / version, data)
+
+
+def _recall_and_mrr(evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, k: int, fusion: Fusion
+                    ) -> tuple[float, float]:  # fmt: skip
+    ranked = [ranking(e, item_of_reference, k, fusion) for e in evidence]
+    truths = [e.truth for e in evidence]
+    return recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
 
 
 def train_and_publish(
@@ -139,7 +160,8 @@ def train_and_publish(
     galleries: Galleries | None = None,
     max_queries: int | None = None,
 ) -> Manifest:
-    """Train on the queries the embedder was not fitted on (a ``config.seed`` sample of ``max_queries``)."""
+    """Calibrate on the queries the embedder was not fitted on (a ``config.seed`` sample of
+    ``max_queries``), train the gate, publish."""
     catalog = IdentifyCatalog.load(bundle_path)
     bundle = catalog.manifest
     rerank = RerankCatalog.load(bundle.directory)
@@ -147,33 +169,64 @@ def train_and_publish(
     if len(unseen) < len(queries):
         progress(f"left out {len(queries) - len(unseen)} queries the embedder was fitted on")
     queries = seeded_sample(unseen, max_queries, config.seed)
+    embedded = embed_queries(catalog, queries, progress)
+    parts, part_grid, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
+    if parts is not None:
+        table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in part_grid)
+        progress(f"stage one: {parts.weights} (2D Recall@1 per candidate: {table})")
     evidence = collect_evidence(
-        catalog, rerank, queries, max(config.pool_sizes), galleries, geo_all_max=0, progress=progress
+        catalog, rerank, embedded, max(config.pool_sizes), galleries, geo_all_max=0, progress=progress
     )
     item_of_reference = catalog.index.item_of_reference
     choice, grid = choose_rerank_settings(
-        evidence, item_of_reference, config.pool_sizes, config.fusion_weights
+        evidence, item_of_reference, config.pool_sizes, config.fusion_weights, seed=config.seed
     )
+    reason = cannot_teach(
+        evidence, item_of_reference, choice, config.max_teachable_recall, config.min_changed_queries
+    )
+    if reason.startswith("2D Recall@1"):
+        fallback = Fusion("linear", weight=config.fallback_fusion_weight)
+        choice = RerankChoice(
+            config.fallback_pool_size, fallback,
+            *_recall_and_mrr(evidence, item_of_reference, config.fallback_pool_size, fallback),
+        )  # fmt: skip
     progress(
-        f"re-ranking settings: K={choice.pool_size}, w={choice.fusion_weight:g} "
-        f"(ALWAYS Recall@1 {choice.recall_at_1:.3f} on the training queries; "
-        f"the grid ranged {min(c.recall_at_1 for c in grid):.3f}-{choice.recall_at_1:.3f})"
+        f"re-ranking settings: K={choice.pool_size}, {choice.fusion.describe()} "
+        f"(ALWAYS Recall@1 {choice.recall_at_1:.3f} on {len(evidence)} calibration queries; "
+        f"the grid ranged {min(c.recall_at_1 for c in grid):.3f}-{max(c.recall_at_1 for c in grid):.3f})"
+        + (" [fallback]" if reason.startswith("2D Recall@1") else "")
     )
-    features, labels, hits = label_evidence(
-        evidence, item_of_reference, choice, config.label_rule, config.input_kind
-    )
-    progress(
-        f"labelled {len(labels)} queries ({config.label_rule} rule): "
-        f"{int(labels.sum())} gain from re-ranking; "
-        f"Recall@1 2D {hits[0].mean():.3f}, re-ranked {hits[1].mean():.3f}"
-    )
-    gate = train_gate(features, labels, config, hits)
-    progress(
-        f"trained the gate: {gate.stats['epochs_run']} epochs (best {gate.stats['best_epoch']}), "
-        f"loss {gate.stats['loss_first']:.3f} -> {gate.stats['loss_last']:.3f}; threshold "
-        f"{gate.threshold:.3f} {gate.stats['threshold_selection']}"
-    )
-    training = {"queries": len(labels), "config": asdict(config), "rerank_grid": [asdict(c) for c in grid]}
-    manifest = publish_with_gate(bundle, gate, training, choice)
+    gate: TrainedGate | MarginRule
+    if not reason:
+        features, labels, hits = label_evidence(
+            evidence, item_of_reference, choice, config.label_rule, config.input_kind
+        )
+        progress(
+            f"labelled {len(labels)} queries ({config.label_rule} rule): "
+            f"{int(labels.sum())} gain from re-ranking; "
+            f"Recall@1 2D {hits[0].mean():.3f}, re-ranked {hits[1].mean():.3f}"
+        )
+        gate = train_gate(features, labels, config, hits)
+        selection = gate.stats["threshold_selection"]
+        progress(
+            f"trained the gate: {gate.stats['epochs_run']} epochs (best {gate.stats['best_epoch']}), "
+            f"loss {gate.stats['loss_first']:.3f} -> {gate.stats['loss_last']:.3f}; threshold "
+            f"{gate.threshold:.3f} {selection}"
+        )
+        if selection["fire_rate"] == 0.0 and hits[1].mean() > hits[0].mean():
+            reason = "the trained gate found no threshold that pays, though re-ranking every query does"
+    if reason:
+        gate = margin_rule(evidence, config.fallback_fire_rate, reason)
+        progress(
+            f"no learned gate: {reason}. Fallback: re-rank when the 2D top item leads by at most "
+            f"{gate.max_margin:.4f} ({gate.stats['fire_rate']:.2f} of these queries)"
+        )
+    training = {
+        "queries": len(evidence),
+        "config": asdict(config),
+        "rerank_grid": [c.as_dict() for c in grid],
+        "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
+    }
+    manifest = publish_with_gate(bundle, gate, training, choice, catalog if parts is not None else None)
     progress(f"published {manifest.directory}")
     return manifest

@@ -1,28 +1,36 @@
 """``roboeye protocol``: write catalog and query CSVs for the development data sets in ../shared/datasets.
 
 The CSVs point at the images in place (absolute paths); nothing is copied.
-Protocols (see ../shared/datasets/README.md):
+Protocols (see ../shared/datasets/README.md). Each writes three query sets:
+``train`` (what the embedder may learn from), ``calib`` (what gate training learns
+K, the fusion, the gate and stage-one weights from: photos whose 2D errors look like
+production's, so never the embedder's own capture session) and ``val`` (reported).
 
-- grocery: catalog = the 81 iconic images; train = query_train; val = query_val.
+- grocery: catalog = the 81 iconic images; train = query_train; query_val (another
+  capture session) is split per item, seeded, into calib and val halves.
 - grocery_packages: the same restricted to the 31 packaged SKUs (catalog and queries).
 - coil100: catalog = poses 0/90/180/270; val = the other multiples of 15 degrees;
-  train = poses 5, 50, 95, ... (every 45 degrees from 5).
-- eth80: catalog = views 000-000, 090-000, 090-090, 090-180, 090-270; the other 36
-  views alternate between train and val.
+  train = poses 5, 50, 95, ... (every 45 degrees from 5); calib = poses 10, 25, 40, ...
+  (15k + 10), which neither the embedder nor the report sees.
+- eth80: catalog = views 000-000, 090-000, 090-090, 090-180, 090-270; of the other 36
+  views, even ones are train and odd ones alternate between calib and val.
 - coil100_mv: the coil100 catalog; each query is three views 30 degrees apart
   (p, p+30, p+60), none of them a catalog pose: val starts at 15 and 45 (+ multiples
-  of 90), train starts at 5 + multiples of 45.
+  of 90), train starts at 5 + multiples of 45, calib at 10 + multiples of 45.
 """
 
 from __future__ import annotations
 
 import csv
+import random
 from collections.abc import Callable
 from pathlib import Path
 
 from indexer.csv_files import write_csv
 
 ETH80_CATALOG_VIEWS = {"000-000", "090-000", "090-090", "090-180", "090-270"}
+QUERY_SPLITS = ("train", "calib", "val")
+CALIBRATION_SEED = 0
 Split = Callable[[dict[str, str], int], str | None]  # (manifest row, index among the object's rows) -> split
 
 
@@ -44,6 +52,8 @@ def _coil_split(row: dict[str, str], _: int) -> str | None:
         return "catalog"
     if pose % 15 == 0:
         return "val"
+    if pose % 15 == 10:
+        return "calib"
     return "train" if pose % 45 == 5 else None
 
 
@@ -51,7 +61,22 @@ def _eth80_split(row: dict[str, str], index: int) -> str | None:
     view = row["view_or_role"].split(":")[1]
     if view in ETH80_CATALOG_VIEWS:
         return "catalog"
-    return "train" if index % 2 == 0 else "val"
+    return ("train", "calib", "train", "val")[index % 4]
+
+
+def split_per_item(rows: list[list[str]], seed: int) -> tuple[list[list[str]], list[list[str]]]:
+    """(query_id, item_id, image) rows -> (calib, val): per item, a seeded half of its rows to calib.
+
+    An item with one row keeps it in val, so every reported item can be answered.
+    """
+    by_item: dict[str, list[list[str]]] = {}
+    for row in rows:
+        by_item.setdefault(row[1], []).append(row)
+    calib_ids = set()
+    for item, group in by_item.items():
+        chosen = random.Random(f"{seed}:{item}").sample(range(len(group)), len(group) // 2)
+        calib_ids.update(group[i][0] for i in chosen)
+    return [r for r in rows if r[0] in calib_ids], [r for r in rows if r[0] not in calib_ids]
 
 
 def _coil_multiview(folder: Path, out: Path) -> dict[str, int]:
@@ -61,13 +86,15 @@ def _coil_multiview(folder: Path, out: Path) -> dict[str, int]:
         poses.setdefault(row["object_id"], {})[int(row["view_or_role"].split(":")[1])] = str(
             folder / row["path"]
         )
-    catalog, queries = [], {"train": [], "val": []}
-    counts = {"train": 0, "val": 0}
+    catalog: list[list[str]] = []
+    queries: dict[str, list[list[str]]] = {part: [] for part in QUERY_SPLITS}
+    counts = dict.fromkeys(QUERY_SPLITS, 0)
     for obj, by_pose in poses.items():
         catalog += [[obj, by_pose[p]] for p in sorted(by_pose) if p % 90 == 0]
         starts = {
             "val": [s for s in range(0, 360, 15) if s % 90 in (15, 45)],
             "train": list(range(5, 360, 45)),
+            "calib": list(range(10, 360, 45)),
         }
         for part, part_starts in starts.items():
             for start in part_starts:
@@ -85,7 +112,7 @@ def _coil_multiview(folder: Path, out: Path) -> dict[str, int]:
 
 
 def write_protocol(name: str, datasets: Path, out: Path) -> dict[str, int]:
-    """Write ``catalog.csv``, ``queries_train.csv`` and ``queries_val.csv``; returns the row counts."""
+    """Write ``catalog.csv`` and ``queries_{train,calib,val}.csv``; returns the row counts."""
     if name == "coil100_mv":
         return _coil_multiview((datasets / "coil100").resolve(), out)
     folders = {
@@ -106,7 +133,8 @@ def write_protocol(name: str, datasets: Path, out: Path) -> dict[str, int]:
         with open(folder / "objects.csv", newline="") as handle:
             keep = {r["object_id"] for r in csv.DictReader(handle) if r["group"] == "Packages"}
 
-    catalog, queries = [], {"train": [], "val": []}
+    catalog: list[list[str]] = []
+    queries: dict[str, list[list[str]]] = {part: [] for part in QUERY_SPLITS}
     seen: dict[str, int] = {}
     for row in rows:
         obj = row["object_id"]
@@ -119,8 +147,10 @@ def write_protocol(name: str, datasets: Path, out: Path) -> dict[str, int]:
             catalog.append([obj, image])
         elif part in queries:
             queries[part].append([f"{part}-{len(queries[part]):05d}", obj, image])
+    if folders[name] == "grocery_store":
+        queries["calib"], queries["val"] = split_per_item(queries["val"], CALIBRATION_SEED)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
     for part, part_rows in queries.items():
         write_csv(out / f"queries_{part}.csv", ["query_id", "item_id", "image"], part_rows)
-    return {"catalog": len(catalog), "train": len(queries["train"]), "val": len(queries["val"])}
+    return {"catalog": len(catalog), **{part: len(rows) for part, rows in queries.items()}}

@@ -135,15 +135,11 @@ def write_report(
     k = ablation.bundle_pool
     before_name = "2D only"
     gated = [r.name for r in ablation.rows if r.name.startswith("gated")]
-    after_name = (
-        gated[0]
-        if gated
-        else next(r.name for r in ablation.rows if r.name.startswith(f"always re-rank top {k}, fused"))
-    )
+    after_name = gated[0] if gated else ablation.always_name
     plotted = [before_name, *(r.name for r in ablation.rows if r.name.startswith("geometric only"))]
     plotted += [
         f"always re-rank top {k}, geometric order",
-        f"always re-rank top {k}, fused w={ablation.fusion_weight:g}",
+        ablation.always_name,
     ]
     plotted += gated + [r.name for r in ablation.rows if r.name.startswith("oracle")]
     plotted = [n for n in dict.fromkeys(plotted) if n in ablation.rankings]
@@ -195,11 +191,9 @@ def write_report(
             )
         fired = ablation.fired[i] if ablation.fired else False
         verdict = "correct" if top_item == ev.truth else "wrong"
-        gate = (
-            "-"
-            if ev.gate_probability is None
-            else f"{ev.gate_probability:.3f} ({'fired' if fired else 'held'})"
-        )
+        gate = "-" if ev.gate_fired is None else ("fired" if fired else "held")
+        if ev.gate_probability is not None:
+            gate = f"{ev.gate_probability:.3f} ({gate})"
         sections.append(
             f"<section><h3>{html.escape(ev.query.query_id)}: true item {html.escape(ev.truth)}, "
             f"answer {html.escape(top_item)} ({verdict}); gate {gate}</h3>"
@@ -221,7 +215,7 @@ def write_report(
         "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}td:first-child{text-align:left}"
         "img{max-width:100%}section{margin-bottom:2em}</style></head><body>"
         f"<h1>RoboEye evaluation</h1><p>{html.escape(title)}: {ablation.queries} queries, "
-        f"{html.escape(ablation.gallery)} gallery, bundle K={k}, fusion w={ablation.fusion_weight:g}, "
+        f"{html.escape(ablation.gallery)} gallery, bundle K={k}, fusion {ablation.fusion.describe()}, "
         f"gate labels {ablation.label_rule}.</p>"
         f"<h2>Summary</h2><table><tr>{header}</tr>{body}</table>"
         '<h2>Recall@k</h2><img src="recall_at_k.png" alt="Recall at k per configuration">'

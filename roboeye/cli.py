@@ -129,13 +129,11 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     evidence = collect_evidence(
         catalog, rerank, queries, max(pool_sizes + [catalog.pool_size]), galleries, progress=log
     )
-    threshold = catalog.gate.threshold if catalog.gate else None
     ablation = ablation_table(
         evidence,
         catalog.index.item_of_reference,
-        catalog.fusion_weight,
+        catalog.fusion,
         catalog.pool_size,
-        threshold,
         pool_sizes,
         args.label_rule,
         gallery,

@@ -99,7 +99,8 @@ def choose_threshold(
     }
 
 
-GATE_INPUTS = ("embedding", "embedding+margin")
+GATE_INPUTS = ("embedding", "embedding+margin", "embedding+profile")
+PROFILE_DEPTH = 8  # items of the 2D score profile the "embedding+profile" gate sees
 
 
 def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]) -> np.ndarray:
@@ -108,17 +109,46 @@ def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]
     "embedding" is the paper's input, the fused query embedding (D,).
     "embedding+margin" appends stage-one evidence, the top item's 2D score and
     its lead over the second, scaled x10 to the embedding's range: (D + 2,).
+    "embedding+profile" appends the top item's 2D score and its lead over each of
+    the next PROFILE_DEPTH - 1 items, x10: (D + PROFILE_DEPTH,). A flat profile
+    (look-alikes close behind) is where geometry can change the answer.
     """
     if kind == "embedding":
         return np.asarray(embedding, np.float32)
-    if kind != "embedding+margin":
+    if kind not in GATE_INPUTS:
         raise ValueError(f"unknown gate input {kind!r}; known: {GATE_INPUTS}")
-    top = [*item_scores_2d[:2], 0.0, 0.0]
-    return np.concatenate([embedding, [10 * top[0], 10 * (top[0] - top[1])]]).astype(np.float32)
+    depth = 2 if kind == "embedding+margin" else PROFILE_DEPTH
+    top = np.zeros(depth)  # a gallery of fewer items: the missing ones score 0 (nothing to confuse)
+    scores = np.asarray(item_scores_2d[:depth], np.float64)
+    top[: len(scores)] = scores
+    profile = np.concatenate([top[:1], top[0] - top[1:]])
+    return np.concatenate([embedding, 10 * profile]).astype(np.float32)
 
 
 def gate_input_dim(kind: str, embedding_dim: int) -> int:
-    return embedding_dim + (2 if kind == "embedding+margin" else 0)
+    return embedding_dim + {"embedding": 0, "embedding+margin": 2, "embedding+profile": PROFILE_DEPTH}[kind]
+
+
+def margin_2d(item_scores_2d: Sequence[float]) -> float:
+    """The top item's 2D lead over the second (1 when there is no second)."""
+    return float(item_scores_2d[0] - item_scores_2d[1]) if len(item_scores_2d) > 1 else 1.0
+
+
+@dataclass
+class MarginRule:
+    """The label-free gate: re-rank when stage one's top item leads the second by at most ``max_margin``.
+
+    What gate training publishes when its evidence cannot teach a learned gate: a
+    small lead is where look-alikes sit and re-ranking can change the answer.
+    """
+
+    max_margin: float
+    stats: dict[str, Any]
+
+    def fires(self, item_scores_2d: Sequence[float]) -> tuple[bool, float]:
+        """(fire, margin): the margin stands where a learned gate gives its probability."""
+        margin = margin_2d(item_scores_2d)
+        return margin <= self.max_margin, margin
 
 
 @dataclass
@@ -128,16 +158,25 @@ class GateTrainingConfig:
     epochs: int = 60  # upper bound; early stopping on the held-out queries ends it sooner
     patience: int = 8  # epochs without a better held-out loss before stopping
     holdout_share: float = 0.25  # training queries held out for early stopping and the threshold
-    min_holdout: int = 20  # fewer held-out queries than this: no hold-out, threshold chosen in-sample
+    min_holdout: int = 20  # fewer held-out queries than this: cross-fitted folds instead of one hold-out
+    folds: int = 4  # cross-fitting: each fold's probabilities come from a gate trained on the others
     max_fire_rate: float = 0.5  # the threshold keeps the fire rate at most this
     batch_size: int = 32
     learning_rate: float = 1e-3
     weight_decay: float = 0.05
     label_rule: str = "mrr"  # "mrr" (the paper) or "topk" (the published code)
-    input_kind: str = "embedding+margin"  # or "embedding", the paper's input alone (see gate_input)
+    input_kind: str = "embedding+profile"  # or "embedding", the paper's input alone (see gate_input)
     # the re-ranking settings gate training chooses first, by ALWAYS Recall@1 on the same queries
     pool_sizes: tuple[int, ...] = (4, 8, 16, 32)
     fusion_weights: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
+    # evidence that cannot teach a gate: 2D Recall@1 this high (photos like the embedder's own), or
+    # fewer queries than this whose top-1 correctness re-ranking changes
+    max_teachable_recall: float = 0.98
+    min_changed_queries: int = 20
+    # what is published then
+    fallback_fire_rate: float = 0.25  # the margin rule fires on this share of the calibration queries
+    fallback_pool_size: int = 8  # K and w when the evidence cannot choose them either
+    fallback_fusion_weight: float = 0.5
     seed: int = 0
 
 
@@ -147,6 +186,11 @@ class TrainedGate:
     threshold: float  # fire when P(re-rank) >= threshold
     stats: dict[str, Any]
     input_kind: str = "embedding"
+
+    def fires(self, features: np.ndarray) -> tuple[bool, float]:
+        """(fire, P(re-rank helps)) for one query's ``gate_input`` features."""
+        probability = self.probability(features)
+        return probability >= self.threshold, probability
 
     def probability(self, features: np.ndarray) -> float:
         """P(re-rank helps) for one query's ``gate_input`` features."""
@@ -207,6 +251,60 @@ def _split(count: int, config: GateTrainingConfig) -> tuple[np.ndarray, np.ndarr
     return np.sort(order[held:]), np.sort(order[:held])
 
 
+@dataclass
+class _Fit:
+    model: Gate
+    losses: list[float]
+    best_epoch: int  # 0-based; the last epoch without a held-out part
+    best_loss: float | None
+
+
+def _fit(
+    x: torch.Tensor, y: torch.Tensor, held_x: torch.Tensor, held_y: torch.Tensor,
+    config: GateTrainingConfig, epochs: int,
+) -> _Fit:  # fmt: skip
+    """AdamW for up to ``epochs``; with a held-out part, early stopping keeps its best epoch's weights."""
+    torch.manual_seed(config.seed)
+    model = Gate(x.shape[1], config.hidden)
+    loss_fn = nn.CrossEntropyLoss(weight=torch.tensor([1.0, config.positive_weight]))
+    optimiser = torch.optim.AdamW(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    generator = torch.Generator().manual_seed(config.seed)
+    losses: list[float] = []
+    best_state, best_loss, best_epoch = None, float("inf"), epochs - 1
+    for epoch in range(epochs):
+        model.train()
+        epoch_loss = 0.0
+        for batch in torch.randperm(len(x), generator=generator).split(config.batch_size):
+            optimiser.zero_grad()
+            loss = loss_fn(model(x[batch]), y[batch])
+            loss.backward()
+            optimiser.step()
+            epoch_loss += loss.item() * len(batch)
+        losses.append(epoch_loss / len(x))
+        if len(held_x):
+            model.eval()
+            with torch.inference_mode():
+                held_loss = float(loss_fn(model(held_x), held_y))
+            if held_loss < best_loss - 1e-4:
+                best_loss, best_epoch = held_loss, epoch
+                best_state = {k: v.clone() for k, v in model.state_dict().items()}
+            elif epoch - best_epoch >= config.patience:
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    else:
+        best_epoch = len(losses) - 1
+    model.eval()
+    return _Fit(model, losses, best_epoch, best_loss if len(held_x) else None)
+
+
+def _probabilities(model: Gate, x: torch.Tensor) -> np.ndarray:
+    with torch.inference_mode():
+        return torch.softmax(model(x), dim=-1)[:, 1].numpy()
+
+
 @_torch_threads(1)
 def train_gate(
     features: np.ndarray,
@@ -220,69 +318,59 @@ def train_gate(
     loss has not improved for ``patience`` epochs (the best epoch's weights are
     kept), and, given ``hits`` = (hit@1 without, hit@1 with re-ranking) per query,
     the threshold is the one maximising their Recall@1 within ``max_fire_rate``.
-    Without hits the threshold is 0.5.
+    When that share would be under ``min_holdout`` queries, the gate is cross-fitted
+    instead: each of ``folds`` folds gets probabilities from a gate trained (with early
+    stopping) on the others, the threshold is chosen on those out-of-fold
+    probabilities, and the published gate is trained on all queries for the folds'
+    median best epoch count. Without hits the threshold is 0.5.
     """
     if len(features) != len(labels) or len(features) == 0:
         raise ValueError(
             f"need matching non-empty features and labels, got {len(features)} and {len(labels)}"
         )
-    torch.manual_seed(config.seed)
     x_all = torch.from_numpy(np.ascontiguousarray(features, np.float32))
     y_all = torch.from_numpy(np.asarray(labels, np.int64))
     train_idx, held_idx = _split(len(x_all), config)
-    x, y = x_all[train_idx], y_all[train_idx]
-    model = Gate(x.shape[1], config.hidden)
-    loss_fn = nn.CrossEntropyLoss(weight=torch.tensor([1.0, config.positive_weight]))
-    optimiser = torch.optim.AdamW(
-        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
-    )
-    generator = torch.Generator().manual_seed(config.seed)
-    losses, held_losses = [], []
-    best_state, best_loss, best_epoch = None, float("inf"), 0
-    for epoch in range(config.epochs):
-        model.train()
-        epoch_loss = 0.0
-        for batch in torch.randperm(len(x), generator=generator).split(config.batch_size):
-            optimiser.zero_grad()
-            loss = loss_fn(model(x[batch]), y[batch])
-            loss.backward()
-            optimiser.step()
-            epoch_loss += loss.item() * len(batch)
-        losses.append(epoch_loss / len(x))
-        if len(held_idx):
-            model.eval()
-            with torch.inference_mode():
-                held_losses.append(float(loss_fn(model(x_all[held_idx]), y_all[held_idx])))
-            if held_losses[-1] < best_loss - 1e-4:
-                best_loss, best_epoch = held_losses[-1], epoch
-                best_state = {k: v.clone() for k, v in model.state_dict().items()}
-            elif epoch - best_epoch >= config.patience:
-                break
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    model.eval()
-    with torch.inference_mode():
-        probabilities = torch.softmax(model(x_all), dim=-1)[:, 1].numpy()
+    cross_fitted = not len(held_idx) and len(x_all) >= 2 * config.folds
+    if cross_fitted:
+        folds = np.array_split(np.random.default_rng(config.seed).permutation(len(x_all)), config.folds)
+        probabilities, best_epochs = np.zeros(len(x_all)), []
+        for held in folds:
+            rest = np.setdiff1d(np.arange(len(x_all)), held)
+            fold = _fit(x_all[rest], y_all[rest], x_all[held], y_all[held], config, config.epochs)
+            probabilities[held] = _probabilities(fold.model, x_all[held])
+            best_epochs.append(fold.best_epoch + 1)
+        epochs = int(np.median(best_epochs))
+        fit = _fit(x_all, y_all, x_all[:0], y_all[:0], config, epochs)
+        chosen, chosen_on = np.arange(len(x_all)), f"out-of-fold ({config.folds} folds, {epochs} epochs)"
+    else:
+        fit = _fit(
+            x_all[train_idx], y_all[train_idx], x_all[held_idx], y_all[held_idx], config, config.epochs
+        )
+        probabilities = _probabilities(fit.model, x_all)
+        chosen = held_idx if len(held_idx) else np.arange(len(x_all))
+        chosen_on = "held_out" if len(held_idx) else "training (too few queries to hold out)"
+    model, losses, best_epoch = fit.model, fit.losses, fit.best_epoch
     threshold, selection = 0.5, {}
     if hits is not None:
-        chosen = held_idx if len(held_idx) else np.arange(len(x_all))
         threshold, selection = choose_threshold(
             probabilities[chosen], hits[0][chosen], hits[1][chosen], config.max_fire_rate
         )
-        selection["on"] = "held_out" if len(held_idx) else "training (too few queries to hold out)"
-    fire = probabilities[train_idx] >= threshold
+        selection["on"] = chosen_on
+    fire = _probabilities(model, x_all[train_idx]) >= threshold
     positives = np.asarray(labels, bool)[train_idx]
     stats = {
         "queries": int(len(labels)),
         "held_out": int(len(held_idx)),
+        "cross_fitted_folds": config.folds if cross_fitted else 0,
         "positives": int(np.asarray(labels, bool).sum()),
         "label_rule": config.label_rule,
         "input_kind": config.input_kind,
         "epochs_run": len(losses),
-        "best_epoch": best_epoch + 1 if len(held_idx) else len(losses),
+        "best_epoch": best_epoch + 1,
         "loss_first": losses[0],
         "loss_last": losses[-1],
-        "held_out_loss_best": best_loss if len(held_idx) else None,
+        "held_out_loss_best": fit.best_loss,
         "train_fire_rate": float(fire.mean()),
         "train_precision": float((fire & positives).sum() / max(fire.sum(), 1)),
         "train_recall": float((fire & positives).sum() / max(positives.sum(), 1)),

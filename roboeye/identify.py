@@ -1,7 +1,9 @@
 """Stage one and the gate as a domain object: decode, embed, search, gate, re-rank when it helps, merge.
 
-The embed_gate service, ``roboeye eval`` and gate training all call
-``IdentifyEngine.identify``; only the ``Reranker`` behind it differs.
+``IdentifyEngine.identify`` = ``stage_one`` (embed and search), ``gate_decision``
+and ``finish`` (fuse the geometric scores, ``roboeye.ranking``). The embed_gate
+service and ``roboeye eval`` call ``identify``; the ablation and gate training call
+the same three steps on their own evidence, so every figure comes from one path.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ import enum
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,8 +22,9 @@ from roboeye.backends import GlobalEmbedder
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
-from roboeye.gate import GATE_FILE, TrainedGate, gate_input
+from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
 from roboeye.images import ImageLimits, decode_image
+from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.rerank import QueryViews, Reranker
 
 log = logging.getLogger(__name__)
@@ -87,13 +90,56 @@ class Identification:
     pool_items: int = 0  # how many of ranking_2d the K re-ranked references cover (0 = unknown)
 
 
+Gate = TrainedGate | MarginRule
+
+
+@dataclass
+class StageOne:
+    """One query after stage one: its embedding and the searched references and items in 2D order."""
+
+    embedding: np.ndarray  # (D,)
+    ref_scores: np.ndarray  # (R,) float32, descending
+    ref_ids: np.ndarray  # (R,) int64
+    items: list[RankedItem]  # the items of those references, 2D order
+
+    @property
+    def scores_2d(self) -> list[float]:
+        return [item.score_2d for item in self.items]
+
+
+def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> tuple[bool, float | None]:
+    """(re-rank?, gate probability): ALWAYS and NEVER override; AUTO without a gate never re-ranks.
+
+    The probability is the learned gate's; the label-free margin rule gives none.
+    """
+    fire, probability = False, None
+    if isinstance(gate, TrainedGate):
+        fire, probability = gate.fires(gate_input(gate.input_kind, stage.embedding, stage.scores_2d))
+    elif isinstance(gate, MarginRule):
+        fire = gate.fires(stage.scores_2d)[0]
+    if policy is RerankPolicy.ALWAYS:
+        fire = True
+    elif policy is RerankPolicy.NEVER or gate is None:
+        fire = False
+    return fire, probability
+
+
+def load_gate(manifest: Manifest, embedding_dim: int) -> Gate | None:
+    """The learned gate (``gate.pt``), the margin rule recorded in the manifest, or None."""
+    if GATE_FILE in manifest.data["files"]:
+        return TrainedGate.load(manifest.file(GATE_FILE), embedding_dim)
+    rule = (manifest.data.get("gate") or {}).get("margin_rule")
+    return MarginRule(float(rule["max_margin"]), dict(rule.get("stats", {}))) if rule else None
+
+
 @dataclass
 class IdentifyCatalog:
     manifest: Manifest
     embedder: GlobalEmbedder
     index: CatalogIndex
     store: ReferenceStore
-    gate: TrainedGate | None
+    gate: Gate | None
+    fusion: Fusion
 
     @property
     def version(self) -> str:
@@ -103,31 +149,28 @@ class IdentifyCatalog:
     def pool_size(self) -> int:
         return int(self.manifest.data["rerank"]["pool_size"])
 
-    @property
-    def fusion_weight(self) -> float:
-        return float(self.manifest.data["rerank"]["fusion_weight"])
-
     @classmethod
     def load(cls, path: Path) -> IdentifyCatalog:
         manifest = read_manifest(path)
         store = load_reference_store(manifest, with_features=False)
         embedder = load_embedder(manifest)
-        gate = None
-        if GATE_FILE in manifest.data["files"]:
-            gate = TrainedGate.load(manifest.file(GATE_FILE), embedder.dim)
-        return cls(manifest, embedder, load_index(manifest, store.item_ids), store, gate)
+        gate = load_gate(manifest, embedder.dim)
+        fusion = Fusion.from_manifest(manifest.data["rerank"])
+        return cls(manifest, embedder, load_index(manifest, store.item_ids), store, gate, fusion)
 
+    def stage_one(self, embedding: np.ndarray, depth: int, candidate_items: Sequence[str] = ()) -> StageOne:
+        """Search the ``depth`` nearest references (of the candidate items only, if any)."""
+        ref_scores, ref_ids = self.index.search(embedding, depth, candidate_items)
+        items = rank_items(ref_scores, ref_ids, self.index.item_of_reference)
+        return StageOne(embedding, ref_scores, ref_ids, items)
 
-def rank_items(
-    ref_scores: np.ndarray, ref_ids: np.ndarray, item_of_reference: np.ndarray
-) -> list[tuple[str, int, float]]:
-    """Items in order of their best reference: (item_id, best ref id, best score); input sorted by score."""
-    seen: dict[str, tuple[str, int, float]] = {}
-    for score, ref in zip(ref_scores.tolist(), ref_ids.tolist(), strict=True):
-        item = item_of_reference[ref]
-        if item not in seen:
-            seen[item] = (item, ref, score)
-    return list(seen.values())
+    def finish(
+        self, stage: StageOne, geometric: np.ndarray, fusion: Fusion | None = None
+    ) -> list[RankedItem]:
+        """The answer order: stage one's items re-ordered by ``fusion`` (default: the bundle's) of the
+        ``geometric`` (G,) scores of its first G references (empty: the 2D order)."""
+        fusion = fusion or self.fusion
+        return rank_items(stage.ref_scores, stage.ref_ids, self.index.item_of_reference, geometric, fusion)
 
 
 class IdentifyEngine:
@@ -184,89 +227,62 @@ class IdentifyEngine:
 
         pool = self.pool_size
         depth = max(pool, top_k * catalog.index.max_references_per_item)
-        ref_scores, ref_ids = catalog.index.search(embedding, depth, request.candidate_item_ids)
-        ranking = rank_items(ref_scores, ref_ids, catalog.index.item_of_reference)
+        stage = catalog.stage_one(embedding, depth, request.candidate_item_ids)
         timings.search_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        scores_2d = [score for _, _, score in ranking]
-        gate_probability = None
-        if catalog.gate is not None:
-            features = gate_input(catalog.gate.input_kind, embedding, scores_2d)
-            gate_probability = catalog.gate.probability(features)
-        if request.policy is RerankPolicy.ALWAYS:
-            fire = True
-        elif request.policy is RerankPolicy.AUTO and catalog.gate is not None:
-            fire = gate_probability >= catalog.gate.threshold
-        else:
-            fire = False
+        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy)
         timings.gate_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        geometric: dict[int, float] = {}
+        geometric = np.zeros(0)
         degraded_reason = ""
         if cancelled is not None and cancelled.is_set():
             raise CancelledError("the call was cancelled")
-        if fire and len(ref_ids):
-            geometric, degraded_reason = self._rerank(views, ref_ids[:pool], request.deadline)
+        if fire and len(stage.ref_ids):
+            geometric, degraded_reason = self._rerank(views, stage.ref_ids[:pool], request.deadline)
         timings.rerank_seconds = time.perf_counter() - t
 
-        matches = self._merge(ranking, ref_scores, ref_ids, geometric, top_k)
+        names = catalog.store.names
+        matches = [
+            Match(i.item_id, i.score, i.score_2d, i.geometric_score, i.rank_2d, names[i.reference])
+            for i in catalog.finish(stage, geometric)[:top_k]
+        ]
         timings.total_seconds = time.perf_counter() - start
         return Identification(
             matches=matches,
-            reranked=bool(geometric),
+            reranked=bool(len(geometric)),
             gate_probability=gate_probability,
             degraded=bool(degraded_reason),
             degraded_reason=degraded_reason,
             catalog_version=catalog.version,
             timings=timings,
             embedding=embedding,
-            ranking_2d=[item for item, _, _ in ranking],
-            scores_2d=scores_2d,
-            pool_items=len({catalog.index.item_of_reference[r] for r in ref_ids[:pool].tolist()}),
+            ranking_2d=[item.item_id for item in stage.items],
+            scores_2d=stage.scores_2d,
+            pool_items=len({catalog.index.item_of_reference[r] for r in stage.ref_ids[:pool].tolist()}),
         )
 
     def _rerank(
         self, views: QueryViews, pool_ids: np.ndarray, deadline: float | None
-    ) -> tuple[dict[int, float], str]:
-        """Geometric scores per reference id, or ({}, reason) when the answer must fall back to 2D."""
+    ) -> tuple[np.ndarray, str]:
+        """(K,) geometric scores of the pool, or (empty, reason) when the answer must fall back to 2D."""
+        none = np.zeros(0)
         timeout = None
         if deadline is not None:
             timeout = deadline - time.monotonic()
             if timeout < self.settings.min_rerank_seconds:
-                return {}, "deadline"
+                return none, "deadline"
         try:
             scores = self.reranker.rerank(self.catalog.version, views, pool_ids.tolist(), timeout)
         except RerankFailedError as exc:
             log.warning("re-ranking failed, answering with the 2D ranking: %s", exc)
-            return {}, exc.reason
+            return none, exc.reason
         except CatalogMismatchError as exc:
             log.warning("re-ranker serves another catalog, answering with the 2D ranking: %s", exc)
-            return {}, "catalog_mismatch"
-        return dict(zip(pool_ids.tolist(), np.asarray(scores, float).tolist(), strict=True)), ""
-
-    def _merge(
-        self,
-        ranking: list[tuple[str, int, float]],
-        ref_scores: np.ndarray,
-        ref_ids: np.ndarray,
-        geometric: dict[int, float],
-        top_k: int,
-    ) -> list[Match]:
-        """Order items by fused score (1-w)*s2d + w*geo over their references; ties keep the 2D order."""
-        w = self.catalog.fusion_weight if geometric else 0.0
-        best: dict[str, tuple[float, int, float | None]] = {}
-        for score, ref in zip(ref_scores.tolist(), ref_ids.tolist(), strict=True):
-            geo = geometric.get(ref)
-            fused = (1 - w) * score + w * (geo or 0.0)
-            item = self.catalog.index.item_of_reference[ref]
-            if item not in best or fused > best[item][0]:
-                best[item] = (fused, ref, geo)
-        order = sorted(range(len(ranking)), key=lambda r: -best[ranking[r][0]][0])  # stable: 2D order on ties
-        matches = []
-        for rank_2d in order[:top_k]:
-            item, _, score_2d = ranking[rank_2d]
-            fused, ref, geo = best[item]
-            matches.append(Match(item, fused, score_2d, geo, rank_2d + 1, self.catalog.store.names[ref]))
-        return matches
+            return none, "catalog_mismatch"
+        scores = np.asarray(scores, np.float64)
+        if scores.shape != (len(pool_ids),):
+            log.warning("the re-ranker gave %s scores for %d references", scores.shape, len(pool_ids))
+            return none, "reranker_error"
+        return scores, ""

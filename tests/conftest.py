@@ -40,10 +40,7 @@ def coil_root(tmp_path_factory: pytest.TempPathFactory, coil_protocol: tuple[Pat
     build_bundle(
         catalog, root, RootSiftVladEmbedder(), SiftRansacScorer(), pool_size=8, progress=lambda _: None
     )
-    train_and_publish(
-        root,
-        read_queries_csv(train),
-        GateTrainingConfig(),
-        progress=lambda _: None,
-    )
+    # 16 queries cannot teach a gate by the product's rules; the tests need a learned one to serve
+    config = GateTrainingConfig(max_teachable_recall=1.01, min_changed_queries=0)
+    train_and_publish(root, read_queries_csv(train), config, progress=lambda _: None)
     return root

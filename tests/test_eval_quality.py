@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from indexer.ablation import QueryEvidence, ablation_table, collect_evidence, markdown_table, ranking
+from indexer.calibration import choose_rerank_settings
 from indexer.csv_files import LabelledQuery, read_queries_csv
 from indexer.evaluate import (
     container_galleries,
@@ -19,10 +20,11 @@ from indexer.evaluate import (
     run_queries,
     summarise,
 )
-from indexer.gate_train import choose_rerank_settings, label_evidence
+from indexer.gate_train import label_evidence
 from roboeye.bundle import read_manifest
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
-from roboeye.identify import RerankPolicy
+from roboeye.identify import RerankPolicy, StageOne
+from roboeye.ranking import Fusion, rank_items
 from roboeye.rerank import RerankCatalog
 
 # ---------------------------------------------------------------- metrics and labels, by hand
@@ -139,11 +141,16 @@ def test_container_csv_restricts_each_query(tmp_path):
 # ---------------------------------------------------------------- the ablation
 
 
+HALF = Fusion("linear", weight=0.5)
+
+
 def _evidence(item_of_reference, scores, geo, truth):
     ids = np.argsort(-np.asarray(scores), kind="stable")
+    ref_scores = np.asarray(scores, np.float32)[ids]
+    stage = StageOne(np.zeros(2, np.float32), ref_scores, ids, rank_items(ref_scores, ids, item_of_reference))
     return QueryEvidence(
-        LabelledQuery("q", truth, []), np.zeros(2, np.float32), ids, np.asarray(scores, np.float32)[ids],
-        np.asarray(geo, np.float32)[ids], 0.9, 0.1, 0.01, 0.001, 0.05, 0.02,
+        LabelledQuery("q", truth, []), stage, np.asarray(geo, np.float32)[ids], True, 0.9,
+        0.1, 0.01, 0.001, 0.05, 0.02,
     )  # fmt: skip
 
 
@@ -152,29 +159,49 @@ def test_fused_ranking_by_hand():
     ev = _evidence(items, [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2], truth="b")
     assert ranking(ev, items) == ["a", "b", "c"]
     # top 2 refs (a#0, b) get geo: a = max(0.45, 0.05) , b = 0.85, c = 0.35 (no geo)
-    assert ranking(ev, items, pool=2, weight=0.5) == ["b", "a", "c"]
+    assert ranking(ev, items, pool=2, fusion=HALF) == ["b", "a", "c"]
     # geometric order inside the pool of 3 refs: b 0.9, c 0.2, a 0.0 (its second ref is outside)
-    assert ranking(ev, items, pool=3, weight=1.0) == ["b", "c", "a"]
+    assert ranking(ev, items, pool=3) == ["b", "c", "a"]
     # whole gallery: a's second reference has geo 1.0
-    assert ranking(ev, items, pool=4, weight=1.0) == ["a", "b", "c"]
-    table = ablation_table([ev], items, 0.5, bundle_pool=2, threshold=0.5, pool_sizes=(2, 4))
+    assert ranking(ev, items, pool=4) == ["a", "b", "c"]
+    # reciprocal ranks, k=10: b 1/12 + 1/11, a 1/11 + 1/13, c 1/13 + 1/12
+    assert ranking(ev, items, pool=3, fusion=Fusion("rrf")) == ["b", "a", "c"]
+    table = ablation_table([ev], items, HALF, bundle_pool=2, pool_sizes=(2, 4))
     rows = {r.name: r for r in table.rows}
     assert rows["2D only"].recall[0] == 0.0 and rows["2D only"].mrr == pytest.approx(0.5)
-    assert rows["gated, top 2 fused"].recall[0] == 1.0 and rows["gated, top 2 fused"].fire_rate == 1.0
+    gated = rows["gated, top 2 fused w=0.5"]
+    assert gated.recall[0] == 1.0 and gated.fire_rate == 1.0 and gated.gate_precision == 1.0
     assert rows["always re-rank top 2, fused w=0.5"].ceiling == 1.0
-    assert rows["gated, top 2 fused"].gate_precision == 1.0
+    # pool of 2: a 1/11 + 1/12 ties b 1/12 + 1/11, and ties keep the 2D order
+    assert rows["always re-rank top 2, rrf k=10"].recall[0] == 0.0
+
+
+def test_learned_fusion_scores_pool_items_by_their_features():
+    items = np.array(["a", "b", "c"], dtype=object)
+    ev = _evidence(items, [0.9, 0.8, 0.7], [0.1, 0.9, 0.5], truth="b")
+    # a re-scorer that only trusts the geometric score (coefficient 10 on it, bias -5)
+    trusts_geometry = Fusion("learned", coefficients=(0.0, 0.0, 0.0, 10.0, 0.0, -5.0))
+    fused = rank_items(ev.ref_scores, ev.ref_ids, items, ev.geo[:2], trusts_geometry)
+    assert [i.item_id for i in fused] == ["b", "a", "c"]  # c is outside the pool of 2
+    assert fused[0].score == pytest.approx(1 / (1 + np.exp(-4.0))) and fused[2].score == 0.0
+    with pytest.raises(ValueError, match="needs 6 coefficients"):
+        Fusion("learned", coefficients=(1.0,))
 
 
 def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool():
     items = np.array(["a", "a", "b", "c"], dtype=object)
     scores, geo = [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2]
     wants_b, wants_a = _evidence(items, scores, geo, truth="b"), _evidence(items, scores, geo, truth="a")
-    # only the whole-gallery geometric order puts a (its second reference has geo 1.0) first
+    # the whole-gallery geometric order puts a first (its second reference has geo 1.0), and so
+    # does RRF over a pool of 2 (a tie, kept in 2D order): the smaller pool wins
     best, grid = choose_rerank_settings([wants_a], items, (2, 4), (0.5, 1.0))
-    assert (best.pool_size, best.fusion_weight, best.recall_at_1) == (4, 1.0, 1.0) and len(grid) == 4
+    assert len(grid) == 6  # 2 pool sizes x (2 weights + RRF); too few queries for the learned one
+    hits = {(c.pool_size, c.fusion.describe()) for c in grid if c.recall_at_1 == 1.0}
+    assert hits == {(4, "geometric order"), (4, "rrf k=10"), (2, "rrf k=10")}
+    assert (best.pool_size, best.fusion) == (2, Fusion("rrf"))
     # K=2 (any w) and K=4, w=0.5 all reach 2/3 with the same MRR: the smaller pool wins
     best, _ = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4, 2), (1.0, 0.5))
-    assert (best.pool_size, best.fusion_weight) == (2, 0.5)
+    assert (best.pool_size, best.fusion) == (2, HALF)
     assert best.recall_at_1 == pytest.approx(2 / 3) and best.mrr == pytest.approx((1 + 1 + 0.5) / 3)
     features, labels, (hit_2d, hit_reranked) = label_evidence(
         [wants_b, wants_a], items, best, "mrr", "embedding+margin"
@@ -184,11 +211,12 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
     assert labels.tolist() == [1, 0] and hit_2d.tolist() == [0, 1] and hit_reranked.tolist() == [1, 0]
 
 
-def test_gate_training_publishes_the_chosen_pool_and_weight(coil_root):
+def test_gate_training_publishes_the_chosen_pool_and_fusion(coil_root):
     manifest = read_manifest(coil_root)
     grid = manifest.data["gate"]["training"]["rerank_grid"]
     best = max(grid, key=lambda c: (c["recall_at_1"], c["mrr"], -c["pool_size"]))
-    assert manifest.data["rerank"] == {"pool_size": best["pool_size"], "fusion_weight": best["fusion_weight"]}
+    assert manifest.data["rerank"]["pool_size"] == best["pool_size"]
+    assert Fusion.from_manifest(manifest.data["rerank"]).describe() == best["fusion"]
     assert {c["pool_size"] for c in grid} == set(GateTrainingConfig().pool_sizes)
 
 
@@ -204,18 +232,12 @@ def test_ablation_rows_match_the_engine(coil_evidence):
     engine, queries, evidence = coil_evidence
     catalog = engine.catalog
     assert all(len(e.geo) == len(e.ref_ids) == 32 for e in evidence)  # small gallery: every pair scored
-    table = ablation_table(
-        evidence,
-        catalog.index.item_of_reference,
-        catalog.fusion_weight,
-        catalog.pool_size,
-        catalog.gate.threshold,
-    )
+    table = ablation_table(evidence, catalog.index.item_of_reference, catalog.fusion, catalog.pool_size)
     k = catalog.pool_size
     expected = {
         RerankPolicy.NEVER: "2D only",
-        RerankPolicy.ALWAYS: f"always re-rank top {k}, fused w={catalog.fusion_weight:g}",
-        RerankPolicy.AUTO: f"gated, top {k} fused",
+        RerankPolicy.ALWAYS: f"always re-rank top {k}, {catalog.fusion.describe()}",
+        RerankPolicy.AUTO: f"gated, top {k} {catalog.fusion.describe()}",
     }
     for policy, name in expected.items():
         for q, ranked in zip(queries, table.rankings[name], strict=True):
@@ -233,7 +255,7 @@ def test_ablation_rows_match_the_engine(coil_evidence):
         "oracle",
     ):
         assert name in markdown
-    assert re.search(rf"\| gated, top {k} fused \| {k} \| [01]\.\d{{3}} ", markdown)
+    assert re.search(rf"\| gated, top {k} {catalog.fusion.describe()} \| {k} \| [01]\.\d{{3}} ", markdown)
 
 
 def test_container_evidence_searches_only_the_container(coil_evidence):
@@ -255,13 +277,7 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
 
     engine, _, evidence = coil_evidence
     catalog = engine.catalog
-    table = ablation_table(
-        evidence,
-        catalog.index.item_of_reference,
-        catalog.fusion_weight,
-        catalog.pool_size,
-        catalog.gate.threshold,
-    )
+    table = ablation_table(evidence, catalog.index.item_of_reference, catalog.fusion, catalog.pool_size)
     page = write_report(
         tmp_path / "report",
         catalog,

@@ -6,8 +6,11 @@ from roboeye.errors import BundleError
 from roboeye.gate import (
     Gate,
     GateTrainingConfig,
+    MarginRule,
     TrainedGate,
     gate_input,
+    gate_input_dim,
+    margin_2d,
     mrr_label,
     reciprocal_rank,
     train_gate,
@@ -80,5 +83,29 @@ def test_gate_input_kinds():
         [0.6, 0.8, 9.0, 4.0]
     )
     assert gate_input("embedding+margin", embedding, [0.9]).tolist() == pytest.approx([0.6, 0.8, 9.0, 9.0])
+    # the profile: the top score, then its lead over each of the next 7 items (missing ones score 0)
+    profile = gate_input("embedding+profile", embedding, [0.9, 0.8, 0.5]).tolist()
+    assert profile == pytest.approx([0.6, 0.8, 9.0, 1.0, 4.0, 9.0, 9.0, 9.0, 9.0, 9.0])
+    assert gate_input_dim("embedding+profile", 2) == len(profile)
     with pytest.raises(ValueError, match="unknown gate input"):
         gate_input("pixels", embedding, [])
+
+
+def test_margin_rule_fires_on_a_small_lead():
+    rule = MarginRule(max_margin=0.05, stats={})
+    assert rule.fires([0.80, 0.77, 0.5]) == (True, pytest.approx(0.03))
+    assert rule.fires([0.80, 0.70]) == (False, pytest.approx(0.10))
+    assert margin_2d([0.8]) == 1.0 and not rule.fires([0.8])[0]  # a lone item is no look-alike
+
+
+def test_small_training_sets_are_cross_fitted_for_the_threshold():
+    rng = np.random.default_rng(1)
+    features = rng.normal(size=(40, 6)).astype(np.float32)
+    helps = features[:, 0] > 0.3
+    never, always = (~helps).astype(np.int64), np.ones(40, np.int64)
+    gate = train_gate(features, helps.astype(np.int64), GateTrainingConfig(epochs=60), (never, always))
+    assert gate.stats["held_out"] == 0 and gate.stats["cross_fitted_folds"] == 4
+    assert gate.stats["threshold_selection"]["on"].startswith("out-of-fold")
+    # out-of-fold probabilities still separate this rule: the gate fires and beats never re-ranking
+    assert 0 < gate.stats["threshold_selection"]["fire_rate"] <= 0.5
+    assert gate.stats["threshold_selection"]["recall@1"] > gate.stats["threshold_selection"]["recall@1_never"]

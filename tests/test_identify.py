@@ -1,6 +1,7 @@
 """IdentifyEngine, the domain code behind Identify, on a real-photo bundle (coil100 subset)."""
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ import pytest
 from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine
 from roboeye.errors import InvalidInputError, RerankFailedError
+from roboeye.gate import MarginRule
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifyRequest, RerankPolicy
 
 
@@ -42,9 +44,12 @@ def test_always_reranks_the_pool_and_keeps_scores_ordered(engine, query):
     assert answer.matches[0].geometric_score is not None
     scores = [m.score for m in answer.matches]
     assert scores == sorted(scores, reverse=True)
-    w = engine.catalog.fusion_weight
+    fusion = engine.catalog.fusion
     top = answer.matches[0]
-    assert top.score == pytest.approx((1 - w) * top.score_2d + w * top.geometric_score, abs=1e-5)
+    if fusion.kind == "linear":  # the score of an item whose best reference is its 2D best
+        w = fusion.weight
+        geo_part = top.score - (1 - w) * top.score_2d
+        assert 0.0 <= geo_part <= w * top.geometric_score + 1e-5
     assert answer.timings.rerank_seconds > 0 and answer.timings.total_seconds >= answer.timings.rerank_seconds
 
 
@@ -52,6 +57,17 @@ def test_auto_follows_the_gate(engine, query):
     answer = engine.identify(_request(query, policy=RerankPolicy.AUTO))
     fires = answer.gate_probability >= engine.catalog.gate.threshold
     assert answer.reranked == fires
+
+
+def test_auto_follows_the_margin_rule_when_the_bundle_has_one(coil_root, query):
+    catalog = IdentifyCatalog.load(coil_root)
+    never = IdentifyEngine(catalog, _FailingReranker()).identify(_request(query, policy=RerankPolicy.NEVER))
+    margin = never.scores_2d[0] - never.scores_2d[1]
+    for max_margin, fires in ((margin + 1e-6, True), (margin - 1e-6, False)):
+        ruled = replace(catalog, gate=MarginRule(max_margin, {}))
+        answer = IdentifyEngine(ruled, _FailingReranker()).identify(_request(query, policy=RerankPolicy.AUTO))
+        assert answer.gate_probability is None
+        assert answer.degraded == fires  # the failing re-ranker was called exactly when the rule fired
 
 
 def test_multi_view_query(engine, coil_protocol):

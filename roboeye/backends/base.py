@@ -59,6 +59,18 @@ class GlobalEmbedder(ABC):
         bounds = np.cumsum([0] + [len(views) for views in queries])
         return [self.fuse_views(vectors[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
+    def part_weights(self) -> dict[str, tuple[float, tuple[float, ...]]]:
+        """Weights between descriptor parts that calibration may re-choose without refitting:
+        name -> (current value, candidate values). Empty when there are none (the default)."""
+        return {}
+
+    def reweighted(
+        self, weights: dict[str, float]
+    ) -> tuple[GlobalEmbedder, Callable[[np.ndarray], np.ndarray]]:
+        """A copy with other ``part_weights``, and the map from this embedder's (N, D) vectors
+        (references or fused queries) to the copy's."""
+        raise NotImplementedError(f"the {self.backend_id} embedder has no part weights to change")
+
     def fuse_views(self, view_embeddings: np.ndarray) -> np.ndarray:
         """Combine the (S, D) embeddings of one query's views into one (D,) unit vector."""
         fused = view_embeddings.mean(axis=0)

@@ -13,8 +13,8 @@ are involved.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,8 +46,10 @@ class VladConfig:
     learned_pre_dim: int = 1024  # plain PCA of catalog + training vectors before learning
     learned_ridge: float = 0.1  # added to the matching-difference covariance, x its mean eigenvalue
     min_training_photos: int = 50
-    # colour
-    colour_weight: float = 0.5  # share of the squared norm for colour (0.3 -> 0.5: eth80 +0.07)
+    # colour: share of the squared norm; with catalog-only whitening, gate training re-chooses it
+    # among colour_weight_candidates on the calibration photos
+    colour_weight: float = 0.5
+    colour_weight_candidates: tuple[float, ...] = (0.0, 0.1, 0.25, 0.5, 0.75)
     hue_bins: int = 12
     saturation_bins: int = 3
     value_bins: int = 3
@@ -55,7 +57,10 @@ class VladConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> VladConfig:
-        return cls(**with_sift_settings(values))
+        values = with_sift_settings(values)
+        if "colour_weight_candidates" in values:
+            values["colour_weight_candidates"] = tuple(float(w) for w in values["colour_weight_candidates"])
+        return cls(**values)
 
 
 def vlad(descriptors: np.ndarray, centroids: np.ndarray) -> np.ndarray:
@@ -147,6 +152,36 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         if self.pca is None:
             raise RuntimeError("the VLAD embedder is not fitted")
         return self.pca.d_out + self._colour_dim
+
+    def part_weights(self) -> dict[str, tuple[float, tuple[float, ...]]]:
+        """The colour weight, where it can change without refitting: with catalog-only whitening the
+        two parts are unit vectors side by side, so a new weight only rescales them. Learned whitening
+        mixes them (and would undo any rescaling), and a weight of 0 or 1 has lost one part."""
+        w = self.cfg.colour_weight
+        if self.pca is None or not 0.0 < w < 1.0:
+            return {}
+        return {"colour_weight": (w, tuple(self.cfg.colour_weight_candidates))}
+
+    def reweighted(
+        self, weights: dict[str, float]
+    ) -> tuple[RootSiftVladEmbedder, Callable[[np.ndarray], np.ndarray]]:
+        unknown = set(weights) - set(self.part_weights())
+        if unknown:
+            known = sorted(self.part_weights())
+            raise ValueError(f"cannot re-weight {sorted(unknown)}; re-weightable now: {known}")
+        old, new = self.cfg.colour_weight, float(weights.get("colour_weight", self.cfg.colour_weight))
+        if not 0.0 <= new <= 1.0:
+            raise ValueError(f"colour_weight must be in [0, 1], got {new}")
+        copy = RootSiftVladEmbedder(replace(self.cfg, colour_weight=new))
+        copy.centroids, copy.pca = self.centroids, self.pca
+        split = self.pca.d_out
+        scale = np.ones(self.dim, np.float32)
+        scale[:split], scale[split:] = np.sqrt((1 - new) / (1 - old)), np.sqrt(new / old)
+
+        def convert(vectors: np.ndarray) -> np.ndarray:
+            return _unit_rows(np.asarray(vectors, np.float32).reshape(-1, self.dim) * scale)
+
+        return copy, convert
 
     @property
     def _colour_dim(self) -> int:

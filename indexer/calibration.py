@@ -1,0 +1,211 @@
+"""What gate training chooses from calibration evidence before it trains the gate.
+
+Calibration queries must have 2D errors like production's: photos from another
+capture session than the embedder's training photos (``roboeye protocol`` writes
+them as ``queries_calib.csv``). From them, in this order:
+
+1. stage one's part weights (the VLAD embedder's colour weight) by 2D Recall@1;
+2. the pool size K and the fusion (linear weights, the geometric order, reciprocal
+   rank fusion, a learned re-scorer judged out of fold) by ALWAYS Recall@1;
+3. whether the evidence can teach a gate at all (``cannot_teach``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from indexer.ablation import EmbeddedQuery, QueryEvidence, ranking
+from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
+from roboeye.catalog import CatalogIndex, build_flat_index
+from roboeye.identify import IdentifyCatalog
+from roboeye.ranking import Fusion, item_features, rank_items
+
+# ---------------------------------------------------------------- stage one's part weights
+
+
+@dataclass(frozen=True)
+class PartWeightChoice:
+    weights: dict[str, float]
+    recall_at_1: float
+    mrr: float
+
+
+def reweight_catalog(catalog: IdentifyCatalog, weights: dict[str, float]) -> tuple[IdentifyCatalog, Any]:
+    """The catalog with other part weights (same fitted parts, index vectors converted), and the
+    map that converts query embeddings the same way."""
+    embedder, convert = catalog.embedder.reweighted(weights)
+    index = catalog.index.index
+    vectors = convert(index.reconstruct_batch(np.arange(index.ntotal, dtype=np.int64)))
+    new_index = CatalogIndex(build_flat_index(vectors), list(catalog.index.item_of_reference))
+    return replace(catalog, embedder=embedder, index=new_index), convert
+
+
+def _two_d_figures(
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None
+) -> tuple[float, float]:
+    rankings = []
+    for e in embedded:
+        stage = catalog.stage_one(
+            e.embedding, catalog.index.index.ntotal, (galleries or {}).get(e.query.query_id, ())
+        )
+        rankings.append([item.item_id for item in stage.items])
+    truths = [e.query.item_id for e in embedded]
+    return recall_at_k(rankings, truths, 1), mean_reciprocal_rank(rankings, truths)
+
+
+def choose_part_weights(
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
+) -> tuple[PartWeightChoice | None, list[PartWeightChoice], IdentifyCatalog, list[EmbeddedQuery]]:
+    """The candidate with the best 2D Recall@1, then MRR, then the current value; with the grid, the
+    catalog and the query embeddings under it. (None, [], unchanged) when nothing is re-weightable."""
+    parts = catalog.embedder.part_weights()
+    if not parts:
+        return None, [], catalog, list(embedded)
+    (name, (current, candidates)), *more = parts.items()
+    if more:
+        raise NotImplementedError("calibration chooses one part weight; this embedder has several")
+    grid, converted = [], {}
+    for value in sorted(set(candidates) | {current}):
+        candidate, convert = reweight_catalog(catalog, {name: value})
+        queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
+        grid.append(PartWeightChoice({name: value}, *_two_d_figures(candidate, queries, galleries)))
+        converted[value] = (candidate, queries)
+    best = max(
+        grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), c.weights[name] == current)
+    )
+    return best, grid, *converted[best.weights[name]]
+
+
+# ---------------------------------------------------------------- K and the fusion
+
+
+@dataclass(frozen=True)
+class RerankChoice:
+    pool_size: int
+    fusion: Fusion
+    recall_at_1: float
+    mrr: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "pool_size": self.pool_size,
+            "fusion": self.fusion.describe(),
+            "recall_at_1": self.recall_at_1,
+            "mrr": self.mrr,
+        }
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 30) -> np.ndarray:
+    """L2-regularised logistic regression by Newton's method: (F,) weights then the bias."""
+    design = np.hstack([x, np.ones((len(x), 1))])
+    w = np.zeros(design.shape[1])
+    penalty = np.full(design.shape[1], l2)
+    penalty[-1] = 0.0  # the bias is not shrunk
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-np.clip(design @ w, -50, 50)))
+        gradient = design.T @ (p - y) + penalty * w
+        hessian = design.T @ (design * (p * (1 - p))[:, None]) + np.diag(penalty + 1e-9)
+        step = np.linalg.solve(hessian, gradient)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w
+
+
+def fit_learned_fusion(
+    evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, pool: int
+) -> Fusion | None:
+    """The logistic re-scorer of the pool's items (is this the true item?); None without both classes."""
+    rows, labels = [], []
+    for ev in evidence:
+        items = rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool])
+        features = item_features(items)
+        rows.append(features)
+        labels += [item.item_id == ev.truth for item in items[: len(features)]]
+    y = np.array(labels, np.float64)
+    if not len(y) or y.min() == y.max():
+        return None
+    coefficients = fit_logistic(np.concatenate(rows), y)
+    return Fusion("learned", coefficients=tuple(float(c) for c in coefficients))
+
+
+def _out_of_fold_learned(
+    evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, pool: int, folds: int, seed: int
+) -> list[list[str]] | None:
+    """Rankings of each query by a learned re-scorer fitted on the other folds (None if one cannot fit)."""
+    order = np.random.default_rng(seed).permutation(len(evidence))
+    rankings: list[list[str] | None] = [None] * len(evidence)
+    for held in np.array_split(order, folds):
+        held_set = set(held.tolist())
+        fusion = fit_learned_fusion(
+            [e for i, e in enumerate(evidence) if i not in held_set], item_of_reference, pool
+        )
+        if fusion is None:
+            return None
+        for i in held.tolist():
+            rankings[i] = ranking(evidence[i], item_of_reference, pool, fusion)
+    return rankings  # type: ignore[return-value]
+
+
+def choose_rerank_settings(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    pool_sizes: Sequence[int],
+    fusion_weights: Sequence[float],
+    learned_folds: int = 4,
+    seed: int = 0,
+) -> tuple[RerankChoice, list[RerankChoice]]:
+    """The (K, fusion) whose ALWAYS ranking has the best Recall@1, then MRR, then the smallest K; and
+    the grid. Fusions: linear with each weight (1 = geometric order), RRF, and, with ``learned_folds``
+    >= 2 and enough queries, the learned re-scorer, judged out of fold and refitted on all."""
+    if not evidence or not pool_sizes or not fusion_weights:
+        raise ValueError("need queries, pool sizes and fusion weights to choose the re-ranking settings")
+    truths = [e.truth for e in evidence]
+    grid = []
+
+    def add(k: int, fusion: Fusion, ranked: list[list[str]]) -> None:
+        recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
+        grid.append(RerankChoice(k, fusion, recall, mrr))
+
+    for k in sorted(set(pool_sizes)):
+        for fusion in [Fusion("linear", weight=w) for w in sorted(set(fusion_weights))] + [Fusion("rrf")]:
+            add(k, fusion, [ranking(e, item_of_reference, k, fusion) for e in evidence])
+        if learned_folds >= 2 and len(evidence) >= 5 * learned_folds:
+            ranked = _out_of_fold_learned(evidence, item_of_reference, k, learned_folds, seed)
+            fitted = fit_learned_fusion(evidence, item_of_reference, k)
+            if ranked is not None and fitted is not None:
+                add(k, fitted, ranked)
+    best = max(grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), -c.pool_size))
+    return best, grid
+
+
+def cannot_teach(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    choice: RerankChoice,
+    max_recall: float,
+    min_changed: int,
+) -> str:
+    """Why this evidence cannot teach a gate (empty when it can): its 2D Recall@1 is ``max_recall``
+    or more, or re-ranking with ``choice`` changes the top answer's correctness on fewer than
+    ``min_changed`` queries."""
+    hit_2d = np.array([ranking(e, item_of_reference)[:1] == [e.truth] for e in evidence])
+    hit_after = np.array(
+        [ranking(e, item_of_reference, choice.pool_size, choice.fusion)[:1] == [e.truth] for e in evidence]
+    )
+    if hit_2d.mean() >= max_recall:
+        return (
+            f"2D Recall@1 is {hit_2d.mean():.3f} on these queries: they look like the photos the embedder "
+            "learned from, not like production's (give calibration photos from another capture session)"
+        )
+    changed = int((hit_2d != hit_after).sum())
+    if changed < min_changed:
+        return (
+            f"re-ranking changes the top answer's correctness on only {changed} of {len(evidence)} "
+            f"queries (at least {min_changed} are needed to learn when it helps)"
+        )
+    return ""
