@@ -3,12 +3,19 @@
 A publish root holds one directory per version and a ``CURRENT`` file naming
 the published one::
 
-    ROOT/CURRENT                      "20261213T001500Z-3fa2c1"
+    ROOT/CURRENT                      "20261213T001500Z-3fa2c1 <sha256 of its manifest.json>"
     ROOT/20261213T001500Z-3fa2c1/     manifest.json, index.faiss, references.json, ...
 
 A version directory is written under a temporary name, fsynced, renamed into
 place, and only then named by ``CURRENT`` (itself replaced by rename). A
 published directory is never modified; a new gate or catalog is a new version.
+
+What a loaded bundle may be: its directory is named after its manifest's
+version, it holds exactly the files its manifest lists (plain names, each
+checksummed), and when reached through ``CURRENT`` its manifest hashes to the
+value ``CURRENT`` pins, so a directory copied or rewritten after publishing
+cannot pose as the published one. A one-line ``CURRENT`` (no hash, written
+before pinning) is still read.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import secrets
 import shutil
 import tempfile
@@ -31,6 +39,27 @@ from roboeye.errors import BundleError
 MANIFEST = "manifest.json"
 POINTER = "CURRENT"
 FORMAT_VERSION = 1
+VERSION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_MAX_POINTER_BYTES = 512
+DIRECTORY_MODE = 0o755  # services may run under another uid than the indexer
+FILE_MODE = 0o644
+
+
+def check_version_name(name: str) -> str:
+    """``name`` if it is a plain version name (no path separators, no dot first), else BundleError."""
+    if not VERSION_NAME.fullmatch(name):
+        raise BundleError(
+            "a version name is 1-128 letters, digits, '.', '_' or '-', starting with a letter or digit"
+        )
+    return name
+
+
+def check_file_name(name: str) -> str:
+    """A manifest entry must be a plain file name inside the bundle: no '/', '\\', '..' or absolute path."""
+    if not name or "/" in name or "\\" in name or ".." in name or name.startswith(".") or name == MANIFEST:
+        raise BundleError(f"manifest lists an invalid file name {name[:80]!r}: plain names only")
+    return name
 
 
 def sha256_file(path: Path) -> str:
@@ -57,6 +86,7 @@ def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so a reader sees the old file or the whole new one, never a part."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
+        os.fchmod(fd, FILE_MODE)  # mkstemp makes it 0600
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()
@@ -80,8 +110,10 @@ def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Pat
         raise BundleError(
             f"version {version} already exists in {root}; published bundles are never rewritten"
         )
+    check_version_name(version)
     staging = Path(tempfile.mkdtemp(dir=root, prefix=f".staging-{version}-"))
     try:
+        staging.chmod(DIRECTORY_MODE)  # mkdtemp makes it 0700
         yield staging, version
         for child in staging.iterdir():
             with open(child, "rb") as handle:
@@ -113,18 +145,49 @@ def write_manifest(directory: Path, version: str, content: dict[str, Any]) -> di
 
 
 def publish(root: Path, version: str) -> None:
-    """Point ``root/CURRENT`` at an already complete ``root/version`` (atomic rename)."""
-    if not (root / version / MANIFEST).is_file():
-        raise BundleError(f"cannot publish {version}: {root / version / MANIFEST} does not exist")
-    write_atomic(root / POINTER, (version + "\n").encode())
+    """Point ``root/CURRENT`` at a complete ``root/version`` (atomic rename), pinning its manifest hash."""
+    check_version_name(version)
+    manifest = root / version / MANIFEST
+    if not manifest.is_file():
+        raise BundleError(f"cannot publish {version}: {manifest} does not exist")
+    write_atomic(root / POINTER, f"{version} {sha256_file(manifest)}\n".encode())
+
+
+@dataclass(frozen=True)
+class Pointer:
+    """What ``CURRENT`` says: the published version and the sha256 of its manifest (None: unpinned)."""
+
+    version: str
+    manifest_sha256: str | None
+
+
+def read_pointer(root: Path) -> Pointer:
+    """Parse ``root/CURRENT``; its content is never quoted back (it may be any file)."""
+    path = root / POINTER
+    try:
+        with open(path, "rb") as handle:
+            raw = handle.read(_MAX_POINTER_BYTES + 1)
+    except OSError as exc:
+        raise BundleError(f"cannot read {path}: {exc.strerror}") from None
+    try:
+        fields = raw.decode("ascii").split() if len(raw) <= _MAX_POINTER_BYTES else []
+    except UnicodeDecodeError:
+        fields = []
+    if not 1 <= len(fields) <= 2 or not VERSION_NAME.fullmatch(fields[0]):
+        raise BundleError(f"{path} does not hold a version name (expected 'VERSION [SHA256]')")
+    if len(fields) == 2 and not _SHA256.fullmatch(fields[1]):
+        raise BundleError(f"{path} does not hold a manifest hash after the version name")
+    return Pointer(fields[0], fields[1] if len(fields) == 2 else None)
+
+
+def is_publish_root(path: Path) -> bool:
+    return (path / POINTER).is_file()
 
 
 def resolve_bundle(path: Path) -> Path:
     """Accept a bundle directory or a publish root; return the bundle directory."""
-    if (path / POINTER).is_file():
-        version = (path / POINTER).read_text().strip()
-        if not version or "/" in version or version.startswith("."):
-            raise BundleError(f"{path / POINTER} names an invalid version {version!r}")
+    if is_publish_root(path):
+        version = read_pointer(path).version
         bundle = path / version
         if not (bundle / MANIFEST).is_file():
             raise BundleError(f"{path / POINTER} names {version}, which has no {MANIFEST}")
@@ -143,6 +206,7 @@ def publish_root_of(bundle: Path) -> Path:
 class Manifest:
     directory: Path
     data: dict[str, Any]
+    sha256: str = ""  # of manifest.json as read
 
     @property
     def version(self) -> str:
@@ -151,16 +215,29 @@ class Manifest:
     def file(self, name: str) -> Path:
         if name not in self.data["files"]:
             raise BundleError(f"bundle {self.version} has no file {name!r}")
-        return self.directory / name
+        return self.directory / check_file_name(name)
 
 
 def read_manifest(path: Path, verify_checksums: bool = True) -> Manifest:
-    """Read and validate a bundle's manifest; with ``verify_checksums`` every file is re-hashed."""
+    """Read and validate a bundle's manifest; with ``verify_checksums`` every file is re-hashed.
+
+    Through a publish root, the manifest must hash to what ``CURRENT`` pins.
+    """
     bundle = resolve_bundle(path)
+    pinned = read_pointer(path).manifest_sha256 if is_publish_root(path) else None
     try:
-        data = json.loads((bundle / MANIFEST).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise BundleError(f"cannot read {bundle / MANIFEST}: {exc}") from None
+        raw = (bundle / MANIFEST).read_bytes()
+        data = json.loads(raw)
+    except (OSError, ValueError):
+        raise BundleError(f"cannot read {bundle / MANIFEST}: not a readable JSON manifest") from None
+    digest = hashlib.sha256(raw).hexdigest()
+    if pinned is not None and digest != pinned:
+        raise BundleError(
+            f"{bundle / MANIFEST} does not match the hash {path / POINTER} pins: "
+            "the version directory was changed or replaced after publishing"
+        )
+    if not isinstance(data, dict):
+        raise BundleError(f"{bundle / MANIFEST} is not a JSON object")
     if data.get("format_version") != FORMAT_VERSION:
         raise BundleError(
             f"{bundle} has bundle format {data.get('format_version')!r}, this build reads {FORMAT_VERSION}"
@@ -168,11 +245,23 @@ def read_manifest(path: Path, verify_checksums: bool = True) -> Manifest:
     for key in ("version", "files", "embedder", "scorer", "dimension", "reference_count"):
         if key not in data:
             raise BundleError(f"{bundle / MANIFEST} lacks {key!r}")
+    if data["version"] != bundle.name:
+        raise BundleError(
+            f"{bundle} holds manifest version {str(data['version'])[:80]!r}: "
+            "a version directory must be named after its manifest version"
+        )
+    files = data["files"]
+    for name in files:
+        check_file_name(name)
+    unlisted = sorted(p.name for p in bundle.iterdir() if p.name != MANIFEST and p.name not in files)
+    if unlisted:
+        shown = ", ".join(repr(n[:80]) for n in unlisted[:5])
+        raise BundleError(f"bundle {bundle.name} holds files its manifest does not list: {shown}")
     if verify_checksums:
-        for name, meta in data["files"].items():
+        for name, meta in files.items():
             file = bundle / name
-            if not file.is_file():
+            if not file.is_file() or file.is_symlink():
                 raise BundleError(f"bundle {data['version']} is incomplete: {name} is missing")
             if sha256_file(file) != meta["sha256"]:
                 raise BundleError(f"bundle {data['version']}: checksum mismatch for {name}")
-    return Manifest(bundle, data)
+    return Manifest(bundle, data, digest)
