@@ -7,12 +7,16 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from roboeye.errors import RoboEyeError
 from roboeye.gate import GATE_INPUTS, GateTrainingConfig
 from roboeye.models import beit3_parity, beit3_train, vggt_parity, vggt_train
 from services.common.batching import BatchingConfig
 from services.common.tls import ChannelTls, ServerTls
+
+if TYPE_CHECKING:
+    from services.common.catalog_service import AdminConfig
 
 
 def _options(pairs: list[str]) -> dict:
@@ -184,6 +188,19 @@ def _server_tls(args: argparse.Namespace) -> ServerTls | None:
     return ServerTls(args.tls_cert, args.tls_key, args.tls_client_ca)
 
 
+def _admin(args: argparse.Namespace) -> AdminConfig | None:
+    from services.common.catalog_service import AdminConfig
+
+    if args.admin_port is None:
+        return None
+    tls = (
+        ServerTls(args.admin_tls_cert, args.admin_tls_key, args.admin_client_ca)
+        if args.admin_tls_cert
+        else None
+    )
+    return AdminConfig(f"{args.admin_host}:{args.admin_port}", tls, tuple(args.admin_allow or ()))
+
+
 def _batching(args: argparse.Namespace) -> BatchingConfig:
     return BatchingConfig(args.max_batch, args.max_delay_ms / 1000, args.max_queue)
 
@@ -198,6 +215,8 @@ def _cmd_serve_rerank(args: argparse.Namespace) -> int:
         max_concurrent_rpcs=args.max_concurrent_rpcs,
         watch_seconds=args.watch_seconds,
         tls=_server_tls(args),
+        allow_clients=tuple(args.allow_client or ()),
+        admin=_admin(args),
         drain_seconds=args.drain_seconds,
         grace_seconds=args.grace_seconds,
     )
@@ -220,6 +239,8 @@ def _cmd_serve_embed_gate(args: argparse.Namespace) -> int:
         max_concurrent_rpcs=args.max_concurrent_rpcs,
         watch_seconds=args.watch_seconds,
         tls=_server_tls(args),
+        allow_clients=tuple(args.allow_client or ()),
+        admin=_admin(args),
         reranker_tls=reranker_tls,
         drain_seconds=args.drain_seconds,
         grace_seconds=args.grace_seconds,
@@ -397,6 +418,27 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--tls-cert", type=Path, help="PEM certificate: serve TLS")
         sub.add_argument("--tls-key", type=Path, help="PEM private key for --tls-cert")
         sub.add_argument("--tls-client-ca", type=Path, help="PEM CA: require client certificates (mTLS)")
+        sub.add_argument(
+            "--allow-client", action="append", metavar="NAME",
+            help="with mTLS, a certificate name (DNS/URI SAN or CN) that may call the service (repeat)",
+        )  # fmt: skip
+        sub.add_argument(
+            "--admin-port", type=int, help="serve Admin (Reload) on this port; absent = no Admin"
+        )
+        sub.add_argument(
+            "--admin-host",
+            default="127.0.0.1",
+            help="Admin interface; not loopback needs mTLS + --admin-allow",
+        )
+        sub.add_argument("--admin-tls-cert", type=Path, help="PEM certificate of the Admin listener")
+        sub.add_argument("--admin-tls-key", type=Path, help="PEM private key for --admin-tls-cert")
+        sub.add_argument("--admin-client-ca", type=Path, help="PEM CA Admin clients must chain to")
+        sub.add_argument(
+            "--admin-allow",
+            action="append",
+            metavar="NAME",
+            help="a client certificate name that may call Admin",
+        )
     embed_gate.add_argument("--reranker", required=True, help="HOST:PORT of the re-ranking service")
     embed_gate.add_argument(
         "--deadline-seconds", type=float, default=2.0, help="deadline of calls without one"

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import random
+import shutil
 import signal
 import struct
 import subprocess
@@ -37,6 +38,7 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import metrics
 from services.common.batching import BatchingConfig
+from services.common.catalog_service import AdminConfig
 from services.common.tls import ChannelTls, ServerTls
 from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
@@ -280,7 +282,7 @@ def _publish_new_version(root: Path) -> str:
 
 
 def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, query_request):
-    reranker, embed_gate = stack()
+    reranker, embed_gate = stack(embed_gate={"admin": AdminConfig()}, reranker={"admin": AdminConfig()})
     old = resolve_bundle(coil_root).name
     target = f"127.0.0.1:{embed_gate.port}"
     outcomes: list[Outcome] = []
@@ -292,7 +294,7 @@ def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, qu
     swap_started = time.monotonic()
     new = _publish_new_version(coil_root)
     for server in (reranker, embed_gate):  # the re-ranker first: it keeps the old version too
-        with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        with grpc.insecure_channel(f"127.0.0.1:{server.admin_port}") as channel:
             response = pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(), timeout=30)
             assert (response.previous_version, response.catalog_version, response.changed) == (old, new, True)
     swapped = time.monotonic()
@@ -306,25 +308,28 @@ def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, qu
 
 
 def test_embed_gate_ahead_of_reranker_answers_from_2d(stack, coil_root, query_request):
-    reranker, embed_gate = stack()
+    reranker, embed_gate = stack(embed_gate={"admin": AdminConfig()})
     new = _publish_new_version(coil_root)
-    with grpc.insecure_channel(f"127.0.0.1:{embed_gate.port}") as channel:
+    with grpc.insecure_channel(f"127.0.0.1:{embed_gate.admin_port}") as channel:
         assert pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(), timeout=30).catalog_version == new
     (outcome,) = load_run(f"127.0.0.1:{embed_gate.port}", query_request, 1, 1)
     assert outcome.response.degraded and outcome.response.degraded_reason == "catalog_mismatch"
     assert outcome.response.catalog_version == new
 
 
-def test_a_bad_bundle_is_refused_and_the_old_one_keeps_serving(stack, coil_root, query_request, tmp_path):
-    _, embed_gate = stack()
+def test_a_bad_bundle_is_refused_and_the_old_one_keeps_serving(stack, coil_root, query_request):
+    _, embed_gate = stack(embed_gate={"admin": AdminConfig()})
     serving = resolve_bundle(coil_root).name
-    broken = tmp_path / "broken"
+    broken = coil_root / "broken-version"
     broken.mkdir()
     (broken / "manifest.json").write_text("{not json")
-    with grpc.insecure_channel(f"127.0.0.1:{embed_gate.port}") as channel:
-        with pytest.raises(grpc.RpcError) as error:
-            pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(bundle=str(broken)), timeout=30)
-        assert error.value.code() == grpc.StatusCode.UNAVAILABLE and "still serving" in error.value.details()
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{embed_gate.admin_port}") as channel:
+            with pytest.raises(grpc.RpcError) as error:
+                pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(bundle=broken.name), timeout=30)
+    finally:
+        shutil.rmtree(broken)
+    assert error.value.code() == grpc.StatusCode.UNAVAILABLE and "still serving" in error.value.details()
     (outcome,) = load_run(f"127.0.0.1:{embed_gate.port}", query_request, 1, 1)
     assert outcome.code == grpc.StatusCode.OK and outcome.response.catalog_version == serving
 

@@ -1,10 +1,14 @@
-"""What both services share around their catalog: the Admin service (Reload), start-up and the serve loop."""
+"""What both services share around their catalog: the Admin service (Reload), start-up and the serve loop.
+
+Admin never shares the service's port: it gets a listener of its own, on loopback unless it is
+served with mutual TLS and an allow-list of client identities.
+"""
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
-from pathlib import Path
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -12,6 +16,7 @@ import grpc
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import metrics
+from services.common.auth import AccessPolicy, AuthorizationInterceptor, describe_caller, is_loopback
 from services.common.catalog_holder import CatalogHolder
 from services.common.server import RunningServer, start_server
 from services.common.tls import ServerTls
@@ -21,13 +26,62 @@ log = logging.getLogger(__name__)
 ADMIN_SERVICE = pb.DESCRIPTOR.services_by_name["Admin"].full_name
 
 
+@dataclass(frozen=True)
+class AdminConfig:
+    """The Admin listener: loopback, or any address with mTLS and ``allow_clients``."""
+
+    address: str = "127.0.0.1:0"
+    tls: ServerTls | None = None
+    allow_clients: tuple[str, ...] = ()  # certificate names (SAN or CN) that may call Admin
+
+    def __post_init__(self) -> None:
+        mutual = self.tls is not None and self.tls.client_ca is not None
+        if self.allow_clients and not mutual:
+            raise ValueError("an Admin allow-list needs mutual TLS (admin cert, key and client CA)")
+        if not is_loopback(self.address.rpartition(":")[0]) and not (mutual and self.allow_clients):
+            raise ValueError(
+                f"Admin on {self.address} is not loopback: serve it with mutual TLS and an allow-list "
+                "of client identities, or bind it to 127.0.0.1"
+            )
+
+
+def service_policy(
+    service_names: Sequence[str], allow_clients: Sequence[str]
+) -> list[grpc.ServerInterceptor]:
+    """The authorisation interceptor for a service's own methods (none when every client may call)."""
+    if not allow_clients:
+        return []
+    return [
+        AuthorizationInterceptor(service_names[0], AccessPolicy.for_services(service_names, allow_clients))
+    ]
+
+
 class AdminServicer(pb_grpc.AdminServicer):
     def __init__(self, holder: CatalogHolder) -> None:
         self.holder = holder
 
     def Reload(self, request: pb.ReloadRequest, context: grpc.ServicerContext) -> pb.ReloadResponse:  # noqa: N802
-        previous, current, changed = self.holder.reload(Path(request.bundle) if request.bundle else None)
+        previous, current, changed = self.holder.reload(request.bundle, caller=describe_caller(context))
         return pb.ReloadResponse(previous_version=previous, catalog_version=current, changed=changed)
+
+
+def start_admin(holder: CatalogHolder, config: AdminConfig) -> RunningServer:
+    def register(server: grpc.Server) -> None:
+        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
+
+    running = start_server(
+        config.address,
+        register,
+        [ADMIN_SERVICE],
+        workers=2,
+        max_concurrent_rpcs=4,
+        tls=config.tls,
+        interceptors=service_policy([ADMIN_SERVICE], config.allow_clients),
+    )
+    log.warning(
+        "%s: Admin listening on %s", holder.service, f"{config.address.rpartition(':')[0]}:{running.port}"
+    )
+    return running
 
 
 def start_catalog_service(
@@ -39,17 +93,32 @@ def start_catalog_service(
     max_concurrent_rpcs: int,
     tls: ServerTls | None,
     watch_seconds: float | None,
+    allow_clients: Sequence[str] = (),
+    admin: AdminConfig | None = None,
 ) -> RunningServer:
-    """Serve a loaded catalog: the service's own servicer plus Admin, then follow the pointer if asked."""
-
-    def register(server: grpc.Server) -> None:
-        add_servicer(server)
-        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
-
-    running = start_server(address, register, service_names, max_concurrent_rpcs=max_concurrent_rpcs, tls=tls)
+    """Serve a loaded catalog: the service's own servicer (``allow_clients`` may call it, when given),
+    Admin on its own listener if configured (``running.admin_port``), then follow the pointer if asked."""
+    if allow_clients and (tls is None or tls.client_ca is None):
+        raise ValueError("a client allow-list needs mutual TLS (--tls-client-ca)")
+    running = start_server(
+        address,
+        add_servicer,
+        service_names,
+        max_concurrent_rpcs=max_concurrent_rpcs,
+        tls=tls,
+        interceptors=service_policy(service_names, allow_clients),
+    )
+    admin_server = start_admin(holder, admin) if admin is not None else None
+    running.admin_port = admin_server.port if admin_server else None
     if watch_seconds:
         holder.watch(watch_seconds)
-    running.on_stop = holder.close
+
+    def stop() -> None:
+        if admin_server is not None:
+            admin_server.stop(0)
+        holder.close()
+
+    running.on_stop = stop
     log.info("%s serving catalog %s on port %d", holder.service, holder.version, running.port)
     return running
 

@@ -77,6 +77,7 @@ class RunningServer:
             self.health.set(name, status)
 
     on_stop: Callable[[], None] = lambda: None
+    admin_port: int | None = None  # the Admin listener's port, when the service has one
 
     def stop(self, grace: float = 5.0, drain: float = 0.0) -> None:
         """Drain: report NOT_SERVING and keep serving ``drain`` seconds (load balancers move away), then
@@ -104,16 +105,18 @@ def start_server(
     workers: int = 16,
     max_concurrent_rpcs: int | None = None,
     tls: ServerTls | None = None,
+    interceptors: Sequence[grpc.ServerInterceptor] = (),
 ) -> RunningServer:
     """Start a server with our interceptors, health and reflection, and report SERVING.
 
     Callers load and warm their catalog before calling this, so SERVING means
     ready. ``address`` may end in ':0' to bind a free port. Past
     ``max_concurrent_rpcs`` calls in flight, gRPC answers RESOURCE_EXHAUSTED.
+    ``interceptors`` (authorisation) run after the metrics and before the error mapping.
     """
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers),
-        interceptors=[MetricsInterceptor(), DomainErrorInterceptor()],
+        interceptors=[MetricsInterceptor(), *interceptors, DomainErrorInterceptor()],
         options=MESSAGE_OPTIONS,
         maximum_concurrent_rpcs=max_concurrent_rpcs,
     )

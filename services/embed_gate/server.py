@@ -24,14 +24,14 @@ from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert, metrics
 from services.common.batching import BatchingConfig, MicroBatcher
 from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
-from services.common.catalog_service import ADMIN_SERVICE, serve_until_signalled, start_catalog_service
+from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
 from services.common.server import RunningServer
 from services.common.tls import ChannelTls, ServerTls
 from services.embed_gate.remote_reranker import GrpcReranker
 
 log = logging.getLogger(__name__)
 SERVICE = "embed_gate"
-SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Identifier"].full_name, ADMIN_SERVICE]
+SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Identifier"].full_name]
 STAGES = ("decode", "embed", "search", "gate", "rerank", "total")
 
 
@@ -47,6 +47,8 @@ class EmbedGateConfig:
     max_concurrent_rpcs: int = 64
     watch_seconds: float | None = None  # poll the publish pointer this often; None = only Admin.Reload
     tls: ServerTls | None = None
+    allow_clients: tuple[str, ...] = ()  # with mTLS: certificate names that may call the service's methods
+    admin: AdminConfig | None = None  # the Admin listener; None = no Admin (follow the pointer instead)
     reranker_tls: ChannelTls | None = None
     drain_seconds: float = 0.0
     grace_seconds: float = 5.0
@@ -132,10 +134,14 @@ def create_server(config: EmbedGateConfig) -> RunningServer:
         max_concurrent_rpcs=config.max_concurrent_rpcs,
         tls=config.tls,
         watch_seconds=config.watch_seconds,
+        allow_clients=config.allow_clients,
+        admin=config.admin,
     )
 
+    stop_catalog_service = running.on_stop
+
     def close() -> None:
-        holder.close()
+        stop_catalog_service()
         reranker.close()
 
     running.on_stop = close

@@ -23,13 +23,13 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig, MicroBatcher
 from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
-from services.common.catalog_service import ADMIN_SERVICE, serve_until_signalled, start_catalog_service
+from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
 from services.common.server import RunningServer
 from services.common.tls import ServerTls
 
 log = logging.getLogger(__name__)
 SERVICE = "geometric_rerank"
-SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Reranker"].full_name, ADMIN_SERVICE]
+SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Reranker"].full_name]
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,8 @@ class RerankConfig:
     max_concurrent_rpcs: int = 64
     watch_seconds: float | None = None
     tls: ServerTls | None = None
+    allow_clients: tuple[str, ...] = ()  # with mTLS: certificate names that may call the service's methods
+    admin: AdminConfig | None = None  # the Admin listener; None = no Admin (follow the pointer instead)
     drain_seconds: float = 0.0
     grace_seconds: float = 5.0
 
@@ -108,6 +110,8 @@ def create_server(config: RerankConfig) -> RunningServer:
         max_concurrent_rpcs=config.max_concurrent_rpcs,
         tls=config.tls,
         watch_seconds=config.watch_seconds,
+        allow_clients=config.allow_clients,
+        admin=config.admin,
     )
 
 
