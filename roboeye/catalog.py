@@ -22,6 +22,8 @@ INDEX_FILE = "index.faiss"
 REFERENCES_FILE = "references.json"
 IMAGES_FILE = "reference_images.bin"
 FEATURES_FILE = "reference_features.npz"
+MAX_CANDIDATE_IDS = 10_000  # a container gallery; the whole catalog is searched with none
+MAX_ITEM_ID_CHARS = 256
 
 
 def build_flat_index(vectors: np.ndarray) -> faiss.Index:
@@ -53,6 +55,22 @@ class CatalogIndex:
     @property
     def item_count(self) -> int:
         return len(self.references_of_item)
+
+    def check_candidates(self, item_ids: Sequence[str]) -> None:
+        """Refuse a candidate list that is too long, holds over-long ids or ids not in the catalog."""
+        if len(item_ids) > MAX_CANDIDATE_IDS:
+            raise InvalidInputError(
+                f"got {len(item_ids)} candidate item ids, at most {MAX_CANDIDATE_IDS} allowed"
+            )
+        longest = max((len(i) for i in item_ids), default=0)
+        if longest > MAX_ITEM_ID_CHARS:
+            raise InvalidInputError(
+                f"a candidate item id has {longest} characters, at most {MAX_ITEM_ID_CHARS} allowed"
+            )
+        unknown = [i for i in dict.fromkeys(item_ids) if i not in self.references_of_item]
+        if unknown:
+            shown = ", ".join(repr(i) for i in unknown[:5]) + (" ..." if len(unknown) > 5 else "")
+            raise InvalidInputError(f"{len(unknown)} candidate item id(s) are not in the catalog: {shown}")
 
     def references_for(self, item_ids: Sequence[str]) -> np.ndarray:
         unknown = [i for i in dict.fromkeys(item_ids) if i not in self.references_of_item]

@@ -21,7 +21,7 @@ from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, TrainedGate, gate_input
-from roboeye.images import ImageLimits, decode_image
+from roboeye.images import ImageLimits, decode_views
 from roboeye.rerank import QueryViews, Reranker
 
 log = logging.getLogger(__name__)
@@ -153,12 +153,11 @@ class IdentifyEngine:
             raise InvalidInputError(
                 f"top_k is {request.top_k}, it must be in [1, {s.max_top_k}] (0 = default)"
             )
+        self.catalog.index.check_candidates(request.candidate_item_ids)  # before any decode or embed
         return request.top_k or s.default_top_k
 
     def decode(self, request: IdentifyRequest) -> QueryViews:
-        images = [
-            decode_image(data, self.settings.limits, f"view {i + 1}") for i, data in enumerate(request.views)
-        ]
+        images = decode_views(request.views, self.settings.limits, request.deadline)
         return QueryViews(list(request.views), images)
 
     def identify(

@@ -3,24 +3,71 @@
 from __future__ import annotations
 
 import io
+import threading
+import time
 import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from roboeye.errors import InvalidInputError
+from roboeye.errors import InvalidInputError, OverloadedError
+from roboeye.stopping import check_stop
 
 ALLOWED_FORMATS = ("JPEG", "PNG", "WEBP")
+# Decoding holds the decoded mode (at most 4 bytes a pixel), its RGB conversion and the array copy.
+DECODE_BYTES_PER_PIXEL = 4 + 3 + 3
+DECODE_BUDGET_BYTES = 512 * 1024 * 1024
+DECODE_WAIT_SECONDS = 5.0  # the longest a call without a deadline waits for decode memory
 
 
 @dataclass(frozen=True)
 class ImageLimits:
     max_bytes: int = 8 * 1024 * 1024  # encoded size of one view
-    max_pixels: int = 24_000_000  # width * height, read from the header
-    max_side: int = 8192
+    # Every backend shrinks its input to at most 518 px a side (SIFT 480, VGGT 518, BEiT-3 224-384),
+    # so a 4096x3072 photo is already 8x what they use; larger only costs decode time and memory.
+    max_pixels: int = 4096 * 3072  # width * height, read from the header
+    max_side: int = 4096
     min_side: int = 16  # smaller crops carry no usable detail
+
+
+class DecodeBudget:
+    """Bounds the memory of the decodes in flight in this process.
+
+    Each decode reserves its estimate from the header (pixels x DECODE_BYTES_PER_PIXEL) before any
+    pixel is decoded, and waits for room until its deadline; then OverloadedError.
+    """
+
+    def __init__(self, max_bytes: int = DECODE_BUDGET_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.in_use = 0
+        self._room = threading.Condition()
+
+    @contextmanager
+    def reserve(self, nbytes: int, deadline: float | None = None) -> Iterator[None]:
+        nbytes = min(nbytes, self.max_bytes)  # one decode alone always fits
+        until = deadline if deadline is not None else time.monotonic() + DECODE_WAIT_SECONDS
+        with self._room:
+            while self.in_use + nbytes > self.max_bytes:
+                left = until - time.monotonic()
+                if left <= 0:
+                    raise OverloadedError(
+                        f"no decode memory free ({self.in_use} of {self.max_bytes} bytes in use); retry later"
+                    )
+                self._room.wait(left)
+            self.in_use += nbytes
+        try:
+            yield
+        finally:
+            with self._room:
+                self.in_use -= nbytes
+                self._room.notify_all()
+
+
+DECODE_BUDGET = DecodeBudget()
 
 
 def read_header(data: bytes, limits: ImageLimits, what: str = "image") -> Image.Image:
@@ -54,12 +101,42 @@ def read_header(data: bytes, limits: ImageLimits, what: str = "image") -> Image.
     return image
 
 
-def decode_image(data: bytes, limits: ImageLimits, what: str = "image") -> np.ndarray:
+def decode_image(
+    data: bytes,
+    limits: ImageLimits,
+    what: str = "image",
+    deadline: float | None = None,
+    budget: DecodeBudget = DECODE_BUDGET,
+) -> np.ndarray:
     """Decode an encoded JPEG/PNG/WebP into an RGB uint8 array (H, W, 3).
 
-    EXIF orientation is applied; transparency is composited onto white.
+    EXIF orientation is applied; transparency is composited onto white. The decode waits for room
+    in ``budget`` until ``deadline`` (time.monotonic()), then OverloadedError.
     """
     image = read_header(data, limits, what)
+    width, height = image.size
+    with budget.reserve(width * height * DECODE_BYTES_PER_PIXEL, deadline):
+        return _decode(image, what)
+
+
+def decode_views(
+    views: Sequence[bytes], limits: ImageLimits, deadline: float | None = None
+) -> list[np.ndarray]:
+    """Decode a query's views: every header checked first, the deadline checked between views.
+
+    The first view is always decoded, so a late call can still get its 2D answer.
+    """
+    for i, data in enumerate(views):
+        read_header(data, limits, f"view {i + 1}")
+    images = []
+    for i, data in enumerate(views):
+        if i:
+            check_stop(deadline, what=f"decoding view {i + 1}")
+        images.append(decode_image(data, limits, f"view {i + 1}", deadline))
+    return images
+
+
+def _decode(image: Image.Image, what: str) -> np.ndarray:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -6,7 +6,7 @@ gate training use it directly through ``LocalReranker``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -17,6 +17,7 @@ from roboeye.backends import GeometricScorer, scorer_class
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import ReferenceStore, load_reference_store
 from roboeye.errors import CatalogMismatchError, InvalidInputError
+from roboeye.images import ImageLimits, decode_views
 
 
 @dataclass
@@ -55,29 +56,72 @@ class RerankCatalog:
 
 
 class RerankEngine:
-    def __init__(self, catalog: RerankCatalog, max_pairs: int = 64) -> None:
+    """``validate`` and ``decode_views`` run before any pixel is decoded or scored; ``rerank`` calls
+    ``stop`` (which raises to end the call) before each view and each ``pairs_per_check`` pairs."""
+
+    def __init__(
+        self,
+        catalog: RerankCatalog,
+        max_pairs: int = 64,
+        max_views: int = 3,
+        limits: ImageLimits | None = None,
+        pairs_per_check: int = 4,
+    ) -> None:
         self.catalog = catalog
         self.max_pairs = max_pairs
+        self.max_views = max_views
+        self.limits = limits or ImageLimits()
+        self.pairs_per_check = pairs_per_check
 
-    def rerank(
-        self, catalog_version: str, images: Sequence[np.ndarray], reference_ids: Sequence[int]
-    ) -> np.ndarray:
-        """Mean over the S views of each view's score against each of the K references: (K,)."""
-        if catalog_version and catalog_version != self.catalog.version:
+    def validate(self, catalog_version: str, view_count: int, reference_ids: Sequence[int]) -> None:
+        """Check a request's shape and catalog version; cheap, so it runs first."""
+        if not catalog_version:
+            raise InvalidInputError("catalog_version is empty: name the catalog the reference ids come from")
+        if catalog_version != self.catalog.version:
             raise CatalogMismatchError(
-                f"references are from catalog {catalog_version}, this re-ranker serves {self.catalog.version}"
+                f"references are from catalog {catalog_version[:128]}, "
+                f"this re-ranker serves {self.catalog.version}"
             )
-        if not images:
+        if not view_count:
             raise InvalidInputError("no query views to re-rank")
+        if view_count > self.max_views:
+            raise InvalidInputError(f"got {view_count} views, at most {self.max_views} allowed")
         if not reference_ids:
             raise InvalidInputError("no reference ids to re-rank against")
         if len(reference_ids) > self.max_pairs:
             raise InvalidInputError(
                 f"got {len(reference_ids)} reference ids, at most {self.max_pairs} allowed"
             )
+        count = len(self.catalog.store.item_ids)
+        bad = [int(r) for r in reference_ids if not 0 <= int(r) < count]
+        if bad:
+            raise InvalidInputError(f"reference id {bad[0]} is out of range [0, {count})")
+
+    def decode_views(self, views: Sequence[bytes], deadline: float | None = None) -> list[np.ndarray]:
+        """Every header checked first, then each view decoded (within the process's decode budget)."""
+        return decode_views(views, self.limits, deadline)
+
+    def rerank(
+        self,
+        catalog_version: str,
+        images: Sequence[np.ndarray],
+        reference_ids: Sequence[int],
+        stop: Callable[[], None] = lambda: None,
+    ) -> np.ndarray:
+        """Mean over the S views of each view's score against each of the K references: (K,)."""
+        self.validate(catalog_version, len(images), reference_ids)
         references = [self.catalog.store.reference(int(r)) for r in reference_ids]
         scorer = self.catalog.scorer
-        per_view = [scorer.score(scorer.prepare_query(image), references) for image in images]  # S x (K,)
+        step = self.pairs_per_check
+        per_view = []  # S x (K,)
+        for image in images:
+            stop()
+            query = scorer.prepare_query(image)
+            parts = []
+            for start in range(0, len(references), step):
+                stop()
+                parts.append(scorer.score(query, references[start : start + step]))
+            per_view.append(np.concatenate(parts))
         return np.mean(per_view, axis=0).astype(np.float32)
 
 

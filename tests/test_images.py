@@ -1,13 +1,22 @@
 import io
 import struct
+import threading
+import time
 import zlib
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from roboeye.errors import InvalidInputError
-from roboeye.images import ImageLimits, decode_image, encode_image, read_header
+from roboeye.errors import DeadlineExceededError, InvalidInputError, OverloadedError
+from roboeye.images import (
+    DecodeBudget,
+    ImageLimits,
+    decode_image,
+    decode_views,
+    encode_image,
+    read_header,
+)
 
 LIMITS = ImageLimits()
 
@@ -48,7 +57,8 @@ def test_transparency_is_composited_on_white():
         (_image("GIF"), "not a JPEG, PNG or WebP"),
         (_image("BMP"), "not a JPEG, PNG or WebP"),
         (_png_header(100_000, 100_000), "at most"),
-        (_png_header(9000, 100), "at most 8192 px"),
+        (_png_header(9000, 100), "at most 4096 px"),
+        (_png_header(4096, 3100), "at most 4096 px a side and 12582912 pixels"),
         (_image("PNG", size=(8, 8)), "at least 16 px"),
     ],
 )
@@ -74,3 +84,50 @@ def test_header_check_does_not_decode_pixels():
     # A header declaring a huge image is refused although no pixel data follows.
     with pytest.raises(InvalidInputError, match="pixels, at most"):
         read_header(_png_header(100_000, 100_000), LIMITS)
+
+
+def test_the_query_pixel_limit_fits_what_the_backends_use():
+    # 24 Mpx used to pass; every backend works on at most 518 px a side.
+    with pytest.raises(InvalidInputError, match="at most 4096 px"):
+        read_header(_png_header(6000, 4000), LIMITS)
+    assert read_header(_png_header(4032, 3024), LIMITS).size == (4032, 3024)  # a 12 Mpx phone photo
+
+
+def test_the_decode_budget_waits_for_room_then_refuses():
+    budget = DecodeBudget(max_bytes=1000)
+    with budget.reserve(800):
+        with pytest.raises(OverloadedError, match="no decode memory free"):
+            with budget.reserve(400, deadline=time.monotonic() + 0.05):
+                pass
+    with budget.reserve(400, deadline=time.monotonic() + 0.05):
+        assert budget.in_use == 400
+    assert budget.in_use == 0
+
+
+def test_a_waiting_decode_starts_when_another_ends():
+    budget = DecodeBudget(max_bytes=1000)
+    done = threading.Event()
+
+    def hold() -> None:
+        with budget.reserve(900):
+            done.wait(5)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    while budget.in_use == 0:
+        time.sleep(0.001)
+    threading.Timer(0.05, done.set).start()
+    start = time.monotonic()
+    with budget.reserve(900, deadline=time.monotonic() + 2):
+        waited = time.monotonic() - start
+    holder.join()
+    assert 0.03 < waited < 1.5
+
+
+def test_decoding_views_stops_between_views_past_the_deadline():
+    views = [_image("PNG"), _image("PNG")]
+    assert len(decode_views(views, LIMITS, deadline=time.monotonic() + 10)) == 2
+    with pytest.raises(DeadlineExceededError, match="decoding view 2"):
+        decode_views(views, LIMITS, deadline=time.monotonic() - 1)
+    with pytest.raises(InvalidInputError, match="view 2"):  # every header before any decode
+        decode_views([_image("PNG"), b"junk"], LIMITS)

@@ -8,6 +8,7 @@ answers from 2D with ``degraded_reason="catalog_mismatch"``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -17,8 +18,9 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from roboeye.images import ImageLimits, decode_image
+from roboeye.images import ImageLimits
 from roboeye.rerank import RerankCatalog, RerankEngine
+from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig, MicroBatcher
@@ -38,6 +40,7 @@ class RerankConfig:
     address: str = "127.0.0.1:0"
     limits: ImageLimits = ImageLimits()
     max_pairs: int = 64  # reference ids per call
+    max_views: int = 3
     batching: BatchingConfig = BatchingConfig(max_batch=4)
     max_concurrent_rpcs: int = 64
     watch_seconds: float | None = None
@@ -50,8 +53,11 @@ class RerankConfig:
 
 @dataclass
 class RerankJob:
+    catalog_version: str
     images: list[np.ndarray]
     reference_ids: list[int]
+    deadline: float | None = None  # time.monotonic(); the job stops between views and pairs past it
+    cancelled: threading.Event | None = None
 
 
 ServedRerank = ServedEngine[RerankEngine]
@@ -61,14 +67,15 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | 
     results: list[np.ndarray | Exception] = []
     for job in jobs:
         try:
-            results.append(engine.rerank(engine.catalog.version, job.images, job.reference_ids))
+            stop = functools.partial(check_stop, job.deadline, job.cancelled, "re-ranking")
+            results.append(engine.rerank(job.catalog_version, job.images, job.reference_ids, stop))
         except Exception as exc:  # one bad call must not fail its batch-mates
             results.append(exc)
     return results
 
 
 def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
-    engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs)
+    engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs, config.max_views, config.limits)
     batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), config.batching)
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.rerank(engine.catalog.version, [warm], [0])  # warm-up
@@ -81,15 +88,16 @@ class RerankerServicer(pb_grpc.RerankerServicer):
         self.config = config
 
     def Rerank(self, request: pb.RerankRequest, context: grpc.ServicerContext) -> pb.RerankResponse:  # noqa: N802
-        images = [decode_image(v, self.config.limits, f"view {i + 1}") for i, v in enumerate(request.views)]
         left = context.time_remaining()
         deadline = None if left is None or left > 1e6 else time.monotonic() + left
         cancelled = threading.Event()
         context.add_callback(cancelled.set)
-        with self.holder.lease(request.catalog_version) as served:  # another version: CatalogMismatchError
-            scores = served.batcher.submit(
-                RerankJob(images, list(request.reference_ids)), deadline, cancelled
-            )
+        version, ids = request.catalog_version, list(request.reference_ids)
+        with self.holder.lease(version) as served:  # another version: CatalogMismatchError
+            served.engine.validate(version, len(request.views), ids)  # before any decode
+            images = served.engine.decode_views(request.views, deadline)
+            job = RerankJob(version, images, ids, deadline, cancelled)
+            scores = served.batcher.submit(job, deadline, cancelled)
         return pb.RerankResponse(catalog_version=served.manifest.version, scores=scores.tolist())
 
 
