@@ -23,6 +23,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from certs import certificates
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from PIL import Image
 
@@ -461,25 +462,8 @@ def test_metrics_endpoint_exposes_stages_codes_and_catalog(stack, coil_root, que
         assert needle in text, needle
 
 
-def _certificates(folder: Path) -> dict[str, Path]:
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
-
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
-        "-subj", "/CN=roboeye-test-ca")  # fmt: skip
-    (folder / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    for name in ("server", "client"):
-        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
-            "-subj", f"/CN={name}")  # fmt: skip
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-            "-out", f"{name}.pem", "-days", "1", "-extfile", "san.ext")  # fmt: skip
-    return {p.stem + p.suffix: p for p in folder.iterdir()}
-
-
 def test_mutual_tls_between_embed_gate_and_reranker(coil_root, query_request, tmp_path):
-    if subprocess.run(["which", "openssl"], capture_output=True).returncode != 0:
-        pytest.skip("openssl is not installed; it makes the test certificates")
-    certs = _certificates(tmp_path)
+    certs = certificates(tmp_path)
     server_tls = ServerTls(certs["server.pem"], certs["server.key"], client_ca=certs["ca.pem"])
     reranker = create_reranker(RerankConfig(coil_root, tls=server_tls))
     trusted = ChannelTls(certs["ca.pem"], certs["client.pem"], certs["client.key"], server_name="localhost")

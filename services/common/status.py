@@ -56,7 +56,7 @@ class DomainErrorInterceptor(grpc.ServerInterceptor):
                 return behaviour(request, context)
             except RoboEyeError as exc:
                 code = status_code_for(exc)
-                log.info("%s -> %s: %s", method, code.name, exc)
+                log.warning("%s from %s -> %s: %s", method, context.peer(), code.name, exc)
                 context.abort(code, str(exc))
             except Exception:
                 log.exception("%s failed", method)

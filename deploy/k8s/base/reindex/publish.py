@@ -16,7 +16,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from roboeye.bundle import POINTER, publish, read_manifest, resolve_bundle
+from roboeye.bundle import publish, read_manifest, read_pointer, resolve_bundle
 
 
 def clean(staging: Path) -> None:
@@ -28,7 +28,7 @@ def clean(staging: Path) -> None:
 def promote(staging: Path, root: Path, keep: int) -> str:
     bundle = resolve_bundle(staging)
     manifest = read_manifest(bundle)  # verifies every file's checksum
-    if "gate" not in manifest.data:
+    if not manifest.data.get("gate"):  # `index build` writes "gate": null
         raise SystemExit(f"{bundle} has no gate: did `roboeye gate train` run?")
     version = bundle.name
     root.mkdir(parents=True, exist_ok=True)
@@ -46,7 +46,7 @@ def promote(staging: Path, root: Path, keep: int) -> str:
 
 def prune(root: Path, keep: int) -> list[str]:
     """Remove the oldest version directories beyond ``keep`` (names sort by creation time); never CURRENT."""
-    current = (root / POINTER).read_text().strip()
+    current = read_pointer(root).version
     versions = sorted(
         p.name
         for p in root.iterdir()
