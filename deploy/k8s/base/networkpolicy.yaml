@@ -1,5 +1,7 @@
-# Only embed-gate may call the re-ranker; only the monitoring namespace may scrape /metrics; nothing may
-# reach the re-index job's pods. (kubelet probes come from the node and are not subject to these.)
+# Only embed-gate may call the re-ranker; only namespaces labelled roboeye.io/identify-client=true may call
+# Identify; only the monitoring namespace may scrape /metrics; nothing may reach the re-index job's pods.
+# Admin (Reload) is not in any rule: the services serve it on loopback only (or not at all), so nothing
+# outside the pod reaches it. (kubelet probes come from the node and are not subject to these.)
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
@@ -35,9 +37,11 @@ spec:
       app.kubernetes.io/name: roboeye-embed-gate
   policyTypes: [Ingress]
   ingress:
-    # Identify callers: any pod in the cluster here; the prod overlay narrows this to labelled namespaces.
+    # Identify callers: labelled namespaces only (label the warehouse control software's namespace).
     - from:
-        - namespaceSelector: {}
+        - namespaceSelector:
+            matchLabels:
+              roboeye.io/identify-client: "true"
       ports:
         - port: 50051
           protocol: TCP
