@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import random
+import shutil
 import signal
 import struct
 import subprocess
@@ -22,6 +23,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from certs import certificates
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from PIL import Image
 
@@ -37,6 +39,7 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import metrics
 from services.common.batching import BatchingConfig
+from services.common.catalog_service import AdminConfig
 from services.common.tls import ChannelTls, ServerTls
 from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
@@ -280,7 +283,7 @@ def _publish_new_version(root: Path) -> str:
 
 
 def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, query_request):
-    reranker, embed_gate = stack()
+    reranker, embed_gate = stack(embed_gate={"admin": AdminConfig()}, reranker={"admin": AdminConfig()})
     old = resolve_bundle(coil_root).name
     target = f"127.0.0.1:{embed_gate.port}"
     outcomes: list[Outcome] = []
@@ -292,7 +295,7 @@ def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, qu
     swap_started = time.monotonic()
     new = _publish_new_version(coil_root)
     for server in (reranker, embed_gate):  # the re-ranker first: it keeps the old version too
-        with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        with grpc.insecure_channel(f"127.0.0.1:{server.admin_port}") as channel:
             response = pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(), timeout=30)
             assert (response.previous_version, response.catalog_version, response.changed) == (old, new, True)
     swapped = time.monotonic()
@@ -306,25 +309,28 @@ def test_catalog_swap_mid_load_has_no_errors_and_one_switch(stack, coil_root, qu
 
 
 def test_embed_gate_ahead_of_reranker_answers_from_2d(stack, coil_root, query_request):
-    reranker, embed_gate = stack()
+    reranker, embed_gate = stack(embed_gate={"admin": AdminConfig()})
     new = _publish_new_version(coil_root)
-    with grpc.insecure_channel(f"127.0.0.1:{embed_gate.port}") as channel:
+    with grpc.insecure_channel(f"127.0.0.1:{embed_gate.admin_port}") as channel:
         assert pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(), timeout=30).catalog_version == new
     (outcome,) = load_run(f"127.0.0.1:{embed_gate.port}", query_request, 1, 1)
     assert outcome.response.degraded and outcome.response.degraded_reason == "catalog_mismatch"
     assert outcome.response.catalog_version == new
 
 
-def test_a_bad_bundle_is_refused_and_the_old_one_keeps_serving(stack, coil_root, query_request, tmp_path):
-    _, embed_gate = stack()
+def test_a_bad_bundle_is_refused_and_the_old_one_keeps_serving(stack, coil_root, query_request):
+    _, embed_gate = stack(embed_gate={"admin": AdminConfig()})
     serving = resolve_bundle(coil_root).name
-    broken = tmp_path / "broken"
+    broken = coil_root / "broken-version"
     broken.mkdir()
     (broken / "manifest.json").write_text("{not json")
-    with grpc.insecure_channel(f"127.0.0.1:{embed_gate.port}") as channel:
-        with pytest.raises(grpc.RpcError) as error:
-            pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(bundle=str(broken)), timeout=30)
-        assert error.value.code() == grpc.StatusCode.UNAVAILABLE and "still serving" in error.value.details()
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{embed_gate.admin_port}") as channel:
+            with pytest.raises(grpc.RpcError) as error:
+                pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(bundle=broken.name), timeout=30)
+    finally:
+        shutil.rmtree(broken)
+    assert error.value.code() == grpc.StatusCode.UNAVAILABLE and "still serving" in error.value.details()
     (outcome,) = load_run(f"127.0.0.1:{embed_gate.port}", query_request, 1, 1)
     assert outcome.code == grpc.StatusCode.OK and outcome.response.catalog_version == serving
 
@@ -456,25 +462,8 @@ def test_metrics_endpoint_exposes_stages_codes_and_catalog(stack, coil_root, que
         assert needle in text, needle
 
 
-def _certificates(folder: Path) -> dict[str, Path]:
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
-
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1",
-        "-subj", "/CN=roboeye-test-ca")  # fmt: skip
-    (folder / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    for name in ("server", "client"):
-        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
-            "-subj", f"/CN={name}")  # fmt: skip
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-            "-out", f"{name}.pem", "-days", "1", "-extfile", "san.ext")  # fmt: skip
-    return {p.stem + p.suffix: p for p in folder.iterdir()}
-
-
 def test_mutual_tls_between_embed_gate_and_reranker(coil_root, query_request, tmp_path):
-    if subprocess.run(["which", "openssl"], capture_output=True).returncode != 0:
-        pytest.skip("openssl is not installed; it makes the test certificates")
-    certs = _certificates(tmp_path)
+    certs = certificates(tmp_path)
     server_tls = ServerTls(certs["server.pem"], certs["server.key"], client_ca=certs["ca.pem"])
     reranker = create_reranker(RerankConfig(coil_root, tls=server_tls))
     trusted = ChannelTls(certs["ca.pem"], certs["client.pem"], certs["client.key"], server_name="localhost")
