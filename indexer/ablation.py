@@ -220,12 +220,15 @@ def ablation_table(
     label_rule: str = "mrr",
     gallery: str = "global",
     fusion_weights: Sequence[float] = (),
-    other_fusions: Mapping[str, Fusion] = {},  # noqa: B006 (read only)
+    other_fusions: Mapping[str, Fusion] | None = None,
+    two_d_variants: Mapping[str, list[list[str]]] | None = None,
 ) -> Ablation:
     """All rows from the evidence; gate precision/recall are against its own labels (``label_rule``).
 
     Per K: the geometric order and the bundle's fusion; at the bundle's K also linear fusions
     with each of ``fusion_weights``, reciprocal-rank fusion and ``other_fusions`` (name -> fusion).
+    ``two_d_variants``: name -> per-query 2D rankings of stage one with other settings (rows
+    "2D only, NAME", at the 2D cost).
     """
     if not evidence:
         raise ValueError("no queries to tabulate")
@@ -264,6 +267,8 @@ def ablation_table(
     none, every = np.zeros(len(evidence), bool), np.ones(len(evidence), bool)
     two_d = [ranking(e, item_of_reference) for e in evidence]
     add("2D only", two_d, None, none, base)
+    for label, ranked in (two_d_variants or {}).items():
+        add(f"2D only, {label}", ranked, None, none, base)
 
     all_geo = all(len(e.geo) == len(e.ref_ids) for e in evidence)
     geo_depth = min(len(e.geo) for e in evidence)
@@ -279,7 +284,7 @@ def ablation_table(
     for w in fusion_weights:
         always(k, Fusion("linear", weight=w))
     always(k, Fusion("rrf"))
-    for label, f in other_fusions.items():
+    for label, f in (other_fusions or {}).items():
         always(k, f, f"always re-rank top {k}, {label}")
     after = always(k, fusion)
     labels = np.array(

@@ -44,17 +44,30 @@ def reweight_catalog(catalog: IdentifyCatalog, weights: dict[str, float]) -> tup
     return replace(catalog, embedder=embedder, index=new_index), convert
 
 
-def _two_d_figures(
-    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None
-) -> tuple[float, float]:
+def two_d_rankings(
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
+) -> list[list[str]]:
+    """Each query's items in stage-one order over its whole gallery."""
     rankings = []
     for e in embedded:
         stage = catalog.stage_one(
             e.embedding, catalog.index.index.ntotal, (galleries or {}).get(e.query.query_id, ())
         )
         rankings.append([item.item_id for item in stage.items])
-    truths = [e.query.item_id for e in embedded]
-    return recall_at_k(rankings, truths, 1), mean_reciprocal_rank(rankings, truths)
+    return rankings
+
+
+def part_weight_rankings(
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
+) -> dict[str, list[list[str]]]:
+    """"name=value" -> the 2D rankings under each candidate part weight (for the ablation's rows)."""
+    rankings = {}
+    for name, (_, candidates) in catalog.embedder.part_weights().items():
+        for value in candidates:
+            candidate, convert = reweight_catalog(catalog, {name: value})
+            queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
+            rankings[f"{name}={value:g}"] = two_d_rankings(candidate, queries, galleries)
+    return rankings
 
 
 def choose_part_weights(
@@ -72,7 +85,10 @@ def choose_part_weights(
     for value in sorted(set(candidates) | {current}):
         candidate, convert = reweight_catalog(catalog, {name: value})
         queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
-        grid.append(PartWeightChoice({name: value}, *_two_d_figures(candidate, queries, galleries)))
+        ranked = two_d_rankings(candidate, queries, galleries)
+        truths = [e.query.item_id for e in embedded]
+        recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
+        grid.append(PartWeightChoice({name: value}, recall, mrr))
         converted[value] = (candidate, queries)
     best = max(
         grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), c.weights[name] == current)

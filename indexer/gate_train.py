@@ -32,6 +32,7 @@ from indexer.calibration import (
     cannot_teach,
     choose_part_weights,
     choose_rerank_settings,
+    fit_learned_fusion,
 )
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
@@ -181,6 +182,7 @@ def train_and_publish(
     choice, grid = choose_rerank_settings(
         evidence, item_of_reference, config.pool_sizes, config.fusion_weights, seed=config.seed
     )
+    learned = fit_learned_fusion(evidence, item_of_reference, choice.pool_size)  # for the ablation's row
     reason = cannot_teach(
         evidence, item_of_reference, choice, config.max_teachable_recall, config.min_changed_queries
     )
@@ -225,6 +227,7 @@ def train_and_publish(
         "queries": len(evidence),
         "config": asdict(config),
         "rerank_grid": [c.as_dict() for c in grid],
+        "learned_fusion": learned.as_dict() if learned else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }
     manifest = publish_with_gate(bundle, gate, training, choice, catalog if parts is not None else None)

@@ -64,6 +64,7 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         label_rule=args.label_rule,
         max_fire_rate=args.max_fire_rate,
+        fallback_fire_rate=args.fallback_fire_rate,
         input_kind=args.gate_input,
         pool_sizes=tuple(args.pool_sizes),
         fusion_weights=tuple(args.fusion_weights),
@@ -123,8 +124,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | None, gallery: str) -> int:
-    from indexer.ablation import ablation_table, collect_evidence, markdown_table
+    from indexer.ablation import EmbeddedQuery, ablation_table, collect_evidence, markdown_table
+    from indexer.calibration import part_weight_rankings
     from roboeye.identify import IdentifyCatalog
+    from roboeye.ranking import Fusion
     from roboeye.rerank import RerankCatalog
 
     catalog, rerank = IdentifyCatalog.load(args.bundle), RerankCatalog.load(args.bundle)
@@ -133,6 +136,8 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     evidence = collect_evidence(
         catalog, rerank, queries, max(pool_sizes + [catalog.pool_size]), galleries, progress=log
     )
+    learned = ((catalog.manifest.data.get("gate") or {}).get("training") or {}).get("learned_fusion")
+    embedded = [EmbeddedQuery(e.query, e.stage.embedding, e.embed_seconds) for e in evidence]
     ablation = ablation_table(
         evidence,
         catalog.index.item_of_reference,
@@ -142,6 +147,10 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
         args.label_rule,
         gallery,
         args.fusion_weights,
+        other_fusions={"learned re-scorer (fitted at calibration)": Fusion.from_manifest({"fusion": learned})}
+        if learned
+        else None,
+        two_d_variants=part_weight_rankings(catalog, embedded, galleries),
     )
     title = f"{args.queries} on {catalog.version}"
     if args.json:
@@ -313,23 +322,40 @@ def build_parser() -> argparse.ArgumentParser:
         dest="action", required=True
     )
     train = gate.add_parser(
-        "train", help="label queries by the MRR rule, train the gate, publish a new version"
+        "train",
+        help="calibrate stage one, K and the fusion, train the gate (or fall back), publish a new version",
     )
     train.add_argument("--bundle", type=Path, required=True, help="bundle directory or publish root")
-    train.add_argument("--queries", type=Path, required=True, help="CSV with header query_id,item_id,image")
+    train.add_argument(
+        "--queries",
+        type=Path,
+        required=True,
+        help="calibration CSV (query_id,item_id,image): photos from another capture session than the "
+        "embedder's training photos, e.g. queries_calib.csv of roboeye protocol",
+    )
     train.add_argument("--max-queries", type=int, help="use a seeded random sample of this many queries")
     train.add_argument("--seed", type=int, default=0, help="seed for sampling and training")
     train.add_argument(
         "--label-rule", choices=["mrr", "topk"], default="mrr", help="mrr: the paper; topk: published code"
     )
     train.add_argument(
-        "--max-fire-rate", type=float, default=0.5, help="the threshold keeps the fire rate at most this"
+        "--max-fire-rate",
+        type=float,
+        default=GateTrainingConfig.max_fire_rate,
+        help="the threshold keeps the fire rate at most this",
     )
     train.add_argument(
         "--gate-input",
         choices=list(GATE_INPUTS),
-        default="embedding+margin",
-        help="embedding: the paper's gate input; embedding+margin adds the top 2D score and its lead",
+        default=GateTrainingConfig.input_kind,
+        help="embedding: the paper's gate input; +margin adds the top 2D score and its lead; "
+        "+profile the top score and its lead over each of the next 7 items",
+    )
+    train.add_argument(
+        "--fallback-fire-rate",
+        type=float,
+        default=GateTrainingConfig.fallback_fire_rate,
+        help="when the queries cannot teach a gate: the margin rule re-ranks this share of them",
     )
     train.add_argument(
         "--pool-sizes",

@@ -137,7 +137,7 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     everything = ["index", "build", "--catalog", str(catalog), "--out", str(tmp_path / "all"), *options]
     assert cli.main([*everything, "--train-queries", str(train), "--train-share", "1"]) == 0
     assert cli.main(["gate", "train", "--bundle", str(tmp_path / "all"), "--queries", str(train)]) == 2
-    assert "all 16 training queries were used to fit the embedder" in capsys.readouterr().err
+    assert "all 16 queries were used to fit the embedder" in capsys.readouterr().err
 
     class PhotoBlindEmbedder(RootSiftVladEmbedder):  # as the deep backends are
         learns_from_photos = False
