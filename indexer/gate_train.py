@@ -26,7 +26,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from indexer.ablation import QueryEvidence, collect_evidence, embed_queries, ranking
+from indexer.ablation import GEOMETRIC_ORDER, QueryEvidence, collect_evidence, embed_queries, ranking
 from indexer.calibration import (
     RerankChoice,
     cannot_teach,
@@ -218,7 +218,14 @@ def train_and_publish(
         if selection["fire_rate"] == 0.0 and hits[1].mean() > hits[0].mean():
             reason = "the trained gate found no threshold that pays, though re-ranking every query does"
     if reason:
-        gate = margin_rule(evidence, config.fallback_fire_rate, reason)
+        recall_2d = _recall_and_mrr(evidence, item_of_reference, 0, GEOMETRIC_ORDER)[0]
+        pays = reason.startswith("2D Recall@1") or choice.recall_at_1 > recall_2d
+        if not pays:
+            reason += (
+                f"; and re-ranking them all does not raise Recall@1 ({recall_2d:.3f} in 2D, "
+                f"{choice.recall_at_1:.3f} at best), so AUTO does not re-rank"
+            )
+        gate = margin_rule(evidence, config.fallback_fire_rate if pays else 0.0, reason)
         progress(
             f"no learned gate: {reason}. Fallback: re-rank when the 2D top item leads by at most "
             f"{gate.max_margin:.4f} ({gate.stats['fire_rate']:.2f} of these queries)"
