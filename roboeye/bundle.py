@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from roboeye.errors import BundleError
+from roboeye.files import fsync_dir, write_atomic
 
 MANIFEST = "manifest.json"
 POINTER = "CURRENT"
@@ -43,7 +44,6 @@ VERSION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _MAX_POINTER_BYTES = 512
 DIRECTORY_MODE = 0o755  # services may run under another uid than the indexer
-FILE_MODE = 0o644
 
 
 def check_version_name(name: str) -> str:
@@ -74,30 +74,6 @@ def new_version_name() -> str:
     return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so a reader sees the old file or the whole new one, never a part."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        os.fchmod(fd, FILE_MODE)  # mkstemp makes it 0600
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
 @contextmanager
 def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Path, str]]:
     """Yield a private staging directory; on success it is renamed to ``root/version`` (not yet published).
@@ -118,9 +94,9 @@ def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Pat
         for child in staging.iterdir():
             with open(child, "rb") as handle:
                 os.fsync(handle.fileno())
-        _fsync_dir(staging)
+        fsync_dir(staging)
         os.rename(staging, root / version)
-        _fsync_dir(root)
+        fsync_dir(root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -99,7 +99,7 @@ def test_strict_load_wrong_shape(tiny_sd: dict[str, torch.Tensor]) -> None:
     sd["aggregator.camera_token"] = torch.zeros(1, 2, 1, 64)
     with pytest.raises(
         CheckpointError,
-        match=r"aggregator\.camera_token: got \(1, 2, 1, 64\), expected "
+        match=r"aggregator\.camera_token \(checkpoint \(1, 2, 1, 64\), model "
         r"\(1, 2, 1, 128\)",
     ):
         load_vggt_weights(VGGTMatcher(vggt_tiny()), sd)

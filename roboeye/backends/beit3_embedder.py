@@ -31,6 +31,7 @@ from PIL import Image
 from roboeye.backends.base import GlobalEmbedder
 from roboeye.bundle import sha256_file
 from roboeye.errors import BundleError, CheckpointError, InvalidInputError
+from roboeye.files import write_atomic
 from roboeye.models.beit3 import (
     LANGUAGE_ONLY_PATTERNS,
     MULTIVIEW_HEAD_PATTERNS,
@@ -252,9 +253,7 @@ class Beit3Embedder(GlobalEmbedder):
     def save(self, directory: Path) -> list[str]:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        tmp = directory / (CONFIG_FILE + ".tmp")
-        tmp.write_text(json.dumps(self.config(), indent=2, sort_keys=True))
-        tmp.replace(directory / CONFIG_FILE)
+        write_atomic(directory / CONFIG_FILE, json.dumps(self.config(), indent=2, sort_keys=True).encode())
         return [CONFIG_FILE]
 
     @classmethod

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -47,6 +46,7 @@ from roboeye.models.beit3 import (
     read_checkpoint_file,
     to_checkpoint_key,
 )
+from roboeye.models.checkpoint_files import torch_save_atomic
 
 __all__ = [
     "TrainConfig",
@@ -252,14 +252,8 @@ class _Contrastive(nn.Module):
         return sd
 
 
-def _atomic_save(obj: dict[str, Any], path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def _save(path: Path, net: _Contrastive, opt, scaler, step: int, cfg: TrainConfig) -> None:
-    _atomic_save(
+    torch_save_atomic(
         {
             "model": net.official_state(),  # loadable by the beit3 backend as is
             "optimizer": opt.state_dict(),

@@ -19,21 +19,19 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import random
 import re
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from roboeye.errors import CheckpointError
+from roboeye.models.checkpoint_files import torch_save_atomic
 from roboeye.models.vggt.builder import build_matcher, config_for
 from roboeye.models.vggt.checkpoint import adapter_state_dict, check_state_dict, save_adapters
 from roboeye.models.vggt.model import VGGTMatcher
@@ -158,19 +156,6 @@ def _lr_lambda(cfg: TrainConfig, steps_per_epoch: int):
     return f
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def train_matcher(
     model: VGGTMatcher,
     samples: Sequence[TrainSample],
@@ -224,7 +209,7 @@ def train_matcher(
         result = TrainResult(**st["result"])
 
     def save_state() -> None:
-        _atomic_save(
+        torch_save_atomic(
             {
                 "adapters": adapter_state_dict(model),
                 "optimizer": opt.state_dict(),

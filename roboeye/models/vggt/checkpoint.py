@@ -9,7 +9,6 @@ an unexpected key or a wrong shape raises ``CheckpointError`` naming the key.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ import torch
 from torch import nn
 
 from roboeye.errors import CheckpointError
+from roboeye.models.checkpoint_files import require_fit, torch_save_atomic
 
 # Heads of the full VGGT that retrieval never runs; their keys are dropped by name.
 IGNORED_PREFIXES = ("camera_head.", "depth_head.", "point_head.")
@@ -58,25 +58,7 @@ def check_state_dict(
     expected: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor], what: str = "checkpoint"
 ) -> None:
     """Raise ``CheckpointError`` on missing, unexpected or wrongly shaped keys (first few named)."""
-    missing = sorted(set(expected) - set(given))
-    unexpected = sorted(set(given) - set(expected))
-    wrong = [
-        (k, tuple(given[k].shape), tuple(expected[k].shape))
-        for k in expected
-        if k in given and tuple(given[k].shape) != tuple(expected[k].shape)
-    ]
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing key(s), e.g. {missing[:5]}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected key(s), e.g. {unexpected[:5]}")
-    if wrong:
-        problems.append(
-            f"{len(wrong)} shape mismatch(es), e.g. "
-            + ", ".join(f"{k}: got {g}, expected {e}" for k, g, e in wrong[:5])
-        )
-    if problems:
-        raise CheckpointError(f"{what} does not match the model: " + "; ".join(problems))
+    require_fit(expected, given, what)
 
 
 def load_vggt_weights(model: nn.Module, source: str | os.PathLike[str] | Mapping[str, Any]) -> None:
@@ -123,17 +105,7 @@ def save_adapters(
         "state_dict": sd,
         "extra": dict(extra or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    torch_save_atomic(payload, path)
 
 
 def load_adapters(model: nn.Module, path: str | os.PathLike[str]) -> dict[str, Any]:
