@@ -9,7 +9,7 @@ STUBS := roboeye/v1/roboeye_pb2.py
 
 install: $(STAMP) $(STUBS)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0  # the CPU build; an unpinned torch pulls CUDA
