@@ -26,18 +26,15 @@ RUN /opt/python/bin/python3.11 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX}"
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py MANIFEST.in README.md ./
 COPY proto/ proto/
 COPY roboeye/ roboeye/
 COPY services/ services/
 COPY indexer/ indexer/
-RUN pip install "grpcio-tools>=1.62" \
- && rm -rf roboeye/v1 && mkdir -p roboeye/v1 \
- && python -m grpc_tools.protoc -Iproto --python_out=. --pyi_out=. --grpc_python_out=. \
-      proto/roboeye/v1/roboeye.proto \
- && touch roboeye/v1/__init__.py \
- && pip install . \
- && pip uninstall -y grpcio-tools setuptools \
+# `pip install .` generates the gRPC stubs (setup.py's build hook runs grpcio-tools in pip's isolated
+# build environment); none come from the build context (the .dockerignore drops roboeye/v1).
+RUN pip install . \
+ && pip uninstall -y setuptools \
  && find /opt/venv /opt/python -name '__pycache__' -prune -exec rm -rf {} +
 
 FROM ${CUDA_IMAGE}

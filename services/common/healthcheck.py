@@ -54,7 +54,8 @@ def check(
     return NOT_SERVING, f"{target} {label}: {name}"
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The probe's flags (the deploy checks parse the manifests' exec probes with it)."""
     parser = argparse.ArgumentParser(prog="healthcheck", description=__doc__.splitlines()[0])
     parser.add_argument("--host", default="127.0.0.1", help="address of the service")
     parser.add_argument("--port", type=int, required=True, help="gRPC port of the service")
@@ -64,8 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tls-cert", type=Path, help="client certificate (mTLS)")
     parser.add_argument("--tls-key", type=Path, help="private key for --tls-cert")
     parser.add_argument("--tls-name", help="name to check in the server's certificate")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
     try:
-        args = parser.parse_args(argv)
+        args = build_parser().parse_args(argv)
     except SystemExit as exc:
         return BAD_ARGUMENTS if exc.code else SERVING
     code, message = check(

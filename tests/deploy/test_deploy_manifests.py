@@ -14,10 +14,14 @@ import pytest
 from deploy_helpers import DEPLOY, require_module, require_tool
 
 from roboeye.cli import build_parser
+from services.common.auth import is_loopback
+from services.common.healthcheck import build_parser as healthcheck_parser
 
 OVERLAYS = ["dev", "prod"]
 K8S_VERSION = "1.30.0"
 HEALTH_NAMES = {"embed-gate": "roboeye.v1.Identifier", "reranker": "roboeye.v1.Reranker"}
+CERT_MANAGER = "cert-manager.io/v1"  # CRDs: not in the Kubernetes schemas, checked by the tests below
+SECRET_KEYS = {"tls.crt", "tls.key", "ca.crt"}  # what cert-manager writes into a Certificate's Secret
 
 
 def render(path: Path) -> list[dict]:
@@ -59,6 +63,9 @@ def test_overlays_validate_against_kubernetes_schemas(rendered):
     assert len(docs) > 15
     errors = []
     for doc in docs:
+        if doc["apiVersion"] == CERT_MANAGER:
+            assert doc["kind"] in ("Issuer", "Certificate"), doc["kind"]
+            continue
         try:
             kv.validate(doc, K8S_VERSION, strict=True)
         except Exception as exc:  # ValidationError / SchemaNotFoundError: report them all at once
@@ -81,6 +88,52 @@ def _arg_value(args: list[str], flag: str) -> str:
         if arg.startswith(flag + "="):
             return arg.split("=", 1)[1]
     raise AssertionError(f"{flag} missing from {args}")
+
+
+def _arg_values(args: list[str], flag: str) -> list[str]:
+    return [a.split("=", 1)[1] for a in args if a.startswith(flag + "=")]
+
+
+def _probe(container: dict, name: str) -> tuple[int, str, object | None]:
+    """(port, health service name, parsed exec probe or None for a native grpc probe)."""
+    probe = container[name]
+    if "grpc" in probe:
+        return probe["grpc"]["port"], probe["grpc"]["service"], None
+    command = probe["exec"]["command"]
+    assert command[:3] == ["python", "-m", "services.common.healthcheck"], command
+    parsed = healthcheck_parser().parse_args(command[3:])
+    assert is_loopback(parsed.host), "an exec probe asks its own pod"
+    assert probe["timeoutSeconds"] > parsed.timeout, f"{name}: the kubelet must outwait the probe"
+    return parsed.port, parsed.service, parsed
+
+
+def _certificate_names(certificate: dict) -> set[str]:
+    """The identities a certificate carries (the allow-lists match DNS/URI SANs and the CN)."""
+    spec = certificate["spec"]
+    names = {*spec.get("dnsNames", []), *spec.get("uris", [])}
+    return names | ({spec["commonName"]} if "commonName" in spec else set())
+
+
+def _tls_mount(docs: list[dict], deployment: dict) -> tuple[str, dict]:
+    """(mount path, Certificate) of the one certificate Secret a Deployment mounts."""
+    spec = deployment["spec"]["template"]["spec"]
+    certificates = {c["spec"]["secretName"]: c for c in by_kind(docs, "Certificate").values()}
+    secrets = [v for v in spec["volumes"] if "secret" in v]
+    assert len(secrets) == 1, f"{deployment['metadata']['name']} mounts {secrets}"
+    (volume,) = secrets
+    assert volume["secret"]["secretName"] in certificates, "the Secret is a cert-manager Certificate's"
+    assert volume["secret"].get("defaultMode", 0o644) & 0o007 == 0, "keys are not world-readable"
+    (container,) = spec["containers"]
+    (mount,) = [m for m in container["volumeMounts"] if m["name"] == volume["name"]]
+    assert mount.get("readOnly") is True
+    return mount["mountPath"].rstrip("/"), certificates[volume["secret"]["secretName"]]
+
+
+def _secret_file(mount: str, path: str) -> str:
+    """The Secret key a flag's file path names, asserting it lies in the certificate mount."""
+    folder, _, key = path.rpartition("/")
+    assert folder == mount and key in SECRET_KEYS, f"{path} is not one of {sorted(SECRET_KEYS)} in {mount}"
+    return key
 
 
 def _expand(args: list[str], env: dict[str, str]) -> list[str]:
@@ -133,9 +186,26 @@ def test_services_probe_drain_and_resources(rendered):
         assert _arg_value(args, "--host") == "0.0.0.0"
         assert _arg_value(args, "--bundle") == "/catalog"
         assert "--watch-seconds" in " ".join(args)
-        for probe in ("readinessProbe", "startupProbe"):
-            assert container[probe]["grpc"] == {"port": port, "service": HEALTH_NAMES[component]}, probe
-        assert container["livenessProbe"]["grpc"] == {"port": port, "service": ""}
+        tls_server = any(a.startswith("--tls-cert=") for a in args)
+        for probe, service in (
+            ("readinessProbe", HEALTH_NAMES[component]),
+            ("startupProbe", HEALTH_NAMES[component]),
+            ("livenessProbe", ""),
+        ):
+            probe_port, probe_service, tls = _probe(container, probe)
+            assert (probe_port, probe_service) == (port, service), probe
+            if not tls_server:
+                assert tls is None, f"{probe}: a plaintext port takes the kubelet's own grpc probe"
+                continue
+            # The kubelet's grpc probe cannot speak TLS: exec the health check with the pod's certificate.
+            assert tls is not None, f"{probe} on a TLS port must be an exec probe"
+            assert str(tls.tls_ca) == _arg_value(args, "--tls-client-ca")
+            assert (str(tls.tls_cert), str(tls.tls_key)) == (
+                _arg_value(args, "--tls-cert"), _arg_value(args, "--tls-key"),
+            ), "the pod's own certificate (any certificate of the CA may ask health)"  # fmt: skip
+            _, certificate = _tls_mount(docs, deployment)
+            assert tls.tls_name in certificate["spec"]["dnsNames"]
+            assert "client auth" in certificate["spec"]["usages"], "the probe presents it as a client"
         drain = float(_arg_value(args, "--drain-seconds"))
         grace = float(_arg_value(args, "--grace-seconds"))
         pre_stop = container["lifecycle"]["preStop"]["exec"]["command"]
@@ -275,3 +345,114 @@ def test_prometheus_adapter_serves_the_metric_the_hpa_asks_for():
     relabel = (DEPLOY / "prometheus" / "prometheus-kubernetes.yml").read_text()
     for label in rule["resources"]["overrides"]:
         assert f"target_label: {label}" in relabel, f"scrape config must add the {label} label"
+
+
+def test_certificates_come_from_a_private_ca_and_are_mounted(rendered):
+    """cert-manager: a self-signed Issuer makes the CA, a CA Issuer signs one Certificate per service,
+    each Deployment mounts its own Secret read-only and restarts (Reloader) when it is renewed."""
+    _, docs = rendered
+    issuers, certificates = by_kind(docs, "Issuer"), by_kind(docs, "Certificate")
+    assert all(d["apiVersion"] == CERT_MANAGER for d in [*issuers.values(), *certificates.values()])
+    (ca,) = [c for c in certificates.values() if c["spec"].get("isCA")]
+    assert issuers[ca["spec"]["issuerRef"]["name"]]["spec"] == {"selfSigned": {}}
+    (ca_issuer,) = [i for i in issuers.values() if i["spec"].get("ca")]
+    assert ca_issuer["spec"]["ca"]["secretName"] == ca["spec"]["secretName"]
+    leaves = {n: c for n, c in certificates.items() if c is not ca}
+    for name, certificate in leaves.items():
+        spec = certificate["spec"]
+        issuer = {"group": "cert-manager.io", "kind": "Issuer", "name": ca_issuer["metadata"]["name"]}
+        assert spec["issuerRef"] == issuer, f"{name} is signed by the private CA"
+        hours = {k: float(spec[k].rstrip("h")) for k in ("duration", "renewBefore")}
+        assert 0 < hours["renewBefore"] < hours["duration"], name
+        assert spec["privateKey"]["rotationPolicy"] == "Always", f"{name}: a new key on every renewal"
+        assert "client auth" in spec["usages"]
+    deployments = by_kind(docs, "Deployment")
+    mounted = {}
+    for deployment in deployments.values():
+        _, certificate = _tls_mount(docs, deployment)
+        mounted[deployment["metadata"]["name"]] = certificate["metadata"]["name"]
+        annotations = deployment["metadata"].get("annotations", {})
+        assert annotations.get("secret.reloader.stakater.com/reload") == certificate["spec"]["secretName"]
+    assert sorted(mounted.values()) == sorted(leaves), "one Certificate per service, each mounted once"
+    assert "server auth" in certificates[mounted["roboeye-reranker"]]["spec"]["usages"]
+
+
+def test_reranker_serves_embed_gate_only_over_mutual_tls(rendered):
+    _, docs = rendered
+    deployments, certificates = by_kind(docs, "Deployment"), by_kind(docs, "Certificate")
+    rr, eg = deployments["roboeye-reranker"], deployments["roboeye-embed-gate"]
+    rr_args, eg_args = (d["spec"]["template"]["spec"]["containers"][0]["args"] for d in (rr, eg))
+    rr_mount, rr_certificate = _tls_mount(docs, rr)
+    eg_mount, eg_certificate = _tls_mount(docs, eg)
+    # the re-ranker: TLS with its own certificate, client certificates of the CA required, Rerank allow-list
+    assert _secret_file(rr_mount, _arg_value(rr_args, "--tls-cert")) == "tls.crt"
+    assert _secret_file(rr_mount, _arg_value(rr_args, "--tls-key")) == "tls.key"
+    assert _secret_file(rr_mount, _arg_value(rr_args, "--tls-client-ca")) == "ca.crt"
+    allowed = _arg_values(rr_args, "--allow-client")
+    assert allowed and set(allowed) <= _certificate_names(eg_certificate), "embed-gate's identity only"
+    others = [c for c in certificates.values() if c is not eg_certificate]
+    assert not any(set(allowed) & _certificate_names(c) for c in others), "no other certificate calls Rerank"
+    # embed-gate: the CA, its client certificate and the re-ranker's name
+    assert _secret_file(eg_mount, _arg_value(eg_args, "--reranker-ca")) == "ca.crt"
+    assert _secret_file(eg_mount, _arg_value(eg_args, "--reranker-cert")) == "tls.crt"
+    assert _secret_file(eg_mount, _arg_value(eg_args, "--reranker-key")) == "tls.key"
+    host = _arg_value(eg_args, "--reranker").removeprefix("dns:///").rpartition(":")[0]
+    assert _arg_value(eg_args, "--reranker-name") == host
+    assert host in rr_certificate["spec"]["dnsNames"], "the name embed-gate checks is in the certificate"
+    assert rr_certificate["spec"]["issuerRef"] == eg_certificate["spec"]["issuerRef"], "one CA for both ends"
+    # parsed by the real CLI: mutual TLS on both ends
+    config_maps = by_kind(docs, "ConfigMap")
+    rr_container, eg_container = (d["spec"]["template"]["spec"]["containers"][0] for d in (rr, eg))
+    rr_parsed = build_parser().parse_args(
+        ["serve", "rerank", *_expand(rr_args, _container_env(rr_container, config_maps))]
+    )
+    assert rr_parsed.tls_client_ca is not None and rr_parsed.allow_client == allowed
+    eg_parsed = build_parser().parse_args(
+        ["serve", "embed-gate", *_expand(eg_args, _container_env(eg_container, config_maps))]
+    )
+    assert eg_parsed.reranker_cert is not None and eg_parsed.reranker_key is not None
+
+
+def test_admin_is_reachable_from_no_manifest(rendered):
+    """Catalogs reach the services through /catalog/CURRENT (the re-index job's promote step and
+    --watch-seconds): no container starts an Admin listener and no port beyond gRPC and metrics is open."""
+    _, docs = rendered
+    for name, spec in pod_specs(docs):
+        for container in spec.get("initContainers", []) + spec["containers"]:
+            admin = [a for a in container.get("args", []) + container["command"] if a.startswith("--admin")]
+            assert not admin, f"{name}/{container['name']} starts Admin: {admin}"
+            if container["command"][:2] == ["roboeye", "serve"]:
+                assert "--watch-seconds" in " ".join(container["args"]), "follows CURRENT instead"
+    served = {50051, 50052, 9100}
+    for deployment in by_kind(docs, "Deployment").values():
+        (container,) = deployment["spec"]["template"]["spec"]["containers"]
+        assert {p["containerPort"] for p in container["ports"]} <= served
+    for service in by_kind(docs, "Service").values():
+        assert {p["port"] for p in service["spec"]["ports"]} <= served
+    for policy in by_kind(docs, "NetworkPolicy").values():
+        for rule in policy["spec"].get("ingress", []):
+            assert {p["port"] for p in rule["ports"]} <= served, policy["metadata"]["name"]
+
+
+def test_network_policies_admit_named_peers_only(rendered):
+    """Every pod is behind an ingress policy; every rule names its peers and its ports."""
+    _, docs = rendered
+    policies = list(by_kind(docs, "NetworkPolicy").values())
+    for name, _ in pod_specs(docs):
+        labels = next(
+            d["spec"]["template"]["metadata"]["labels"] if d["kind"] == "Deployment"
+            else d["spec"]["jobTemplate"]["spec"]["template"]["metadata"]["labels"]
+            for d in docs if d["kind"] in ("Deployment", "CronJob") and d["metadata"]["name"] == name
+        )  # fmt: skip
+        selecting = [p for p in policies if p["spec"]["podSelector"]["matchLabels"].items() <= labels.items()]
+        assert selecting and all("Ingress" in p["spec"]["policyTypes"] for p in selecting), name
+    for policy in policies:
+        for rule in policy["spec"]["ingress"]:
+            assert rule.get("from") and rule.get("ports"), f"{policy['metadata']['name']}: open rule {rule}"
+            for peer in rule["from"]:
+                assert "ipBlock" not in peer and any(s.get("matchLabels") for s in peer.values()), peer
+    eg = by_kind(docs, "NetworkPolicy")["roboeye-embed-gate"]
+    (identify,) = [r for r in eg["spec"]["ingress"] if any(p["port"] == 50051 for p in r["ports"])]
+    labelled = {"namespaceSelector": {"matchLabels": {"roboeye.io/identify-client": "true"}}}
+    assert identify["from"] == [labelled]
+    assert by_kind(docs, "NetworkPolicy")["roboeye-reindex"]["spec"]["ingress"] == []

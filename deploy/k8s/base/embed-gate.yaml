@@ -2,10 +2,16 @@
 # Shutdown: the preStop sleep (5 s) lets endpoint removal reach every client while the pod still
 # serves; SIGTERM then starts the service's own --drain-seconds=5 (health NOT_SERVING, still serving),
 # then --grace-seconds=10 for calls in flight. terminationGracePeriodSeconds 30 > 5 + 5 + 10.
+# It calls the re-ranker over mutual TLS (tls.yaml) with the roboeye-embed-gate certificate, checking the
+# re-ranker's roboeye-reranker name. Identify (50051) stays plaintext, open to labelled namespaces only
+# (networkpolicy.yaml), so the kubelet's grpc probes keep working on it.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: roboeye-embed-gate
+  annotations:
+    # Reloader restarts the pods on a renewed client certificate (see reranker.yaml).
+    secret.reloader.stakater.com/reload: roboeye-embed-gate-tls
   labels:
     app.kubernetes.io/name: roboeye-embed-gate
     app.kubernetes.io/component: embed-gate
@@ -65,6 +71,10 @@ spec:
             - --metrics-port=9100
             # Headless Service: DNS gives every re-ranker pod, gRPC reconnects to a live one.
             - --reranker=dns:///roboeye-reranker:50052
+            - --reranker-ca=/tls/ca.crt
+            - --reranker-cert=/tls/tls.crt
+            - --reranker-key=/tls/tls.key
+            - --reranker-name=roboeye-reranker
             - --watch-seconds=$(WATCH_SECONDS)
             - --max-batch=$(EG_MAX_BATCH)
             - --max-delay-ms=$(EG_MAX_DELAY_MS)
@@ -136,6 +146,9 @@ spec:
               readOnly: true
             - name: tmp
               mountPath: /tmp
+            - name: tls
+              mountPath: /tls
+              readOnly: true
       volumes:
         - name: catalog
           persistentVolumeClaim:
@@ -148,6 +161,10 @@ spec:
         - name: tmp
           emptyDir:
             sizeLimit: 1Gi
+        - name: tls
+          secret:
+            secretName: roboeye-embed-gate-tls
+            defaultMode: 288   # 0440: root-owned, group fsGroup 10001 reads
 ---
 apiVersion: v1
 kind: Service

@@ -9,6 +9,7 @@ labels:
 resources:
   - serviceaccount.yaml
   - config.yaml
+  - tls.yaml
   - storage.yaml
   - embed-gate.yaml
   - reranker.yaml

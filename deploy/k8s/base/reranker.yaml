@@ -2,10 +2,18 @@
 # the Prometheus adapter, see deploy/k8s/addons/prometheus-adapter-values.yaml).
 # Shutdown as embed-gate: preStop 5 s, then --drain-seconds=5, then --grace-seconds=10;
 # terminationGracePeriodSeconds 30 > 5 + 5 + 10.
+# Mutual TLS (tls.yaml): the gRPC port serves TLS with the roboeye-reranker certificate, asks every client
+# for a certificate of the private CA, and serves Rerank to roboeye-embed-gate only (health and
+# reflection to any certificate of the CA). Kubernetes' grpc probes cannot speak TLS, so the probes exec
+# services.common.healthcheck inside the pod with the pod's own certificate.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: roboeye-reranker
+  annotations:
+    # Reloader (github.com/stakater/Reloader) restarts the pods when cert-manager renews the certificate;
+    # without Reloader, `kubectl rollout restart` within the 30 days between renewal and expiry.
+    secret.reloader.stakater.com/reload: roboeye-reranker-tls
   labels:
     app.kubernetes.io/name: roboeye-reranker
     app.kubernetes.io/component: reranker
@@ -66,6 +74,10 @@ spec:
             - --max-delay-ms=$(RR_MAX_DELAY_MS)
             - --max-queue=$(RR_MAX_QUEUE)
             - --max-concurrent-rpcs=$(RR_MAX_CONCURRENT_RPCS)
+            - --tls-cert=/tls/tls.crt
+            - --tls-key=/tls/tls.key
+            - --tls-client-ca=/tls/ca.crt
+            - --allow-client=roboeye-embed-gate
             - --drain-seconds=5
             - --grace-seconds=10
           envFrom:
@@ -80,22 +92,26 @@ spec:
             - name: metrics
               containerPort: 9100
           startupProbe:
-            grpc:
-              port: 50052
-              service: roboeye.v1.Reranker
+            exec:
+              command: [python, -m, services.common.healthcheck, --port, "50052", --service, "roboeye.v1.Reranker",
+                        --tls-ca, /tls/ca.crt, --tls-cert, /tls/tls.crt, --tls-key, /tls/tls.key,
+                        --tls-name, roboeye-reranker, --timeout, "2"]
             periodSeconds: 5
+            timeoutSeconds: 4
             failureThreshold: 120
           readinessProbe:
-            grpc:
-              port: 50052
-              service: roboeye.v1.Reranker
+            exec:
+              command: [python, -m, services.common.healthcheck, --port, "50052", --service, "roboeye.v1.Reranker",
+                        --tls-ca, /tls/ca.crt, --tls-cert, /tls/tls.crt, --tls-key, /tls/tls.key,
+                        --tls-name, roboeye-reranker, --timeout, "2"]
             periodSeconds: 5
-            timeoutSeconds: 2
+            timeoutSeconds: 4    # the probe's own --timeout 2, plus starting Python
             failureThreshold: 1
           livenessProbe:
-            grpc:
-              port: 50052
-              service: ""
+            exec:
+              command: [python, -m, services.common.healthcheck, --port, "50052", --service, "",
+                        --tls-ca, /tls/ca.crt, --tls-cert, /tls/tls.crt, --tls-key, /tls/tls.key,
+                        --tls-name, roboeye-reranker, --timeout, "2"]
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
@@ -126,6 +142,9 @@ spec:
               readOnly: true
             - name: tmp
               mountPath: /tmp
+            - name: tls
+              mountPath: /tls
+              readOnly: true
       volumes:
         - name: catalog
           persistentVolumeClaim:
@@ -138,6 +157,10 @@ spec:
         - name: tmp
           emptyDir:
             sizeLimit: 1Gi
+        - name: tls
+          secret:
+            secretName: roboeye-reranker-tls
+            defaultMode: 288   # 0440: root-owned, group fsGroup 10001 reads
 ---
 # Headless: embed-gate resolves every ready re-ranker pod by DNS (dns:///roboeye-reranker:50052)
 # instead of pinning one long-lived HTTP/2 connection to a single ClusterIP backend.
