@@ -2,6 +2,9 @@
 #   docker compose -f deploy/compose.yaml up --build
 # Identify on localhost:50051, Prometheus on http://localhost:9090, Grafana on http://localhost:3000
 # (anonymous viewer; admin / admin), dashboard "RoboEye: identification service".
+# A local, plaintext stack: no TLS between or in front of the services (the Kubernetes manifests use
+# mutual TLS). Only loopback is published (127.0.0.1:50051/9090/3000); the re-ranker is reachable on the
+# compose network only, and no Admin listener is started (catalog swaps follow /catalog/CURRENT).
 name: roboeye
 
 x-service: &service

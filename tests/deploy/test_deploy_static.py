@@ -81,6 +81,19 @@ def test_dockerfile_is_multistage_nonroot_pinned_with_health_and_volumes(path: P
     assert (path.parent / f"{path.name}.dockerignore").is_file()
 
 
+@pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+def test_dockerfile_builds_the_stubs_with_the_package(path: Path):
+    """`pip install .` runs setup.py's build hook: the build inputs are copied, the stubs never are."""
+    steps = instructions(path)
+    copied = " ".join(a for i, a in steps if i == "COPY")
+    for name in ("pyproject.toml", "setup.py", "MANIFEST.in", "proto/"):
+        assert name in copied, f"{name} is not copied into the build stage"
+    allowed = (path.parent / f"{path.name}.dockerignore").read_text().splitlines()
+    assert {"!pyproject.toml", "!setup.py", "!MANIFEST.in", "!proto/", "roboeye/v1/"} <= set(allowed)
+    runs = " ".join(a for i, a in steps if i == "RUN")
+    assert "pip install ." in runs and "grpc_tools.protoc" not in runs
+
+
 def test_compose_stack_is_consistent():
     yaml = require_module("yaml")
     compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
@@ -110,6 +123,14 @@ def test_compose_stack_is_consistent():
             assert (DEPLOY / service["build"]["context"] / service["build"]["dockerfile"]).is_file()
     for image in (services["prometheus"]["image"], services["grafana"]["image"]):
         assert re.fullmatch(r"[\w./-]+:v?\d+\.\d+\.\d+", image), image
+    # a plaintext stack on loopback: published ports bind 127.0.0.1, the re-ranker publishes none,
+    # no TLS or Admin flags (deploy/README.md, "Local: docker compose")
+    for name, service in services.items():
+        for port in service.get("ports", []):
+            assert str(port).startswith("127.0.0.1:"), f"{name} publishes {port} beyond loopback"
+    assert not services["reranker"].get("ports")
+    for name in ("reranker", "embed-gate"):
+        assert not [a for a in services[name]["command"] if a.startswith(("--tls", "--reranker-", "--admin"))]
 
 
 def test_grafana_provisioning_points_at_the_dashboard():
