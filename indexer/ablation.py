@@ -29,7 +29,7 @@ from roboeye.gate import LABEL_RULES, topk_score
 from roboeye.identify import IdentifyCatalog, RerankPolicy, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, rank_items
-from roboeye.rerank import RerankCatalog
+from roboeye.rerank import RerankCatalog, scorer_takes_features
 
 POOL_SIZES = (4, 8, 16, 32, 64)
 GEO_ALL_MAX_REFERENCES = 128  # galleries up to this many references get geometric scores for all of them
@@ -43,6 +43,7 @@ class EmbeddedQuery:
     query: LabelledQuery
     embedding: np.ndarray  # (D,)
     embed_seconds: float
+    features: list | None = None  # the views' local features, where the embedder extracts some
 
 
 @dataclass
@@ -90,7 +91,8 @@ def embed_queries(
     for n, query in enumerate(queries, start=1):
         images = _decode(query)
         t = time.perf_counter()
-        embedded.append(EmbeddedQuery(query, catalog.embedder.embed_views(images), time.perf_counter() - t))
+        embedding, features = catalog.embedder.embed_queries_and_features([images])[0]
+        embedded.append(EmbeddedQuery(query, embedding, time.perf_counter() - t, features))
         if progress and (n % 100 == 0 or n == len(queries)):
             progress(f"embedded {n}/{len(queries)} queries ({time.perf_counter() - start:.0f} s)")
     return embedded
@@ -129,7 +131,10 @@ def collect_evidence(
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
         references = [rerank.store.reference(int(r)) for r in ids[:depth]]
         t = time.perf_counter()
-        prepared = [scorer.prepare_query(image) for image in images]
+        if scorer_takes_features(scorer, entry.features):
+            prepared = [scorer.prepare_features(f) for f in entry.features]  # as serving re-uses them
+        else:
+            prepared = [scorer.prepare_query(image) for image in images]
         prepare_seconds = time.perf_counter() - t
         t = time.perf_counter()
         per_view = [scorer.score(p, references) for p in prepared]  # S x (G,)

@@ -206,10 +206,11 @@ class IdentifyEngine:
     def identify(
         self,
         request: IdentifyRequest,
-        embed: Callable[[list[np.ndarray]], np.ndarray] | None = None,
+        embed: Callable[[list[np.ndarray]], tuple[np.ndarray, list | None]] | None = None,
         cancelled: threading.Event | None = None,
     ) -> Identification:
-        """Answer one request. ``embed`` replaces the direct embedder call (the service batches it);
+        """Answer one request. ``embed`` replaces the direct embedder call (the service batches it):
+        one query's views -> (embedding, their local features or None), as ``embed_queries_and_features``;
         ``cancelled`` set by the caller stops the work before re-ranking."""
         start = time.perf_counter()
         timings = StageTimings()
@@ -220,7 +221,10 @@ class IdentifyEngine:
         t = time.perf_counter()
         timings.decode_seconds = t - start
 
-        embedding = embed(views.images) if embed else catalog.embedder.embed_views(views.images)  # (D,)
+        if embed is None:
+            embedding, views.features = catalog.embedder.embed_queries_and_features([views.images])[0]
+        else:
+            embedding, views.features = embed(views.images)  # (D,), S local features or None
         timings.embed_seconds = time.perf_counter() - t
         t = time.perf_counter()
 

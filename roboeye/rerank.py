@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -22,10 +22,17 @@ from roboeye.images import ImageLimits, decode_views
 
 @dataclass
 class QueryViews:
-    """One query: the encoded views as received and the decoded RGB arrays (S views)."""
+    """One query: the encoded views as received, the decoded RGB arrays (S views) and, where stage one
+    extracted some, the views' local features (``GlobalEmbedder.embed_with_features``)."""
 
     encoded: list[bytes]
     images: list[np.ndarray]
+    features: list[Any] | None = None
+
+
+def scorer_takes_features(scorer: GeometricScorer, features: Sequence[Any] | None) -> bool:
+    """Whether ``scorer`` can use these per-view local features instead of the views' pixels."""
+    return bool(features) and all(scorer.accepts_features(f) for f in features)
 
 
 class Reranker(Protocol):
@@ -101,22 +108,32 @@ class RerankEngine:
         """Every header checked first, then each view decoded (within the process's decode budget)."""
         return decode_views(views, self.limits, deadline)
 
+    def takes_features(self, features: Sequence[Any] | None) -> bool:
+        return scorer_takes_features(self.catalog.scorer, features)
+
     def rerank(
         self,
         catalog_version: str,
-        images: Sequence[np.ndarray],
+        images: Sequence[np.ndarray | None],
         reference_ids: Sequence[int],
         stop: Callable[[], None] = lambda: None,
+        features: Sequence[Any] | None = None,
     ) -> np.ndarray:
-        """Mean over the S views of each view's score against each of the K references: (K,)."""
+        """Mean over the S views of each view's score against each of the K references: (K,).
+
+        With ``features`` the scorer ``takes_features``, the views are prepared from them and
+        ``images`` may be None each (not decoded)."""
         self.validate(catalog_version, len(images), reference_ids)
+        from_features = self.takes_features(features)
+        if not from_features and any(image is None for image in images):
+            raise InvalidInputError("the views were not decoded and their local features do not fit")
         references = [self.catalog.store.reference(int(r)) for r in reference_ids]
         scorer = self.catalog.scorer
         step = self.pairs_per_check
         per_view = []  # S x (K,)
-        for image in images:
+        for i, image in enumerate(images):
             stop()
-            query = scorer.prepare_query(image)
+            query = scorer.prepare_features(features[i]) if from_features else scorer.prepare_query(image)
             parts = []
             for start in range(0, len(references), step):
                 stop()
@@ -134,4 +151,4 @@ class LocalReranker:
     def rerank(
         self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
     ) -> np.ndarray:
-        return self.engine.rerank(catalog_version, views.images, reference_ids)
+        return self.engine.rerank(catalog_version, views.images, reference_ids, features=views.features)

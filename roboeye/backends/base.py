@@ -47,17 +47,31 @@ class GlobalEmbedder(ABC):
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """Embed N images: returns (N, D) float32, each row of unit length."""
 
+    def embed_with_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[Any] | None]:
+        """``embed`` and the N images' local features where the backend extracts some a verifier can
+        re-use (``sift_features.LocalFeatures``); None when it has none (the default)."""
+        return self.embed(images), None
+
     def embed_views(self, views: Sequence[np.ndarray]) -> np.ndarray:
         """One query's S views -> one (D,) unit vector. Backends with a trained fusion head override this."""
         return self.fuse_views(self.embed(views))
 
     def embed_queries(self, queries: Sequence[Sequence[np.ndarray]]) -> list[np.ndarray]:
         """Several queries' views in one ``embed`` call (what micro-batching buys): B x (D,) unit vectors."""
+        return [embedding for embedding, _ in self.embed_queries_and_features(queries)]
+
+    def embed_queries_and_features(
+        self, queries: Sequence[Sequence[np.ndarray]]
+    ) -> list[tuple[np.ndarray, list[Any] | None]]:
+        """``embed_queries`` with each query's per-view local features (see ``embed_with_features``)."""
         if type(self).embed_views is not GlobalEmbedder.embed_views:  # a trained fusion head: per query
-            return [self.embed_views(views) for views in queries]
-        vectors = self.embed([image for views in queries for image in views])  # (sum S, D)
-        bounds = np.cumsum([0] + [len(views) for views in queries])
-        return [self.fuse_views(vectors[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            return [(self.embed_views(views), None) for views in queries]
+        vectors, features = self.embed_with_features([image for views in queries for image in views])
+        bounds = np.cumsum([0] + [len(views) for views in queries]).tolist()
+        return [
+            (self.fuse_views(vectors[a:b]), None if features is None else features[a:b])
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
 
     def part_weights(self) -> dict[str, tuple[float, tuple[float, ...]]]:
         """Weights between descriptor parts that calibration may re-choose without refitting:
@@ -121,6 +135,15 @@ class GeometricScorer(ABC):
     @abstractmethod
     def prepare_query(self, image: np.ndarray) -> Any:
         """Work done once per query view (keypoints, preprocessing), reused for all K pairs."""
+
+    def accepts_features(self, features: Any) -> bool:
+        """Whether ``prepare_features`` can stand in for ``prepare_query`` on these local features
+        (an embedder's ``embed_with_features``); the default scorer takes none."""
+        return False
+
+    def prepare_features(self, features: Any) -> Any:
+        """``prepare_query``'s result from accepted local features, without the view's pixels."""
+        raise NotImplementedError(f"the {self.backend_id} scorer takes no local features")
 
     @abstractmethod
     def score(self, query: Any, references: Sequence[ReferenceData]) -> np.ndarray:

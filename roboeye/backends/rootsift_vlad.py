@@ -23,7 +23,14 @@ import faiss
 import numpy as np
 
 from roboeye.backends.base import GlobalEmbedder
-from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift, with_sift_settings
+from roboeye.backends.sift_features import (
+    LocalFeatures,
+    SiftSettings,
+    detect_sift,
+    extract,
+    root_sift,
+    with_sift_settings,
+)
 from roboeye.errors import BundleError
 from roboeye.images import resize_long_side
 
@@ -267,13 +274,17 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         return pca
 
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        return self.embed_with_features(images)[0]
+
+    def embed_with_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
         if self.centroids is None or (self.pca is None and self.learned is None):
             raise RuntimeError("the VLAD embedder is not fitted")
-        vlads = np.stack([vlad(self._local_descriptors(rgb), self.centroids) for rgb in images])
+        features = [extract(rgb, self.cfg.sift) for rgb in images]
+        vlads = np.stack([vlad(root_sift(f.descriptors), self.centroids) for f in features])
         if self.learned is not None:
-            return _unit_rows(self.learned.apply(self._joint(vlads, images)))
+            return _unit_rows(self.learned.apply(self._joint(vlads, images))), features
         local = _unit_rows(self.pca.apply(np.ascontiguousarray(vlads)))  # (N, d_out)
-        return self._joint(local, images)
+        return self._joint(local, images), features
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> RootSiftVladEmbedder:

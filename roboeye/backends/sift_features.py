@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import cv2
@@ -45,3 +46,40 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     d = descriptors.astype(np.float32)
     d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-7)
     return np.sqrt(d)
+
+
+@dataclass(frozen=True)
+class LocalFeatures:
+    """One view's keypoints and raw SIFT descriptors, as ``detect_sift`` gave them with ``settings``.
+
+    The VLAD embedder extracts them anyway; a SIFT verifier with the same settings re-uses them
+    instead of decoding and detecting the view again.
+    """
+
+    settings: SiftSettings
+    points: np.ndarray  # (N, 2) float32, (x, y) in the resized frame
+    descriptors: np.ndarray  # (N, 128) uint8
+
+    @property
+    def extractor(self) -> str:
+        return extractor_id(self.settings)
+
+
+def extractor_id(settings: SiftSettings) -> str:
+    """The name under which features of ``settings`` travel: equal names, interchangeable features."""
+    return "sift:" + json.dumps(asdict(settings), sort_keys=True)
+
+
+def settings_of_extractor(extractor: str) -> SiftSettings | None:
+    """The settings an ``extractor_id`` names; None for another extractor or a malformed name."""
+    prefix, _, spec = extractor.partition(":")
+    if prefix != "sift":
+        return None
+    try:
+        return SiftSettings(**json.loads(spec))
+    except (ValueError, TypeError):
+        return None
+
+
+def extract(rgb: np.ndarray, settings: SiftSettings) -> LocalFeatures:
+    return LocalFeatures(settings, *detect_sift(rgb, settings))

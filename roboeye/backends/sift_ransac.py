@@ -15,7 +15,13 @@ import cv2
 import numpy as np
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
-from roboeye.backends.sift_features import SiftSettings, detect_sift, root_sift, with_sift_settings
+from roboeye.backends.sift_features import (
+    LocalFeatures,
+    SiftSettings,
+    detect_sift,
+    root_sift,
+    with_sift_settings,
+)
 
 
 @dataclass(frozen=True)
@@ -53,6 +59,12 @@ class SiftRansacScorer(GeometricScorer):
     def prepare_query(self, image: np.ndarray) -> PreparedQuery:
         points, descriptors = detect_sift(image, self.cfg.sift)
         return PreparedQuery(points, root_sift(descriptors))
+
+    def accepts_features(self, features: object) -> bool:
+        return isinstance(features, LocalFeatures) and features.settings == self.cfg.sift
+
+    def prepare_features(self, features: LocalFeatures) -> PreparedQuery:
+        return PreparedQuery(features.points, root_sift(features.descriptors))
 
     def inliers(self, query: PreparedQuery, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """Homography inliers between a query and one reference; also returns the (M, 4) inlier pairs."""

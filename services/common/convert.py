@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from roboeye.backends.sift_features import LocalFeatures, settings_of_extractor
 from roboeye.errors import InvalidInputError
 from roboeye.identify import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
 from roboeye.v1 import roboeye_pb2 as pb
@@ -88,3 +89,41 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
         ranking_2d=[m.item_id for m in sorted(message.matches, key=lambda m: m.rank_2d)],
         scores_2d=sorted((m.score_2d for m in message.matches), reverse=True),
     )
+
+
+def to_proto_view_features(features: list[LocalFeatures] | None) -> list[pb.ViewFeatures]:
+    return [
+        pb.ViewFeatures(
+            extractor=f.extractor,
+            points=np.ascontiguousarray(f.points, "<f4").tobytes(),
+            descriptors=np.ascontiguousarray(f.descriptors, np.uint8).tobytes(),
+        )
+        for f in features or []
+    ]
+
+
+def from_proto_view_features(messages: list[pb.ViewFeatures], views: int) -> list[LocalFeatures] | None:
+    """The views' local features, or None when none were sent or their extractor is not one we know;
+    sizes that do not add up are INVALID_ARGUMENT."""
+    if not messages:
+        return None
+    if len(messages) != views:
+        raise InvalidInputError(f"got local features for {len(messages)} views, the request has {views}")
+    features = []
+    for i, m in enumerate(messages, start=1):
+        settings = settings_of_extractor(m.extractor)
+        if settings is None:
+            return None
+        count = len(m.points) // 8
+        if len(m.points) % 8 or len(m.descriptors) != 128 * count or count > settings.max_keypoints:
+            raise InvalidInputError(
+                f"view {i}: local features of {len(m.points)} point bytes and {len(m.descriptors)} "
+                f"descriptor bytes are not N (x, y) float32 pairs and N x 128 bytes, N <= "
+                f"{settings.max_keypoints}"
+            )
+        points = np.frombuffer(m.points, "<f4").reshape(count, 2).astype(np.float32)
+        if not np.isfinite(points).all():
+            raise InvalidInputError(f"view {i}: local feature points are not finite")
+        descriptors = np.frombuffer(m.descriptors, np.uint8).reshape(count, 128)
+        features.append(LocalFeatures(settings, points, descriptors))
+    return features

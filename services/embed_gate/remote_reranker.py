@@ -11,6 +11,7 @@ from roboeye.errors import CatalogMismatchError, RerankFailedError
 from roboeye.rerank import QueryViews
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common.convert import to_proto_view_features
 from services.common.server import client_options
 from services.common.tls import ChannelTls, secure_or_insecure_channel
 
@@ -34,7 +35,10 @@ class GrpcReranker:
         self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
     ) -> np.ndarray:
         request = pb.RerankRequest(
-            catalog_version=catalog_version, views=views.encoded, reference_ids=reference_ids
+            catalog_version=catalog_version,
+            views=views.encoded,
+            reference_ids=reference_ids,
+            view_features=to_proto_view_features(views.features),
         )
         try:
             response = self.stub.Rerank(

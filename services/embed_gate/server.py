@@ -59,7 +59,8 @@ ServedIdentify = ServedEngine[IdentifyEngine]
 
 def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
     engine = IdentifyEngine(IdentifyCatalog.load(bundle), reranker, config.settings)
-    batcher = MicroBatcher(SERVICE, "embed", engine.catalog.embedder.embed_queries, config.batching)
+    embedder = engine.catalog.embedder
+    batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, config.batching)
     served = ServedIdentify(engine, batcher)
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.identify(IdentifyRequest(views=[encode_image(warm)], policy=RerankPolicy.NEVER))  # warm-up

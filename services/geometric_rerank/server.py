@@ -18,6 +18,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 
+from roboeye.backends.sift_features import LocalFeatures
 from roboeye.images import ImageLimits
 from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.stopping import check_stop
@@ -26,6 +27,7 @@ from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig, MicroBatcher
 from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
+from services.common.convert import from_proto_view_features
 from services.common.server import RunningServer
 from services.common.tls import ServerTls
 
@@ -54,10 +56,11 @@ class RerankConfig:
 @dataclass
 class RerankJob:
     catalog_version: str
-    images: list[np.ndarray]
+    images: list[np.ndarray | None]  # None where the features stand in for the pixels
     reference_ids: list[int]
     deadline: float | None = None  # time.monotonic(); the job stops between views and pairs past it
     cancelled: threading.Event | None = None
+    features: list[LocalFeatures] | None = None  # used instead of the views' pixels where they fit
 
 
 ServedRerank = ServedEngine[RerankEngine]
@@ -68,7 +71,9 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | 
     for job in jobs:
         try:
             stop = functools.partial(check_stop, job.deadline, job.cancelled, "re-ranking")
-            results.append(engine.rerank(job.catalog_version, job.images, job.reference_ids, stop))
+            results.append(
+                engine.rerank(job.catalog_version, job.images, job.reference_ids, stop, job.features)
+            )
         except Exception as exc:  # one bad call must not fail its batch-mates
             results.append(exc)
     return results
@@ -95,8 +100,12 @@ class RerankerServicer(pb_grpc.RerankerServicer):
         version, ids = request.catalog_version, list(request.reference_ids)
         with self.holder.lease(version) as served:  # another version: CatalogMismatchError
             served.engine.validate(version, len(request.views), ids)  # before any decode
-            images = served.engine.decode_views(request.views, deadline)
-            job = RerankJob(version, images, ids, deadline, cancelled)
+            features = from_proto_view_features(list(request.view_features), len(request.views))
+            if served.engine.takes_features(features):
+                images: list[np.ndarray | None] = [None] * len(request.views)
+            else:
+                images, features = served.engine.decode_views(request.views, deadline), None
+            job = RerankJob(version, images, ids, deadline, cancelled, features)
             scores = served.batcher.submit(job, deadline, cancelled)
         return pb.RerankResponse(catalog_version=served.manifest.version, scores=scores.tolist())
 

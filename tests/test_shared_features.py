@@ -1,0 +1,85 @@
+"""Stage one's SIFT features re-used by the SIFT verifier: in process and over the wire."""
+
+from dataclasses import replace
+
+import grpc
+import numpy as np
+import pytest
+
+from indexer.csv_files import read_queries_csv
+from roboeye.backends.sift_features import SiftSettings, extract, extractor_id, settings_of_extractor
+from roboeye.errors import InvalidInputError
+from roboeye.identify import IdentifyCatalog
+from roboeye.images import ImageLimits, decode_image
+from roboeye.rerank import RerankCatalog, RerankEngine
+from roboeye.v1 import roboeye_pb2 as pb
+from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common.convert import from_proto_view_features, to_proto_view_features
+from services.geometric_rerank import server as rerank_server
+
+
+@pytest.fixture(scope="module")
+def views(coil_protocol):
+    query = read_queries_csv(coil_protocol[2])[0]
+    return [decode_image(p.read_bytes(), ImageLimits(), "view") for p in query.images] * 2
+
+
+def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, views):
+    catalog, rerank = IdentifyCatalog.load(coil_root), RerankCatalog.load(coil_root)
+    embedding, features = catalog.embedder.embed_queries_and_features([views])[0]
+    np.testing.assert_allclose(embedding, catalog.embedder.embed_views(views), atol=1e-6)
+    again = extract(views[0], rerank.scorer.cfg.sift)
+    np.testing.assert_array_equal(features[0].points, again.points)
+    np.testing.assert_array_equal(features[0].descriptors, again.descriptors)
+    engine = RerankEngine(rerank)
+    ids = list(range(8))
+    from_pixels = engine.rerank(rerank.version, views, ids)
+    from_features = engine.rerank(rerank.version, [None] * len(views), ids, features=features)
+    np.testing.assert_allclose(from_features, from_pixels, atol=1e-6)
+    other = [replace(f, settings=SiftSettings(long_side=320)) for f in features]
+    assert not engine.takes_features(other)  # other settings: the pixels are needed
+    with pytest.raises(InvalidInputError, match="not decoded"):
+        engine.rerank(rerank.version, [None] * len(views), ids, features=other)
+
+
+def test_features_round_trip_the_wire_and_bad_sizes_are_refused(views):
+    features = [extract(views[0], SiftSettings())]
+    back = from_proto_view_features(to_proto_view_features(features), 1)
+    np.testing.assert_array_equal(back[0].points, features[0].points)
+    np.testing.assert_array_equal(back[0].descriptors, features[0].descriptors)
+    assert back[0].settings == SiftSettings() and settings_of_extractor(extractor_id(SiftSettings()))
+    message = to_proto_view_features(features)[0]
+    assert from_proto_view_features([pb.ViewFeatures(extractor="orb:{}")], 1) is None  # not ours: ignored
+    with pytest.raises(InvalidInputError, match="features for 1 views, the request has 2"):
+        from_proto_view_features([message], 2)
+    short = pb.ViewFeatures(extractor=message.extractor, points=message.points, descriptors=b"\0" * 5)
+    with pytest.raises(InvalidInputError, match="view 1: local features of"):
+        from_proto_view_features([short], 1)
+    nan = pb.ViewFeatures(
+        extractor=message.extractor, points=np.full(2, np.nan, "<f4").tobytes(), descriptors=bytes(128)
+    )
+    with pytest.raises(InvalidInputError, match="not finite"):
+        from_proto_view_features([nan], 1)
+
+
+def test_the_reranker_scores_from_features_without_decoding_the_views(coil_root, views):
+    running = rerank_server.create_server(rerank_server.RerankConfig(coil_root))
+    try:
+        catalog = IdentifyCatalog.load(coil_root)
+        _, features = catalog.embedder.embed_queries_and_features([views[:1]])[0]
+        stub = pb_grpc.RerankerStub(grpc.insecure_channel(f"127.0.0.1:{running.port}"))
+        request = pb.RerankRequest(
+            catalog_version=catalog.version,
+            views=[b"not an image"],  # would be INVALID_ARGUMENT if it were decoded
+            reference_ids=[0, 1, 2],
+            view_features=to_proto_view_features(features),
+        )
+        scores = stub.Rerank(request, timeout=10).scores
+        expected = RerankEngine(RerankCatalog.load(coil_root)).rerank(catalog.version, views[:1], [0, 1, 2])
+        np.testing.assert_allclose(scores, expected, atol=1e-6)
+        del request.view_features[:]
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Rerank(request, timeout=10)
+        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    finally:
+        running.stop(0)
