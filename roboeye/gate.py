@@ -176,7 +176,7 @@ class GateTrainingConfig:
     # what is published then
     fallback_fire_rate: float = 0.25  # the margin rule fires on this share of the calibration queries
     fallback_pool_size: int = 8  # K and w when the evidence cannot choose them either
-    fallback_fusion_weight: float = 0.5
+    fallback_fusion_weight: float = 0.1  # the weight that lowered Recall@1 on no development protocol
     seed: int = 0
 
 
