@@ -38,8 +38,8 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
     from indexer.csv_files import first_share_per_item, read_queries_csv
     from roboeye.backends import embedder_class, scorer_class
 
-    embedder = embedder_class(args.embedder).from_config(_options(args.embedder_option))
-    scorer = scorer_class(args.scorer).from_config(_options(args.scorer_option))
+    embedder = embedder_class(args.embedder).from_options(_options(args.embedder_option))
+    scorer = scorer_class(args.scorer).from_options(_options(args.scorer_option))
     training = []
     if args.train_queries:
         training = first_share_per_item(read_queries_csv(args.train_queries), args.train_share)

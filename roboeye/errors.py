@@ -21,6 +21,10 @@ class CatalogMismatchError(RoboEyeError):
     """Two parts disagree on the catalog version (maps to FAILED_PRECONDITION)."""
 
 
+class OptionError(RoboEyeError):
+    """A backend option the user gave is unknown or out of range."""
+
+
 class BundleError(RoboEyeError):
     """An index bundle is missing, incomplete, corrupt or built by another backend."""
 

@@ -8,11 +8,27 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
+
+from roboeye.errors import OptionError
+
+
+def check_options(backend: str, known: frozenset[str], options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` if every key is one of ``known``, else OptionError naming the unknown and known ones."""
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise OptionError(
+            f"the {backend} backend has no option {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+        )
+    return options
+
+
+def dataclass_option_names(config_type: type) -> frozenset[str]:
+    return frozenset(f.name for f in fields(config_type))
 
 
 class GlobalEmbedder(ABC):
@@ -25,6 +41,16 @@ class GlobalEmbedder(ABC):
 
     backend_id: ClassVar[str]
     learns_from_photos: ClassVar[bool] = False  # whether ``fit`` uses labelled training photos
+
+    @classmethod
+    @abstractmethod
+    def option_names(cls) -> frozenset[str]:
+        """The options a user may give (``--embedder-option KEY=VALUE``); see ``from_options``."""
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> GlobalEmbedder:
+        """``from_config`` on user options, after refusing any unknown key."""
+        return cls.from_config(check_options(cls.backend_id, cls.option_names(), options))
 
     @property
     @abstractmethod
@@ -127,6 +153,16 @@ class GeometricScorer(ABC):
     """Stage two: a match score in [0, 1] for each query/reference pair."""
 
     backend_id: ClassVar[str]
+
+    @classmethod
+    @abstractmethod
+    def option_names(cls) -> frozenset[str]:
+        """The options a user may give (``--scorer-option KEY=VALUE``); see ``from_options``."""
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> GeometricScorer:
+        """``from_config`` on user options, after refusing any unknown key."""
+        return cls.from_config(check_options(cls.backend_id, cls.option_names(), options))
 
     @abstractmethod
     def precompute_reference(self, image: np.ndarray) -> dict[str, np.ndarray]:

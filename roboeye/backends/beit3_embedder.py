@@ -18,6 +18,7 @@ Legend: N images, S views, C channels, D embedding dimension.
 
 from __future__ import annotations
 
+import inspect
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -223,6 +224,10 @@ class Beit3Embedder(GlobalEmbedder):
         return super().fuse_views(view_embeddings)
 
     # ---------------------------------------------------------------------------------------------------
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        return frozenset(inspect.signature(cls.__init__).parameters) - {"self"}
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> Beit3Embedder:

@@ -22,7 +22,7 @@ import cv2
 import faiss
 import numpy as np
 
-from roboeye.backends.base import GlobalEmbedder
+from roboeye.backends.base import GlobalEmbedder, dataclass_option_names
 from roboeye.backends.sift_features import (
     LocalFeatures,
     SiftSettings,
@@ -159,6 +159,10 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         if self.pca is None:
             raise RuntimeError("the VLAD embedder is not fitted")
         return self.pca.d_out + self._colour_dim
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        return dataclass_option_names(VladConfig)
 
     def part_weights(self) -> dict[str, tuple[float, tuple[float, ...]]]:
         """The colour weight, where it can change without refitting: with catalog-only whitening the

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import cv2
 import numpy as np
 
+from roboeye.errors import OptionError
 from roboeye.images import resize_long_side
 
 
@@ -21,7 +22,12 @@ class SiftSettings:
 
 def with_sift_settings(values: dict[str, Any]) -> dict[str, Any]:
     """A recorded backend config with its nested ``sift`` dict turned back into SiftSettings."""
-    return {**values, "sift": SiftSettings(**values.get("sift", {}))}
+    sift = values.get("sift", {})
+    known = {f.name for f in fields(SiftSettings)}
+    unknown = sorted(set(sift) - known)
+    if unknown:
+        raise OptionError(f"SIFT has no setting {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    return {**values, "sift": SiftSettings(**sift)}
 
 
 def detect_sift(rgb: np.ndarray, settings: SiftSettings) -> tuple[np.ndarray, np.ndarray]:

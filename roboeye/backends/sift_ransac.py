@@ -14,7 +14,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from roboeye.backends.base import GeometricScorer, ReferenceData
+from roboeye.backends.base import GeometricScorer, ReferenceData, dataclass_option_names
 from roboeye.backends.sift_features import (
     LocalFeatures,
     SiftSettings,
@@ -59,6 +59,10 @@ class SiftRansacScorer(GeometricScorer):
     def prepare_query(self, image: np.ndarray) -> PreparedQuery:
         points, descriptors = detect_sift(image, self.cfg.sift)
         return PreparedQuery(points, root_sift(descriptors))
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        return dataclass_option_names(SiftRansacConfig)
 
     def accepts_features(self, features: object) -> bool:
         return isinstance(features, LocalFeatures) and features.settings == self.cfg.sift

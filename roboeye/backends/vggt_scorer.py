@@ -148,6 +148,12 @@ class VGGTScorer(GeometricScorer):
 
     # -- manifest -----------------------------------------------------------------------------
     @classmethod
+    def option_names(cls) -> frozenset[str]:
+        return frozenset(
+            {"checkpoint", "adapters", "variant", "device", "image_size", "max_keypoints", "batch_size"}
+        )
+
+    @classmethod
     def from_config(cls, config: dict[str, Any]) -> VGGTScorer:
         """Build from CLI options or from a bundle's recorded ``config()``.
 
