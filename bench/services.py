@@ -14,7 +14,7 @@ from PIL import Image
 from bench.common import built_bundle, interleaved, ms
 from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine
-from roboeye.identify import IdentifyRequest, RerankPolicy
+from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig

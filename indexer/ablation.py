@@ -26,7 +26,8 @@ import numpy as np
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
 from roboeye.gate import LABEL_RULES, topk_score
-from roboeye.identify import IdentifyCatalog, RerankPolicy, StageOne, gate_decision
+from roboeye.identification import RerankPolicy
+from roboeye.identify import IdentifyCatalog, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, rank_items
 from roboeye.rerank import RerankCatalog, scorer_takes_features

@@ -19,14 +19,8 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from roboeye.gate import reciprocal_rank
-from roboeye.identify import (
-    Identification,
-    IdentifyCatalog,
-    IdentifyEngine,
-    IdentifyRequest,
-    IdentifySettings,
-    RerankPolicy,
-)
+from roboeye.identification import Identification, IdentifyRequest, RerankPolicy
+from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
 
 IdentifyFn = Callable[[IdentifyRequest], Identification]

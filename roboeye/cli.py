@@ -98,7 +98,7 @@ def _galleries(args: argparse.Namespace, queries: list) -> tuple[dict | None, st
 def _cmd_eval(args: argparse.Namespace) -> int:
     from indexer.csv_files import read_queries_csv, seeded_sample
     from indexer.evaluate import run_queries, summarise
-    from roboeye.identify import RerankPolicy
+    from roboeye.identification import RerankPolicy
 
     queries = seeded_sample(read_queries_csv(args.queries), args.max_queries, args.seed)
     galleries, gallery = _galleries(args, queries)
@@ -166,7 +166,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    from roboeye.identify import IdentifyRequest, RerankPolicy
+    from roboeye.identification import IdentifyRequest, RerankPolicy
     from services.embed_gate.client import IdentifierClient
 
     request = IdentifyRequest(

@@ -27,7 +27,7 @@ from indexer.gate_train import train_and_publish
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.demo import DemoConfig, generate_demo
 from roboeye.gate import GateTrainingConfig
-from roboeye.identify import RerankPolicy
+from roboeye.identification import RerankPolicy
 from services.embed_gate.client import IdentifierClient
 
 SERVING_LINE = re.compile(r"serving .* on (\S+):(\d+)")

@@ -8,12 +8,11 @@ the same three steps on their own evidence, so every figure comes from one path.
 
 from __future__ import annotations
 
-import enum
 import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,17 +22,12 @@ from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
+from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
 from roboeye.images import ImageLimits, decode_views
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.rerank import QueryViews, Reranker
 
 log = logging.getLogger(__name__)
-
-
-class RerankPolicy(enum.Enum):
-    AUTO = "auto"
-    ALWAYS = "always"
-    NEVER = "never"
 
 
 @dataclass(frozen=True)
@@ -44,50 +38,6 @@ class IdentifySettings:
     max_top_k: int = 100
     pool_size: int | None = None  # K; None = the bundle's
     min_rerank_seconds: float = 0.05  # skip re-ranking (degraded) when less time than this is left
-
-
-@dataclass
-class IdentifyRequest:
-    views: list[bytes]
-    candidate_item_ids: list[str] = field(default_factory=list)
-    top_k: int = 0
-    policy: RerankPolicy = RerankPolicy.AUTO
-    deadline: float | None = None  # time.monotonic() value by which the answer is due
-
-
-@dataclass
-class Match:
-    item_id: str
-    score: float
-    score_2d: float
-    geometric_score: float | None
-    rank_2d: int  # 1-based
-    reference_id: str
-
-
-@dataclass
-class StageTimings:
-    decode_seconds: float = 0.0
-    embed_seconds: float = 0.0
-    search_seconds: float = 0.0
-    gate_seconds: float = 0.0
-    rerank_seconds: float = 0.0
-    total_seconds: float = 0.0
-
-
-@dataclass
-class Identification:
-    matches: list[Match]
-    reranked: bool
-    gate_probability: float | None
-    degraded: bool
-    degraded_reason: str
-    catalog_version: str
-    timings: StageTimings
-    embedding: np.ndarray  # (D,) the fused query embedding the gate saw
-    ranking_2d: list[str]  # every searched item in stage-one order
-    scores_2d: list[float]  # their stage-one scores
-    pool_items: int = 0  # how many of ranking_2d the K re-ranked references cover (0 = unknown)
 
 
 Gate = TrainedGate | MarginRule

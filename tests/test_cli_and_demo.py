@@ -16,7 +16,7 @@ from roboeye import cli
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.demo import DemoConfig, generate_demo
-from roboeye.identify import RerankPolicy
+from roboeye.identification import RerankPolicy
 
 
 def _digest(folder):

@@ -10,7 +10,8 @@ from indexer.evaluate import local_engine
 from roboeye import cli
 from roboeye.backends import Beit3Embedder, VGGTScorer
 from roboeye.errors import CheckpointError
-from roboeye.identify import IdentifyCatalog, IdentifyRequest, RerankPolicy
+from roboeye.identification import IdentifyRequest, RerankPolicy
+from roboeye.identify import IdentifyCatalog
 from roboeye.rerank import RerankCatalog
 
 FIXTURES = SHARED / "fixtures"

@@ -23,7 +23,8 @@ from indexer.evaluate import (
 from indexer.gate_train import label_evidence
 from roboeye.bundle import read_manifest
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
-from roboeye.identify import RerankPolicy, StageOne
+from roboeye.identification import RerankPolicy
+from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, rank_items
 from roboeye.rerank import RerankCatalog
 

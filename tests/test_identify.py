@@ -10,7 +10,8 @@ from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine
 from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import MarginRule
-from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifyRequest, RerankPolicy
+from roboeye.identification import IdentifyRequest, RerankPolicy
+from roboeye.identify import IdentifyCatalog, IdentifyEngine
 
 
 @pytest.fixture(scope="module")

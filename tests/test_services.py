@@ -13,7 +13,7 @@ from indexer.csv_files import read_queries_csv
 from roboeye import cli
 from roboeye.bundle import resolve_bundle
 from roboeye.demo_run import ServiceProcess
-from roboeye.identify import IdentifyRequest, RerankPolicy
+from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.embed_gate import server as embed_gate_server

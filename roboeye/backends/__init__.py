@@ -1,12 +1,16 @@
-"""Backend registry: the names a config or a bundle manifest uses for each stage implementation."""
+"""Backend registry: the names a config or a bundle manifest uses for each stage implementation.
+
+The deep backends (torch) are imported only when asked for, so that clients and the
+weight-free default path start without loading torch.
+"""
 
 from __future__ import annotations
 
+from importlib import import_module
+
 from roboeye.backends.base import GeometricScorer, GlobalEmbedder, ReferenceData
-from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
 from roboeye.backends.sift_ransac import SiftRansacScorer
-from roboeye.backends.vggt_scorer import VGGTScorer
 
 __all__ = [
     "GeometricScorer",
@@ -18,21 +22,29 @@ __all__ = [
     "scorer_class",
 ]
 
-_EMBEDDERS: dict[str, type[GlobalEmbedder]] = {
-    cls.backend_id: cls for cls in (RootSiftVladEmbedder, Beit3Embedder)
+_EMBEDDERS = {
+    "rootsift_vlad": "roboeye.backends.rootsift_vlad:RootSiftVladEmbedder",
+    "beit3": "roboeye.backends.beit3_embedder:Beit3Embedder",
 }
-_SCORERS: dict[str, type[GeometricScorer]] = {cls.backend_id: cls for cls in (SiftRansacScorer, VGGTScorer)}
+_SCORERS = {
+    "sift_ransac": "roboeye.backends.sift_ransac:SiftRansacScorer",
+    "vggt": "roboeye.backends.vggt_scorer:VGGTScorer",
+}
+
+
+def _load(registry: dict[str, str], backend_id: str, stage: str) -> type:
+    if backend_id not in registry:
+        raise ValueError(f"unknown {stage} backend {backend_id!r}; known: {sorted(registry)}")
+    module, name = registry[backend_id].split(":")
+    cls = getattr(import_module(module), name)
+    if cls.backend_id != backend_id:
+        raise RuntimeError(f"{registry[backend_id]} calls itself {cls.backend_id!r}, not {backend_id!r}")
+    return cls
 
 
 def embedder_class(backend_id: str) -> type[GlobalEmbedder]:
-    try:
-        return _EMBEDDERS[backend_id]
-    except KeyError:
-        raise ValueError(f"unknown 2D backend {backend_id!r}; known: {sorted(_EMBEDDERS)}") from None
+    return _load(_EMBEDDERS, backend_id, "2D")
 
 
 def scorer_class(backend_id: str) -> type[GeometricScorer]:
-    try:
-        return _SCORERS[backend_id]
-    except KeyError:
-        raise ValueError(f"unknown geometric backend {backend_id!r}; known: {sorted(_SCORERS)}") from None
+    return _load(_SCORERS, backend_id, "geometric")

@@ -8,7 +8,7 @@ import numpy as np
 
 from roboeye.backends.sift_features import LocalFeatures, settings_of_extractor
 from roboeye.errors import InvalidInputError
-from roboeye.identify import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
+from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
 from roboeye.v1 import roboeye_pb2 as pb
 
 _POLICY_TO_PROTO = {

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import grpc
 
-from roboeye.identify import Identification, IdentifyRequest
+from roboeye.identification import Identification, IdentifyRequest
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert

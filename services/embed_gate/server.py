@@ -10,14 +10,8 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from roboeye.identify import (
-    IdentifyCatalog,
-    IdentifyEngine,
-    IdentifyRequest,
-    IdentifySettings,
-    RerankPolicy,
-    StageTimings,
-)
+from roboeye.identification import IdentifyRequest, RerankPolicy, StageTimings
+from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc

@@ -1,0 +1,58 @@
+"""What Identify takes and answers, as the domain sees it (no model code: clients import this alone)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class RerankPolicy(enum.Enum):
+    AUTO = "auto"
+    ALWAYS = "always"
+    NEVER = "never"
+
+
+@dataclass
+class IdentifyRequest:
+    views: list[bytes]
+    candidate_item_ids: list[str] = field(default_factory=list)
+    top_k: int = 0
+    policy: RerankPolicy = RerankPolicy.AUTO
+    deadline: float | None = None  # time.monotonic() value by which the answer is due
+
+
+@dataclass
+class Match:
+    item_id: str
+    score: float
+    score_2d: float
+    geometric_score: float | None
+    rank_2d: int  # 1-based
+    reference_id: str
+
+
+@dataclass
+class StageTimings:
+    decode_seconds: float = 0.0
+    embed_seconds: float = 0.0
+    search_seconds: float = 0.0
+    gate_seconds: float = 0.0
+    rerank_seconds: float = 0.0
+    total_seconds: float = 0.0
+
+
+@dataclass
+class Identification:
+    matches: list[Match]
+    reranked: bool
+    gate_probability: float | None
+    degraded: bool
+    degraded_reason: str
+    catalog_version: str
+    timings: StageTimings
+    embedding: np.ndarray  # (D,) the fused query embedding the gate saw
+    ranking_2d: list[str]  # every searched item in stage-one order
+    scores_2d: list[float]  # their stage-one scores
+    pool_items: int = 0  # how many of ranking_2d the K re-ranked references cover (0 = unknown)
