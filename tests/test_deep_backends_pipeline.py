@@ -8,7 +8,8 @@ from shared_data import SHARED
 
 from indexer.evaluate import local_engine
 from roboeye import cli
-from roboeye.backends import Beit3Embedder, VGGTScorer
+from roboeye.backends.beit3_embedder import Beit3Embedder
+from roboeye.backends.vggt_scorer import VGGTScorer
 from roboeye.errors import CheckpointError
 from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.identify import IdentifyCatalog
