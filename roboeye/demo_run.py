@@ -8,17 +8,9 @@ gRPC for each policy, print what happened, and stop the services.
 from __future__ import annotations
 
 import argparse
-import re
 import shutil
-import signal
-import subprocess
 import sys
-import time
-from collections.abc import Sequence
 from pathlib import Path
-
-import grpc
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv
@@ -29,51 +21,7 @@ from roboeye.demo import DemoConfig, generate_demo
 from roboeye.gate import GateTrainingConfig
 from roboeye.identification import RerankPolicy
 from services.embed_gate.client import IdentifierClient
-
-SERVING_LINE = re.compile(r"serving .* on (\S+):(\d+)")
-
-
-class ServiceProcess:
-    """A service started as ``roboeye serve ...`` in its own process, port 0, port read from its output."""
-
-    def __init__(self, name: str, args: Sequence[str]) -> None:
-        self.name = name
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "roboeye.cli", "serve", *args, "--port", "0"],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        self.target = self._read_target()
-
-    def _read_target(self) -> str:
-        assert self.process.stdout is not None
-        for line in self.process.stdout:
-            match = SERVING_LINE.search(line)
-            if match:
-                return f"{match.group(1)}:{match.group(2)}"
-        raise RuntimeError(f"{self.name} exited with code {self.process.wait()} before serving")
-
-    def wait_serving(self, timeout: float = 60.0) -> None:
-        with grpc.insecure_channel(self.target) as channel:
-            stub = health_pb2_grpc.HealthStub(channel)
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
-                try:
-                    status = stub.Check(health_pb2.HealthCheckRequest(), timeout=2).status
-                    if status == health_pb2.HealthCheckResponse.SERVING:
-                        return
-                except grpc.RpcError:
-                    pass
-                time.sleep(0.2)
-        raise TimeoutError(f"{self.name} at {self.target} did not become SERVING in {timeout} s")
-
-    def stop(self) -> int:
-        self.process.send_signal(signal.SIGTERM)
-        try:
-            return self.process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            return self.process.wait()
+from services.testing import ServiceProcess
 
 
 def print_table(rows: list[dict]) -> None:

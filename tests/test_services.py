@@ -12,7 +12,6 @@ from PIL import Image
 from indexer.csv_files import read_queries_csv
 from roboeye import cli
 from roboeye.bundle import resolve_bundle
-from roboeye.demo_run import ServiceProcess
 from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -21,6 +20,7 @@ from services.embed_gate.client import IdentifierClient
 from services.embed_gate.server import EmbedGateConfig
 from services.geometric_rerank import server as rerank_server
 from services.geometric_rerank.server import RerankConfig
+from services.testing import ServiceProcess
 
 
 @pytest.fixture(scope="module")

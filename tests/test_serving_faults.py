@@ -30,7 +30,6 @@ from PIL import Image
 from indexer.csv_files import read_queries_csv
 from indexer.gate_train import publish_with_gate
 from roboeye.bundle import read_manifest, resolve_bundle
-from roboeye.demo_run import ServiceProcess
 from roboeye.errors import InvalidInputError
 from roboeye.gate import TrainedGate
 from roboeye.identify import IdentifyCatalog
@@ -45,6 +44,7 @@ from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
 from services.geometric_rerank.server import RerankConfig
 from services.geometric_rerank.server import create_server as create_reranker
+from services.testing import ServiceProcess
 
 ALWAYS = pb.RERANK_POLICY_ALWAYS
 

@@ -19,9 +19,9 @@ from deploy_helpers import DEPLOY, require_tool
 
 from indexer.csv_files import read_queries_csv
 from roboeye.bundle import read_manifest, resolve_bundle
-from roboeye.demo_run import ServiceProcess
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.testing import ServiceProcess
 
 PROM = DEPLOY / "prometheus"
 METRICS_LINE = re.compile(r"metrics on port (\d+)")

@@ -18,9 +18,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from test_deploy_manifests import _container_env, _expand, by_kind, render
 
 from indexer.csv_files import read_queries_csv
-from roboeye.demo_run import ServiceProcess
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.testing import ServiceProcess
 
 USAGES = {"server auth": "serverAuth", "client auth": "clientAuth"}
 DROPPED = ("--port=", "--metrics-port=", "--watch-seconds=", "--host=", "--bundle=")
