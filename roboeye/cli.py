@@ -524,11 +524,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.command == "eval" and bool(args.bundle) == bool(args.server):
         parser.error("eval needs exactly one of --bundle or --server")
+    import grpc  # light; every client command can meet a status from a service
+
     try:
         return args.func(args)
     except (RoboEyeError, ValueError) as exc:
         print(f"roboeye: error: {exc}", file=sys.stderr)
         return 2
+    except grpc.RpcError as exc:  # a service's answer: its status code and message, on one line
+        print(f"roboeye: {exc.code().name}: {exc.details()}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -2,6 +2,9 @@
 
 import io
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import grpc
 import pytest
@@ -163,6 +166,15 @@ def test_services_as_separate_processes(coil_root, test_queries, capsys):
         assert cli.main(["identify", "--server", embed_gate.target, "--policy", "always", image]) == 0
         out = capsys.readouterr().out
         assert "reranked=True" in out and test_queries[0].item_id in out
+        not_an_image = Path(__file__)  # the service refuses it: one line, not a traceback
+        assert cli.main(["identify", "--server", embed_gate.target, str(not_an_image)]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("roboeye: INVALID_ARGUMENT: view 1") and "\n" not in err
+        client = subprocess.run(  # a client command starts without loading torch
+            [sys.executable, "-c", "import sys, services.embed_gate.client; print('torch' in sys.modules)"],
+            capture_output=True, text=True, check=True,
+        )
+        assert client.stdout.strip() == "False"
     finally:
         codes = [p.stop() for p in reversed(processes)]
     assert codes == [0] * len(processes)  # SIGTERM is a clean exit
