@@ -226,10 +226,13 @@ def train_and_publish(
                 f"{choice.recall_at_1:.3f} at best), so AUTO does not re-rank"
             )
         gate = margin_rule(evidence, config.fallback_fire_rate if pays else 0.0, reason)
-        progress(
-            f"no learned gate: {reason}. Fallback: re-rank when the 2D top item leads by at most "
-            f"{gate.max_margin:.4f} ({gate.stats['fire_rate']:.2f} of these queries)"
+        rule = (
+            f"re-rank when the 2D top item leads by at most {gate.max_margin:.4f} "
+            f"({gate.stats['fire_rate']:.2f} of these queries)"
+            if pays
+            else "never re-rank"
         )
+        progress(f"no learned gate: {reason}. Fallback: {rule}")
     training = {
         "queries": len(evidence),
         "config": asdict(config),
