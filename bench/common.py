@@ -110,7 +110,7 @@ def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed
         ["item_id", "image"],
         [[r["item_id"], r["image"]] for r in catalog if r["item_id"] in chosen],
     )
-    for split in ("train", "val"):
+    for split in ("train", "calib", "val"):
         rows = [
             r
             for r in csv.DictReader(open(full / f"queries_{split}.csv", newline=""))
@@ -136,7 +136,8 @@ def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed
 def built_bundle(
     workdir: Path, name: str = "coil100", items: int = 30, queries_per_item: int = 2
 ) -> tuple[Path, dict[str, Path]]:
-    """A published root with a trained gate over a small real-photo protocol (built once per workdir)."""
+    """A published root over a small real-photo protocol, calibrated on its calibration queries (the
+    README's recipe: catalog-only whitening, ``gate train`` on queries_calib); built once per workdir."""
     root = workdir / f"{name}-{items}" / "root"
     paths = small_protocol(name, workdir / f"{name}-{items}", items, queries_per_item)
     if not (root / "CURRENT").exists():
@@ -145,7 +146,7 @@ def built_bundle(
         )
         train_and_publish(
             root,
-            read_queries_csv(paths["train"]),
+            read_queries_csv(paths["calib"]),
             GateTrainingConfig(),
             progress=lambda _: None,
         )

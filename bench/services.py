@@ -1,4 +1,9 @@
-"""Pipeline cost per policy, gRPC overhead, and micro-batching, on a real-photo catalog (coil100 subset)."""
+"""Pipeline cost per policy, shared SIFT features, gRPC overhead and micro-batching, on real photos.
+
+The catalog is grocery Packages (31 items, catalog-only whitening, calibrated on its
+calibration photos), where the gate fires on a real share of the queries and
+re-ranking changes Recall@1; queries are its val photos.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig
+from services.common.convert import to_proto_view_features
 from services.common.server import client_options
 from services.embed_gate.client import IdentifierClient
 from services.embed_gate.server import EmbedGateConfig
@@ -85,6 +91,10 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
         results[where]["always_over_never"] = mean[RerankPolicy.ALWAYS] / mean[RerankPolicy.NEVER]
         results[where]["fire_rate"] = fired[RerankPolicy.AUTO] / len(queries)
     client.close()
+    results = {key: results["grpc"][key] for key in ("auto_over_never", "always_over_never", "fire_rate")} | {
+        "queries": len(queries),
+        **results,
+    }
     lines = [
         "| where | policy | s/query | p95 s | R@1 | fire | decode | embed | search | gate | rerank (ms) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -102,6 +112,39 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
             f"| {where} | ratios | AUTO/NEVER {results[where]['auto_over_never']:.2f}, "
             f"ALWAYS/NEVER {results[where]['always_over_never']:.2f} | | | | | | | | |"
         )
+    return results, lines
+
+
+def shared_features(root: Path, queries: list, stack: Stack, pool: int = 16) -> tuple[dict, list[str]]:
+    """One Rerank call of ``pool`` pairs with the views only, and with stage one's SIFT features beside
+    them (the re-ranker then neither decodes nor detects), interleaved per query."""
+    catalog = local_engine(root).catalog
+    seconds: dict[str, list[float]] = {"views only": [], "views + features": []}
+    with grpc.insecure_channel(stack.reranker_target, options=client_options("roboeye.v1.Reranker")) as ch:
+        rerank = pb_grpc.RerankerStub(ch).Rerank
+        for query in queries:
+            views = [p.read_bytes() for p in query.images]
+            images = [np.asarray(Image.open(p).convert("RGB")) for p in query.images]
+            embedding, features = catalog.embedder.embed_queries_and_features([images])[0]
+            ids = catalog.stage_one(embedding, pool).ref_ids.tolist()
+            plain = pb.RerankRequest(catalog_version=catalog.version, views=views, reference_ids=ids)
+            with_features = pb.RerankRequest(
+                catalog_version=catalog.version, views=views, reference_ids=ids,
+                view_features=to_proto_view_features(features),
+            )  # fmt: skip
+            for name, request in (("views only", plain), ("views + features", with_features)):
+                start = time.perf_counter()
+                rerank(request, timeout=60)
+                seconds[name].append(time.perf_counter() - start)
+    median = {name: float(np.median(s[1:])) for name, s in seconds.items()}  # the first was a warm-up
+    results = {name.replace(" ", "_"): {"median_s": m} for name, m in median.items()}
+    results["features_over_views"] = median["views + features"] / median["views only"]
+    lines = [
+        f"| Rerank call, {pool} pairs | median ms |",
+        "|---|---|",
+        *(f"| {name} | {ms(m)} |" for name, m in median.items()),
+        f"| ratio | {results['features_over_views']:.2f} |",
+    ]
     return results, lines
 
 
@@ -203,7 +246,8 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
             identify = pb_grpc.IdentifierStub(channel).Identify
             rerank = pb_grpc.RerankerStub(rchan).Rerank
             id_request = pb.IdentifyRequest(views=views, rerank_policy=pb.RERANK_POLICY_NEVER)
-            rr_request = pb.RerankRequest(views=views, reference_ids=list(range(4)))
+            version = local_engine(root).catalog.version
+            rr_request = pb.RerankRequest(catalog_version=version, views=views, reference_ids=list(range(4)))
             calls = {
                 "embed_gate": lambda f=identify, r=id_request: f(r, timeout=60),
                 "geometric_rerank": lambda f=rerank, r=rr_request: f(r, timeout=60),
@@ -223,12 +267,13 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
 
 
 def run(quick: bool, workdir: Path) -> dict[str, tuple[dict, list[str]]]:
-    root, paths = built_bundle(workdir, items=20 if quick else 40)
-    queries = read_queries_csv(paths["val"])[: 8 if quick else 60]
+    root, paths = built_bundle(workdir, "grocery_packages", items=31, queries_per_item=10)
+    queries = read_queries_csv(paths["val"])[: 12 if quick else 60]
     stack = Stack(root)
     try:
         out = {
             "pipeline": pipeline(root, queries, stack),
+            "shared_features": shared_features(root, queries[: 6 if quick else 30], stack),
             "grpc": grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
         }
     finally:

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import cv2
+import faiss
 import numpy as np
 
 from roboeye.backends.base import GeometricScorer, ReferenceData, dataclass_option_names
@@ -50,7 +51,6 @@ class SiftRansacScorer(GeometricScorer):
 
     def __init__(self, config: SiftRansacConfig | None = None) -> None:
         self.cfg = config or SiftRansacConfig()
-        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
 
     def precompute_reference(self, image: np.ndarray) -> dict[str, np.ndarray]:
         points, descriptors = detect_sift(image, self.cfg.sift)
@@ -77,12 +77,14 @@ class SiftRansacScorer(GeometricScorer):
         none = np.zeros((0, 4), np.float32)
         if len(query.descriptors) < 2 or len(ref_descriptors) < 2:
             return 0, none
-        pairs = self._matcher.knnMatch(query.descriptors, ref_descriptors, k=2)
-        good = [m for m, n in (p for p in pairs if len(p) == 2) if m.distance < self.cfg.ratio * n.distance]
+        # the two nearest reference descriptors of each query descriptor; FAISS's brute force runs as one
+        # matrix product, several times faster than OpenCV's BFMatcher for the same neighbours
+        distances, neighbours = faiss.knn(query.descriptors, ref_descriptors, 2)  # squared L2
+        good = np.flatnonzero(distances[:, 0] < self.cfg.ratio**2 * distances[:, 1])  # Lowe's ratio test
         if len(good) < self.cfg.min_matches:
             return 0, none
-        src = query.points[[m.queryIdx for m in good]]
-        dst = ref_points[[m.trainIdx for m in good]]
+        src = query.points[good]
+        dst = ref_points[neighbours[good, 0]]
         _, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.cfg.reprojection_px)
         if mask is None:
             return 0, none
