@@ -18,8 +18,9 @@ from typing import Any
 
 import torch
 
-from roboeye.models.vggt.config import VGGTMatcherConfig, vggt_tiny
+from roboeye.models.vggt.config import VGGTMatcherConfig
 from roboeye.models.vggt.model import VGGTMatcher
+from roboeye.models.vggt.official_config import config_from_official
 
 TOKENS_ATOL = 2e-5
 COORDS_ATOL = (1e-5, 1e-4, 1e-3, 5e-3)
@@ -41,6 +42,7 @@ class CaseReport:
     case: str
     dtype: str
     checks: list[Check] = field(default_factory=list)
+    shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)  # inputs and outputs of this case
 
     @property
     def ok(self) -> bool:
@@ -57,26 +59,8 @@ def _check(name: str, ours: torch.Tensor, ref: torch.Tensor, atol: float, rtol: 
 
 
 def config_from_fixture(cfg: dict[str, Any]) -> VGGTMatcherConfig:
-    """The tiny config, checked against the fixture's recorded hyper-parameters."""
-    ours = vggt_tiny()
-    agg, dino, th = cfg["aggregator"], cfg["dino_patch_embed"], cfg["track_head"]
-    a, t = ours.aggregator, ours.track_head
-    recorded = {
-        "embed_dim": (agg["embed_dim"], a.embed_dim),
-        "depth": (agg["depth"], a.depth),
-        "num_heads": (agg["num_heads"], a.num_heads),
-        "rope_freq": (agg["rope_freq"], a.rope_freq),
-        "dino.depth": (dino["depth"], a.dino.depth),
-        "features": (th["features"], t.features),
-        "corr_levels": (th["corr_levels"], t.corr_levels),
-        "hidden_size": (th["hidden_size"], t.hidden_size),
-        "dpt_out_channels": (list(th["dpt_out_channels"]), list(t.dpt_out_channels)),
-        "iters": (th["iters"], t.iters),
-    }
-    bad = {k: v for k, v in recorded.items() if v[0] != v[1]}
-    if bad:
-        raise ValueError(f"fixture config differs from vggt_tiny (fixture, ours): {bad}")
-    return ours
+    """The model the fixture's recorded official config describes (``config_from_official``)."""
+    return config_from_official(cfg)
 
 
 @torch.no_grad()
@@ -98,8 +82,17 @@ def run_case(
     tokens, psi = model.aggregator(images)
     if psi != case.get("patch_start_idx", psi):
         raise ValueError(f"patch_start_idx {psi} != fixture {case['patch_start_idx']}")
-    for i, (o, r) in enumerate(zip(tokens, ref["aggregated_tokens_list"], strict=True)):
+    ref_tokens = ref["aggregated_tokens_list"]
+    if len(ref_tokens) != len(tokens):
+        raise ValueError(f"fixture has {len(ref_tokens)} aggregator layers, our model {len(tokens)}")
+    rep.shapes["images"] = tuple(images.shape)
+    rep.shapes["query_points"] = tuple(points.shape)
+    for i, (o, r) in enumerate(zip(tokens, ref_tokens, strict=True)):
+        if r is None:  # the official aggregator returns only its cached_layer_indices
+            continue
+        assert o is not None  # all layers were requested
         rep.checks.append(_check(f"aggregated_tokens[{i}]", o, r, tok_tol))
+        rep.shapes.setdefault("aggregated_tokens", tuple(o.shape))
     inter = ref.get("intermediates", {})
     if "dino_x_norm_patchtokens" in inter:
         B, S = images.shape[:2]
@@ -108,7 +101,7 @@ def run_case(
         rep.checks.append(_check("dino_x_norm_patchtokens", dino, inter["dino_x_norm_patchtokens"], tok_tol))
     if "track_feature_maps" in inter:  # DPT alone, from the fixture's tokens
         fm = model.track_head.feature_extractor(
-            [t.to(dtype) for t in ref["aggregated_tokens_list"]], (H, W), psi
+            [None if t is None else t.to(dtype) for t in ref_tokens], (H, W), psi
         )
         rep.checks.append(
             _check(
@@ -121,13 +114,31 @@ def run_case(
         rep.checks.append(_check(f"track_coords[iter {k}]", o, r, tol))
     vc_tol = FLOAT64_ATOL if float64 else VIS_CONF_ATOL
     rep.checks.append(_check("track_vis", vis, ref["track_vis"], vc_tol))
-    rep.checks.append(_check("track_conf", conf, ref["track_conf"], vc_tol))
+    if conf is not None or ref.get("track_conf") is not None:
+        if conf is None:
+            raise ValueError("fixture has track_conf but the recorded config has predict_conf=False")
+        rep.checks.append(_check("track_conf", conf, ref["track_conf"], vc_tol))
+    rep.shapes["track_coords"] = (len(coords), *coords[-1].shape)
+    rep.shapes["track_vis"] = tuple(vis.shape)
     return rep
 
 
-def run_fixture(path: str | Path) -> list[CaseReport]:
-    """All cases of a fixture file: main (float32), every extra case (float32), float64_reference."""
-    fx = torch.load(path, map_location="cpu", weights_only=True)
+def describe_config(cfg: VGGTMatcherConfig) -> str:
+    """One line naming the hyper-parameters that vary between fixtures."""
+    a, d, t = cfg.aggregator, cfg.aggregator.dino, cfg.track_head
+    return (
+        f"model: aggregator embed {a.embed_dim} depth {a.depth} heads {a.num_heads} img {a.img_size}; "
+        f"dino depth {d.depth} heads {d.num_heads}; dpt layers {list(t.intermediate_layer_idx)} "
+        f"out {list(t.dpt_out_channels)} features {t.features}; tracker iters {t.iters} "
+        f"corr levels {t.corr_levels} radius {t.corr_radius} hidden {t.hidden_size}"
+    )
+
+
+def run_fixture(path: str | Path | dict[str, Any]) -> list[CaseReport]:
+    """All cases of a fixture (file or loaded dict): main (float32), every extra case (float32),
+    float64_reference. The model is built from the fixture's recorded config and loaded strictly.
+    """
+    fx = path if isinstance(path, dict) else torch.load(path, map_location="cpu", weights_only=True)
     cfg = config_from_fixture(fx["config"])
     model = VGGTMatcher(cfg).eval()
     model.load_state_dict(fx["state_dict"], strict=True)
@@ -144,6 +155,8 @@ def format_reports(reports: list[CaseReport]) -> str:
     lines = []
     for rep in reports:
         lines.append(f"== case {rep.case} ({rep.dtype}): {'PASS' if rep.ok else 'FAIL'}")
+        if rep.shapes:
+            lines.append("  shapes: " + ", ".join(f"{k} {list(v)}" for k, v in rep.shapes.items()))
         for c in rep.checks:
             lines.append(
                 f"  {c.name:<40s} max|diff| {c.max_abs:.3e}  tol {c.tol:.1e}  {'ok' if c.ok else 'FAIL'}"
@@ -168,7 +181,13 @@ def run_parity(args: argparse.Namespace) -> int:
         print(f"fixture not found: {args.fixture}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    reports = run_fixture(args.fixture)
+    try:
+        fx = torch.load(args.fixture, map_location="cpu", weights_only=True)
+        print(describe_config(config_from_fixture(fx["config"])))
+        reports = run_fixture(fx)
+    except (KeyError, ValueError, RuntimeError) as exc:  # unsupported config, wrong shapes, bad keys
+        print(f"cannot run parity on {args.fixture}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     print(format_reports(reports))
     ok = all(r.ok for r in reports)
     print("PARITY OK" if ok else "PARITY FAILED")
