@@ -90,6 +90,12 @@ def run_parity(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, int(args.threads)))
     try:
         fixture = torch.load(args.fixture, map_location="cpu", weights_only=True)
+        cfg = Beit3Config.from_official(fixture["config"], pooling="cls")
+        print(
+            f"model: embed {cfg.embed_dim} depth {cfg.depth} heads {cfg.num_heads} ffn {cfg.ffn_dim} "
+            f"img {cfg.img_size} patch {cfg.patch_size}; input {list(fixture['input'].shape)}, "
+            f"encoder_out {list(fixture['encoder_out'].shape)}"
+        )
         rows = compare_to_fixture(fixture)
     except FileNotFoundError:
         print(f"fixture not found: {args.fixture}")

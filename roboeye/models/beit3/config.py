@@ -59,39 +59,14 @@ class Beit3Config:
 
     @classmethod
     def from_official(cls, cfg: Mapping[str, Any], **overrides: Any) -> Beit3Config:
-        """Build from a torchscale ``EncoderConfig``-style dict (as stored in the parity fixtures).
+        """Build from a recorded torchscale ``EncoderConfig`` dict (as stored in the parity fixtures).
 
-        Flags this re-implementation does not support are rejected with the offending value.
+        The mapping lives in ``official_config.py``: unknown keys and flags this re-implementation does
+        not support are refused with the offending key and value.
         """
-        required = {
-            "multiway": True,
-            "subln": True,
-            "deepnorm": False,
-            "layernorm_embedding": False,
-            "no_scale_embedding": True,
-            "xpos_rel_pos": False,
-        }
-        for key, want in required.items():
-            if key in cfg and bool(cfg[key]) != want:
-                raise ValueError(f"unsupported BEiT-3 config: {key}={cfg[key]!r}, only {want} is implemented")
-        if cfg.get("rel_pos_buckets", 0):
-            raise ValueError(f"unsupported BEiT-3 config: rel_pos_buckets={cfg['rel_pos_buckets']}, want 0")
-        if cfg.get("activation_fn", "gelu") != "gelu":
-            raise ValueError(f"unsupported activation_fn {cfg['activation_fn']!r}, only 'gelu' is supported")
-        kwargs: dict[str, Any] = {
-            "img_size": int(cfg["img_size"]),
-            "patch_size": int(cfg["patch_size"]),
-            "in_chans": int(cfg.get("in_chans", 3)),
-            "embed_dim": int(cfg["encoder_embed_dim"]),
-            "depth": int(cfg["encoder_layers"]),
-            "num_heads": int(cfg["encoder_attention_heads"]),
-            "ffn_dim": int(cfg["encoder_ffn_embed_dim"]),
-            "layernorm_eps": float(cfg.get("layernorm_eps", 1e-5)),
-            "pos_offset": int(cfg.get("pos_embed_offset", 2)),
-            "drop_path_rate": float(cfg.get("drop_path_rate", 0.0)),
-        }
-        kwargs.update(overrides)
-        return cls(**kwargs)
+        from .official_config import beit3_kwargs_from_official  # the one reader of recorded configs
+
+        return cls(**{**beit3_kwargs_from_official(cfg), **overrides})
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
