@@ -29,6 +29,7 @@ _EMBEDDERS = {
 _SCORERS = {
     "sift_ransac": "roboeye.backends.sift_ransac:SiftRansacScorer",
     "vggt": "roboeye.backends.vggt_scorer:VGGTScorer",
+    "xfeat": "roboeye.backends.xfeat_scorer:XFeatScorer",
 }
 
 
