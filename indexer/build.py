@@ -1,41 +1,74 @@
-"""``roboeye index build``: embed a catalog into a new bundle version and publish it."""
+"""``roboeye index build``: embed a catalog into a new bundle version and publish it.
+
+The steps, each a function the incremental update (``indexer.incremental``) and
+the Ray build (``indexer.ray_build``) share: read and decode the catalog, fit the
+embedder, embed and extract re-ranking features (``embed_references``, or Ray
+actors), index the vectors with the chosen kind and measure its recall against
+exact search (``index_vectors``), write and publish the version (``write_version``).
+"""
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import faiss
 import numpy as np
 
 from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
-from roboeye.bundle import Manifest, publish, staged_version, write_manifest
-from roboeye.catalog import INDEX_FILE, build_flat_index, write_reference_files
+from roboeye.bundle import Manifest, publish, share_file, staged_version, write_manifest
+from roboeye.catalog import INDEX_FILE, write_reference_files
 from roboeye.images import ImageLimits, decode_image
+from roboeye.index_spec import IndexSpec, build_index, choose_spec, recall_against_exact
 from roboeye.ranking import Fusion
 
 CATALOG_IMAGE_LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000, max_side=16384)
+EMBED_BATCH = 64
 
 
-def load_catalog_images(catalog_csv: Path) -> tuple[list[str], list[str], list[bytes], list[np.ndarray]]:
-    """Read and decode every reference image; a bad one fails the build naming its row."""
+@dataclass
+class CatalogImages:
+    """The rows of a catalog CSV: item ids, names (paths relative to the CSV), encoded bytes, and
+    the decoded images when asked for."""
+
+    item_ids: list[str]
+    names: list[str]
+    paths: list[Path]
+    blobs: list[bytes]
+    images: list[np.ndarray]
+
+
+def read_catalog(catalog_csv: Path, decode: bool = True) -> CatalogImages:
+    """Read (and decode) every reference image; a bad one fails the build naming its row."""
     rows = read_catalog_csv(catalog_csv)
-    item_ids, names, blobs, images = [], [], [], []
+    out = CatalogImages([], [], [], [], [])
     for line, row in enumerate(rows, start=2):
         try:
             blob = row.image.read_bytes()
         except OSError as exc:
             raise ValueError(f"{catalog_csv}:{line}: cannot read {row.image}: {exc.strerror}") from None
-        images.append(decode_image(blob, CATALOG_IMAGE_LIMITS, f"{catalog_csv}:{line} ({row.image.name})"))
-        item_ids.append(row.item_id)
-        names.append(os.path.relpath(row.image, catalog_csv.parent))
-        blobs.append(blob)
-    return item_ids, names, blobs, images
+        if decode:
+            out.images.append(decode_catalog_image(blob, f"{catalog_csv}:{line} ({row.image.name})"))
+        out.item_ids.append(row.item_id)
+        out.names.append(os.path.relpath(row.image, catalog_csv.parent))
+        out.paths.append(row.image)
+        out.blobs.append(blob)
+    return out
+
+
+def decode_catalog_image(blob: bytes, label: str) -> np.ndarray:
+    return decode_image(blob, CATALOG_IMAGE_LIMITS, label)
+
+
+def load_catalog_images(catalog_csv: Path) -> tuple[list[str], list[str], list[bytes], list[np.ndarray]]:
+    """(item ids, names, encoded bytes, decoded images) of every row of a catalog CSV."""
+    catalog = read_catalog(catalog_csv)
+    return catalog.item_ids, catalog.names, catalog.blobs, catalog.images
 
 
 def load_training_photos(queries: Sequence[LabelledQuery]) -> list[tuple[np.ndarray, str]]:
@@ -54,23 +87,113 @@ def load_training_photos(queries: Sequence[LabelledQuery]) -> list[tuple[np.ndar
     return photos
 
 
-_shared: dict[str, object] = {}  # what forked workers inherit: the fitted backends and the images
+def embed_references(
+    images: Sequence[np.ndarray], embedder: GlobalEmbedder, scorer: GeometricScorer
+) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
+    """(R, D) embeddings and the scorer's per-reference arrays, in this process."""
+    vectors = [embedder.embed(images[i : i + EMBED_BATCH]) for i in range(0, len(images), EMBED_BATCH)]
+    features = [scorer.precompute_reference(image) for image in images]
+    dim = embedder.dim
+    return (np.concatenate(vectors) if vectors else np.zeros((0, dim), np.float32)), features
 
 
-def _embed_chunk(bounds: tuple[int, int]) -> np.ndarray:
-    return _shared["embedder"].embed(_shared["images"][bounds[0] : bounds[1]])
+# What embeds a decoded catalog: (catalog, fitted embedder, scorer) -> (vectors, features).
+EmbedStep = Callable[[CatalogImages, GlobalEmbedder, GeometricScorer], tuple[np.ndarray, list[dict]]]
 
 
-def _reference_features(index: int) -> dict[str, np.ndarray]:
-    return _shared["scorer"].precompute_reference(_shared["images"][index])
+def embed_locally(
+    catalog: CatalogImages, embedder: GlobalEmbedder, scorer: GeometricScorer
+) -> tuple[np.ndarray, list[dict]]:
+    return embed_references(catalog.images, embedder, scorer)
 
 
-def _map(fn: Callable, items: list, workers: int) -> list:
-    """``fn`` over ``items`` here, or in ``workers`` forked processes that share the fitted backends."""
-    if workers <= 1:
-        return [fn(item) for item in items]
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        return list(pool.map(fn, items, chunksize=max(1, len(items) // (4 * workers))))
+@dataclass(frozen=True)
+class IndexSettings:
+    """Which index to build and how good it must be."""
+
+    kind: str = "auto"  # exact | ivfpq | hnsw | auto (exact below 10^5 references, else ivfpq)
+    min_recall: float = 0.95  # refuse an index whose recall@recall_k against exact search is lower
+    recall_k: int = 16
+    recall_sample: int = 500  # references used as queries for the recall measurement
+    params: tuple[tuple[str, int], ...] = ()  # overrides of the kind's sized parameters
+
+    def __post_init__(self) -> None:
+        if self.kind != "auto":
+            IndexSpec(self.kind)  # names the known kinds
+        if not 0.0 <= self.min_recall <= 1.0:
+            raise ValueError(f"the recall floor must be in [0, 1], got {self.min_recall}")
+
+
+def checked_recall(index: faiss.Index, spec: IndexSpec, k: int, sample: int, floor: float) -> float:
+    """Recall@k against exact search on ``sample`` references (1 for exact); ValueError below ``floor``."""
+    recall = 1.0 if spec.kind == "exact" else recall_against_exact(index, k, sample)
+    if recall < floor:
+        raise ValueError(
+            f"the {spec.kind} index ({spec.factory}, {spec.params()}) of {index.ntotal} references has "
+            f"recall@{k} {recall:.4f} against exact search on {sample} sampled references, below the "
+            f"floor {floor}: raise nprobe/k_factor (ivfpq) or ef_search (hnsw), rebuild, or use --index exact"
+        )
+    return recall
+
+
+def index_vectors(
+    vectors: np.ndarray, settings: IndexSettings, spec: IndexSpec | None = None
+) -> tuple[faiss.Index, IndexSpec]:
+    """Build the index (``spec``, or one chosen by ``settings``), measure its recall against exact
+    search on sampled references, and refuse it below the floor; the spec carries the figures."""
+    spec = spec or choose_spec(settings.kind, len(vectors), vectors.shape[1], **dict(settings.params))
+    start = time.perf_counter()
+    index = build_index(spec, vectors)
+    seconds = time.perf_counter() - start
+    sample = min(settings.recall_sample, len(vectors))
+    recall = checked_recall(index, spec, settings.recall_k, sample, settings.min_recall)
+    figures = {
+        "recall": {"k": settings.recall_k, "value": round(recall, 5), "sample": sample},
+        "min_recall": settings.min_recall,
+        "build_seconds": round(seconds, 3),
+    }
+    return index, spec.with_figures(**figures)
+
+
+def manifest_content(
+    embedder: GlobalEmbedder,
+    scorer: GeometricScorer,
+    item_ids: Sequence[str],
+    spec: IndexSpec,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
+    """The manifest fields describing a catalog (the build adds rerank, gate, fit and source)."""
+    return {
+        "scorer": {"backend": scorer.backend_id, "config": scorer.config()},
+        "dimension": int(embedder.dim),
+        "metric": "inner_product",
+        "reference_count": len(item_ids),
+        "item_count": len(set(item_ids)),
+        "index": spec.as_manifest(),
+        **extra,
+    }
+
+
+def write_version(
+    out_root: Path,
+    index: faiss.Index,
+    content: dict[str, Any],
+    write_files: Callable[[Path], None],
+    shared: dict[str, tuple[Path, dict]] | None = None,
+    version: str | None = None,
+) -> Manifest:
+    """Stage a version (``write_files`` writes the catalog's own files, ``shared`` names files
+    hard-linked from a published version with their recorded checksums), add the index and the
+    manifest, publish it."""
+    with staged_version(out_root, version) as (staging, version):
+        for name, (source, _) in (shared or {}).items():
+            share_file(source, staging / name)
+        write_files(staging)
+        faiss.write_index(index, str(staging / INDEX_FILE))
+        known = {name: meta for name, (_, meta) in (shared or {}).items()}
+        manifest = write_manifest(staging, version, content, known=known)
+    publish(out_root, version)
+    return Manifest(out_root / version, manifest)
 
 
 def build_bundle(
@@ -81,57 +204,60 @@ def build_bundle(
     pool_size: int = 16,
     fusion_weight: float = 0.5,
     progress: Callable[[str], None] = print,
-    workers: int = 1,
     training_queries: Sequence[LabelledQuery] = (),
+    index: IndexSettings = IndexSettings(),
+    embed_step: EmbedStep = embed_locally,
+    engine: str = "local",
 ) -> Manifest:
-    """Fit and run the embedder, precompute re-ranking features, write a bundle version and publish it.
+    """Fit and run the embedder, precompute re-ranking features, index, write a bundle version, publish.
 
     ``training_queries``: labelled photos the embedder may learn from (recorded in the manifest,
-    so that gate training leaves them out). With ``workers`` > 1, embedding and feature
-    extraction run in that many forked processes.
+    so that gate training leaves them out). ``embed_step`` runs the embedding and feature
+    extraction (``indexer.ray_build`` passes one that runs them on Ray; ``engine`` names it).
     """
     if training_queries and not embedder.learns_from_photos:
         raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
     start = time.perf_counter()
-    item_ids, names, blobs, images = load_catalog_images(catalog_csv)
-    progress(f"read {len(images)} reference images of {len(set(item_ids))} items")
+    catalog = read_catalog(catalog_csv)
+    progress(f"read {len(catalog.images)} reference images of {len(set(catalog.item_ids))} items")
     training = load_training_photos(training_queries)
     if training:
         progress(f"read {len(training)} photos of {len(training_queries)} training queries")
-    embedder.fit(images, item_ids, training)
+    embedder.fit(catalog.images, catalog.item_ids, training)
     progress(f"fitted the {embedder.backend_id} embedder ({time.perf_counter() - start:.1f} s)")
-    vectors = np.concatenate([embedder.embed(images[i : i + 64]) for i in range(0, len(images), 64)])
+    vectors, features = embed_step(catalog, embedder, scorer)
     progress(
-        f"embedded {len(vectors)} references to {vectors.shape[1]}-d ({time.perf_counter() - start:.1f} s)"
+        f"embedded {len(vectors)} references to {vectors.shape[1]}-d and precomputed "
+        f"{scorer.backend_id} features on {engine} ({time.perf_counter() - start:.1f} s)"
     )
-    features = [scorer.precompute_reference(image) for image in images]
-    progress(f"precomputed {scorer.backend_id} reference features ({time.perf_counter() - start:.1f} s)")
-    fusion = Fusion("linear", weight=fusion_weight)
-
-    with staged_version(out_root) as (staging, version):
-        embedder.save(staging)
-        faiss.write_index(build_flat_index(vectors), str(staging / INDEX_FILE))
-        write_reference_files(staging, item_ids, names, blobs, features)
-        manifest = write_manifest(
-            staging,
-            version,
-            {
-                "embedder": {
-                    "backend": embedder.backend_id,
-                    "config": embedder.config(),
-                    "fitted_on_queries": sorted(q.query_id for q in training_queries),
-                },
-                "scorer": {"backend": scorer.backend_id, "config": scorer.config()},
-                "dimension": int(vectors.shape[1]),
-                "metric": "inner_product",
-                "reference_count": len(item_ids),
-                "item_count": len(set(item_ids)),
-                "index": {"type": "IndexIDMap2(IndexFlatIP)", "params": {}},
-                "rerank": {"pool_size": pool_size, "fusion": fusion.as_dict()},
-                "gate": None,
-                "source": str(catalog_csv),
+    faiss_index, spec = index_vectors(vectors, index)
+    recall = spec.extra["recall"]
+    progress(f"indexed with {spec.kind} ({spec.factory}): recall@{recall['k']} {recall['value']:.4f}")
+    items = len(set(catalog.item_ids))
+    content = manifest_content(
+        embedder,
+        scorer,
+        catalog.item_ids,
+        spec,
+        {
+            "embedder": {
+                "backend": embedder.backend_id,
+                "config": embedder.config(),
+                "fitted_on_queries": sorted(q.query_id for q in training_queries),
             },
-        )
-    publish(out_root, version)
-    progress(f"published {out_root / version} ({time.perf_counter() - start:.1f} s)")
-    return Manifest(out_root / version, manifest)
+            "rerank": {"pool_size": pool_size, "fusion": Fusion("linear", weight=fusion_weight).as_dict()},
+            "gate": None,
+            "source": str(catalog_csv),
+            "fit": {"reference_count": len(catalog.item_ids), "item_count": items},
+            "changes_since_fit": {"added_references": 0, "removed_references": 0, "added_items": 0},
+            "built_with": engine,
+        },
+    )
+
+    def write_files(staging: Path) -> None:
+        embedder.save(staging)
+        write_reference_files(staging, catalog.item_ids, catalog.names, catalog.blobs, features)
+
+    manifest = write_version(out_root, faiss_index, content, write_files)
+    progress(f"published {manifest.directory} ({time.perf_counter() - start:.1f} s)")
+    return manifest

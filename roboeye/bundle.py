@@ -126,10 +126,27 @@ def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Pat
         raise
 
 
-def write_manifest(directory: Path, version: str, content: dict[str, Any]) -> dict[str, Any]:
-    """Checksum every file already in ``directory`` and write the manifest last."""
+def share_file(source: Path, target: Path) -> None:
+    """Published files are immutable, so a new version may share them by hard link (copy if it cannot)."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
+def write_manifest(
+    directory: Path, version: str, content: dict[str, Any], known: dict[str, dict] | None = None
+) -> dict[str, Any]:
+    """Checksum every file already in ``directory`` and write the manifest last.
+
+    ``known``: name -> the manifest entry of a file shared from a published version (``share_file``);
+    its recorded checksum is reused rather than re-hashing gigabytes, and still verified on load.
+    """
+    known = known or {}
     files = {
-        p.name: {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+        p.name: dict(known[p.name])
+        if p.name in known
+        else {"sha256": sha256_file(p), "bytes": p.stat().st_size}
         for p in sorted(directory.iterdir())
         if p.is_file() and p.name != MANIFEST
     }

@@ -17,6 +17,7 @@ from roboeye.backends import GlobalEmbedder, ReferenceData, embedder_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
 from roboeye.images import ImageLimits, decode_image
+from roboeye.index_spec import IndexSpec, build_index, exact_part, read_index
 
 INDEX_FILE = "index.faiss"
 REFERENCES_FILE = "references.json"
@@ -28,23 +29,28 @@ MAX_ITEM_ID_CHARS = 256
 
 def build_flat_index(vectors: np.ndarray) -> faiss.Index:
     """Exact inner-product index whose ids are the reference ids 0..R-1."""
-    index = faiss.IndexIDMap2(faiss.IndexFlatIP(vectors.shape[1]))
-    index.add_with_ids(
-        np.ascontiguousarray(vectors, dtype=np.float32), np.arange(len(vectors), dtype=np.int64)
-    )
-    return index
+    return build_index(IndexSpec("exact"), vectors)
 
 
 class CatalogIndex:
-    """Search over reference embeddings, globally or restricted to some items with a FAISS id selector."""
+    """Search over reference embeddings, globally or restricted to some items with a FAISS id selector.
 
-    def __init__(self, index: faiss.Index, item_of_reference: Sequence[str]) -> None:
+    Global search goes through ``index`` (exact or approximate, see ``roboeye.index_spec``); a
+    container gallery is always scored exactly, over its own references only, on the exact copy
+    every index kind keeps (an IVF or graph search would miss references outside its probes).
+    """
+
+    def __init__(
+        self, index: faiss.Index, item_of_reference: Sequence[str], spec: IndexSpec | None = None
+    ) -> None:
         if index.ntotal != len(item_of_reference):
             raise BundleError(
                 f"the index holds {index.ntotal} vectors but the reference table "
                 f"{len(item_of_reference)} rows"
             )
         self.index = index
+        self.spec = spec or IndexSpec("exact")
+        self.exact = exact_part(index)  # owned by self.index, which this object keeps alive
         self.item_of_reference = np.asarray(item_of_reference, dtype=object)  # (R,)
         self.references_of_item: dict[str, np.ndarray] = {}
         for ref_id, item in enumerate(item_of_reference):
@@ -88,46 +94,125 @@ class CatalogIndex:
             allowed = self.references_for(candidate_items)
             params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed))
             k = min(k, len(allowed))
-            scores, ids = self.index.search(query, k, params=params)
+            scores, ids = self.exact.search(query, k, params=params)
         else:
             k = min(k, self.index.ntotal)
             scores, ids = self.index.search(query, k)
         keep = ids[0] >= 0
         return scores[0][keep], ids[0][keep]
 
+    def vectors(self, reference_ids: np.ndarray | None = None) -> np.ndarray:
+        """The stored (exact) vectors of ``reference_ids`` (default: all): (R', D) float32."""
+        if reference_ids is None:
+            reference_ids = np.arange(self.index.ntotal, dtype=np.int64)
+        return self.exact.reconstruct_batch(np.asarray(reference_ids, np.int64))
+
+    def rebuilt(self, vectors: np.ndarray) -> CatalogIndex:
+        """The same kind of index with the same parameters over other vectors of the same references
+        (re-weighted parts): what calibration should publish instead of an exact index."""
+        return CatalogIndex(build_index(self.spec, vectors), list(self.item_of_reference), self.spec)
+
+
+@dataclass
+class ReferenceSegment:
+    """One pair of packed files: encoded reference images and the scorer's per-reference arrays.
+
+    A full build writes one segment; ``roboeye index add`` adds a segment for the new
+    references and shares the old ones with the previous version by hard link.
+    """
+
+    images_file: str
+    features_file: str
+    image_offsets: np.ndarray  # (n+1,) int64, byte offsets into images_file
+    features: dict[str, tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict
+    )  # key -> (values, (n+1,) row offsets)
+
+    def as_table(self) -> dict:
+        return {
+            "images": self.images_file,
+            "features": self.features_file,
+            "image_offsets": self.image_offsets.tolist(),
+        }
+
 
 @dataclass
 class ReferenceStore:
-    """Reference images (encoded bytes, one packed file) and the scorer's precomputed arrays."""
+    """Reference images (encoded bytes, packed per segment) and the scorer's precomputed arrays.
+
+    Reference ``r`` is row ``row_of[r]`` of segment ``segment_of[r]``.
+    """
 
     item_ids: list[str]
     names: list[str]
-    image_offsets: np.ndarray  # (R+1,) int64
-    images_path: Path | None
-    features: dict[str, tuple[np.ndarray, np.ndarray]] = field(
-        default_factory=dict
-    )  # key -> (values, offsets)
+    segments: list[ReferenceSegment]
+    segment_of: np.ndarray  # (R,) int64
+    row_of: np.ndarray  # (R,) int64
+    directory: Path | None = None  # where the segment files are; None: loaded without images
 
     def image_bytes(self, ref_id: int) -> bytes:
-        if self.images_path is None:
+        if self.directory is None:
             raise BundleError("this catalog was loaded without reference images")
-        start, end = int(self.image_offsets[ref_id]), int(self.image_offsets[ref_id + 1])
-        with open(self.images_path, "rb") as handle:
+        segment, row = self.segments[int(self.segment_of[ref_id])], int(self.row_of[ref_id])
+        start, end = int(segment.image_offsets[row]), int(segment.image_offsets[row + 1])
+        with open(self.directory / segment.images_file, "rb") as handle:
             handle.seek(start)
             return handle.read(end - start)
+
+    def arrays(self, ref_id: int) -> dict[str, np.ndarray]:
+        """The scorer's stored arrays of one reference (empty when loaded without features)."""
+        segment, row = self.segments[int(self.segment_of[ref_id])], int(self.row_of[ref_id])
+        return {
+            key: values[offsets[row] : offsets[row + 1]]
+            for key, (values, offsets) in segment.features.items()
+        }
 
     def reference(self, ref_id: int) -> ReferenceData:
         if not 0 <= ref_id < len(self.item_ids):
             raise InvalidInputError(f"reference id {ref_id} is out of range [0, {len(self.item_ids)})")
-        arrays = {
-            key: values[offsets[ref_id] : offsets[ref_id + 1]]
-            for key, (values, offsets) in self.features.items()
-        }
         return ReferenceData(
             ref_id,
-            arrays,
+            self.arrays(ref_id),
             load_image=lambda: decode_image(self.image_bytes(ref_id), ImageLimits(), "reference"),
         )
+
+
+def write_segment(
+    directory: Path,
+    encoded_images: Sequence[bytes],
+    features: Sequence[dict[str, np.ndarray]],
+    tag: str = "",
+) -> ReferenceSegment:
+    """Write one segment's packed images and features (``tag`` distinguishes added segments)."""
+    suffix = f".{tag}" if tag else ""
+    segment = ReferenceSegment(
+        IMAGES_FILE.replace(".bin", f"{suffix}.bin"),
+        FEATURES_FILE.replace(".npz", f"{suffix}.npz"),
+        np.cumsum([0] + [len(b) for b in encoded_images]).astype(np.int64),
+    )
+    with open(directory / segment.images_file, "wb") as handle:
+        for blob in encoded_images:
+            handle.write(blob)
+    packed: dict[str, np.ndarray] = {}
+    for key in features[0] if features else []:
+        parts = [f[key] for f in features]
+        packed[key] = np.concatenate(parts)
+        packed[key + "__offsets"] = np.cumsum([0] + [len(p) for p in parts]).astype(np.int64)
+    with open(directory / segment.features_file, "wb") as handle:
+        np.savez(handle, **packed)
+    return segment
+
+
+def write_reference_table(directory: Path, store: ReferenceStore) -> None:
+    """The reference table: item id, name and (segment, row) of every reference, and the segments."""
+    table = {
+        "item_ids": list(store.item_ids),
+        "names": list(store.names),
+        "segments": [s.as_table() for s in store.segments],
+        "segment_of": store.segment_of.tolist(),
+        "row_of": store.row_of.tolist(),
+    }
+    (directory / REFERENCES_FILE).write_text(json.dumps(table))
 
 
 def write_reference_files(
@@ -137,50 +222,65 @@ def write_reference_files(
     encoded_images: Sequence[bytes],
     features: Sequence[dict[str, np.ndarray]],
 ) -> None:
-    """Write the reference table, the packed images and the packed per-reference features."""
-    offsets = np.cumsum([0] + [len(b) for b in encoded_images]).tolist()
-    table = {"item_ids": list(item_ids), "names": list(names), "image_offsets": offsets}
-    (directory / REFERENCES_FILE).write_text(json.dumps(table))
-    with open(directory / IMAGES_FILE, "wb") as handle:
-        for blob in encoded_images:
-            handle.write(blob)
-    packed: dict[str, np.ndarray] = {}
-    for key in features[0] if features else []:
-        parts = [f[key] for f in features]
-        packed[key] = np.concatenate(parts)
-        packed[key + "__offsets"] = np.cumsum([0] + [len(p) for p in parts]).astype(np.int64)
-    with open(directory / FEATURES_FILE, "wb") as handle:
-        np.savez(handle, **packed)
+    """Write the reference table, the packed images and the packed per-reference features (one segment)."""
+    segment = write_segment(directory, encoded_images, features)
+    rows = np.arange(len(item_ids), dtype=np.int64)
+    write_reference_table(
+        directory, ReferenceStore(list(item_ids), list(names), [segment], np.zeros_like(rows), rows)
+    )
 
 
 def load_reference_store(manifest: Manifest, with_features: bool) -> ReferenceStore:
     table = json.loads(manifest.file(REFERENCES_FILE).read_text())
+    if "segments" not in table:  # written before segments: one segment under the default names
+        table["segments"] = [
+            {"images": IMAGES_FILE, "features": FEATURES_FILE, "image_offsets": table["image_offsets"]}
+        ]
+        table["segment_of"] = [0] * len(table["item_ids"])
+        table["row_of"] = list(range(len(table["item_ids"])))
+    segments = [
+        ReferenceSegment(s["images"], s["features"], np.asarray(s["image_offsets"], np.int64))
+        for s in table["segments"]
+    ]
+    for segment in segments:
+        manifest.file(segment.images_file), manifest.file(segment.features_file)  # listed and plain names
     store = ReferenceStore(
         item_ids=table["item_ids"],
         names=table["names"],
-        image_offsets=np.asarray(table["image_offsets"], np.int64),
-        images_path=manifest.file(IMAGES_FILE),
+        segments=segments,
+        segment_of=np.asarray(table["segment_of"], np.int64),
+        row_of=np.asarray(table["row_of"], np.int64),
+        directory=manifest.directory,
     )
     if len(store.item_ids) != manifest.data["reference_count"]:
         raise BundleError(
             f"bundle {manifest.version}: reference table has {len(store.item_ids)} rows, "
             f"manifest says {manifest.data['reference_count']}"
         )
+    counts = np.asarray([len(s.image_offsets) - 1 for s in segments] + [0])  # [-1]: out of range
+    segment_of = np.where((store.segment_of >= 0) & (store.segment_of < len(segments)), store.segment_of, -1)
+    if len(store.row_of) != len(store.item_ids) or np.any(
+        (store.row_of < 0) | (store.row_of >= counts[segment_of])
+    ):
+        raise BundleError(f"bundle {manifest.version}: the reference table points outside its segments")
     if with_features:
-        with np.load(manifest.file(FEATURES_FILE)) as packed:
-            for key in packed.files:
-                if not key.endswith("__offsets"):
-                    store.features[key] = (packed[key], packed[key + "__offsets"])
+        for segment in segments:
+            with np.load(manifest.file(segment.features_file)) as packed:
+                for key in packed.files:
+                    if not key.endswith("__offsets"):
+                        segment.features[key] = (packed[key], packed[key + "__offsets"])
     return store
 
 
-def load_index(manifest: Manifest, item_ids: Sequence[str]) -> CatalogIndex:
-    index = faiss.read_index(str(manifest.file(INDEX_FILE)))
+def load_index(manifest: Manifest, item_ids: Sequence[str], memory_map: bool = True) -> CatalogIndex:
+    """The bundle's index, of the kind its manifest records (``memory_map``: see ``read_index``)."""
+    spec = IndexSpec.from_manifest(manifest.data.get("index"))
+    index = read_index(manifest.file(INDEX_FILE), spec, memory_map)
     if index.d != manifest.data["dimension"]:
         raise BundleError(
             f"bundle {manifest.version}: index dimension {index.d} != manifest {manifest.data['dimension']}"
         )
-    return CatalogIndex(index, item_ids)
+    return CatalogIndex(index, item_ids, spec)
 
 
 def load_embedder(manifest: Manifest) -> GlobalEmbedder:

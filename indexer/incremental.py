@@ -1,0 +1,232 @@
+"""``roboeye index add`` / ``index remove``: publish a catalog change without re-embedding the rest.
+
+A new version shares every file of the published one it does not change by hard
+link (``roboeye.bundle.share_file``): the fitted embedder, the gate, and the
+reference segments (packed images and re-ranking features). ``add`` embeds only
+the new references with the bundle's own fitted embedder, writes them as one new
+segment and appends their vectors to the index (trained IVF/PQ parts kept);
+``remove`` drops the references of the removed items from the reference table
+and re-fills the index from the stored vectors of the rest. Segment rows nobody
+points at stay on disk, shared, until the next full build.
+
+The embedder and the gate were fitted on the catalog as it was at the last full
+build; each change says when the catalog has moved far enough from that fit to
+warrant one (``DriftPolicy``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from indexer.build import IndexSettings, checked_recall, embed_references, read_catalog, write_version
+from roboeye.backends import scorer_class
+from roboeye.bundle import Manifest, new_version_name, publish_root_of, read_manifest
+from roboeye.catalog import (
+    INDEX_FILE,
+    REFERENCES_FILE,
+    CatalogIndex,
+    ReferenceStore,
+    load_embedder,
+    load_index,
+    load_reference_store,
+    write_reference_table,
+    write_segment,
+)
+from roboeye.index_spec import IndexSpec, extend_index, refill_index
+
+
+@dataclass(frozen=True)
+class DriftPolicy:
+    """When a catalog change advises a full rebuild (re-fit the embedder, re-train the index)."""
+
+    max_changed_share: float = 0.2  # added + removed references since the fit, over the fitted count
+
+
+@dataclass
+class CatalogChange:
+    """What ``add_items`` / ``remove_items`` published, and the advice that goes with it."""
+
+    manifest: Manifest
+    added_references: int
+    removed_references: int
+    seconds: float
+    advice: list[str] = field(default_factory=list)  # empty: no reason to rebuild yet
+
+
+@dataclass
+class _Published:
+    manifest: Manifest
+    store: ReferenceStore
+    index: CatalogIndex
+
+
+def _load(bundle_path: Path) -> _Published:
+    # Checksums are not re-read here: shared files keep their recorded hashes, and every
+    # service re-verifies them when it loads the new version.
+    manifest = read_manifest(bundle_path, verify_checksums=False)
+    store = load_reference_store(manifest, with_features=False)
+    return _Published(manifest, store, load_index(manifest, store.item_ids, memory_map=False))
+
+
+def _drift_advice(content: dict[str, Any], added_items: int, policy: DriftPolicy) -> list[str]:
+    fit, changes = content["fit"], content["changes_since_fit"]
+    changed = changes["added_references"] + changes["removed_references"]
+    share = changed / max(1, fit["reference_count"])
+    advice = []
+    if share > policy.max_changed_share:
+        advice.append(
+            f"{changed} references ({share:.0%} of the {fit['reference_count']} the embedder was fitted on) "
+            f"were added or removed since the last full build, over {policy.max_changed_share:.0%}: "
+            "run roboeye index build (and gate train) to re-fit the embedder, index and gate"
+        )
+    if added_items and content["embedder"].get("fitted_on_queries"):
+        advice.append(
+            f"the embedder learned its whitening from labelled photos, which the {added_items} new item(s) "
+            "lack: their 2D ranking is close to random until a full build with --train-queries covering them"
+        )
+    return advice
+
+
+def _checked_recall(index: CatalogIndex, block: dict[str, Any]) -> dict[str, Any]:
+    """Re-measure a compressed index's recall after the change; refuse it below the recorded floor."""
+    if index.spec.kind == "exact":
+        return dict(block)
+    recall = dict(block.get("recall") or {"k": 16, "sample": 500})
+    floor = float(block.get("min_recall", IndexSettings.min_recall))
+    sample = min(int(recall["sample"]), index.index.ntotal)
+    value = checked_recall(index.index, index.spec, int(recall["k"]), sample, floor)
+    return {**block, "recall": {**recall, "value": round(value, 5), "sample": sample}}
+
+
+def _publish_change(
+    old: _Published,
+    store: ReferenceStore,
+    index: CatalogIndex,
+    write_files: Callable[[Path], None],
+    update: dict[str, Any],
+    added_items: int,
+    policy: DriftPolicy,
+) -> tuple[Manifest, list[str]]:
+    data = old.manifest.data
+    content = {k: v for k, v in data.items() if k not in ("format_version", "version", "created_at", "files")}
+    content.setdefault("fit", {"reference_count": data["reference_count"], "item_count": data["item_count"]})
+    changes = dict(content.get("changes_since_fit") or {})
+    for key in ("added_references", "removed_references", "added_items"):
+        changes[key] = changes.get(key, 0) + update.get(key, 0)
+    content.update(
+        reference_count=len(store.item_ids),
+        item_count=len(set(store.item_ids)),
+        changes_since_fit=changes,
+        index=_checked_recall(index, data.get("index") or IndexSpec("exact").as_manifest()),
+        update={**update, "parent": old.manifest.version},
+    )
+    live = {s.images_file for s in store.segments} | {s.features_file for s in store.segments}
+    segment_files = {s.images_file for s in old.store.segments} | {
+        s.features_file for s in old.store.segments
+    }
+    shared = {
+        name: (old.manifest.directory / name, meta)
+        for name, meta in data["files"].items()
+        if name not in (INDEX_FILE, REFERENCES_FILE) and (name in live or name not in segment_files)
+    }
+
+    def write_all(staging: Path) -> None:
+        write_files(staging)
+        write_reference_table(staging, store)
+
+    version = new_version_name()
+    root = publish_root_of(old.manifest.directory)
+    manifest = write_version(root, index.index, content, write_all, shared, version)
+    return manifest, _drift_advice(content, added_items, policy)
+
+
+def add_items(
+    bundle_path: Path,
+    catalog_csv: Path,
+    progress: Callable[[str], None] = print,
+    policy: DriftPolicy = DriftPolicy(),
+) -> CatalogChange:
+    """Embed the rows of ``catalog_csv`` (``item_id,image``) with the bundle's fitted embedder, append
+    them to the catalog and publish a new version; unchanged references are shared, not re-embedded."""
+    start = time.perf_counter()
+    old = _load(bundle_path)
+    new = read_catalog(catalog_csv)
+    manifest = old.manifest
+    embedder = load_embedder(manifest)
+    scorer = scorer_class(manifest.data["scorer"]["backend"]).from_config(manifest.data["scorer"]["config"])
+    vectors, features = embed_references(new.images, embedder, scorer)
+    progress(f"embedded {len(vectors)} new references ({time.perf_counter() - start:.1f} s)")
+    extend_index(old.index.index, old.index.spec, vectors)
+    item_ids = list(old.store.item_ids) + new.item_ids
+    index = CatalogIndex(old.index.index, item_ids, old.index.spec)
+    tag = f"s{len(old.store.segments)}-{new_version_name()}"
+    store = ReferenceStore(
+        item_ids,
+        list(old.store.names) + new.names,
+        list(old.store.segments),  # the new segment is appended when it is written
+        np.concatenate([old.store.segment_of, np.full(len(new.item_ids), len(old.store.segments))]),
+        np.concatenate([old.store.row_of, np.arange(len(new.item_ids))]),
+    )
+
+    def write_files(staging: Path) -> None:
+        store.segments.append(write_segment(staging, new.blobs, features, tag))
+
+    added_items = len(set(new.item_ids) - set(old.store.item_ids))
+    update = {
+        "op": "add",
+        "catalog": str(catalog_csv),
+        "added_references": len(new.item_ids),
+        "added_items": added_items,
+    }
+    published, advice = _publish_change(old, store, index, write_files, update, added_items, policy)
+    seconds = time.perf_counter() - start
+    progress(f"published {published.directory}: +{len(new.item_ids)} references ({seconds:.1f} s)")
+    return CatalogChange(published, len(new.item_ids), 0, seconds, advice)
+
+
+def remove_items(
+    bundle_path: Path,
+    item_ids: Sequence[str],
+    progress: Callable[[str], None] = print,
+    policy: DriftPolicy = DriftPolicy(),
+) -> CatalogChange:
+    """Drop every reference of ``item_ids`` and publish a new version; the rest keep their vectors
+    and features (reference ids are renumbered in order)."""
+    start = time.perf_counter()
+    if not item_ids:
+        raise ValueError("name at least one item to remove")
+    old = _load(bundle_path)
+    known = set(old.store.item_ids)
+    unknown = [i for i in dict.fromkeys(item_ids) if i not in known]
+    if unknown:
+        shown = ", ".join(repr(i) for i in unknown[:5]) + (" ..." if len(unknown) > 5 else "")
+        raise ValueError(f"{len(unknown)} item(s) to remove are not in the catalog: {shown}")
+    removed = set(item_ids)
+    keep = np.asarray([i for i, item in enumerate(old.store.item_ids) if item not in removed], np.int64)
+    if len(keep) == 0:
+        raise ValueError("removing these items would leave the catalog empty")
+    vectors = old.index.vectors(keep)
+    spec = old.index.spec
+    kept_items = [old.store.item_ids[i] for i in keep]
+    index = CatalogIndex(refill_index(old.index.index, spec, vectors), kept_items, spec)
+    live = sorted(set(old.store.segment_of[keep].tolist()))
+    renumber = {old_s: new_s for new_s, old_s in enumerate(live)}
+    store = ReferenceStore(
+        kept_items,
+        [old.store.names[i] for i in keep],
+        [old.store.segments[s] for s in live],
+        np.asarray([renumber[s] for s in old.store.segment_of[keep].tolist()], np.int64),
+        old.store.row_of[keep],
+    )
+    removed_refs = len(old.store.item_ids) - len(keep)
+    update = {"op": "remove", "removed_items": len(removed), "removed_references": removed_refs}
+    published, advice = _publish_change(old, store, index, lambda _: None, update, 0, policy)
+    seconds = time.perf_counter() - start
+    progress(f"published {published.directory}: -{removed_refs} references of {len(removed)} items")
+    return CatalogChange(published, 0, removed_refs, seconds, advice)

@@ -1,0 +1,221 @@
+"""Which FAISS index a bundle serves, how it is built from reference vectors, and how well it recalls.
+
+Every kind keeps an exact inner-product copy of the vectors beside its search
+structure, so container galleries (a few items, by id selector) and exact
+re-scoring never depend on the approximation:
+
+- ``exact``: ``IDMap2,Flat``, a linear scan (the only kind before issue 15).
+- ``ivfpq``: ``IVF{nlist},PQ{m}x{nbits},RFlat``: an inverted file of PQ codes picks
+  ``k * k_factor`` candidates, re-scored exactly from the flat copy, which the
+  service memory-maps from the bundle (``IO_FLAG_MMAP_IFC``): RAM holds the codes.
+- ``hnsw``: ``HNSW{M},Flat``, a graph over the full vectors (fast, not compressed).
+
+Legend: R references, D dimension, Q sampled queries, K neighbours.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import faiss
+import numpy as np
+
+from roboeye.errors import BundleError
+
+IndexKind = Literal["exact", "ivfpq", "hnsw"]
+INDEX_KINDS: tuple[str, ...] = ("exact", "ivfpq", "hnsw")
+AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan answers in ~10 ms on 2 cores
+LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the manifest "index.type" of bundles before issue 15
+
+
+@dataclass(frozen=True)
+class IndexSpec:
+    """An index kind and its parameters, as recorded in the manifest's ``index`` block."""
+
+    kind: str = "exact"
+    # ivfpq
+    nlist: int = 0  # inverted lists (about 4 sqrt(R))
+    m: int = 0  # PQ sub-vectors (about D/4, a divisor of D)
+    nbits: int = 8  # bits per sub-vector code
+    nprobe: int = 32  # lists visited per query
+    k_factor: int = 16  # candidates re-scored exactly = k * k_factor
+    # hnsw
+    hnsw_m: int = 32  # graph links per node
+    ef_construction: int = 64
+    ef_search: int = 128
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)  # measured figures, not parameters
+
+    def __post_init__(self) -> None:
+        if self.kind not in INDEX_KINDS:
+            raise ValueError(f"unknown index kind {self.kind!r}; known: {', '.join(INDEX_KINDS)} (or auto)")
+
+    @property
+    def factory(self) -> str:
+        """The ``faiss.index_factory`` string of this kind."""
+        if self.kind == "ivfpq":
+            return f"IVF{self.nlist},PQ{self.m}x{self.nbits},RFlat"
+        if self.kind == "hnsw":
+            return f"HNSW{self.hnsw_m},Flat"
+        return "IDMap2,Flat"
+
+    @property
+    def memory_mapped(self) -> bool:
+        """Whether the service maps the exact vectors from the bundle instead of reading them into RAM."""
+        return self.kind == "ivfpq"
+
+    def params(self) -> dict[str, int]:
+        if self.kind == "ivfpq":
+            names = ("nlist", "m", "nbits", "nprobe", "k_factor")
+        elif self.kind == "hnsw":
+            names = ("hnsw_m", "ef_construction", "ef_search")
+        else:
+            names = ()
+        values = asdict(self)
+        return {n: int(values[n]) for n in names}
+
+    def as_manifest(self) -> dict[str, Any]:
+        return {"kind": self.kind, "type": self.factory, "params": self.params(), **self.extra}
+
+    @classmethod
+    def from_manifest(cls, block: dict[str, Any] | None) -> IndexSpec:
+        """Read a manifest ``index`` block; a bundle from before issue 15 is exact."""
+        block = block or {}
+        if "kind" not in block:
+            if block.get("type", LEGACY_EXACT_TYPE) != LEGACY_EXACT_TYPE:
+                raise BundleError(
+                    f"manifest index type {str(block.get('type'))[:80]!r} is not one this build reads"
+                )
+            return cls("exact")
+        known = set(cls.__dataclass_fields__) - {"kind", "extra"}
+        params = block.get("params") or {}
+        unknown = sorted(set(params) - known)
+        if unknown:
+            raise BundleError(f"manifest index params {unknown} are unknown; known: {sorted(known)}")
+        return cls(block["kind"], **params)
+
+    def with_figures(self, **figures: Any) -> IndexSpec:
+        return IndexSpec(**{**asdict(self), "extra": {**self.extra, **figures}})
+
+
+def choose_spec(kind: str, references: int, dim: int, **overrides: int) -> IndexSpec:
+    """The spec for ``kind`` ("auto" picks by reference count) with parameters sized for R and D."""
+    if kind == "auto":
+        kind = "exact" if references < AUTO_EXACT_BELOW else "ivfpq"
+    if kind == "ivfpq":
+        if references < 1000:
+            raise ValueError(
+                f"an ivfpq index needs at least 1000 references to train, the catalog has {references}; "
+                "use --index exact"
+            )
+        # 39 training points per list is FAISS's floor for k-means; the PQ needs >= 2**nbits.
+        nlist = max(1, min(int(4 * math.sqrt(references)), references // 39))
+        m = max(x for x in range(1, max(1, dim // 4) + 1) if dim % x == 0)
+        base = {"nlist": nlist, "m": m, "nbits": 8 if references >= 4 * 256 else 6}
+        return IndexSpec("ivfpq", **{**base, **overrides})
+    return IndexSpec(kind, **overrides)
+
+
+def build_index(spec: IndexSpec, vectors: np.ndarray, seed: int = 0) -> faiss.Index:
+    """Train (when the kind needs it) and fill an index whose ids are the row numbers 0..R-1."""
+    vectors = np.ascontiguousarray(vectors, dtype=np.float32)  # (R, D)
+    index = faiss.index_factory(vectors.shape[1], spec.factory, faiss.METRIC_INNER_PRODUCT)
+    if spec.kind == "exact":
+        index.add_with_ids(vectors, np.arange(len(vectors), dtype=np.int64))
+        return index
+    if spec.kind == "ivfpq":
+        # 30 points per list is enough for the coarse k-means and keeps training minutes, not hours.
+        sample = min(len(vectors), max(30 * spec.nlist, 64 * 2**spec.nbits))
+        rows = np.sort(np.random.default_rng(seed).choice(len(vectors), sample, replace=False))
+        index.train(vectors[rows])
+    else:
+        faiss.downcast_index(index).hnsw.efConstruction = spec.ef_construction
+    index.add(vectors)
+    apply_search_params(spec, index)
+    return index
+
+
+def apply_search_params(spec: IndexSpec, index: faiss.Index) -> None:
+    """Set the query-time parameters (nprobe, k_factor, efSearch) a loaded index should use."""
+    concrete = faiss.downcast_index(index)
+    if spec.kind == "ivfpq":
+        concrete.k_factor = float(spec.k_factor)
+        faiss.extract_index_ivf(concrete.base_index).nprobe = spec.nprobe
+    elif spec.kind == "hnsw":
+        concrete.hnsw.efSearch = spec.ef_search
+
+
+def exact_part(index: faiss.Index) -> faiss.Index:
+    """The exact inner-product copy of every vector (ids = reference ids) inside any of the kinds.
+
+    The caller must keep ``index`` alive: the part is owned by it.
+    """
+    concrete = faiss.downcast_index(index)
+    if isinstance(concrete, faiss.IndexRefine):
+        return faiss.downcast_index(concrete.refine_index)
+    if isinstance(concrete, faiss.IndexHNSW):
+        return faiss.downcast_index(concrete.storage)
+    return concrete
+
+
+def kind_of(index: faiss.Index) -> str:
+    concrete = faiss.downcast_index(index)
+    if isinstance(concrete, faiss.IndexRefine):
+        return "ivfpq"
+    if isinstance(concrete, faiss.IndexHNSW):
+        return "hnsw"
+    return "exact"
+
+
+def read_index(path: Path, spec: IndexSpec, memory_map: bool = True) -> faiss.Index:
+    """Read an index file written by ``build_index``; the exact copy of an ivfpq index is memory-mapped
+    unless ``memory_map`` is False (a mapped index cannot be added to)."""
+    flags = faiss.IO_FLAG_MMAP_IFC if memory_map and spec.memory_mapped else 0
+    index = faiss.read_index(str(path), flags)
+    if kind_of(index) != spec.kind:
+        raise BundleError(
+            f"{path.name} holds a {kind_of(index)} index but the manifest records {spec.kind}: "
+            "rebuild the bundle with roboeye index build"
+        )
+    apply_search_params(spec, index)
+    return index
+
+
+def recall_against_exact(index: faiss.Index, k: int = 16, sample: int = 500, seed: int = 0) -> float:
+    """Recall@k of ``index`` against exact search, with Q sampled references as queries.
+
+    A found reference counts when its exact score reaches the k-th exact score (so ties
+    between duplicate references are not counted as misses).
+    """
+    exact = exact_part(index)
+    total = index.ntotal
+    k = min(k, total)
+    rows = np.sort(np.random.default_rng(seed).choice(total, min(sample, total), replace=False))
+    queries = exact.reconstruct_batch(rows.astype(np.int64))  # (Q, D)
+    truth, _ = exact.search(queries, k)  # (Q, K) exact scores
+    _, found = index.search(queries, k)  # (Q, K)
+    vectors = exact.reconstruct_batch(np.maximum(found, 0).ravel()).reshape(*found.shape, -1)  # (Q, K, D)
+    found_scores = np.einsum("qkd,qd->qk", vectors, queries)
+    hits = (found >= 0) & (found_scores >= truth[:, -1:] - 1e-5)
+    return float(hits.sum(axis=1).clip(max=k).mean() / k)
+
+
+def extend_index(index: faiss.Index, spec: IndexSpec, vectors: np.ndarray) -> None:
+    """Append vectors as references ntotal..ntotal+N-1 (trained parts kept; ``index`` read unmapped)."""
+    vectors = np.ascontiguousarray(vectors, dtype=np.float32)  # (N, D)
+    if spec.kind == "exact":
+        index.add_with_ids(vectors, np.arange(index.ntotal, index.ntotal + len(vectors), dtype=np.int64))
+    else:
+        index.add(vectors)
+
+
+def refill_index(index: faiss.Index, spec: IndexSpec, vectors: np.ndarray) -> faiss.Index:
+    """An index of ``spec``'s kind over ``vectors`` as references 0..R-1, keeping what ``index`` was
+    trained on (IVF centroids, PQ codebooks); a graph or a flat index is simply rebuilt."""
+    if spec.kind != "ivfpq":
+        return build_index(spec, vectors)
+    index.reset()
+    index.add(np.ascontiguousarray(vectors, dtype=np.float32))
+    return index
