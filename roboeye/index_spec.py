@@ -129,6 +129,8 @@ def build_index(spec: IndexSpec, vectors: np.ndarray, seed: int = 0) -> faiss.In
         # 30 points per list is enough for the coarse k-means and keeps training minutes, not hours.
         sample = min(len(vectors), max(30 * spec.nlist, 64 * 2**spec.nbits))
         rows = np.sort(np.random.default_rng(seed).choice(len(vectors), sample, replace=False))
+        ivf = faiss.downcast_index(faiss.extract_index_ivf(index))
+        ivf.do_polysemous_training = False  # its Hamming filter is never used here; it costs most of training
         index.train(vectors[rows])
     else:
         faiss.downcast_index(index).hnsw.efConstruction = spec.ef_construction

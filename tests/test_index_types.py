@@ -1,0 +1,109 @@
+"""Index kinds on small synthetic vectors: recall against exact, container galleries, manifest records."""
+
+import faiss
+import numpy as np
+import pytest
+
+from indexer.build import IndexSettings, index_vectors
+from roboeye.catalog import CatalogIndex
+from roboeye.errors import BundleError
+from roboeye.index_spec import IndexSpec, build_index, choose_spec, read_index, recall_against_exact
+
+DIM = 32
+
+
+def _clustered(n: int, seed: int = 0) -> np.ndarray:
+    """Unit vectors in clusters on a 8-d latent space (real embeddings are not uniform)."""
+    rng = np.random.default_rng(seed)
+    mixing = rng.normal(size=(8, DIM)).astype(np.float32)
+    centres = rng.normal(size=(40, 8)).astype(np.float32)
+    latent = centres[rng.integers(40, size=n)] + 0.3 * rng.normal(size=(n, 8)).astype(np.float32)
+    vectors = latent @ mixing + 0.05 * rng.normal(size=(n, DIM)).astype(np.float32)
+    faiss.normalize_L2(vectors)
+    return vectors
+
+
+VECTORS = _clustered(4000)
+ITEMS = [f"item-{i // 4}" for i in range(len(VECTORS))]  # 4 references per item
+
+
+@pytest.fixture(scope="module", params=["exact", "ivfpq", "hnsw"])
+def built(request) -> tuple[CatalogIndex, IndexSpec]:
+    index, spec = index_vectors(VECTORS, IndexSettings(kind=request.param, min_recall=0.9))
+    return CatalogIndex(index, ITEMS, spec), spec
+
+
+def test_each_kind_records_its_recall_against_exact(built):
+    catalog, spec = built
+    recall = spec.extra["recall"]
+    assert recall["k"] == 16 and recall["sample"] == 500
+    assert recall["value"] >= 0.9
+    block = spec.as_manifest()
+    assert block["kind"] == spec.kind and block["type"] == spec.factory and block["recall"] == recall
+    assert IndexSpec.from_manifest(block) == spec  # parameters round-trip, figures are not parameters
+    scores, ids = catalog.search(VECTORS[7], 16)
+    assert scores.shape == (16,) and ids.shape == (16,)
+    assert ids[0] == 7  # a reference finds itself first
+
+
+def test_container_search_is_exact_on_every_kind(built):
+    catalog, _ = built
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        container = [f"item-{i}" for i in rng.choice(1000, 7, replace=False)]
+        query = _clustered(1, seed=int(rng.integers(1 << 30)))[0]
+        scores, ids = catalog.search(query, 10, candidate_items=container)
+        allowed = catalog.references_for(container)
+        expected = allowed[np.argsort(-(VECTORS[allowed] @ query), kind="stable")[:10]]
+        assert set(ids.tolist()) <= set(allowed.tolist())
+        np.testing.assert_allclose(scores, np.sort(VECTORS[expected] @ query)[::-1], atol=1e-5)
+
+
+def test_stored_vectors_are_exact_on_every_kind(built):
+    catalog, _ = built
+    np.testing.assert_array_equal(catalog.vectors(np.array([0, 99, 3999])), VECTORS[[0, 99, 3999]])
+    rebuilt = catalog.rebuilt(VECTORS * 1.0)
+    assert rebuilt.spec == catalog.spec and rebuilt.index.ntotal == len(VECTORS)
+
+
+def test_ivfpq_is_read_back_memory_mapped_and_answers_alike(tmp_path):
+    index, spec = index_vectors(VECTORS, IndexSettings(kind="ivfpq", min_recall=0.9))
+    faiss.write_index(index, str(tmp_path / "index.faiss"))
+    mapped = read_index(tmp_path / "index.faiss", spec)
+    expected, got = index.search(VECTORS[:20], 16), mapped.search(VECTORS[:20], 16)
+    np.testing.assert_array_equal(got[1], expected[1])
+    assert faiss.downcast_index(mapped).k_factor == spec.k_factor
+    assert faiss.extract_index_ivf(faiss.downcast_index(mapped).base_index).nprobe == spec.nprobe
+    with pytest.raises(BundleError, match="holds a ivfpq index but the manifest records hnsw"):
+        read_index(tmp_path / "index.faiss", IndexSpec("hnsw"))
+
+
+def test_an_index_below_the_recall_floor_is_refused_with_the_figure():
+    noise = np.random.default_rng(1).normal(size=(3000, DIM)).astype(np.float32)  # no structure: hard
+    faiss.normalize_L2(noise)
+    settings = IndexSettings(kind="ivfpq", min_recall=0.99, params=(("k_factor", 1), ("nprobe", 1)))
+    with pytest.raises(ValueError, match=r"recall@16 0\.\d{4} against exact search .* below the floor 0.99"):
+        index_vectors(noise, settings)
+
+
+def test_recall_counts_ties_between_duplicates_as_hits():
+    doubled = np.concatenate([VECTORS[:500], VECTORS[:500]])  # every reference twice
+    assert recall_against_exact(build_index(IndexSpec("hnsw"), doubled), k=4, sample=100) == 1.0
+
+
+def test_auto_chooses_by_reference_count_and_sizes_parameters():
+    assert choose_spec("auto", 99_999, 768).kind == "exact"
+    spec = choose_spec("auto", 1_000_000, 768)
+    assert (spec.kind, spec.nlist, spec.m, spec.nbits) == ("ivfpq", 4000, 192, 8)
+    assert spec.factory == "IVF4000,PQ192x8,RFlat"
+    assert choose_spec("hnsw", 10, 768, ef_search=64).ef_search == 64
+
+
+def test_bad_index_choices_are_named():
+    with pytest.raises(ValueError, match="unknown index kind 'annoy'; known: exact, ivfpq, hnsw"):
+        IndexSettings(kind="annoy")
+    with pytest.raises(ValueError, match="needs at least 1000 references to train, the catalog has 500"):
+        choose_spec("ivfpq", 500, DIM)
+    with pytest.raises(BundleError, match=r"params \['nprobes'\] are unknown"):
+        IndexSpec.from_manifest({"kind": "ivfpq", "params": {"nprobes": 3}})
+    assert IndexSpec.from_manifest({"type": "IndexIDMap2(IndexFlatIP)", "params": {}}).kind == "exact"
