@@ -1,16 +1,13 @@
-"""Re-ranking cost per pair (precomputed reference features or not) and indexer throughput."""
+"""Re-ranking cost per pair (precomputed reference features or not)."""
 
 from __future__ import annotations
 
-import os
-import tempfile
-import time
 from pathlib import Path
 
 from bench.common import interleaved, ms, small_protocol
-from indexer.build import build_bundle, load_catalog_images
+from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
-from roboeye.backends import ReferenceData, RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.backends import ReferenceData, SiftRansacScorer
 from roboeye.images import ImageLimits, decode_image
 
 
@@ -41,30 +38,4 @@ def rerank_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
         lines.append(
             f"| {k} | {ms(t['precomputed'].median / k)} | {ms(t['both_sides'].median / k)} | {ratio:.1f} |"
         )
-    return results, lines
-
-
-def indexer_throughput(workdir: Path, quick: bool) -> tuple[dict, list[str]]:
-    """Images per second building a catalog bundle, one process vs all cores."""
-    paths = small_protocol("coil100", workdir / "indexer", items=15 if quick else 50, queries_per_item=1)
-    count = len(paths["catalog"].read_text().splitlines()) - 1
-    cores = os.cpu_count() or 1
-    results, lines = {}, ["| workers | images | seconds | images/s |", "|---|---|---|---|"]
-    for workers in (1, cores):
-        with tempfile.TemporaryDirectory(dir=workdir) as out:
-            start = time.perf_counter()
-            build_bundle(
-                paths["catalog"],
-                Path(out),
-                RootSiftVladEmbedder(),
-                SiftRansacScorer(),
-                progress=lambda _: None,
-                workers=workers,
-            )
-            seconds = time.perf_counter() - start
-        results[f"workers_{workers}"] = {"images": count, "seconds": seconds, "images_per_s": count / seconds}
-        lines.append(f"| {workers} | {count} | {seconds:.1f} | {count / seconds:.1f} |")
-    results["speedup_all_cores"] = (
-        results[f"workers_{cores}"]["images_per_s"] / results["workers_1"]["images_per_s"]
-    )
     return results, lines

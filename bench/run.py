@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench import offline, search, services
+from bench import catalogs, offline, search, services
 from bench.common import machine
 from roboeye.bundle import write_atomic
 
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short variant (about 3 minutes)")
     parser.add_argument("--only", nargs="*", help="run only these benchmarks (pipeline, search, grpc, ...)")
     args = parser.parse_args(argv)
-    wanted = set(args.only or ["pipeline", "grpc", "batching", "search", "rerank", "indexer"])
+    wanted = set(args.only or ["pipeline", "grpc", "batching", "search", "rerank", "catalogs"])
     info = machine()
     sections: dict[str, tuple[dict, list[str]]] = {}
     started = time.perf_counter()
@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> int:
             sections.update({k: v for k, v in services.run(args.quick, workdir).items() if k in wanted})
         if "rerank" in wanted:
             sections["rerank"] = offline.rerank_cost(workdir, repeats=3 if args.quick else 10)
-        if "indexer" in wanted:
-            sections["indexer"] = offline.indexer_throughput(workdir, args.quick)
+        if "catalogs" in wanted:  # index kinds, incremental add, Ray build vs single process
+            sections["catalogs"] = catalogs.run(args.quick, workdir)
         if "search" in wanted:
             sections["search"] = search.run(args.quick, workdir)
     report = {name: figures for name, (figures, _) in sections.items()}

@@ -37,7 +37,7 @@ class IndexSpec:
 
     kind: str = "exact"
     # ivfpq
-    nlist: int = 0  # inverted lists (about 4 sqrt(R))
+    nlist: int = 0  # inverted lists (about sqrt(R))
     m: int = 0  # PQ sub-vectors (about D/4, a divisor of D)
     nbits: int = 8  # bits per sub-vector code
     nprobe: int = 32  # lists visited per query
@@ -110,8 +110,8 @@ def choose_spec(kind: str, references: int, dim: int, **overrides: int) -> Index
                 f"an ivfpq index needs at least 1000 references to train, the catalog has {references}; "
                 "use --index exact"
             )
-        # 39 training points per list is FAISS's floor for k-means; the PQ needs >= 2**nbits.
-        nlist = max(1, min(int(4 * math.sqrt(references)), references // 39))
+        # sqrt(R) lists keep k-means training to minutes at 10^6; FAISS wants >= 39 points per list.
+        nlist = max(1, min(int(math.sqrt(references)), references // 39))
         m = max(x for x in range(1, max(1, dim // 4) + 1) if dim % x == 0)
         base = {"nlist": nlist, "m": m, "nbits": 8 if references >= 4 * 256 else 6}
         return IndexSpec("ivfpq", **{**base, **overrides})

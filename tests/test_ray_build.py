@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'roboeye[ray]' to run the Ray build")
+ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'roboeye[ray]' to run it")
 
 from indexer.build import build_bundle  # noqa: E402
 from indexer.ray_build import RaySettings, ray_embed_step  # noqa: E402
