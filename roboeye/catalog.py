@@ -17,7 +17,7 @@ from roboeye.backends import GlobalEmbedder, ReferenceData, embedder_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
 from roboeye.images import ImageLimits, decode_image
-from roboeye.index_spec import IndexSpec, build_index, exact_part, read_index
+from roboeye.index_spec import IndexSpec, build_index, exact_part, kind_of, read_index
 
 INDEX_FILE = "index.faiss"
 REFERENCES_FILE = "references.json"
@@ -276,6 +276,8 @@ def load_index(manifest: Manifest, item_ids: Sequence[str], memory_map: bool = T
     """The bundle's index, of the kind its manifest records (``memory_map``: see ``read_index``)."""
     spec = IndexSpec.from_manifest(manifest.data.get("index"))
     index = read_index(manifest.file(INDEX_FILE), spec, memory_map)
+    if kind_of(index) != spec.kind:  # an exact index where calibration replaced the recorded kind
+        spec = IndexSpec("exact")
     if index.d != manifest.data["dimension"]:
         raise BundleError(
             f"bundle {manifest.version}: index dimension {index.d} != manifest {manifest.data['dimension']}"

@@ -15,6 +15,7 @@ Legend: R references, D dimension, Q sampled queries, K neighbours.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,6 +25,8 @@ import faiss
 import numpy as np
 
 from roboeye.errors import BundleError
+
+log = logging.getLogger(__name__)
 
 IndexKind = Literal["exact", "ivfpq", "hnsw"]
 INDEX_KINDS: tuple[str, ...] = ("exact", "ivfpq", "hnsw")
@@ -176,6 +179,16 @@ def read_index(path: Path, spec: IndexSpec, memory_map: bool = True) -> faiss.In
     unless ``memory_map`` is False (a mapped index cannot be added to)."""
     flags = faiss.IO_FLAG_MMAP_IFC if memory_map and spec.memory_mapped else 0
     index = faiss.read_index(str(path), flags)
+    if kind_of(index) == "exact" and spec.kind != "exact":
+        # Gate training's part-weight calibration re-publishes an exact index of the re-weighted
+        # vectors: its answers are exact, only larger than recorded. Serve it and say so.
+        log.warning(
+            "%s holds an exact index although the manifest records %s (replaced by calibration?): "
+            "serving it exactly; re-run roboeye index build for the recorded kind",
+            path,
+            spec.kind,
+        )
+        return index
     if kind_of(index) != spec.kind:
         raise BundleError(
             f"{path.name} holds a {kind_of(index)} index but the manifest records {spec.kind}: "

@@ -78,6 +78,13 @@ def test_ivfpq_is_read_back_memory_mapped_and_answers_alike(tmp_path):
         read_index(tmp_path / "index.faiss", IndexSpec("hnsw"))
 
 
+def test_an_exact_index_under_a_compressed_record_is_served_exactly(tmp_path, caplog):
+    # what gate training's colour-weight calibration publishes today (it rebuilds an exact index)
+    faiss.write_index(build_index(IndexSpec("exact"), VECTORS), str(tmp_path / "index.faiss"))
+    index = read_index(tmp_path / "index.faiss", IndexSpec("ivfpq", nlist=10, m=8))
+    assert index.ntotal == len(VECTORS) and "serving it exactly" in caplog.text
+
+
 def test_an_index_below_the_recall_floor_is_refused_with_the_figure():
     noise = np.random.default_rng(1).normal(size=(3000, DIM)).astype(np.float32)  # no structure: hard
     faiss.normalize_L2(noise)
