@@ -37,7 +37,7 @@ from indexer.incremental import add_items
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CatalogIndex, load_embedder, load_index, write_reference_files
-from roboeye.index_spec import IndexSpec, build_index, read_index
+from roboeye.index_spec import IndexSpec, apply_search_params, build_index, read_index
 
 
 def _status_mib() -> dict[str, float]:
@@ -273,3 +273,36 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
         f"max vector difference {rb['max_vector_difference']:.2e}",
     ]
     return results, lines
+
+
+def ivfpq_sweep(n: int, workdir: Path, repeats: int = 10) -> dict:
+    """Recall@16 and q/s at batch 1 of one built ivfpq index under other nprobe / k_factor settings
+    (query-time parameters, as ``--index-option`` records them), next to exact search."""
+    vectors, queries = synthetic_catalog(n, 200)
+    index, spec = index_vectors(vectors, IndexSettings(kind="ivfpq", min_recall=0.0))
+    exact = faiss.IndexFlatIP(vectors.shape[1])
+    exact.add(vectors)
+    _, truth = exact.search(queries, K)
+    out: dict = {"build_seconds": spec.extra["build_seconds"], "factory": spec.factory}
+    variants = {"exact": lambda: exact.search(queries[:1], K)}
+    for nprobe in (32, 64, 128):
+        for k_factor in (16, 32):
+            setting = IndexSpec(**{**spec.params(), "kind": "ivfpq", "nprobe": nprobe, "k_factor": k_factor})
+            apply_search_params(setting, index)
+            name = f"nprobe={nprobe},k_factor={k_factor}"
+            out[name] = {"recall@16": recall(index.search(queries, K)[1], truth)}
+            variants[name] = lambda s=setting: (apply_search_params(s, index), index.search(queries[:1], K))
+    timings = interleaved(variants, repeats=repeats)
+    for name, t in timings.items():
+        out.setdefault(name, {})["qps_batch1"] = 1 / t.median
+    for name in out:
+        if isinstance(out[name], dict) and name != "exact":
+            out[name]["speedup_batch1"] = out[name]["qps_batch1"] / out["exact"]["qps_batch1"]
+    return out
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="roboeye-sweep-") as tmp:
+        print(json.dumps(ivfpq_sweep(int(sys.argv[1]), Path(tmp)), indent=1))
