@@ -6,8 +6,9 @@ re-scoring never depend on the approximation:
 
 - ``exact``: ``IDMap2,Flat``, a linear scan (the only kind before issue 15).
 - ``ivfpq``: ``IVF{nlist},PQ{m}x{nbits},RFlat``: an inverted file of PQ codes picks
-  ``k * k_factor`` candidates, re-scored exactly from the flat copy, which the
-  service memory-maps from the bundle (``IO_FLAG_MMAP_IFC``): RAM holds the codes.
+  ``k * k_factor`` candidates, re-scored exactly from the flat copy. The service
+  memory-maps the index from the bundle (``IO_FLAG_MMAP_IFC``: codes and flat copy alike),
+  so the hot pages are the codes and the few exact rows each query re-scores.
 - ``hnsw``: ``HNSW{M},Flat``, a graph over the full vectors (fast, not compressed).
 
 Legend: R references, D dimension, Q sampled queries, K neighbours.
@@ -43,7 +44,7 @@ class IndexSpec:
     nlist: int = 0  # inverted lists (about sqrt(R))
     m: int = 0  # PQ sub-vectors (about D/4, a divisor of D)
     nbits: int = 8  # bits per sub-vector code
-    nprobe: int = 32  # lists visited per query
+    nprobe: int = 32  # lists visited per query (choose_spec: an eighth of nlist, at least 32)
     k_factor: int = 16  # candidates re-scored exactly = k * k_factor
     # hnsw
     hnsw_m: int = 32  # graph links per node
@@ -116,7 +117,10 @@ def choose_spec(kind: str, references: int, dim: int, **overrides: int) -> Index
         # sqrt(R) lists keep k-means training to minutes at 10^6; FAISS wants >= 39 points per list.
         nlist = max(1, min(int(math.sqrt(references)), references // 39))
         m = max(x for x in range(1, max(1, dim // 4) + 1) if dim % x == 0)
-        base = {"nlist": nlist, "m": m, "nbits": 8 if references >= 4 * 256 else 6}
+        # An eighth of the lists: at 10^6 (1000 lists) nprobe 32 recalled 0.964@16, 128 0.997
+        # (bench/catalogs.py ivfpq_sweep); exact re-scoring of more candidates did not help.
+        nprobe = max(32, nlist // 8)
+        base = {"nlist": nlist, "m": m, "nbits": 8 if references >= 4 * 256 else 6, "nprobe": nprobe}
         return IndexSpec("ivfpq", **{**base, **overrides})
     return IndexSpec(kind, **overrides)
 

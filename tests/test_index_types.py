@@ -101,7 +101,7 @@ def test_recall_counts_ties_between_duplicates_as_hits():
 def test_auto_chooses_by_reference_count_and_sizes_parameters():
     assert choose_spec("auto", 99_999, 768).kind == "exact"
     spec = choose_spec("auto", 1_000_000, 768)
-    assert (spec.kind, spec.nlist, spec.m, spec.nbits) == ("ivfpq", 1000, 192, 8)
+    assert (spec.kind, spec.nlist, spec.m, spec.nbits, spec.nprobe) == ("ivfpq", 1000, 192, 8, 125)
     assert spec.factory == "IVF1000,PQ192x8,RFlat"
     assert choose_spec("hnsw", 10, 768, ef_search=64).ef_search == 64
 
