@@ -20,7 +20,6 @@ import numpy as np
 
 from indexer.ablation import EmbeddedQuery, QueryEvidence, ranking
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
-from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion, item_features, rank_items
 
@@ -38,10 +37,8 @@ def reweight_catalog(catalog: IdentifyCatalog, weights: dict[str, float]) -> tup
     """The catalog with other part weights (same fitted parts, index vectors converted), and the
     map that converts query embeddings the same way."""
     embedder, convert = catalog.embedder.reweighted(weights)
-    index = catalog.index.index
-    vectors = convert(index.reconstruct_batch(np.arange(index.ntotal, dtype=np.int64)))
-    new_index = CatalogIndex(build_flat_index(vectors), list(catalog.index.item_of_reference))
-    return replace(catalog, embedder=embedder, index=new_index), convert
+    index = catalog.index.rebuilt(convert(catalog.index.vectors()))  # same kind and parameters
+    return replace(catalog, embedder=embedder, index=index), convert
 
 
 def two_d_rankings(

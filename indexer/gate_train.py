@@ -17,8 +17,6 @@ The new version's manifest carries every choice and the figures it was made by.
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -36,7 +34,7 @@ from indexer.calibration import (
 )
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
-from roboeye.bundle import Manifest, publish, publish_root_of, staged_version, write_manifest
+from roboeye.bundle import Manifest, publish, publish_root_of, share_file, staged_version, write_manifest
 from roboeye.catalog import INDEX_FILE
 from roboeye.gate import (
     GATE_FILE,
@@ -101,14 +99,6 @@ def unseen_queries(bundle: Manifest, queries: Sequence[LabelledQuery]) -> list[L
     return unseen
 
 
-def _link_or_copy(source: Path, target: Path) -> None:
-    """Published files are immutable, so a new version may share them by hard link."""
-    try:
-        os.link(source, target)
-    except OSError:
-        shutil.copy2(source, target)
-
-
 def publish_with_gate(
     bundle: Manifest,
     gate: TrainedGate | MarginRule,
@@ -134,14 +124,14 @@ def publish_with_gate(
         content["embedder"] = {**content["embedder"], "config": catalog.embedder.config()}
         replaced.add(INDEX_FILE)
     with staged_version(root) as (staging, version):
-        for name in bundle.data["files"]:
-            if name not in replaced:
-                _link_or_copy(bundle.directory / name, staging / name)
+        shared = {n: entry for n, entry in bundle.data["files"].items() if n not in replaced}
+        for name in shared:
+            share_file(bundle.directory / name, staging / name)
         if isinstance(gate, TrainedGate):
             (staging / GATE_FILE).write_bytes(gate.to_bytes())
         if catalog is not None:
             faiss.write_index(catalog.index.index, str(staging / INDEX_FILE))
-        data = write_manifest(staging, version, content)
+        data = write_manifest(staging, version, content, known=shared)
     publish(root, version)
     return Manifest(root / version, data)
 
