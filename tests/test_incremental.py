@@ -2,6 +2,7 @@
 
 import csv
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +35,10 @@ def _new_rows(train_csv: Path, out: Path) -> Path:
 def added(coil_root, coil_protocol, tmp_path_factory):
     require_datasets()
     new_csv = _new_rows(coil_protocol[1], tmp_path_factory.mktemp("new") / "new.csv")
-    before = read_manifest(coil_root)
-    change = add_items(coil_root, new_csv, progress=lambda _: None, policy=DriftPolicy(0.1))
+    root = tmp_path_factory.mktemp("incremental") / "root"  # a copy: the shared coil_root stays as it is
+    shutil.copytree(coil_root, root)
+    before = read_manifest(root)
+    change = add_items(root, new_csv, progress=lambda _: None, policy=DriftPolicy(0.1))
     return before, change, new_csv
 
 
