@@ -28,7 +28,7 @@ $(STUBS): proto/roboeye/v1/roboeye.proto $(STAMP)
 	touch roboeye/v1/__init__.py
 
 run: install
-	$(PY) -m roboeye.demo_run --workdir demo
+	$(PY) -m roboeye_cli.demo_run --workdir demo
 
 test: install
 	$(PY) -m pytest -q

@@ -21,7 +21,7 @@ class ServiceProcess:
     def __init__(self, name: str, args: Sequence[str]) -> None:
         self.name = name
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "roboeye.cli", "serve", *args, "--port", "0"],
+            [sys.executable, "-m", "roboeye_cli", "serve", *args, "--port", "0"],
             stdout=subprocess.PIPE,
             text=True,
         )

@@ -3,6 +3,7 @@ import json
 
 import pytest
 
+import roboeye_cli.main as cli
 from indexer.build import build_bundle
 from indexer.csv_files import (
     LabelledQuery,
@@ -12,7 +13,6 @@ from indexer.csv_files import (
     seeded_sample,
 )
 from indexer.evaluate import local_engine, request_for
-from roboeye import cli
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.demo import DemoConfig, generate_demo

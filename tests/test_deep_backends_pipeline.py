@@ -6,8 +6,8 @@ import pytest
 import torch
 from shared_data import SHARED
 
+import roboeye_cli.main as cli
 from indexer.evaluate import local_engine
-from roboeye import cli
 from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.vggt_scorer import VGGTScorer
 from roboeye.errors import CheckpointError

@@ -13,10 +13,10 @@ from indexer.build import read_catalog
 from indexer.incremental import DriftPolicy, add_items, remove_items
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CatalogIndex, load_embedder, load_index, load_reference_store
-from roboeye.cli import main
 from roboeye.identify import IdentifyCatalog
 from roboeye.index_spec import IndexSpec, build_index, extend_index, refill_index
 from roboeye.rerank import RerankCatalog
+from roboeye_cli.main import main
 
 
 def _new_rows(train_csv: Path, out: Path) -> Path:

@@ -12,8 +12,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from PIL import Image
 
+import roboeye_cli.main as cli
 from indexer.csv_files import read_queries_csv
-from roboeye import cli
 from roboeye.bundle import resolve_bundle
 from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb

@@ -358,7 +358,7 @@ def test_indexer_killed_at_random_points_never_publishes_a_partial_bundle(tmp_pa
     command = [
         sys.executable,
         "-m",
-        "roboeye.cli",
+        "roboeye_cli",
         "index",
         "build",
         "--catalog",

@@ -16,8 +16,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 # What a build needs (the Dockerfiles copy the same); roboeye/v1 is left out on purpose.
-SOURCES = ["pyproject.toml", "setup.py", "MANIFEST.in", "README.md", "proto", "roboeye", "services",
-           "indexer"]  # fmt: skip
+SOURCES = ["pyproject.toml", "setup.py", "MANIFEST.in", "README.md", "proto", "roboeye", "roboeye_cli",
+           "services", "indexer"]  # fmt: skip
 STUBS = {"roboeye/v1/__init__.py", "roboeye/v1/roboeye_pb2.py", "roboeye/v1/roboeye_pb2_grpc.py"}
 SERVING_LINE = re.compile(r"serving .* on (\S+):(\d+)")
 

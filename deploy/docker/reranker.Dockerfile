@@ -29,6 +29,7 @@ WORKDIR /src
 COPY pyproject.toml setup.py MANIFEST.in README.md ./
 COPY proto/ proto/
 COPY roboeye/ roboeye/
+COPY roboeye_cli/ roboeye_cli/
 COPY services/ services/
 COPY indexer/ indexer/
 # `pip install .` generates the gRPC stubs (setup.py's build hook runs grpcio-tools in pip's isolated

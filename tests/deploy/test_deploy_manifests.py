@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from deploy_helpers import DEPLOY, require_module, require_tool
 
-from roboeye.cli import build_parser
+from roboeye_cli.main import build_parser
 from services.common.auth import is_loopback
 from services.common.healthcheck import build_parser as healthcheck_parser
 

@@ -12,7 +12,7 @@ import pytest
 from deploy_helpers import DEPLOY, REPO, require_module
 from prometheus_client import Counter, Gauge, Histogram
 
-from roboeye.cli import build_parser
+from roboeye_cli.main import build_parser
 from services.common import metrics
 from services.common.healthcheck import main as healthcheck_main
 

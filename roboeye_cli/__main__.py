@@ -1,0 +1,5 @@
+import sys
+
+from roboeye_cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,41 @@
+"""``roboeye demo generate`` and ``roboeye protocol``: data to run on."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _cmd_demo_generate(args: argparse.Namespace) -> int:
+    from roboeye.demo import DemoConfig, generate_demo
+
+    counts = generate_demo(args.out, DemoConfig(items=args.items, seed=args.seed))
+    print(json.dumps(counts))
+    return 0
+
+
+def _cmd_protocol(args: argparse.Namespace) -> int:
+    from indexer.protocols import write_protocol
+
+    print(json.dumps(write_protocol(args.name, args.datasets, args.out)))
+    return 0
+
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    demo = commands.add_parser("demo", help="the synthetic demo catalog").add_subparsers(
+        dest="action", required=True
+    )
+    generate = demo.add_parser("generate", help="write a seeded synthetic catalog and labelled queries")
+    generate.add_argument("--out", type=Path, required=True, help="output folder")
+    generate.add_argument("--items", type=int, default=40, help="number of catalog items")
+    generate.add_argument("--seed", type=int, default=0, help="random seed")
+    generate.set_defaults(func=_cmd_demo_generate)
+
+    protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")
+    protocol.add_argument(
+        "name", choices=["grocery", "grocery_packages", "coil100", "coil100_mv", "eth80"], help="protocol"
+    )
+    protocol.add_argument("--datasets", type=Path, default=Path("../shared/datasets"), help="datasets folder")
+    protocol.add_argument("--out", type=Path, required=True, help="output folder for the CSVs")
+    protocol.set_defaults(func=_cmd_protocol)

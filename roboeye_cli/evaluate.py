@@ -1,0 +1,139 @@
+"""``roboeye eval``: a policy's figures, the ablation and the report, in process or through a service."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _galleries(args: argparse.Namespace, queries: list) -> tuple[dict | None, str]:
+    """Per-query candidate items for ``--containers`` or ``--container-size``; (None, "global") otherwise."""
+    from indexer.evaluate import container_galleries, random_galleries, read_containers_csv
+
+    if args.containers and args.container_size:
+        raise ValueError("give at most one of --containers and --container-size")
+    if args.containers:
+        return container_galleries(
+            queries, read_containers_csv(args.containers)
+        ), f"containers {args.containers}"
+    if args.container_size:
+        if not args.bundle:
+            raise ValueError("--container-size needs --bundle (the catalog's items are read from it)")
+        from roboeye.bundle import read_manifest
+        from roboeye.catalog import load_reference_store
+
+        items = load_reference_store(read_manifest(args.bundle), with_features=False).item_ids
+        galleries = random_galleries(queries, items, args.container_size, args.seed)
+        return galleries, f"random containers of {args.container_size} items (seed {args.seed})"
+    return None, "global"
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    if bool(args.bundle) == bool(args.server):
+        raise ValueError("eval needs exactly one of --bundle or --server")
+    from indexer.csv_files import read_queries_csv, seeded_sample
+    from indexer.evaluate import run_queries, summarise
+    from roboeye.identification import RerankPolicy
+
+    queries = seeded_sample(read_queries_csv(args.queries), args.max_queries, args.seed)
+    galleries, gallery = _galleries(args, queries)
+    if args.ablation or args.report:
+        if args.server:
+            raise ValueError("--ablation and --report run in process: give --bundle, not --server")
+        return _eval_ablation(args, queries, galleries, gallery)
+    if args.server:
+        from services.embed_gate.client import IdentifierClient
+
+        identify = IdentifierClient(args.server).identify
+    else:
+        from indexer.evaluate import local_engine
+
+        identify = local_engine(args.bundle).identify
+    summary = summarise(run_queries(identify, queries, RerankPolicy(args.policy), galleries=galleries))
+    summary = {"policy": args.policy, "gallery": gallery, **summary}
+    if not args.json:
+        for key, value in summary.items():
+            print(f"{key:>24}  {value:.4f}" if isinstance(value, float) else f"{key:>24}  {value}")
+    print(json.dumps(summary))
+    return 0
+
+
+def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | None, gallery: str) -> int:
+    from indexer.ablation import EmbeddedQuery, ablation_table, collect_evidence, markdown_table
+    from indexer.calibration import part_weight_rankings
+    from roboeye.identify import IdentifyCatalog
+    from roboeye.ranking import Fusion
+    from roboeye.rerank import RerankCatalog
+
+    catalog, rerank = IdentifyCatalog.load(args.bundle), RerankCatalog.load(args.bundle)
+    pool_sizes = sorted(set(args.pool_sizes))
+    log = (lambda m: print(m, file=sys.stderr)) if not args.json else None
+    evidence = collect_evidence(
+        catalog, rerank, queries, max(pool_sizes + [catalog.pool_size]), galleries, progress=log
+    )
+    learned = ((catalog.manifest.data.get("gate") or {}).get("training") or {}).get("learned_fusion")
+    embedded = [EmbeddedQuery(e.query, e.stage.embedding, e.embed_seconds) for e in evidence]
+    ablation = ablation_table(
+        evidence,
+        catalog.index.item_of_reference,
+        catalog.fusion,
+        catalog.pool_size,
+        pool_sizes,
+        args.label_rule,
+        gallery,
+        args.fusion_weights,
+        other_fusions={"learned re-scorer (fitted at calibration)": Fusion.from_manifest({"fusion": learned})}
+        if learned
+        else None,
+        two_d_variants=part_weight_rankings(catalog, embedded, galleries),
+    )
+    title = f"{args.queries} on {catalog.version}"
+    if args.json:
+        print(json.dumps({"title": title, "rows": [r.as_dict() for r in ablation.rows]}))
+    else:
+        print(markdown_table(ablation, title))
+    if args.report:
+        from indexer.report import write_report
+
+        page = write_report(args.report, catalog, rerank, evidence, ablation, title, seed=args.seed)
+        print(f"report: {page}", file=sys.stderr)
+    return 0
+
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    evaluate = commands.add_parser("eval", help="Recall@k, MRR, fire rate and latency of a policy")
+    evaluate.add_argument("--bundle", type=Path, help="bundle directory or publish root (in-process run)")
+    evaluate.add_argument("--server", help="HOST:PORT of a live Identifier instead of --bundle")
+    evaluate.add_argument(
+        "--queries", type=Path, required=True, help="CSV with header query_id,item_id,image"
+    )
+    evaluate.add_argument(
+        "--policy", choices=["never", "always", "auto"], default="auto", help="re-rank policy"
+    )
+    evaluate.add_argument(
+        "--max-queries", type=int, help="evaluate a seeded random sample of this many queries"
+    )
+    evaluate.add_argument("--seed", type=int, default=0, help="seed for sampling and random containers")
+    evaluate.add_argument("--json", action="store_true", help="print only the JSON summary line")
+    evaluate.add_argument(
+        "--containers", type=Path, help="CSV container_id,item_id; the queries CSV then needs container_id"
+    )
+    evaluate.add_argument(
+        "--container-size", type=int, help="search a random container of N items holding the true item"
+    )
+    evaluate.add_argument(
+        "--ablation", action="store_true", help="print the paper's ablation and the K sweep as Markdown"
+    )
+    evaluate.add_argument(
+        "--pool-sizes", type=int, nargs="+", default=[4, 8, 16, 32, 64], help="K values of the sweep"
+    )
+    evaluate.add_argument(
+        "--label-rule", choices=["mrr", "topk"], default="mrr", help="gate labels for precision/recall"
+    )
+    evaluate.add_argument(
+        "--fusion-weights", type=float, nargs="*", default=[], help="extra fusion weights w to tabulate at K"
+    )
+    evaluate.add_argument("--report", type=Path, help="also write an HTML report (with images) to DIR")
+    evaluate.set_defaults(func=_cmd_eval)

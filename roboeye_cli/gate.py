@@ -1,0 +1,82 @@
+"""``roboeye gate train``: the calibration step."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from roboeye.gate import GATE_INPUTS, GateTrainingConfig
+
+
+def _cmd_gate_train(args: argparse.Namespace) -> int:
+    from indexer.csv_files import read_queries_csv
+    from indexer.gate_train import train_and_publish
+
+    config = GateTrainingConfig(
+        seed=args.seed,
+        label_rule=args.label_rule,
+        max_fire_rate=args.max_fire_rate,
+        fallback_fire_rate=args.fallback_fire_rate,
+        input_kind=args.gate_input,
+        pool_sizes=tuple(args.pool_sizes),
+        fusion_weights=tuple(args.fusion_weights),
+    )
+    train_and_publish(args.bundle, read_queries_csv(args.queries), config, max_queries=args.max_queries)
+    return 0
+
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    gate = commands.add_parser("gate", help="the re-ranking gate").add_subparsers(
+        dest="action", required=True
+    )
+    train = gate.add_parser(
+        "train",
+        help="calibrate stage one, K and the fusion, train the gate (or fall back), publish a new version",
+    )
+    train.add_argument("--bundle", type=Path, required=True, help="bundle directory or publish root")
+    train.add_argument(
+        "--queries",
+        type=Path,
+        required=True,
+        help="calibration CSV (query_id,item_id,image): photos from another capture session than the "
+        "embedder's training photos, e.g. queries_calib.csv of roboeye protocol",
+    )
+    train.add_argument("--max-queries", type=int, help="use a seeded random sample of this many queries")
+    train.add_argument("--seed", type=int, default=0, help="seed for sampling and training")
+    train.add_argument(
+        "--label-rule", choices=["mrr", "topk"], default="mrr", help="mrr: the paper; topk: published code"
+    )
+    train.add_argument(
+        "--max-fire-rate",
+        type=float,
+        default=GateTrainingConfig.max_fire_rate,
+        help="the threshold keeps the fire rate at most this",
+    )
+    train.add_argument(
+        "--gate-input",
+        choices=list(GATE_INPUTS),
+        default=GateTrainingConfig.input_kind,
+        help="embedding: the paper's gate input; +margin adds the top 2D score and its lead; "
+        "+profile the top score and its lead over each of the next 7 items",
+    )
+    train.add_argument(
+        "--fallback-fire-rate",
+        type=float,
+        default=GateTrainingConfig.fallback_fire_rate,
+        help="when the queries cannot teach a gate: the margin rule re-ranks this share of them",
+    )
+    train.add_argument(
+        "--pool-sizes",
+        type=int,
+        nargs="+",
+        default=list(GateTrainingConfig.pool_sizes),
+        help="candidate K (2D top references re-ranked); the best by ALWAYS Recall@1 is kept",
+    )
+    train.add_argument(
+        "--fusion-weights",
+        type=float,
+        nargs="+",
+        default=list(GateTrainingConfig.fusion_weights),
+        help="candidate w of the fused score (1-w)*2D + w*geometric, chosen with K",
+    )
+    train.set_defaults(func=_cmd_gate_train)

@@ -1,0 +1,42 @@
+"""``roboeye identify``: a client of a live Identifier (imports no model code)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from roboeye.identification import IdentifyRequest, RerankPolicy
+    from services.embed_gate.client import IdentifierClient
+
+    request = IdentifyRequest(
+        views=[p.read_bytes() for p in args.images],
+        candidate_item_ids=args.candidates or [],
+        top_k=args.top_k,
+        policy=RerankPolicy(args.policy),
+    )
+    answer = IdentifierClient(args.server).identify(request)
+    gate = "-" if answer.gate_probability is None else f"{answer.gate_probability:.3f}"
+    print(
+        f"catalog {answer.catalog_version}  reranked={answer.reranked}  gate={gate}  "
+        f"degraded={answer.degraded}{' (' + answer.degraded_reason + ')' if answer.degraded else ''}  "
+        f"total {answer.timings.total_seconds * 1000:.1f} ms"
+    )
+    print(f"{'rank':>4}  {'item':<28} {'score':>7} {'2D':>7} {'geo':>7} {'2D rank':>7}")
+    for rank, m in enumerate(answer.matches, start=1):
+        geo = "-" if m.geometric_score is None else f"{m.geometric_score:.3f}"
+        print(f"{rank:>4}  {m.item_id:<28} {m.score:>7.3f} {m.score_2d:>7.3f} {geo:>7} {m.rank_2d:>7}")
+    return 0
+
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    identify = commands.add_parser("identify", help="send images to a live Identifier and print the answer")
+    identify.add_argument("--server", required=True, help="HOST:PORT of the Identifier")
+    identify.add_argument("images", type=Path, nargs="+", help="1 to 3 views of one item")
+    identify.add_argument(
+        "--policy", choices=["never", "always", "auto"], default="auto", help="re-rank policy"
+    )
+    identify.add_argument("--top-k", type=int, default=5, help="how many items to return")
+    identify.add_argument("--candidates", nargs="*", help="restrict the search to these item ids")
+    identify.set_defaults(func=_cmd_identify)
