@@ -85,7 +85,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         sub.add_argument("--port", type=int, required=True, help="gRPC port (0 = any free port)")
         sub.add_argument("--host", default="127.0.0.1", help="interface to bind")
         sub.add_argument("--metrics-port", type=int, help="serve Prometheus /metrics on this port")
-        sub.add_argument("--max-batch", type=int, default=8, help="micro-batch size limit")
+        sub.add_argument(
+            "--max-batch",
+            type=int,
+            help="micro-batch size limit (default: 8 for a backend that gains from batches, else 1)",
+        )
         sub.add_argument(
             "--max-delay-ms", type=float, default=2.0, help="micro-batch wait after the first call"
         )

@@ -4,7 +4,7 @@ import time
 import pytest
 
 from roboeye.errors import CancelledError, DeadlineExceededError, OverloadedError
-from services.common.batching import BatchingConfig, MicroBatcher
+from services.common.batching import BATCHED_MAX, BatchingConfig, MicroBatcher, for_backend
 
 
 def _batcher(run, **config):
@@ -123,3 +123,13 @@ def test_one_failing_item_does_not_fail_its_batch_mates():
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="at least 1"):
         _batcher(lambda items: items, max_queue=0)
+
+
+def test_the_batch_limit_follows_the_backend_unless_set():
+
+
+    assert for_backend(BatchingConfig(), gains_from_batches=True).max_batch == BATCHED_MAX
+    assert for_backend(BatchingConfig(), gains_from_batches=False).max_batch == 1
+    assert for_backend(BatchingConfig(max_batch=3), gains_from_batches=False).max_batch == 3
+    with pytest.raises(ValueError):
+        _batcher(lambda items: items)  # an unsettled limit is not a batcher's to guess

@@ -41,6 +41,7 @@ class GlobalEmbedder(ABC):
 
     backend_id: ClassVar[str]
     learns_from_photos: ClassVar[bool] = False  # whether ``fit`` uses labelled training photos
+    gains_from_batches: ClassVar[bool] = False  # one ``embed`` of B images beats B calls (a batched forward)
 
     @classmethod
     @abstractmethod

@@ -98,6 +98,7 @@ class Beit3Embedder(GlobalEmbedder):
     """
 
     backend_id: ClassVar[str] = "beit3"
+    gains_from_batches: ClassVar[bool] = True  # one forward pass per batch
 
     def __init__(
         self,

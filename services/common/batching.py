@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Generic, TypeVar
 
 from roboeye.errors import CancelledError, DeadlineExceededError, OverloadedError, UnavailableError
@@ -26,10 +26,21 @@ R = TypeVar("R")
 
 @dataclass(frozen=True)
 class BatchingConfig:
-    max_batch: int = 8
+    max_batch: int | None = None  # None: by the backend (batched_max), 1 = no batching
     max_delay_seconds: float = 0.002
     max_queue: int = 64
     workers: int = 1
+
+
+BATCHED_MAX = 8  # the micro-batch limit for backends that gain from batching
+
+
+def for_backend(config: BatchingConfig, gains_from_batches: bool) -> BatchingConfig:
+    """``config`` with its batch limit settled: micro-batching only for a backend that gains from it
+    (measured: the VLAD embedder and the SIFT verifier lose throughput and latency to it)."""
+    if config.max_batch is not None:
+        return config
+    return replace(config, max_batch=BATCHED_MAX if gains_from_batches else 1)
 
 
 @dataclass
@@ -56,7 +67,7 @@ class MicroBatcher(Generic[T, R]):
     def __init__(
         self, service: str, name: str, run: Callable[[list[T]], list[R]], config: BatchingConfig
     ) -> None:
-        if config.max_batch < 1 or config.max_queue < 1 or config.workers < 1:
+        if config.max_batch is None or config.max_batch < 1 or config.max_queue < 1 or config.workers < 1:
             raise ValueError(f"batching sizes must be at least 1, got {config}")
         self.service, self.name, self.run, self.config = service, name, run, config
         self._queue: queue.Queue[_Pending[T, R] | None] = queue.Queue(maxsize=config.max_queue)

@@ -16,7 +16,7 @@ from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert, metrics
-from services.common.batching import BatchingConfig, MicroBatcher
+from services.common.batching import BatchingConfig, MicroBatcher, for_backend
 from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
 from services.common.server import RunningServer
@@ -37,7 +37,7 @@ class EmbedGateConfig:
     default_deadline_seconds: float = 2.0  # for calls that bring none
     rerank_margin_seconds: float = 0.05  # kept back from the time left when calling the re-ranker
     settings: IdentifySettings = IdentifySettings()
-    batching: BatchingConfig = BatchingConfig()
+    batching: BatchingConfig = BatchingConfig()  # max_batch None: by the embedder
     max_concurrent_rpcs: int = 64
     watch_seconds: float | None = None  # poll the publish pointer this often; None = only Admin.Reload
     tls: ServerTls | None = None
@@ -54,7 +54,8 @@ ServedIdentify = ServedEngine[IdentifyEngine]
 def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
     engine = IdentifyEngine(IdentifyCatalog.load(bundle), reranker, config.settings)
     embedder = engine.catalog.embedder
-    batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, config.batching)
+    batching = for_backend(config.batching, embedder.gains_from_batches)
+    batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, batching)
     served = ServedIdentify(engine, batcher)
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.identify(IdentifyRequest(views=[encode_image(warm)], policy=RerankPolicy.NEVER))  # warm-up

@@ -24,7 +24,7 @@ from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common.batching import BatchingConfig, MicroBatcher
+from services.common.batching import BatchingConfig, MicroBatcher, for_backend
 from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
 from services.common.convert import from_proto_view_features
@@ -43,7 +43,7 @@ class RerankConfig:
     limits: ImageLimits = ImageLimits()
     max_pairs: int = 64  # reference ids per call
     max_views: int = 3
-    batching: BatchingConfig = BatchingConfig(max_batch=4)
+    batching: BatchingConfig = BatchingConfig()  # max_batch None: 1, calls are scored one after another
     max_concurrent_rpcs: int = 64
     watch_seconds: float | None = None
     tls: ServerTls | None = None
@@ -81,7 +81,8 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | 
 
 def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
     engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs, config.max_views, config.limits)
-    batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), config.batching)
+    batching = for_backend(config.batching, gains_from_batches=False)  # _run_jobs scores job by job
+    batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), batching)
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.rerank(engine.catalog.version, [warm], [0])  # warm-up
     return ServedRerank(engine, batcher)
