@@ -11,7 +11,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import cv2
 import faiss
 import numpy as np
 
@@ -23,6 +22,7 @@ from roboeye.backends.sift_features import (
     root_sift,
     with_sift_settings,
 )
+from roboeye.backends.verification import homography_inliers, inlier_probability
 
 
 @dataclass(frozen=True)
@@ -83,16 +83,11 @@ class SiftRansacScorer(GeometricScorer):
         good = np.flatnonzero(distances[:, 0] < self.cfg.ratio**2 * distances[:, 1])  # Lowe's ratio test
         if len(good) < self.cfg.min_matches:
             return 0, none
-        src = query.points[good]
-        dst = ref_points[neighbours[good, 0]]
-        _, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.cfg.reprojection_px)
-        if mask is None:
-            return 0, none
-        keep = mask.ravel().astype(bool)
-        return int(keep.sum()), np.hstack([src[keep], dst[keep]])
+        matched = ref_points[neighbours[good, 0]]
+        return homography_inliers(query.points[good], matched, self.cfg.reprojection_px)
 
     def probability(self, inliers: int) -> float:
-        return float(1.0 / (1.0 + np.exp(-(inliers - self.cfg.inlier_midpoint) / self.cfg.inlier_scale)))
+        return inlier_probability(inliers, self.cfg.inlier_midpoint, self.cfg.inlier_scale)
 
     def score(self, query: PreparedQuery, references: Sequence[ReferenceData]) -> np.ndarray:
         return np.array(

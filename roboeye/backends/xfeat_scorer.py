@@ -18,11 +18,11 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 import torch
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
+from roboeye.backends.verification import homography_inliers, inlier_probability
 from roboeye.bundle import sha256_file
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
 from roboeye.images import resize_long_side
@@ -198,15 +198,10 @@ class XFeatScorer(GeometricScorer):
         i0, i1 = self.match(query, ref)
         if len(i0) < max(self.cfg.min_matches, 4):
             return 0, none
-        src, dst = query.points[i0], ref.points[i1]
-        _, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, self.cfg.reprojection_px)
-        if mask is None:
-            return 0, none
-        keep = mask.ravel().astype(bool)
-        return int(keep.sum()), np.hstack([src[keep], dst[keep]])
+        return homography_inliers(query.points[i0], ref.points[i1], self.cfg.reprojection_px)
 
     def probability(self, inliers: int) -> float:
-        return float(1.0 / (1.0 + np.exp(-(inliers - self.cfg.inlier_midpoint) / self.cfg.inlier_scale)))
+        return inlier_probability(inliers, self.cfg.inlier_midpoint, self.cfg.inlier_scale)
 
     def score(self, query: PreparedQuery, references: Sequence[ReferenceData]) -> np.ndarray:
         return np.array(
