@@ -215,7 +215,8 @@ def train_and_publish(
                 f"; and re-ranking them all does not raise Recall@1 ({recall_2d:.3f} in 2D, "
                 f"{choice.recall_at_1:.3f} at best), so AUTO does not re-rank"
             )
-        gate = margin_rule(evidence, config.fallback_fire_rate if pays else 0.0, reason)
+        budget = config.max_fire_rate if config.fallback_fire_rate is None else config.fallback_fire_rate
+        gate = margin_rule(evidence, budget if pays else 0.0, reason)
         rule = (
             f"re-rank when the 2D top item leads by at most {gate.max_margin:.4f} "
             f"({gate.stats['fire_rate']:.2f} of these queries)"

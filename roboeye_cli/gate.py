@@ -63,7 +63,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--fallback-fire-rate",
         type=float,
         default=GateTrainingConfig.fallback_fire_rate,
-        help="when the queries cannot teach a gate: the margin rule re-ranks this share of them",
+        help="when the queries cannot teach a gate, the margin rule re-ranks this share of them "
+        "(default: --max-fire-rate)",
     )
     train.add_argument(
         "--pool-sizes",
