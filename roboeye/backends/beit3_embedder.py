@@ -39,8 +39,8 @@ from roboeye.models.beit3 import (
     Beit3MultiViewHead,
     create_model,
     load_checkpoint_into,
-    read_checkpoint_file,
 )
+from roboeye.models.checkpoint_files import read_checkpoint_file
 
 __all__ = ["Beit3Embedder", "preprocess", "file_sha256"]
 

@@ -7,14 +7,13 @@ tens to hundreds.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import faiss
 import numpy as np
 
-from roboeye.backends.base import GeometricScorer, ReferenceData, dataclass_option_names
+from roboeye.backends.base import ReferenceData, dataclass_option_names
 from roboeye.backends.sift_features import (
     LocalFeatures,
     SiftSettings,
@@ -22,7 +21,7 @@ from roboeye.backends.sift_features import (
     root_sift,
     with_sift_settings,
 )
-from roboeye.backends.verification import homography_inliers, inlier_probability
+from roboeye.backends.verification import InlierVerifier, homography_inliers
 
 
 @dataclass(frozen=True)
@@ -46,7 +45,7 @@ class PreparedQuery:
     descriptors: np.ndarray  # (N, 128) float32 RootSIFT
 
 
-class SiftRansacScorer(GeometricScorer):
+class SiftRansacScorer(InlierVerifier):
     backend_id = "sift_ransac"
 
     def __init__(self, config: SiftRansacConfig | None = None) -> None:
@@ -85,14 +84,6 @@ class SiftRansacScorer(GeometricScorer):
             return 0, none
         matched = ref_points[neighbours[good, 0]]
         return homography_inliers(query.points[good], matched, self.cfg.reprojection_px)
-
-    def probability(self, inliers: int) -> float:
-        return inlier_probability(inliers, self.cfg.inlier_midpoint, self.cfg.inlier_scale)
-
-    def score(self, query: PreparedQuery, references: Sequence[ReferenceData]) -> np.ndarray:
-        return np.array(
-            [self.probability(self.inliers(query, ref)[0]) for ref in references], dtype=np.float32
-        )
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> SiftRansacScorer:

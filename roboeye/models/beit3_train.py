@@ -43,10 +43,9 @@ from roboeye.models.beit3 import (
     Beit3Retrieval,
     create_model,
     load_checkpoint_into,
-    read_checkpoint_file,
     to_checkpoint_key,
 )
-from roboeye.models.checkpoint_files import torch_save_atomic
+from roboeye.models.checkpoint_files import read_checkpoint_file, torch_save_atomic
 
 __all__ = [
     "TrainConfig",

@@ -1,4 +1,4 @@
-"""Checkpoint files: one strict-load report for every model, one atomic writer."""
+"""Checkpoint files: one reader, one strict-load report for every model, one atomic writer."""
 
 from __future__ import annotations
 
@@ -51,3 +51,16 @@ def torch_save_atomic(obj: Any, path: Path) -> None:
     """``torch.save`` to ``path`` atomically (streamed through a temporary file beside it)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     write_atomic(Path(path), lambda handle: torch.save(obj, handle))
+
+
+def read_checkpoint_file(path: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """``torch.load`` a checkpoint with ``weights_only=True``, turning failures into CheckpointError."""
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"checkpoint file not found: {path}") from exc
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means the file is unusable
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(ckpt, Mapping):
+        raise CheckpointError(f"checkpoint {path} holds a {type(ckpt).__name__}, expected a dict")
+    return dict(ckpt)

@@ -27,7 +27,6 @@ from .checkpoint import (
     MULTIVIEW_HEAD_PATTERNS,
     checkpoint_filter_fn,
     load_checkpoint_into,
-    read_checkpoint_file,
     resize_pos_table,
     to_checkpoint_key,
 )
@@ -43,7 +42,6 @@ __all__ = [
     "to_checkpoint_key",
     "resize_pos_table",
     "load_checkpoint_into",
-    "read_checkpoint_file",
     "create_model",
     "VARIANTS",
     "LANGUAGE_ONLY_PATTERNS",

@@ -139,14 +139,3 @@ def load_checkpoint_into(
     return [k for k in own if k not in state]
 
 
-def read_checkpoint_file(path: str, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """``torch.load`` a checkpoint with ``weights_only=True``, turning failures into CheckpointError."""
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError as exc:
-        raise CheckpointError(f"checkpoint file not found: {path}") from exc
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means the file is unusable
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(ckpt, Mapping):
-        raise CheckpointError(f"checkpoint {path} holds a {type(ckpt).__name__}, expected a dict")
-    return dict(ckpt)
