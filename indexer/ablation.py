@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -61,7 +61,6 @@ class QueryEvidence:
     gate_seconds: float
     prepare_seconds: float  # geometric per-view preparation (once per query)
     pair_seconds: float  # mean geometric seconds per (query, reference) pair
-    inliers: dict[int, np.ndarray] = field(default_factory=dict)  # ref id -> (M, 4) pairs, when kept
 
     @property
     def truth(self) -> str:

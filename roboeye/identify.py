@@ -114,13 +114,11 @@ class IdentifyCatalog:
         items = rank_items(ref_scores, ref_ids, self.index.item_of_reference)
         return StageOne(embedding, ref_scores, ref_ids, items)
 
-    def finish(
-        self, stage: StageOne, geometric: np.ndarray, fusion: Fusion | None = None
-    ) -> list[RankedItem]:
-        """The answer order: stage one's items re-ordered by ``fusion`` (default: the bundle's) of the
-        ``geometric`` (G,) scores of its first G references (empty: the 2D order)."""
-        fusion = fusion or self.fusion
-        return rank_items(stage.ref_scores, stage.ref_ids, self.index.item_of_reference, geometric, fusion)
+    def finish(self, stage: StageOne, geometric: np.ndarray) -> list[RankedItem]:
+        """The answer order: stage one's items re-ordered by the bundle's fusion of the ``geometric``
+        (G,) scores of its first G references (empty: the 2D order)."""
+        item_of_reference = self.index.item_of_reference
+        return rank_items(stage.ref_scores, stage.ref_ids, item_of_reference, geometric, self.fusion)
 
 
 class IdentifyEngine:

@@ -32,22 +32,26 @@ def _batching(args: argparse.Namespace) -> BatchingConfig:
     return BatchingConfig(args.max_batch, args.max_delay_ms / 1000, args.max_queue)
 
 
+def _service_options(args: argparse.Namespace) -> dict:
+    """The settings both services take, from the flags both define."""
+    return {
+        "bundle": args.bundle,
+        "address": f"{args.host}:{args.port}",
+        "batching": _batching(args),
+        "max_concurrent_rpcs": args.max_concurrent_rpcs,
+        "watch_seconds": args.watch_seconds,
+        "tls": _server_tls(args),
+        "allow_clients": tuple(args.allow_client or ()),
+        "admin": _admin(args),
+        "drain_seconds": args.drain_seconds,
+        "grace_seconds": args.grace_seconds,
+    }
+
+
 def _cmd_serve_rerank(args: argparse.Namespace) -> int:
     from services.geometric_rerank.server import RerankConfig, serve
 
-    config = RerankConfig(
-        bundle=args.bundle,
-        address=f"{args.host}:{args.port}",
-        batching=_batching(args),
-        max_concurrent_rpcs=args.max_concurrent_rpcs,
-        watch_seconds=args.watch_seconds,
-        tls=_server_tls(args),
-        allow_clients=tuple(args.allow_client or ()),
-        admin=_admin(args),
-        drain_seconds=args.drain_seconds,
-        grace_seconds=args.grace_seconds,
-    )
-    serve(config, args.metrics_port)
+    serve(RerankConfig(**_service_options(args)), args.metrics_port)
     return 0
 
 
@@ -58,19 +62,10 @@ def _cmd_serve_embed_gate(args: argparse.Namespace) -> int:
     if args.reranker_ca:
         reranker_tls = ChannelTls(args.reranker_ca, args.reranker_cert, args.reranker_key, args.reranker_name)
     config = EmbedGateConfig(
-        bundle=args.bundle,
         reranker=args.reranker,
-        address=f"{args.host}:{args.port}",
         default_deadline_seconds=args.deadline_seconds,
-        batching=_batching(args),
-        max_concurrent_rpcs=args.max_concurrent_rpcs,
-        watch_seconds=args.watch_seconds,
-        tls=_server_tls(args),
-        allow_clients=tuple(args.allow_client or ()),
-        admin=_admin(args),
         reranker_tls=reranker_tls,
-        drain_seconds=args.drain_seconds,
-        grace_seconds=args.grace_seconds,
+        **_service_options(args),
     )
     serve(config, args.metrics_port)
     return 0
