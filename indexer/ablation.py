@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from indexer.csv_files import LabelledQuery
-from indexer.evaluate import Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
+from indexer.evaluate import EVAL_TOP_K, Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
 from roboeye.gate import LABEL_RULES, topk_score
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyCatalog, StageOne, gate_decision
@@ -83,16 +83,25 @@ def _decode(query: LabelledQuery) -> list[np.ndarray]:
     ]
 
 
+def ranked_depth(catalog: IdentifyCatalog) -> int:
+    """References searched for a query's 2D ranking: enough for its first EVAL_TOP_K items (what
+    ``eval`` scores MRR over), not the whole of a large catalog."""
+    return min(catalog.index.index.ntotal, EVAL_TOP_K * catalog.index.max_references_per_item)
+
+
+def _embed(catalog: IdentifyCatalog, query: LabelledQuery, images: list[np.ndarray]) -> EmbeddedQuery:
+    t = time.perf_counter()
+    embedding, features = catalog.embedder.embed_queries_and_features([images])[0]
+    return EmbeddedQuery(query, embedding, time.perf_counter() - t, features)
+
+
 def embed_queries(
     catalog: IdentifyCatalog, queries: Sequence[LabelledQuery], progress: Callable[[str], None] | None = None
 ) -> list[EmbeddedQuery]:
     """Decode and embed every query once."""
     embedded, start = [], time.perf_counter()
     for n, query in enumerate(queries, start=1):
-        images = _decode(query)
-        t = time.perf_counter()
-        embedding, features = catalog.embedder.embed_queries_and_features([images])[0]
-        embedded.append(EmbeddedQuery(query, embedding, time.perf_counter() - t, features))
+        embedded.append(_embed(catalog, query, _decode(query)))
         if progress and (n % 100 == 0 or n == len(queries)):
             progress(f"embedded {n}/{len(queries)} queries ({time.perf_counter() - start:.0f} s)")
     return embedded
@@ -109,20 +118,22 @@ def collect_evidence(
 ) -> list[QueryEvidence]:
     """Search and geometrically score each query once (see the module docstring for the depth).
 
-    ``queries`` may come embedded already (``embed_queries``, or re-weighted embeddings of them).
+    ``queries`` may come embedded already (``embed_queries``, or re-weighted embeddings of them);
+    their views are then decoded only if the scorer cannot use the embedder's local features.
     """
     scorer = rerank.scorer
+    total = catalog.index.index.ntotal
+    search_depth = total if total <= geo_all_max else max(geo_depth, ranked_depth(catalog))
     evidence = []
     start = time.perf_counter()
     for n, entry in enumerate(queries, start=1):
+        images = None
         if isinstance(entry, LabelledQuery):
-            entry = embed_queries(catalog, [entry])[0]
+            images = _decode(entry)
+            entry = _embed(catalog, entry, images)
         query, embedding = entry.query, entry.embedding
-        images = _decode(query)
         t = time.perf_counter()
-        stage = catalog.stage_one(
-            embedding, catalog.index.index.ntotal, (galleries or {}).get(query.query_id, ())
-        )
+        stage = catalog.stage_one(embedding, search_depth, (galleries or {}).get(query.query_id, ()))
         search_seconds = time.perf_counter() - t
         t = time.perf_counter()
         fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO)
@@ -130,8 +141,11 @@ def collect_evidence(
         ids = stage.ref_ids
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
         references = [rerank.store.reference(int(r)) for r in ids[:depth]]
+        from_features = scorer_takes_features(scorer, entry.features)
+        if not from_features and images is None:
+            images = _decode(query)
         t = time.perf_counter()
-        if scorer_takes_features(scorer, entry.features):
+        if from_features:
             prepared = [scorer.prepare_features(f) for f in entry.features]  # as serving re-uses them
         else:
             prepared = [scorer.prepare_query(image) for image in images]

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from indexer.ablation import EmbeddedQuery, QueryEvidence, ranking
+from indexer.ablation import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
 from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion, item_features, rank_items
@@ -47,9 +47,8 @@ def two_d_rankings(
     """Each query's items in stage-one order over its whole gallery."""
     rankings = []
     for e in embedded:
-        stage = catalog.stage_one(
-            e.embedding, catalog.index.index.ntotal, (galleries or {}).get(e.query.query_id, ())
-        )
+        candidates = (galleries or {}).get(e.query.query_id, ())
+        stage = catalog.stage_one(e.embedding, ranked_depth(catalog), candidates)
         rankings.append([item.item_id for item in stage.items])
     return rankings
 
