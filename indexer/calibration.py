@@ -20,6 +20,7 @@ import numpy as np
 
 from indexer.ablation import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
+from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion, item_features, rank_items
 
@@ -33,18 +34,26 @@ class PartWeightChoice:
     mrr: float
 
 
-def reweight_catalog(catalog: IdentifyCatalog, weights: dict[str, float]) -> tuple[IdentifyCatalog, Any]:
+def reweight_catalog(
+    catalog: IdentifyCatalog, weights: dict[str, float], same_index_kind: bool = True
+) -> tuple[IdentifyCatalog, Any]:
     """The catalog with other part weights (same fitted parts, index vectors converted), and the
-    map that converts query embeddings the same way."""
+    map that converts query embeddings the same way. ``same_index_kind`` False: an exact index, to
+    compare candidates (exact search is what a compressed index approximates, and it needs no
+    training)."""
     embedder, convert = catalog.embedder.reweighted(weights)
-    index = catalog.index.rebuilt(convert(catalog.index.vectors()))  # same kind and parameters
+    vectors = convert(catalog.index.vectors())
+    if same_index_kind:
+        index = catalog.index.rebuilt(vectors)
+    else:
+        index = CatalogIndex(build_flat_index(vectors), list(catalog.index.item_of_reference))
     return replace(catalog, embedder=embedder, index=index), convert
 
 
 def two_d_rankings(
     catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
 ) -> list[list[str]]:
-    """Each query's items in stage-one order over its whole gallery."""
+    """Each query's items in stage-one order (``ranked_depth`` references)."""
     rankings = []
     for e in embedded:
         candidates = (galleries or {}).get(e.query.query_id, ())
@@ -55,41 +64,40 @@ def two_d_rankings(
 
 def part_weight_rankings(
     catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
-) -> dict[str, list[list[str]]]:
-    """"name=value" -> the 2D rankings under each candidate part weight (for the ablation's rows)."""
-    rankings = {}
-    for name, (_, candidates) in catalog.embedder.part_weights().items():
-        for value in candidates:
-            candidate, convert = reweight_catalog(catalog, {name: value})
+) -> list[tuple[dict[str, float], list[list[str]]]]:
+    """(weights, 2D rankings) for each candidate part weight and the current one; [] when the
+    embedder has none to change."""
+    parts = catalog.embedder.part_weights()
+    if len(parts) > 1:
+        raise NotImplementedError("calibration chooses one part weight; this embedder has several")
+    out = []
+    for name, (current, candidates) in parts.items():
+        for value in sorted(set(candidates) | {current}):
+            candidate, convert = reweight_catalog(catalog, {name: value}, same_index_kind=False)
             queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
-            rankings[f"{name}={value:g}"] = two_d_rankings(candidate, queries, galleries)
-    return rankings
+            out.append(({name: value}, two_d_rankings(candidate, queries, galleries)))
+    return out
 
 
 def choose_part_weights(
     catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
 ) -> tuple[PartWeightChoice | None, list[PartWeightChoice], IdentifyCatalog, list[EmbeddedQuery]]:
     """The candidate with the best 2D Recall@1, then MRR, then the current value; with the grid, the
-    catalog and the query embeddings under it. (None, [], unchanged) when nothing is re-weightable."""
-    parts = catalog.embedder.part_weights()
-    if not parts:
+    catalog and the query embeddings under it (the same objects when the current value wins).
+    (None, [], unchanged) when nothing is re-weightable."""
+    truths = [e.query.item_id for e in embedded]
+    grid = [
+        PartWeightChoice(weights, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths))
+        for weights, ranked in part_weight_rankings(catalog, embedded, galleries)
+    ]
+    if not grid:
         return None, [], catalog, list(embedded)
-    (name, (current, candidates)), *more = parts.items()
-    if more:
-        raise NotImplementedError("calibration chooses one part weight; this embedder has several")
-    grid, converted = [], {}
-    for value in sorted(set(candidates) | {current}):
-        candidate, convert = reweight_catalog(catalog, {name: value})
-        queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
-        ranked = two_d_rankings(candidate, queries, galleries)
-        truths = [e.query.item_id for e in embedded]
-        recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
-        grid.append(PartWeightChoice({name: value}, recall, mrr))
-        converted[value] = (candidate, queries)
-    best = max(
-        grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), c.weights[name] == current)
-    )
-    return best, grid, *converted[best.weights[name]]
+    current = {name: value for name, (value, _) in catalog.embedder.part_weights().items()}
+    best = max(grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), c.weights == current))
+    if best.weights == current:
+        return best, grid, catalog, list(embedded)
+    chosen, convert = reweight_catalog(catalog, best.weights)  # the bundle's index kind, built once
+    return best, grid, chosen, [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
 
 
 # ---------------------------------------------------------------- K and the fusion

@@ -161,6 +161,7 @@ def train_and_publish(
         progress(f"left out {len(queries) - len(unseen)} queries the embedder was fitted on")
     queries = seeded_sample(unseen, max_queries, config.seed)
     embedded = embed_queries(catalog, queries, progress)
+    fitted = catalog
     parts, part_grid, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
     if parts is not None:
         table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in part_grid)
@@ -172,7 +173,11 @@ def train_and_publish(
     choice, grid = choose_rerank_settings(
         evidence, item_of_reference, config.pool_sizes, config.fusion_weights, seed=config.seed
     )
-    learned = fit_learned_fusion(evidence, item_of_reference, choice.pool_size)  # for the ablation's row
+    learned = (  # for the ablation's row
+        choice.fusion
+        if choice.fusion.kind == "learned"
+        else fit_learned_fusion(evidence, item_of_reference, choice.pool_size)
+    )
     reason = cannot_teach(
         evidence, item_of_reference, choice, config.max_teachable_recall, config.min_changed_queries
     )
@@ -231,6 +236,7 @@ def train_and_publish(
         "learned_fusion": learned.as_dict() if learned else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }
-    manifest = publish_with_gate(bundle, gate, training, choice, catalog if parts is not None else None)
+    reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
+    manifest = publish_with_gate(bundle, gate, training, choice, reweighted)
     progress(f"published {manifest.directory}")
     return manifest

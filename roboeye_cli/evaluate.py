@@ -87,7 +87,10 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
         other_fusions={"learned re-scorer (fitted at calibration)": Fusion.from_manifest({"fusion": learned})}
         if learned
         else None,
-        two_d_variants=part_weight_rankings(catalog, embedded, galleries),
+        two_d_variants={
+            ", ".join(f"{k}={v:g}" for k, v in weights.items()): ranked
+            for weights, ranked in part_weight_rankings(catalog, embedded, galleries)
+        },
     )
     title = f"{args.queries} on {catalog.version}"
     if args.json:
