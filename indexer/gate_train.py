@@ -118,7 +118,7 @@ def publish_with_gate(
     if isinstance(gate, TrainedGate):
         content["gate"]["threshold"] = gate.threshold
     else:
-        content["gate"]["margin_rule"] = {"max_margin": gate.max_margin, "stats": gate.stats}
+        content["gate"]["margin_rule"] = {"max_margin": gate.max_margin}  # stats: gate["stats"]
     replaced = {GATE_FILE}
     if catalog is not None:
         content["embedder"] = {**content["embedder"], "config": catalog.embedder.config()}

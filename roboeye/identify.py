@@ -78,8 +78,9 @@ def load_gate(manifest: Manifest, embedding_dim: int) -> Gate | None:
     """The learned gate (``gate.pt``), the margin rule recorded in the manifest, or None."""
     if GATE_FILE in manifest.data["files"]:
         return TrainedGate.load(manifest.file(GATE_FILE), embedding_dim)
-    rule = (manifest.data.get("gate") or {}).get("margin_rule")
-    return MarginRule(float(rule["max_margin"]), dict(rule.get("stats", {}))) if rule else None
+    gate = manifest.data.get("gate") or {}
+    rule = gate.get("margin_rule")
+    return MarginRule(float(rule["max_margin"]), dict(gate.get("stats", {}))) if rule else None
 
 
 @dataclass

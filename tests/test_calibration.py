@@ -79,7 +79,7 @@ def test_evidence_that_cannot_teach_publishes_the_margin_rule(fresh_root, coil_p
     )
     gate = manifest.data["gate"]
     assert GATE_FILE not in manifest.data["files"] and "threshold" not in gate
-    assert gate["margin_rule"]["stats"]["reason"]  # says why: too few queries change (16 in all)
+    assert gate["stats"]["reason"]  # says why: too few queries change (16 in all)
     catalog = IdentifyCatalog.load(manifest.directory)
     assert isinstance(catalog.gate, MarginRule)
     assert catalog.gate.max_margin == gate["margin_rule"]["max_margin"]
