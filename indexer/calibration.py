@@ -209,23 +209,23 @@ def cannot_teach(
     choice: RerankChoice,
     max_recall: float,
     min_changed: int,
-) -> str:
-    """Why this evidence cannot teach a gate (empty when it can): its 2D Recall@1 is ``max_recall``
-    or more, or re-ranking with ``choice`` changes the top answer's correctness on fewer than
-    ``min_changed`` queries."""
+) -> tuple[bool, str]:
+    """(too easy, why) this evidence cannot teach a gate ("" when it can). Too easy: its 2D Recall@1
+    is ``max_recall`` or more, so it cannot choose K and the fusion either. Otherwise re-ranking with
+    ``choice`` may change the top answer's correctness on fewer than ``min_changed`` queries."""
     hit_2d = np.array([ranking(e, item_of_reference)[:1] == [e.truth] for e in evidence])
     hit_after = np.array(
         [ranking(e, item_of_reference, choice.pool_size, choice.fusion)[:1] == [e.truth] for e in evidence]
     )
     if hit_2d.mean() >= max_recall:
-        return (
+        return True, (
             f"2D Recall@1 is {hit_2d.mean():.3f} on these queries: they look like the photos the embedder "
             "learned from, not like production's (give calibration photos from another capture session)"
         )
     changed = int((hit_2d != hit_after).sum())
     if changed < min_changed:
-        return (
+        return False, (
             f"re-ranking changes the top answer's correctness on only {changed} of {len(evidence)} "
             f"queries (at least {min_changed} are needed to learn when it helps)"
         )
-    return ""
+    return False, ""

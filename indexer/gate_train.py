@@ -178,10 +178,10 @@ def train_and_publish(
         if choice.fusion.kind == "learned"
         else fit_learned_fusion(evidence, item_of_reference, choice.pool_size)
     )
-    reason = cannot_teach(
+    too_easy, reason = cannot_teach(
         evidence, item_of_reference, choice, config.max_teachable_recall, config.min_changed_queries
     )
-    if reason.startswith("2D Recall@1"):
+    if too_easy:
         fallback = Fusion("linear", weight=config.fallback_fusion_weight)
         choice = RerankChoice(
             config.fallback_pool_size, fallback,
@@ -191,7 +191,7 @@ def train_and_publish(
         f"re-ranking settings: K={choice.pool_size}, {choice.fusion.describe()} "
         f"(ALWAYS Recall@1 {choice.recall_at_1:.3f} on {len(evidence)} calibration queries; "
         f"the grid ranged {min(c.recall_at_1 for c in grid):.3f}-{max(c.recall_at_1 for c in grid):.3f})"
-        + (" [fallback]" if reason.startswith("2D Recall@1") else "")
+        + (" [fallback]" if too_easy else "")
     )
     gate: TrainedGate | MarginRule
     if not reason:
@@ -214,7 +214,7 @@ def train_and_publish(
             reason = "the trained gate found no threshold that pays, though re-ranking every query does"
     if reason:
         recall_2d = _recall_and_mrr(evidence, item_of_reference, 0, GEOMETRIC_ORDER)[0]
-        pays = reason.startswith("2D Recall@1") or choice.recall_at_1 > recall_2d
+        pays = too_easy or choice.recall_at_1 > recall_2d
         if not pays:
             reason += (
                 f"; and re-ranking them all does not raise Recall@1 ({recall_2d:.3f} in 2D, "

@@ -101,6 +101,8 @@ def test_cannot_teach_names_its_reason(coil_root, coil_protocol):
     hits = np.mean([ranking(e, items)[:1] == [e.truth] for e in evidence])
     choice = RerankChoice(4, Fusion(weight=0.5), 0.0, 0.0)
     if hits >= 0.5:
-        assert cannot_teach(evidence, items, choice, max_recall=0.5, min_changed=0).startswith("2D Recall@1")
-    assert "only" in cannot_teach(evidence, items, choice, max_recall=1.01, min_changed=7)
-    assert cannot_teach(evidence, items, choice, max_recall=1.01, min_changed=0) == ""
+        too_easy, reason = cannot_teach(evidence, items, choice, max_recall=0.5, min_changed=0)
+        assert too_easy and reason.startswith("2D Recall@1")
+    too_easy, reason = cannot_teach(evidence, items, choice, max_recall=1.01, min_changed=7)
+    assert not too_easy and "only" in reason
+    assert cannot_teach(evidence, items, choice, max_recall=1.01, min_changed=0) == (False, "")
