@@ -91,10 +91,13 @@ def embed_references(
     images: Sequence[np.ndarray], embedder: GlobalEmbedder, scorer: GeometricScorer
 ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
     """(R, D) embeddings and the scorer's per-reference arrays, in this process."""
+    return embed_images(images, embedder), [scorer.precompute_reference(image) for image in images]
+
+
+def embed_images(images: Sequence[np.ndarray], embedder: GlobalEmbedder) -> np.ndarray:
+    """(N, D) embeddings of ``images``, EMBED_BATCH at a time."""
     vectors = [embedder.embed(images[i : i + EMBED_BATCH]) for i in range(0, len(images), EMBED_BATCH)]
-    features = [scorer.precompute_reference(image) for image in images]
-    dim = embedder.dim
-    return (np.concatenate(vectors) if vectors else np.zeros((0, dim), np.float32)), features
+    return np.concatenate(vectors) if vectors else np.zeros((0, embedder.dim), np.float32)
 
 
 # What embeds a decoded catalog: (catalog, fitted embedder, scorer) -> (vectors, features).

@@ -12,13 +12,15 @@ geometric score of the 2D top max(K) references, as the ablation collects it):
 When the evidence cannot teach a gate (2D already near perfect, or too few queries
 whose answer re-ranking changes), the stated fallback is published instead: the
 label-free margin rule, firing on the ``fallback_fire_rate`` least certain queries.
+Calibration queries the embedder learned from get out-of-fold evidence instead
+(``indexer/cross_fit.py``): the one-labelled-set case.
 The new version's manifest carries every choice and the figures it was made by.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import faiss
@@ -32,6 +34,8 @@ from indexer.calibration import (
     choose_rerank_settings,
     fit_learned_fusion,
 )
+from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
+from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
 from roboeye.bundle import Manifest, publish, publish_root_of, share_file, staged_version, write_manifest
@@ -94,7 +98,8 @@ def unseen_queries(bundle: Manifest, queries: Sequence[LabelledQuery]) -> list[L
     if not unseen:
         raise ValueError(
             f"all {len(queries)} queries were used to fit the embedder; calibrate on others, "
-            "ideally photos from another capture session (roboeye protocol writes queries_calib.csv)"
+            "ideally photos from another capture session (roboeye protocol writes queries_calib.csv), "
+            "or cross-fit them (--cross-fit-folds 4)"
         )
     return unseen
 
@@ -151,24 +156,40 @@ def train_and_publish(
     galleries: Galleries | None = None,
     max_queries: int | None = None,
 ) -> Manifest:
-    """Calibrate on the queries the embedder was not fitted on (a ``config.seed`` sample of
-    ``max_queries``), train the gate, publish."""
+    """Calibrate on the queries (a ``config.seed`` sample of ``max_queries``; those the embedder
+    was fitted on get cross-fitted evidence, or are left out), train the gate, publish."""
     catalog = IdentifyCatalog.load(bundle_path)
     bundle = catalog.manifest
     rerank = RerankCatalog.load(bundle.directory)
-    unseen = unseen_queries(bundle, queries)
-    if len(unseen) < len(queries):
-        progress(f"left out {len(queries) - len(unseen)} queries the embedder was fitted on")
-    queries = seeded_sample(unseen, max_queries, config.seed)
-    embedded = embed_queries(catalog, queries, progress)
+    fitted_ids = set(bundle.data["embedder"].get("fitted_on_queries", ()))
+    own = [q for q in queries if q.query_id in fitted_ids]  # the embedder's training queries
+    if own and not config.cross_fit_folds:
+        queries = unseen_queries(bundle, queries)
+        progress(f"left out {len(own)} queries the embedder was fitted on")
+    queries = seeded_sample(queries, max_queries, config.seed)
+    own_scored = [q for q in queries if q.query_id in fitted_ids]
+    fresh = [q for q in queries if q.query_id not in fitted_ids]
+    embedded = embed_queries(catalog, fresh, progress)
     fitted = catalog
-    parts, part_grid, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
+    parts, part_grid = None, []
+    if embedded:
+        parts, part_grid, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
     if parts is not None:
         table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in part_grid)
         progress(f"stage one: {parts.weights} (2D Recall@1 per candidate: {table})")
     evidence = collect_evidence(
         catalog, rerank, embedded, max(config.pool_sizes), galleries, geo_all_max=0, progress=progress
     )
+    if own_scored:
+        progress(
+            f"{len(own_scored)} calibration queries were the embedder's training photos: their evidence "
+            f"is cross-fitted in {config.cross_fit_folds} folds, and the gate sees the 2D score profile only"
+        )
+        evidence += cross_fitted_evidence(
+            catalog, rerank, own, own_scored, config.cross_fit_folds, max(config.pool_sizes), galleries,
+            progress,
+        )  # fmt: skip
+        config = replace(config, input_kind=CROSS_FIT_GATE_INPUT)
     item_of_reference = catalog.index.item_of_reference
     choice, grid = choose_rerank_settings(
         evidence, item_of_reference, config.pool_sizes, config.fusion_weights, seed=config.seed
@@ -231,6 +252,7 @@ def train_and_publish(
         progress(f"no learned gate: {reason}. Fallback: {rule}")
     training = {
         "queries": len(evidence),
+        "cross_fitted_queries": len(own_scored),
         "config": asdict(config),
         "rerank_grid": [c.as_dict() for c in grid],
         "learned_fusion": learned.as_dict() if learned else None,

@@ -99,7 +99,7 @@ def choose_threshold(
     }
 
 
-GATE_INPUTS = ("embedding", "embedding+margin", "embedding+profile")
+GATE_INPUTS = ("embedding", "embedding+margin", "embedding+profile", "profile")
 PROFILE_DEPTH = 8  # items of the 2D score profile the "embedding+profile" gate sees
 
 
@@ -112,6 +112,8 @@ def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]
     "embedding+profile" appends the top item's 2D score and its lead over each of
     the next PROFILE_DEPTH - 1 items, x10: (D + PROFILE_DEPTH,). A flat profile
     (look-alikes close behind) is where geometry can change the answer.
+    "profile" is that profile alone, (PROFILE_DEPTH,): for evidence from several embedders whose
+    spaces differ (``indexer.cross_fit``).
     """
     if kind == "embedding":
         return np.asarray(embedding, np.float32)
@@ -122,10 +124,14 @@ def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]
     scores = np.asarray(item_scores_2d[:depth], np.float64)
     top[: len(scores)] = scores
     profile = np.concatenate([top[:1], top[0] - top[1:]])
+    if kind == "profile":
+        return (10 * profile).astype(np.float32)
     return np.concatenate([embedding, 10 * profile]).astype(np.float32)
 
 
 def gate_input_dim(kind: str, embedding_dim: int) -> int:
+    if kind == "profile":
+        return PROFILE_DEPTH
     return embedding_dim + {"embedding": 0, "embedding+margin": 2, "embedding+profile": PROFILE_DEPTH}[kind]
 
 
@@ -178,6 +184,9 @@ class GateTrainingConfig:
     fallback_fire_rate: float | None = None
     fallback_pool_size: int = 8  # K and w when the evidence cannot choose them either
     fallback_fusion_weight: float = 0.1  # the weight that lowered Recall@1 on no development protocol
+    # calibration queries the embedder was fitted on get out-of-fold evidence from embedders fitted on
+    # this many folds of them (indexer.cross_fit); 0 leaves them out
+    cross_fit_folds: int = 4
     seed: int = 0
 
 

@@ -20,6 +20,7 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         input_kind=args.gate_input,
         pool_sizes=tuple(args.pool_sizes),
         fusion_weights=tuple(args.fusion_weights),
+        cross_fit_folds=args.cross_fit_folds,
     )
     train_and_publish(args.bundle, read_queries_csv(args.queries), config, max_queries=args.max_queries)
     return 0
@@ -79,5 +80,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         nargs="+",
         default=list(GateTrainingConfig.fusion_weights),
         help="candidate w of the fused score (1-w)*2D + w*geometric, chosen with K",
+    )
+    train.add_argument(
+        "--cross-fit-folds",
+        type=int,
+        default=GateTrainingConfig.cross_fit_folds,
+        help="calibration queries the embedder was fitted on (one labelled set for both) get evidence "
+        "from embedders fitted on the other folds; 0 leaves them out",
     )
     train.set_defaults(func=_cmd_gate_train)

@@ -128,16 +128,25 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     assert len(fitted) == 8 and set(fitted) < train_ids  # the first of each item's two poses
     assert "vlad_learned_whitening.faiss" in read_manifest(root).data["files"]
 
-    assert cli.main(["gate", "train", "--bundle", str(root), "--queries", str(train)]) == 0
-    gate = read_manifest(root).data["gate"]
-    assert gate["stats"]["queries"] == len(train_ids) - 8  # only the queries the embedder never saw
+    train_gate = ["gate", "train", "--bundle", str(root), "--queries", str(train)]
+    assert cli.main([*train_gate, "--cross-fit-folds", "0"]) == 0
+    training = read_manifest(root).data["gate"]["training"]
+    assert training["queries"] == len(train_ids) - 8  # only the queries the embedder never saw
+    assert training["cross_fitted_queries"] == 0
+    assert cli.main(train_gate) == 0  # the 8 it was fitted on get cross-fitted evidence
+    training = read_manifest(root).data["gate"]["training"]
+    assert training["queries"] == len(train_ids) and training["cross_fitted_queries"] == 8
+    assert training["config"]["input_kind"] == "profile"
     answer = local_engine(root).identify(request_for(read_queries_csv(test)[0], RerankPolicy.AUTO))
     assert answer.matches and answer.catalog_version == read_manifest(root).version
 
     everything = ["index", "build", "--catalog", str(catalog), "--out", str(tmp_path / "all"), *options]
     assert cli.main([*everything, "--train-queries", str(train), "--train-share", "1"]) == 0
-    assert cli.main(["gate", "train", "--bundle", str(tmp_path / "all"), "--queries", str(train)]) == 2
+    train_all = ["gate", "train", "--bundle", str(tmp_path / "all"), "--queries", str(train)]
+    assert cli.main([*train_all, "--cross-fit-folds", "0"]) == 2
     assert "all 16 queries were used to fit the embedder" in capsys.readouterr().err
+    assert cli.main([*train_all, "--cross-fit-folds", "2"]) == 0
+    assert read_manifest(tmp_path / "all").data["gate"]["training"]["cross_fitted_queries"] == 16
 
     class PhotoBlindEmbedder(RootSiftVladEmbedder):  # as the deep backends are
         learns_from_photos = False
