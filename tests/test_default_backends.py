@@ -25,14 +25,14 @@ def opencv_samples():
 
 def test_verifier_finds_the_box_in_clutter_and_not_elsewhere(opencv_samples):
     scorer = SiftRansacScorer()
-    query = scorer.prepare_query(opencv_samples["box.png"])
-    scene = ReferenceData(0, scorer.precompute_reference(opencv_samples["box_in_scene.png"]))
+    query = scorer.prepare_query(opencv_samples["box_in_scene.png"])  # the photo; the box is catalogued
+    box = ReferenceData(0, scorer.precompute_reference(opencv_samples["box.png"]))
     other = ReferenceData(1, scorer.precompute_reference(opencv_samples["graf1.png"]))
-    true_inliers, pairs = scorer.inliers(query, scene)
+    true_inliers, pairs = scorer.inliers(query, box)
     false_inliers, _ = scorer.inliers(query, other)
     assert true_inliers >= 30 and pairs.shape == (true_inliers, 4)
     assert false_inliers < 12
-    scores = scorer.score(query, [scene, other])
+    scores = scorer.score(query, [box, other])
     assert scores.shape == (2,) and scores.dtype == np.float32
     assert scores[0] > 0.95 and scores[1] < 0.3
 

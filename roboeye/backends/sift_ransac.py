@@ -1,8 +1,8 @@
 """Default geometric backend: SIFT matches, Lowe's ratio test, MAGSAC++ homography inliers.
 
-The inlier count is turned into a match probability by a logistic curve; a
-chance alignment of unrelated images gives a handful of inliers, a true match
-tens to hundreds.
+The inlier count, weighted by how much of the reference its inliers cover, is
+turned into a match probability by a logistic curve; a chance alignment of
+unrelated images gives a handful of inliers, a true match tens to hundreds.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any
 import faiss
 import numpy as np
 
-from roboeye.backends.base import ReferenceData, dataclass_option_names
+from roboeye.backends.base import ReferenceData, check_options, dataclass_option_names
 from roboeye.backends.sift_features import (
     LocalFeatures,
     SiftSettings,
@@ -22,6 +22,7 @@ from roboeye.backends.sift_features import (
     with_sift_settings,
 )
 from roboeye.backends.verification import InlierVerifier, homography_inliers
+from roboeye.errors import OptionError
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,13 @@ class SiftRansacConfig:
     # calibration: p = sigmoid((inliers - inlier_midpoint) / inlier_scale)
     inlier_midpoint: float = 15.0
     inlier_scale: float = 4.0
+    # the count is weighted by coverage ** coverage_power (verification.reference_coverage): photos in
+    # a shop or a tote show neighbours that share a brand mark with the wrong item; 0: the count alone
+    coverage_power: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.coverage_power < 0:
+            raise OptionError(f"sift_ransac coverage_power must be >= 0, got {self.coverage_power}")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> SiftRansacConfig:
@@ -86,8 +94,14 @@ class SiftRansacScorer(InlierVerifier):
         return homography_inliers(query.points[good], matched, self.cfg.reprojection_px)
 
     @classmethod
+    def from_options(cls, options: dict[str, Any]) -> SiftRansacScorer:
+        return cls(SiftRansacConfig.from_dict(check_options(cls.backend_id, cls.option_names(), options)))
+
+    @classmethod
     def from_config(cls, config: dict[str, Any]) -> SiftRansacScorer:
-        return cls(SiftRansacConfig.from_dict(config))
+        """From a bundle's recorded ``config()``: one recorded before ``coverage_power`` existed was
+        calibrated on the inlier count alone, and keeps it."""
+        return cls(SiftRansacConfig.from_dict({"coverage_power": 0.0, **config}))
 
     def config(self) -> dict[str, Any]:
         return asdict(self.cfg)

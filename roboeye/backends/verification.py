@@ -21,14 +21,32 @@ def homography_inliers(src: np.ndarray, dst: np.ndarray, reprojection_px: float)
     return int(keep.sum()), np.hstack([src[keep], dst[keep]])
 
 
-def inlier_probability(inliers: int, midpoint: float, scale: float) -> float:
+def hull_area(points: np.ndarray) -> float:
+    """Area of the convex hull of (N, 2) points (0 for fewer than 3)."""
+    if len(points) < 3:
+        return 0.0
+    return float(cv2.contourArea(cv2.convexHull(np.ascontiguousarray(points, np.float32))))
+
+
+def reference_coverage(inlier_points: np.ndarray, reference_points: np.ndarray) -> float:
+    """The share of the reference's keypoint hull that its inliers' hull covers, in [0, 1].
+
+    A whole item matched covers much of its catalog image; a brand mark or a logo shared
+    with a neighbour on the shelf covers a corner of it.
+    """
+    whole = hull_area(reference_points)
+    return min(1.0, hull_area(inlier_points) / whole) if whole > 0 else 0.0
+
+
+def inlier_probability(inliers: float, midpoint: float, scale: float) -> float:
     """A logistic curve: a chance alignment gives a handful of inliers, a true match tens to hundreds."""
     return float(1.0 / (1.0 + np.exp(-(inliers - midpoint) / scale)))
 
 
 class InlierVerifier(GeometricScorer):
-    """A scorer whose score is ``inlier_probability`` of a pair's homography inliers; ``self.cfg`` has
-    ``inlier_midpoint`` and ``inlier_scale``."""
+    """A scorer whose score is ``inlier_probability`` of a pair's homography inliers, weighted by
+    ``reference_coverage ** coverage_power`` (0: the count alone); ``self.cfg`` has ``inlier_midpoint``,
+    ``inlier_scale`` and ``coverage_power``, and references carry their keypoints as ``points``."""
 
     cfg: Any
 
@@ -36,8 +54,20 @@ class InlierVerifier(GeometricScorer):
     def inliers(self, query: Any, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """Homography inliers of one pair: the count and the (M, 4) inlier point pairs."""
 
-    def probability(self, inliers: int) -> float:
+    def probability(self, inliers: float) -> float:
         return inlier_probability(inliers, self.cfg.inlier_midpoint, self.cfg.inlier_scale)
 
+    def reference_points(self, reference: ReferenceData) -> np.ndarray:
+        """The reference's (N, 2) keypoints, in the frame of the inlier pairs' reference side."""
+        return np.asarray(reference.arrays["points"], np.float32)
+
+    def weighted_inliers(self, query: Any, reference: ReferenceData) -> float:
+        count, pairs = self.inliers(query, reference)
+        if not count or not self.cfg.coverage_power:
+            return float(count)
+        coverage = reference_coverage(pairs[:, 2:], self.reference_points(reference))
+        return count * coverage**self.cfg.coverage_power
+
     def score(self, query: Any, references: Sequence[ReferenceData]) -> np.ndarray:
-        return np.array([self.probability(self.inliers(query, ref)[0]) for ref in references], np.float32)
+        weighted = [self.weighted_inliers(query, ref) for ref in references]
+        return np.array([self.probability(n) for n in weighted], np.float32)

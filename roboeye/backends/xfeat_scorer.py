@@ -52,6 +52,7 @@ class XFeatConfig:
     reprojection_px: float = 6.0  # MAGSAC++ threshold in the resized frame
     inlier_midpoint: float = 15.0
     inlier_scale: float = 4.0
+    coverage_power: float = 0.0  # as sift_ransac's; 0 (the count alone) until measured for xfeat
     # runtime
     device: str = "auto"  # "auto", "cpu", "cuda", "cuda:1", ...
     xfeat_weights: str | None = None  # default: the package's weights/xfeat.pt
@@ -64,8 +65,11 @@ class XFeatConfig:
             raise OptionError(
                 f"xfeat long_side ({self.long_side}) must be >= 32 and top_k ({self.top_k}) >= 1"
             )
-        if self.inlier_scale <= 0:
-            raise OptionError(f"xfeat inlier_scale must be > 0, got {self.inlier_scale}")
+        if self.inlier_scale <= 0 or self.coverage_power < 0:
+            raise OptionError(
+                f"xfeat inlier_scale must be > 0 (got {self.inlier_scale}) and coverage_power >= 0 "
+                f"(got {self.coverage_power})"
+            )
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> XFeatConfig:
@@ -198,6 +202,9 @@ class XFeatScorer(InlierVerifier):
         if len(i0) < max(self.cfg.min_matches, 4):
             return 0, none
         return homography_inliers(query.points[i0], ref.points[i1], self.cfg.reprojection_px)
+
+    def reference_points(self, reference: ReferenceData) -> np.ndarray:
+        return self._reference(reference).points
 
     # -- manifest -----------------------------------------------------------------------------
     @classmethod
