@@ -31,6 +31,7 @@ from roboeye.backends.sift_features import (
     root_sift,
     with_sift_settings,
 )
+from roboeye.backends.whitening import learned_whitening, training_pairs, unit_rows
 from roboeye.errors import BundleError
 from roboeye.images import resize_long_side
 
@@ -83,50 +84,6 @@ def vlad(descriptors: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     flat = out.ravel()
     flat = np.sign(flat) * np.sqrt(np.abs(flat))
     return flat / max(float(np.linalg.norm(flat)), 1e-12)
-
-
-def pca_affine(vectors: np.ndarray, d_out: int) -> tuple[np.ndarray, np.ndarray]:
-    """Plain PCA of (N, D) vectors to ``d_out`` dims as y = A x + b: A (d_out, D), b (d_out,)."""
-    pca = faiss.PCAMatrix(vectors.shape[1], d_out, 0.0)
-    pca.train(np.ascontiguousarray(vectors, np.float32))
-    a = faiss.vector_to_array(pca.A).reshape(d_out, vectors.shape[1]).astype(np.float64)
-    return a, faiss.vector_to_array(pca.b).astype(np.float64)
-
-
-def learned_whitening(
-    catalog: np.ndarray,
-    photos: np.ndarray,
-    pairs: np.ndarray,
-    pre_dim: int,
-    out_dim: int,
-    ridge: float,
-) -> faiss.LinearTransform:
-    """The affine map y = A x + b of Radenovic et al.'s learned whitening.
-
-    catalog (C, D) and photos (P, D) vectors; pairs (M, 2) = (photo row, catalog row) of the
-    same item. Plain PCA of both to ``pre_dim``; whiten by the covariance of the pairs'
-    differences (plus ``ridge`` x its mean eigenvalue); rotate by the PCA of the whitened
-    vectors and keep ``out_dim`` directions.
-    """
-    both = np.concatenate([catalog, photos])
-    d0 = min(pre_dim, len(both) - 1)
-    a0, b0 = pca_affine(both, d0)
-    pre_catalog, pre_photos = catalog @ a0.T + b0, photos @ a0.T + b0
-    diff = pre_photos[pairs[:, 0]] - pre_catalog[pairs[:, 1]]
-    match_cov = diff.T @ diff / len(diff)
-    match_cov += ridge * np.trace(match_cov) / d0 * np.eye(d0)
-    values, vectors = np.linalg.eigh(match_cov)
-    whiten = vectors @ np.diag(np.maximum(values, 1e-12) ** -0.5) @ vectors.T  # (d0, d0), symmetric
-    mean = pre_catalog.mean(axis=0)
-    whitened = (np.concatenate([pre_catalog, pre_photos]) - mean) @ whiten.T
-    values, vectors = np.linalg.eigh(whitened.T @ whitened / len(whitened))
-    rotate = vectors[:, np.argsort(values)[::-1][: min(out_dim, d0)]].T  # (d, d0)
-    a, b = rotate @ whiten @ a0, rotate @ whiten @ (b0 - mean)
-    transform = faiss.LinearTransform(a.shape[1], a.shape[0], True)
-    faiss.copy_array_to_vector(np.ascontiguousarray(a, np.float32).ravel(), transform.A)
-    faiss.copy_array_to_vector(np.ascontiguousarray(b, np.float32), transform.b)
-    transform.is_trained = True
-    return transform
 
 
 def colour_histogram(rgb: np.ndarray, config: VladConfig) -> np.ndarray:
@@ -190,7 +147,7 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         scale[:split], scale[split:] = np.sqrt((1 - new) / (1 - old)), np.sqrt(new / old)
 
         def convert(vectors: np.ndarray) -> np.ndarray:
-            return _unit_rows(np.asarray(vectors, np.float32).reshape(-1, self.dim) * scale)
+            return unit_rows(np.asarray(vectors, np.float32).reshape(-1, self.dim) * scale)
 
         return copy, convert
 
@@ -216,10 +173,10 @@ class RootSiftVladEmbedder(GlobalEmbedder):
     ) -> None:
         if len(images) < 2:
             raise ValueError(f"the VLAD embedder needs at least 2 catalog images to fit, got {len(images)}")
-        if training and len(training) < self.cfg.min_training_photos:
-            raise ValueError(
-                f"learned whitening needs at least {self.cfg.min_training_photos} training photos, "
-                f"got {len(training)}; give none to whiten by the catalog alone"
+        pairs = None  # (photo row, catalog row) of the same item, checked before the costly part
+        if training:
+            pairs = training_pairs(
+                item_ids, [item for _, item in training], len(images), self.cfg.min_training_photos
             )
         per_image = [self._local_descriptors(rgb) for rgb in images]
         pooled = np.concatenate([d for d in per_image if len(d)] or [np.zeros((0, 128), np.float32)])
@@ -235,29 +192,20 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         kmeans.train(np.ascontiguousarray(pooled))
         self.centroids = kmeans.centroids.astype(np.float32)
         vectors = np.stack([vlad(d, self.centroids) for d in per_image])  # (N, W*128)
-        if not training:
+        if pairs is None:
             self.pca, self.learned = self._fit_pca(vectors), None
             return
-        self.pca, self.learned = None, self._fit_learned(vectors, images, item_ids, training)
+        self.pca, self.learned = None, self._fit_learned(vectors, images, pairs, training)
 
     def _fit_learned(
         self,
         catalog_vlads: np.ndarray,
         images: Sequence[np.ndarray],
-        item_ids: Sequence[str],
+        pairs: np.ndarray,
         training: Sequence[tuple[np.ndarray, str]],
     ) -> faiss.LinearTransform:
-        if len(item_ids) != len(images):
-            raise ValueError(f"got {len(item_ids)} item ids for {len(images)} catalog images")
-        rows_of_item: dict[str, list[int]] = {}
-        for row, item in enumerate(item_ids):
-            rows_of_item.setdefault(item, []).append(row)
-        unknown = sorted({item for _, item in training} - set(rows_of_item))
-        if unknown:
-            raise ValueError(f"training photos of items not in the catalog: {unknown[:5]}")
         photos = [image for image, _ in training]
         photo_vlads = np.stack([vlad(self._local_descriptors(rgb), self.centroids) for rgb in photos])
-        pairs = np.array([(p, row) for p, (_, item) in enumerate(training) for row in rows_of_item[item]])
         return learned_whitening(
             self._joint(catalog_vlads, images),
             self._joint(photo_vlads, photos),
@@ -286,8 +234,8 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         features = [extract(rgb, self.cfg.sift) for rgb in images]
         vlads = np.stack([vlad(root_sift(f.descriptors), self.centroids) for f in features])
         if self.learned is not None:
-            return _unit_rows(self.learned.apply(self._joint(vlads, images))), features
-        local = _unit_rows(self.pca.apply(np.ascontiguousarray(vlads)))  # (N, d_out)
+            return unit_rows(self.learned.apply(self._joint(vlads, images))), features
+        local = unit_rows(self.pca.apply(np.ascontiguousarray(vlads)))  # (N, d_out)
         return self._joint(local, images), features
 
     @classmethod
@@ -333,7 +281,3 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         else:
             embedder.pca = transform
         return embedder
-
-
-def _unit_rows(x: np.ndarray) -> np.ndarray:
-    return (x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)).astype(np.float32)
