@@ -25,6 +25,8 @@ __all__ = [
 _EMBEDDERS = {
     "rootsift_vlad": "roboeye.backends.rootsift_vlad:RootSiftVladEmbedder",
     "beit3": "roboeye.backends.beit3_embedder:Beit3Embedder",
+    "cnn": "roboeye.backends.cnn_embedder:CnnEmbedder",
+    "cnn_vlad": "roboeye.backends.cnn_vlad:CnnVladEmbedder",
 }
 _SCORERS = {
     "sift_ransac": "roboeye.backends.sift_ransac:SiftRansacScorer",

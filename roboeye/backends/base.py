@@ -31,6 +31,20 @@ def dataclass_option_names(config_type: type) -> frozenset[str]:
     return frozenset(f.name for f in fields(config_type))
 
 
+def two_part_rescaling(dim: int, split: int, old: float, new: float) -> Callable[[np.ndarray], np.ndarray]:
+    """For vectors of two unit parts side by side, ``[:split]`` holding ``old`` of the squared norm
+    and ``[split:]`` the rest (0 < old < 1): the map of (N, dim) such vectors, or means of them, to
+    unit rows where the first part holds ``new``."""
+    scale = np.ones(dim, np.float32)
+    scale[:split], scale[split:] = np.sqrt(new / old), np.sqrt((1 - new) / (1 - old))
+
+    def convert(vectors: np.ndarray) -> np.ndarray:
+        rows = np.asarray(vectors, np.float32).reshape(-1, dim) * scale
+        return (rows / np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+    return convert
+
+
 class GlobalEmbedder(ABC):
     """Stage one: one L2-normalised global vector per image.
 

@@ -22,7 +22,7 @@ import cv2
 import faiss
 import numpy as np
 
-from roboeye.backends.base import GlobalEmbedder, dataclass_option_names
+from roboeye.backends.base import GlobalEmbedder, dataclass_option_names, two_part_rescaling
 from roboeye.backends.sift_features import (
     LocalFeatures,
     SiftSettings,
@@ -142,14 +142,7 @@ class RootSiftVladEmbedder(GlobalEmbedder):
             raise ValueError(f"colour_weight must be in [0, 1], got {new}")
         copy = RootSiftVladEmbedder(replace(self.cfg, colour_weight=new))
         copy.centroids, copy.pca = self.centroids, self.pca
-        split = self.pca.d_out
-        scale = np.ones(self.dim, np.float32)
-        scale[:split], scale[split:] = np.sqrt((1 - new) / (1 - old)), np.sqrt(new / old)
-
-        def convert(vectors: np.ndarray) -> np.ndarray:
-            return unit_rows(np.asarray(vectors, np.float32).reshape(-1, self.dim) * scale)
-
-        return copy, convert
+        return copy, two_part_rescaling(self.dim, self.pca.d_out, 1 - old, 1 - new)
 
     @property
     def _colour_dim(self) -> int:

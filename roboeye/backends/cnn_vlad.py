@@ -1,0 +1,137 @@
+"""``cnn_vlad`` global embedder: the ``cnn`` and ``rootsift_vlad`` embeddings side by side.
+
+Each part is a unit vector, fitted and whitened on its own (catalog-only, or learned from training
+photos); the combination is ``[sqrt(w) cnn, sqrt(1 - w) vlad]`` with ``w = cnn_weight``, a unit vector
+whose cosine is w x the CNN's cosine + (1 - w) x VLAD's. Because the parts are never mixed, ``w`` can
+change without refitting (``part_weights``/``reweighted``), and gate training chooses it among
+``cnn_weight_candidates`` on the calibration photos like the VLAD colour weight. The VLAD part's own
+colour weight stays as configured (calibration picks one weight).
+
+The VLAD part's SIFT features come out of ``embed_with_features``, so the SIFT verifier reuses them.
+
+Legend: N images, D = D_cnn + D_vlad.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from roboeye.backends.base import GlobalEmbedder, check_options, two_part_rescaling
+from roboeye.backends.cnn_embedder import CnnEmbedder
+from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
+from roboeye.backends.sift_features import LocalFeatures
+from roboeye.errors import BundleError, OptionError
+
+DEFAULT_CANDIDATES = (0.25, 0.5, 0.75, 0.9)
+
+
+class CnnVladEmbedder(GlobalEmbedder):
+    backend_id: ClassVar[str] = "cnn_vlad"
+    learns_from_photos: ClassVar[bool] = True
+    gains_from_batches: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        cnn: CnnEmbedder,
+        vlad: RootSiftVladEmbedder,
+        cnn_weight: float = 0.5,
+        cnn_weight_candidates: Sequence[float] = DEFAULT_CANDIDATES,
+    ) -> None:
+        """``cnn_weight``: the CNN part's share of the squared norm, in [0, 1]."""
+        for w in (cnn_weight, *cnn_weight_candidates):
+            if not 0.0 <= w <= 1.0:
+                raise OptionError(f"cnn_weight and its candidates must be in [0, 1], got {w}")
+        self.cnn, self.vlad = cnn, vlad
+        self.cnn_weight = float(cnn_weight)
+        self.cnn_weight_candidates = tuple(float(w) for w in cnn_weight_candidates)
+
+    @property
+    def dim(self) -> int:
+        return self.cnn.dim + self.vlad.dim
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        return frozenset({"cnn", "vlad", "cnn_weight", "cnn_weight_candidates"})
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any]) -> CnnVladEmbedder:
+        """Top-level ``cnn_weight``/``cnn_weight_candidates``; ``cnn={...}`` and ``vlad={...}`` are each
+        part's own options, checked by that part."""
+        options = check_options(cls.backend_id, cls.option_names(), options)
+        return cls(
+            CnnEmbedder.from_options(dict(options.get("cnn", {}))),
+            RootSiftVladEmbedder.from_options(dict(options.get("vlad", {}))),
+            **{k: options[k] for k in ("cnn_weight", "cnn_weight_candidates") if k in options},
+        )
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> CnnVladEmbedder:
+        """From a recorded ``config()`` (each part's config as that part records it)."""
+        return cls(
+            CnnEmbedder.from_config(dict(config.get("cnn", {}))),
+            RootSiftVladEmbedder.from_config(dict(config.get("vlad", {}))),
+            float(config.get("cnn_weight", 0.5)),
+            tuple(config.get("cnn_weight_candidates", DEFAULT_CANDIDATES)),
+        )
+
+    def fit(
+        self,
+        images: Sequence[np.ndarray],
+        item_ids: Sequence[str] = (),
+        training: Sequence[tuple[np.ndarray, str]] = (),
+    ) -> None:
+        self.vlad.fit(images, item_ids, training)
+        self.cnn.fit(images, item_ids, training)
+
+    def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        return self.embed_with_features(images)[0]
+
+    def embed_with_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
+        vlad, features = self.vlad.embed_with_features(images)  # (N, D_vlad) unit rows
+        cnn = self.cnn.embed(images)  # (N, D_cnn) unit rows
+        w = self.cnn_weight
+        return np.concatenate([cnn * np.sqrt(w), vlad * np.sqrt(1 - w)], axis=1).astype(np.float32), features
+
+    def part_weights(self) -> dict[str, tuple[float, tuple[float, ...]]]:
+        """The CNN weight, unless it is 0 or 1 (a part is lost and cannot be scaled back)."""
+        if not 0.0 < self.cnn_weight < 1.0:
+            return {}
+        return {"cnn_weight": (self.cnn_weight, self.cnn_weight_candidates)}
+
+    def reweighted(
+        self, weights: dict[str, float]
+    ) -> tuple[CnnVladEmbedder, Callable[[np.ndarray], np.ndarray]]:
+        unknown = set(weights) - set(self.part_weights())
+        if unknown or not self.part_weights():
+            raise ValueError(
+                f"cannot re-weight {sorted(unknown)}; re-weightable now: {sorted(self.part_weights())}"
+            )
+        new = float(weights.get("cnn_weight", self.cnn_weight))
+        copy = CnnVladEmbedder(self.cnn, self.vlad, new, self.cnn_weight_candidates)
+        return copy, two_part_rescaling(self.dim, self.cnn.dim, self.cnn_weight, new)
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "cnn_weight": self.cnn_weight,
+            "cnn_weight_candidates": list(self.cnn_weight_candidates),
+            "cnn": self.cnn.config(),
+            "vlad": self.vlad.config(),
+        }
+
+    def save(self, directory: Path) -> list[str]:
+        return self.cnn.save(directory) + self.vlad.save(directory)  # the parts' file names differ
+
+    @classmethod
+    def load(cls, directory: Path, config: dict[str, Any]) -> CnnVladEmbedder:
+        if "cnn" not in config or "vlad" not in config:
+            raise BundleError(f"the cnn_vlad config in {directory} lacks its cnn or vlad part")
+        return cls(
+            CnnEmbedder.load(directory, config["cnn"]),
+            RootSiftVladEmbedder.load(directory, config["vlad"]),
+            float(config.get("cnn_weight", 0.5)),
+            tuple(config.get("cnn_weight_candidates", DEFAULT_CANDIDATES)),
+        )

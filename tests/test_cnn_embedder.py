@@ -1,0 +1,196 @@
+"""The ``cnn`` (EfficientNet-Lite0 + GeM) and ``cnn_vlad`` 2D backends: contract, weights, options, CLI."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+import roboeye_cli.main as cli
+from roboeye.backends import embedder_class
+from roboeye.backends.cnn_embedder import LEARNED_WHITENING_FILE, CnnConfig, CnnEmbedder, gem
+from roboeye.backends.cnn_vlad import CnnVladEmbedder
+from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
+from roboeye.backends.sift_features import LocalFeatures
+from roboeye.bundle import read_manifest, sha256_file
+from roboeye.demo import DemoConfig, generate_demo
+from roboeye.errors import CheckpointError, InvalidInputError, OptionError
+from roboeye.models.efficientnet_lite import (
+    SamePadConv2d,
+    efficientnet_lite0,
+    load_efficientnet_lite,
+    package_weights,
+)
+from roboeye.models.efficientnet_lite.preprocess import preprocess
+
+
+def _images(n, seed=0, size=(96, 128)):
+    """Blocky random RGB images: structure at several scales, unlike pure noise."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        small = rng.integers(0, 256, (size[0] // 16, size[1] // 16, 3), dtype=np.uint8)
+        big = np.kron(small, np.ones((16, 16, 1), np.uint8))
+        out.append(np.clip(big.astype(int) + rng.integers(-20, 20, big.shape), 0, 255).astype(np.uint8))
+    return out
+
+
+@pytest.fixture(scope="module")
+def cnn():
+    return CnnEmbedder(CnnConfig(img_size=96, batch_size=3))
+
+
+def test_cnn_embeddings_are_unit_rows_deterministic_and_fuse_views(cnn):
+    images = _images(5)
+    vectors = cnn.embed(images)
+    assert vectors.shape == (5, 1280) and vectors.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(cnn.embed(images[::-1])[::-1], vectors, atol=1e-5)  # batching-independent
+    assert float(vectors[0] @ vectors[1]) < 0.999  # distinct images, distinct vectors
+    assert cnn.embed([]).shape == (0, 1280)
+    fused = cnn.embed_views(images[:3])
+    mean = vectors[:3].mean(axis=0)
+    np.testing.assert_allclose(fused, mean / np.linalg.norm(mean), atol=1e-5)
+    [one, two] = cnn.embed_queries([images[:3], images[3:]])
+    np.testing.assert_allclose(one, fused, atol=1e-5)
+    np.testing.assert_allclose(two, cnn.embed_views(images[3:]), atol=1e-5)
+    with pytest.raises(InvalidInputError, match="image 0: expected an RGB uint8"):
+        cnn.embed([np.zeros((8, 8), np.uint8)])
+
+
+def test_gem_lies_between_the_mean_and_the_max():
+    x = torch.rand(2, 4, 3, 5)
+    pooled = gem(x, 3.0)
+    assert pooled.shape == (2, 4)
+    assert torch.all(pooled >= x.mean(dim=(2, 3)) - 1e-6) and torch.all(pooled <= x.amax(dim=(2, 3)) + 1e-6)
+    torch.testing.assert_close(gem(x, 1.0), x.clamp(min=1e-6).mean(dim=(2, 3)))
+
+
+def test_same_padding_gives_ceil_of_input_over_stride_with_the_extra_pad_after():
+    conv = SamePadConv2d(1, 1, 3, 2, bias=False)
+    torch.nn.init.ones_(conv.weight)
+    for h, w in [(7, 10), (8, 9), (224, 224)]:
+        assert conv(torch.zeros(1, 1, h, w)).shape[-2:] == (-(-h // 2), -(-w // 2))
+    # even input, stride 2, kernel 3: TensorFlow pads 0 before and 1 after, so the first output
+    # window starts at row/column 0 and sums the top-left 3x3 ones of the input
+    assert conv(torch.ones(1, 1, 4, 4))[0, 0, 0, 0].item() == 9.0
+
+
+def test_preprocessing_follows_the_official_lite_normalisation():
+    x = preprocess([np.full((10, 20, 3), 255, np.uint8), np.zeros((300, 200, 3), np.uint8)], 32)
+    assert x.shape == (2, 3, 32, 32)
+    torch.testing.assert_close(x[0], torch.full((3, 32, 32), 128 / 128))
+    torch.testing.assert_close(x[1], torch.full((3, 32, 32), -127 / 128))
+
+
+def test_the_shipped_weights_load_strictly_and_a_changed_state_dict_is_refused(tmp_path):
+    model = load_efficientnet_lite(package_weights(), efficientnet_lite0())
+    assert model.forward_features(torch.zeros(1, 3, 64, 96)).shape == (1, 1280, 2, 3)
+    state = torch.load(package_weights(), map_location="cpu", weights_only=True)
+    del state["_blocks.3._bn1.running_var"]
+    state["_conv_head.weight"] = torch.zeros(1280, 321, 1, 1)
+    torch.save(state, tmp_path / "bad.pth")
+    with pytest.raises(CheckpointError) as refused:
+        load_efficientnet_lite(tmp_path / "bad.pth", efficientnet_lite0())
+    assert "missing keys: _blocks.3._bn1.running_var" in str(refused.value)
+    assert "_conv_head.weight (checkpoint (1280, 321, 1, 1), model (1280, 320, 1, 1))" in str(refused.value)
+
+
+def test_a_bundle_refuses_a_weight_file_whose_sha256_changed(tmp_path):
+    weights = tmp_path / "lite0.pth"
+    shutil.copy(package_weights(), weights)
+    recorded = CnnEmbedder(CnnConfig(weights=str(weights), img_size=64)).config()
+    assert recorded["weights_sha256"] == CnnEmbedder.from_config(recorded).weights_sha256
+    state = torch.load(weights, map_location="cpu", weights_only=True)
+    state["_bn1.bias"] = state["_bn1.bias"] + 1e-3  # same keys and shapes, other values
+    torch.save(state, weights)
+    with pytest.raises(CheckpointError, match=f"the bundle was built with {recorded['weights_sha256']}"):
+        CnnEmbedder.load(tmp_path, recorded)
+    weights.unlink()
+    with pytest.raises(CheckpointError, match="weight file not found"):
+        CnnEmbedder.from_config(recorded)
+
+
+def test_unknown_options_are_refused_with_the_known_ones_listed():
+    with pytest.raises(OptionError) as refused:
+        embedder_class("cnn").from_options({"gem": 3})
+    assert "the cnn backend has no option gem" in str(refused.value)
+    assert all(name in str(refused.value) for name in CnnEmbedder.option_names())
+    with pytest.raises(OptionError, match="the cnn_vlad backend has no option colour_weight; known: cnn, "):
+        embedder_class("cnn_vlad").from_options({"colour_weight": 0.2})
+    with pytest.raises(OptionError, match="the cnn backend has no option codebook_size"):
+        embedder_class("cnn_vlad").from_options({"cnn": {"codebook_size": 16}})
+    with pytest.raises(OptionError, match="gem_p must be at least 1"):
+        embedder_class("cnn").from_options({"gem_p": 0.5})
+    combined = embedder_class("cnn_vlad").from_options(
+        {"cnn_weight": 0.25, "cnn": {"gem_p": 2}, "vlad": {"codebook_size": 16}}
+    )
+    config = combined.config()
+    assert (
+        config["cnn_weight"] == 0.25 and config["cnn"]["gem_p"] == 2 and config["vlad"]["codebook_size"] == 16
+    )
+
+
+def test_learned_whitening_round_trips_and_needs_enough_photos(cnn, tmp_path):
+    catalog = _images(6, seed=1)
+    items = [f"item{i}" for i in range(6)]
+    photos = [(img, items[i % 6]) for i, img in enumerate(_images(12, seed=2))]
+    fitted = CnnEmbedder(CnnConfig(img_size=96, whitening_dim=8, min_training_photos=12))
+    fitted.fit(catalog, items, photos)
+    assert fitted.dim == 8
+    vectors = fitted.embed(catalog)
+    assert vectors.shape == (6, 8)
+    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
+    assert fitted.save(tmp_path) == [LEARNED_WHITENING_FILE]
+    config = json.loads(json.dumps(fitted.config()))  # what the manifest keeps
+    np.testing.assert_allclose(CnnEmbedder.load(tmp_path, config).embed(catalog), vectors, atol=1e-5)
+    with pytest.raises(ValueError, match="needs at least 50 training photos, got 12"):
+        cnn.fit(catalog, items, photos)
+    with pytest.raises(ValueError, match="training photos of items not in the catalog"):
+        fitted.fit(catalog, items, [(img, "elsewhere") for img, _ in photos])
+
+
+def test_cnn_vlad_concatenates_weighted_parts_keeps_sift_features_and_reweights(tmp_path):
+    catalog = _images(6, seed=3, size=(128, 160))
+    items = [f"item{i}" for i in range(6)]
+    cnn_part = CnnEmbedder(CnnConfig(img_size=96))
+    combined = CnnVladEmbedder(cnn_part, RootSiftVladEmbedder(VladConfig(codebook_size=8)), cnn_weight=0.75)
+    combined.fit(catalog, items)
+    vectors, features = combined.embed_with_features(catalog)
+    assert vectors.shape == (6, combined.dim) and combined.dim == 1280 + combined.vlad.dim
+    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(vectors[:, :1280], np.sqrt(0.75) * cnn_part.embed(catalog), atol=1e-5)
+    assert len(features) == 6 and all(isinstance(f, LocalFeatures) for f in features)
+    [(query, query_features)] = combined.embed_queries_and_features([catalog[:2]])
+    assert query.shape == (combined.dim,) and len(query_features) == 2
+
+    assert combined.part_weights() == {"cnn_weight": (0.75, (0.25, 0.5, 0.75, 0.9))}
+    other, convert = combined.reweighted({"cnn_weight": 0.25})
+    np.testing.assert_allclose(convert(vectors), other.embed(catalog), atol=1e-5)
+    np.testing.assert_allclose(convert(query), other.embed_views(catalog[:2])[None], atol=1e-5)
+    with pytest.raises(ValueError, match="cannot re-weight"):
+        combined.reweighted({"colour_weight": 0.1})
+    assert CnnVladEmbedder(cnn_part, combined.vlad, cnn_weight=1.0).part_weights() == {}
+
+    written = combined.save(tmp_path)
+    assert set(written) == {"vlad_codebook.npy", "vlad_pca.faiss"}  # catalog-only: no CNN file
+    loaded = CnnVladEmbedder.load(tmp_path, json.loads(json.dumps(other.config())))
+    np.testing.assert_allclose(loaded.embed(catalog), other.embed(catalog), atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["cnn", "cnn_vlad"])
+def test_index_build_and_eval_run_the_backend_on_the_demo_catalog(tmp_path, capsys, backend):
+    generate_demo(tmp_path / "demo", DemoConfig(items=6, train_queries_per_item=1, test_queries_per_item=1))
+    option = {"cnn": "img_size=128", "cnn_vlad": 'cnn={"img_size": 128}'}[backend]
+    root = tmp_path / "bundle"
+    build = ["index", "build", "--catalog", str(tmp_path / "demo" / "catalog.csv"), "--out", str(root)]
+    assert cli.main([*build, "--embedder", backend, "--embedder-option", option]) == 0
+    manifest = read_manifest(root).data
+    assert manifest["embedder"]["backend"] == backend
+    recorded = manifest["embedder"]["config"] if backend == "cnn" else manifest["embedder"]["config"]["cnn"]
+    assert recorded["img_size"] == 128 and recorded["weights_sha256"] == sha256_file(package_weights())
+    queries = str(tmp_path / "demo" / "queries_test.csv")
+    assert cli.main(["eval", "--bundle", str(root), "--queries", queries, "--policy", "never", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["queries"] == 6 and 0.0 <= summary["recall@1"] <= summary["recall@3"] <= 1.0
