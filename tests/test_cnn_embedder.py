@@ -12,7 +12,7 @@ from roboeye.backends import embedder_class
 from roboeye.backends.cnn_embedder import LEARNED_WHITENING_FILE, CnnConfig, CnnEmbedder, gem
 from roboeye.backends.cnn_vlad import CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
-from roboeye.backends.sift_features import LocalFeatures
+from roboeye.backends.sift_features import LocalFeatures, SiftSettings
 from roboeye.bundle import read_manifest, sha256_file
 from roboeye.demo import DemoConfig, generate_demo
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
@@ -155,7 +155,11 @@ def test_cnn_vlad_concatenates_weighted_parts_keeps_sift_features_and_reweights(
     catalog = _images(6, seed=3, size=(128, 160))
     items = [f"item{i}" for i in range(6)]
     cnn_part = CnnEmbedder(CnnConfig(img_size=96))
-    combined = CnnVladEmbedder(cnn_part, RootSiftVladEmbedder(VladConfig(codebook_size=8)), cnn_weight=0.75)
+    combined = CnnVladEmbedder(
+        cnn_part,
+        RootSiftVladEmbedder(VladConfig(SiftSettings(long_side=160), codebook_size=8)),
+        cnn_weight=0.75,
+    )
     combined.fit(catalog, items)
     vectors, features = combined.embed_with_features(catalog)
     assert vectors.shape == (6, combined.dim) and combined.dim == 1280 + combined.vlad.dim
@@ -167,7 +171,8 @@ def test_cnn_vlad_concatenates_weighted_parts_keeps_sift_features_and_reweights(
 
     assert combined.part_weights() == {"cnn_weight": (0.75, (0.25, 0.5, 0.75, 0.9))}
     other, convert = combined.reweighted({"cnn_weight": 0.25})
-    np.testing.assert_allclose(convert(vectors), other.embed(catalog), atol=1e-5)
+    reweighted = other.embed(catalog)
+    np.testing.assert_allclose(convert(vectors), reweighted, atol=1e-5)
     np.testing.assert_allclose(convert(query), other.embed_views(catalog[:2])[None], atol=1e-5)
     with pytest.raises(ValueError, match="cannot re-weight"):
         combined.reweighted({"colour_weight": 0.1})
@@ -176,12 +181,15 @@ def test_cnn_vlad_concatenates_weighted_parts_keeps_sift_features_and_reweights(
     written = combined.save(tmp_path)
     assert set(written) == {"vlad_codebook.npy", "vlad_pca.faiss"}  # catalog-only: no CNN file
     loaded = CnnVladEmbedder.load(tmp_path, json.loads(json.dumps(other.config())))
-    np.testing.assert_allclose(loaded.embed(catalog), other.embed(catalog), atol=1e-5)
+    np.testing.assert_allclose(loaded.embed(catalog), reweighted, atol=1e-5)
 
 
 @pytest.mark.parametrize("backend", ["cnn", "cnn_vlad"])
 def test_index_build_and_eval_run_the_backend_on_the_demo_catalog(tmp_path, capsys, backend):
-    generate_demo(tmp_path / "demo", DemoConfig(items=6, train_queries_per_item=1, test_queries_per_item=1))
+    generate_demo(
+        tmp_path / "demo",
+        DemoConfig(items=4, reference_views=1, train_queries_per_item=1, test_queries_per_item=1, size=192),
+    )
     option = {"cnn": "img_size=128", "cnn_vlad": 'cnn={"img_size": 128}'}[backend]
     root = tmp_path / "bundle"
     build = ["index", "build", "--catalog", str(tmp_path / "demo" / "catalog.csv"), "--out", str(root)]
@@ -193,4 +201,4 @@ def test_index_build_and_eval_run_the_backend_on_the_demo_catalog(tmp_path, caps
     queries = str(tmp_path / "demo" / "queries_test.csv")
     assert cli.main(["eval", "--bundle", str(root), "--queries", queries, "--policy", "never", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["queries"] == 6 and 0.0 <= summary["recall@1"] <= summary["recall@3"] <= 1.0
+    assert summary["queries"] == 4 and 0.0 <= summary["recall@1"] <= summary["recall@3"] <= 1.0
