@@ -198,6 +198,7 @@ def test_index_build_and_eval_run_the_backend_on_the_demo_catalog(tmp_path, caps
     assert manifest["embedder"]["backend"] == backend
     recorded = manifest["embedder"]["config"] if backend == "cnn" else manifest["embedder"]["config"]["cnn"]
     assert recorded["img_size"] == 128 and recorded["weights_sha256"] == sha256_file(package_weights())
+    assert recorded["weights"] is None  # the installed package's file, found again wherever it is installed
     queries = str(tmp_path / "demo" / "queries_test.csv")
     assert cli.main(["eval", "--bundle", str(root), "--queries", queries, "--policy", "never", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
