@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import ast
 import csv
 import json
@@ -27,7 +26,8 @@ from roboeye.models.beit3 import (
     resize_pos_table,
     to_checkpoint_key,
 )
-from roboeye.models.beit3_parity import add_parity_arguments, compare_to_fixture, run_parity
+from roboeye.models.beit3_parity import compare_to_fixture
+from roboeye_cli.main import main as roboeye_main
 
 torch.set_num_threads(2)
 
@@ -94,19 +94,17 @@ def test_position_offset_and_interpolation_matter(fixture: dict) -> None:
 
 
 def test_parity_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    parser = argparse.ArgumentParser()
-    add_parity_arguments(parser)
-    assert run_parity(parser.parse_args(["--fixture", str(tmp_path / "absent.pt")])) == 2
+    assert roboeye_main(["parity", "beit3", "--fixture", str(tmp_path / "absent.pt")]) == 2
     if not FIXTURE.exists():
         pytest.skip(f"shared fixtures not found at {SHARED}")
-    assert run_parity(parser.parse_args(["--fixture", str(FIXTURE)])) == 0
+    assert roboeye_main(["parity", "beit3", "--fixture", str(FIXTURE)]) == 0
     printed = capsys.readouterr().out
     assert "pos_interp.encoder_out" in printed and "parity ok" in printed
     # A corrupted fixture must fail the check.
     bad = torch.load(FIXTURE, map_location="cpu", weights_only=True)
     bad["encoder_out"] = bad["encoder_out"] + 1e-3
     torch.save(bad, tmp_path / "bad.pt")
-    assert run_parity(parser.parse_args(["--fixture", str(tmp_path / "bad.pt")])) == 1
+    assert roboeye_main(["parity", "beit3", "--fixture", str(tmp_path / "bad.pt")]) == 1
     assert "FAIL" in capsys.readouterr().out
 
 

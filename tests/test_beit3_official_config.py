@@ -7,7 +7,6 @@ determinism, and that ``roboeye parity beit3`` accepts a config other than the t
 
 from __future__ import annotations
 
-import argparse
 import copy
 from dataclasses import replace
 from pathlib import Path
@@ -19,7 +18,8 @@ from shared_data import SHARED, require
 
 from roboeye.models.beit3 import Beit3Config, Beit3Retrieval, load_checkpoint_into, to_checkpoint_key
 from roboeye.models.beit3.config import VARIANTS
-from roboeye.models.beit3_parity import add_parity_arguments, compare_to_fixture, run_parity
+from roboeye.models.beit3_parity import compare_to_fixture
+from roboeye_cli.main import main as roboeye_main
 
 FIXTURE = SHARED / "fixtures" / "beit3_tiny.pt"
 
@@ -137,9 +137,7 @@ def test_parity_runner_accepts_second_config(tmp_path: Path, capsys: pytest.Capt
     assert {"encoder_out", "cls_normalized", "intermediates.layer2_out", "pos_interp.table"} <= rows.keys()
     path = tmp_path / "beit3_second.pt"
     torch.save(fx, path)
-    parser = argparse.ArgumentParser()
-    add_parity_arguments(parser)
-    assert run_parity(parser.parse_args(["--fixture", str(path), "--threads", "1"])) == 0
+    assert roboeye_main(["parity", "beit3", "--fixture", str(path), "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert "embed 48 depth 3 heads 3 ffn 80 img 48" in out and "encoder_out [2, 10, 48]" in out
     assert "parity ok" in out
@@ -166,7 +164,5 @@ def test_unknown_or_unsupported_keys_are_refused(key: str, value: Any, message: 
 def test_parity_cli_reports_an_unsupported_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "bad.pt"
     torch.save({"config": {**SECOND_CONFIG, "flash_attention": True}, "input": torch.zeros(1)}, path)
-    parser = argparse.ArgumentParser()
-    add_parity_arguments(parser)
-    assert run_parity(parser.parse_args(["--fixture", str(path), "--threads", "1"])) == 2
+    assert roboeye_main(["parity", "beit3", "--fixture", str(path), "--threads", "1"]) == 2
     assert "flash_attention" in capsys.readouterr().out

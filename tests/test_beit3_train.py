@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
@@ -11,17 +10,17 @@ import pytest
 import torch
 from shared_data import SHARED
 
-from roboeye.backends.beit3_embedder import Beit3Embedder
-from roboeye.models.beit3 import create_model
-from roboeye.models.beit3_train import (
+from indexer.train_beit3 import (
     TrainConfig,
-    add_train_embedder_arguments,
     clip_loss,
-    lr_at,
     param_groups_lrd,
-    run_train_embedder,
     train_embedder,
 )
+from indexer.training import lr_at
+from roboeye.backends.beit3_embedder import Beit3Embedder
+from roboeye.models.beit3 import create_model
+from roboeye_cli.main import build_parser
+from roboeye_cli.main import main as roboeye_main
 
 torch.set_num_threads(2)
 
@@ -84,20 +83,18 @@ def test_finetuning_resumes_exactly(tmp_path: Path) -> None:
 
 
 @needs_coil
-def test_cli_pair(tmp_path: Path) -> None:
-    parser = argparse.ArgumentParser()
-    add_train_embedder_arguments(parser)
-    common = ["--max-objects", "3", "--variant", "beit3_tiny_patch16_32", "--batch-size", "3"]
-    args = parser.parse_args(
-        ["--data-root", str(COIL), *common, "--output-dir", str(tmp_path), "--stop-after-steps", "2"]
-    )
+def test_cli_pair(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    common = ["train", "embedder", "--max-objects", "3", "--variant", "beit3_tiny_patch16_32"]
+    common += ["--batch-size", "3", "--output-dir", str(tmp_path)]
+    assert roboeye_main([*common, "--data-root", str(COIL), "--stop-after-steps", "2"]) == 0
+    assert (tmp_path / "last.pt").exists() and "done: step 2" in capsys.readouterr().out
+    assert roboeye_main([*common, "--data-root", str(tmp_path / "nowhere")]) == 2
+    assert "manifest.csv" in capsys.readouterr().err
+
+
+def test_cli_defaults_are_the_recipe() -> None:
+    args = build_parser(["train"]).parse_args(["train", "embedder", "--data-root", "d"])
     assert args.layer_decay == 0.65 and args.weight_decay == 0.05 and args.lr == 2e-4
-    assert run_train_embedder(args) == 0
-    assert (tmp_path / "last.pt").exists()
-    bad = parser.parse_args(
-        ["--data-root", str(tmp_path / "nowhere"), *common, "--output-dir", str(tmp_path)]
-    )
-    assert run_train_embedder(bad) == 2
 
 
 def test_clip_loss_is_symmetric_infonce() -> None:

@@ -7,7 +7,6 @@ that ``roboeye parity vggt`` accepts a fixture whose config differs from ``vggt_
 
 from __future__ import annotations
 
-import argparse
 import copy
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from shared_data import SHARED, require
 from roboeye.models import vggt_parity
 from roboeye.models.vggt import VGGTMatcher, vggt_tiny
 from roboeye.models.vggt.official_config import config_from_official
+from roboeye_cli.main import main as roboeye_main
 
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 
@@ -182,9 +182,7 @@ def test_parity_runner_accepts_second_config(tmp_path: Path, capsys: pytest.Capt
     assert rep.shapes["images"] == (B, S, 3, H, W) and rep.shapes["query_points"] == (B, N, 2)
     assert rep.shapes["track_coords"] == (3, B, S, N, 2)
     assert sum(c.name.startswith("aggregated_tokens") for c in rep.checks) == 3
-    parser = argparse.ArgumentParser()
-    vggt_parity.add_parity_arguments(parser)
-    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(path), "--threads", "1"])) == 0
+    assert roboeye_main(["parity", "vggt", "--fixture", str(path), "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert "depth 3 heads 6" in out and "dino depth 1 heads 3" in out and "[0, 1, 1, 2]" in out
     assert "images [1, 3, 3, 42, 84]" in out and "PARITY OK" in out
@@ -220,7 +218,5 @@ def test_parity_cli_reports_an_unsupported_config(tmp_path: Path, capsys: pytest
     record["aggregator"]["aa_order"] = ["global", "frame"]
     path = tmp_path / "bad_config.pt"
     torch.save({"config": record}, path)
-    parser = argparse.ArgumentParser()
-    vggt_parity.add_parity_arguments(parser)
-    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(path), "--threads", "1"])) == 2
+    assert roboeye_main(["parity", "vggt", "--fixture", str(path), "--threads", "1"]) == 2
     assert "aa_order" in capsys.readouterr().err

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
-
 import pytest
 import torch
 from shared_data import SHARED, require
 
 from roboeye.models import vggt_parity
 from roboeye.models.vggt.layers import rope
+from roboeye_cli.main import main as roboeye_main
 
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 
@@ -66,9 +65,7 @@ def test_negative_control_rope_base(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_cli_exit_codes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     require(VGGT_FIXTURE)
-    parser = argparse.ArgumentParser()
-    vggt_parity.add_parity_arguments(parser)
-    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(VGGT_FIXTURE)])) == 0
+    assert roboeye_main(["parity", "vggt", "--fixture", str(VGGT_FIXTURE)]) == 0
     out = capsys.readouterr().out
     assert "track_coords[iter 3]" in out and "PARITY OK" in out
     # a fixture whose expected conf is shifted must fail with a non-zero exit code
@@ -77,6 +74,6 @@ def test_cli_exit_codes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     fx["track_conf"] = fx["track_conf"] + 0.01
     bad = tmp_path / "bad.pt"
     torch.save(fx, bad)
-    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(bad)])) == 1
+    assert roboeye_main(["parity", "vggt", "--fixture", str(bad)]) == 1
     assert "PARITY FAILED" in capsys.readouterr().out
-    assert vggt_parity.run_parity(parser.parse_args(["--fixture", str(tmp_path / "missing.pt")])) == 2
+    assert roboeye_main(["parity", "vggt", "--fixture", str(tmp_path / "missing.pt")]) == 2

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -10,19 +9,18 @@ import pytest
 import torch
 from shared_data import SHARED, require
 
-from roboeye.models.vggt.builder import build_matcher
-from roboeye.models.vggt.checkpoint import load_adapters
-from roboeye.models.vggt.config import vggt_tiny
-from roboeye.models.vggt_train import (
+from indexer.train_vggt import (
     Candidate,
     TrainConfig,
     TrainSample,
-    add_train_matcher_arguments,
     coil100_samples,
-    run_train_matcher,
     select_pairs,
     train_matcher,
 )
+from roboeye.models.vggt.builder import build_matcher
+from roboeye.models.vggt.checkpoint import load_adapters
+from roboeye.models.vggt.config import vggt_tiny
+from roboeye_cli.main import main as roboeye_main
 
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 COIL100 = SHARED / "datasets" / "coil100"
@@ -109,48 +107,14 @@ def test_interrupted_run_resumes_to_the_same_result(full_run, tiny_sd, samples, 
 def test_cli_one_epoch(tiny_sd, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     ckpt = tmp_path / "model.pt"
     torch.save(tiny_sd, ckpt)
-    parser = argparse.ArgumentParser()
-    add_train_matcher_arguments(parser)
-    args = parser.parse_args(
-        [
-            "--checkpoint",
-            str(ckpt),
-            "--variant",
-            "vggt_tiny",
-            "--out",
-            str(tmp_path / "o"),
-            "--coil100",
-            str(require(COIL100)),
-            "--objects",
-            "5",
-            "12",
-            "40",
-            "77",
-            "--query-poses",
-            "30",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "4",
-            "--device",
-            "cpu",
-        ]
-    )
-    assert run_train_matcher(args) == 0
+    model = ["--variant", "vggt_tiny", "--device", "cpu", "--coil100", str(require(COIL100))]
+    run = ["--out", str(tmp_path / "o"), "--objects", "5", "12", "40", "77", "--query-poses", "30"]
+    run += ["--epochs", "1", "--batch-size", "4"]
+    assert roboeye_main(["train", "matcher", "--checkpoint", str(ckpt), *model, *run]) == 0
     assert "epoch 0: mean loss" in capsys.readouterr().out
     assert (tmp_path / "o" / "adapters.pt").is_file()
-    bad = parser.parse_args(
-        [
-            "--checkpoint",
-            str(tmp_path / "nope.pt"),
-            "--variant",
-            "vggt_tiny",
-            "--out",
-            str(tmp_path / "o2"),
-            "--coil100",
-            str(COIL100),
-            "--device",
-            "cpu",
-        ]
-    )
-    assert run_train_matcher(bad) == 1
+    missing = tmp_path / "nope.pt"
+    out2 = str(tmp_path / "o2")
+    assert roboeye_main(["train", "matcher", "--checkpoint", str(missing), *model, "--out", out2]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("roboeye: error: ") and "nope.pt" in err

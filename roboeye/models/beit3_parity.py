@@ -1,15 +1,12 @@
-"""``roboeye parity beit3 --fixture FILE``: compare our BEiT-3 against a fixture made by the official code.
+"""Parity of our BEiT-3: compare it against a fixture made by the official code.
 
 The fixture format is ``shared/fixtures/beit3_tiny.pt`` (README section 1): ``config``, ``state_dict``,
 ``input``, ``encoder_out``, ``cls``, ``cls_normalized``, ``intermediates`` and a ``pos_interp`` case whose
 model is rebuilt at another image size and loaded through the interpolating loader.
-
-Wire it into the CLI with ``add_parity_arguments(subparser)`` and ``subparser.set_defaults(func=run_parity)``.
 """
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -77,31 +74,23 @@ def compare_to_fixture(fixture: dict[str, Any]) -> list[ParityRow]:
     return rows
 
 
-def add_parity_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of ``roboeye parity beit3``."""
-    parser.add_argument(
-        "--fixture", required=True, type=Path, help="fixture file in the beit3_tiny.pt format"
-    )
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-
-
-def run_parity(args: argparse.Namespace) -> int:
+def run_parity(fixture: Path, threads: int = 2) -> int:
     """Print max abs differences per output; 0 if all are within tolerance, 1 if not, 2 if unusable."""
-    torch.set_num_threads(max(1, int(args.threads)))
+    torch.set_num_threads(max(1, threads))
     try:
-        fixture = torch.load(args.fixture, map_location="cpu", weights_only=True)
-        cfg = Beit3Config.from_official(fixture["config"], pooling="cls")
+        loaded = torch.load(fixture, map_location="cpu", weights_only=True)
+        cfg = Beit3Config.from_official(loaded["config"], pooling="cls")
         print(
             f"model: embed {cfg.embed_dim} depth {cfg.depth} heads {cfg.num_heads} ffn {cfg.ffn_dim} "
-            f"img {cfg.img_size} patch {cfg.patch_size}; input {list(fixture['input'].shape)}, "
-            f"encoder_out {list(fixture['encoder_out'].shape)}"
+            f"img {cfg.img_size} patch {cfg.patch_size}; input {list(loaded['input'].shape)}, "
+            f"encoder_out {list(loaded['encoder_out'].shape)}"
         )
-        rows = compare_to_fixture(fixture)
+        rows = compare_to_fixture(loaded)
     except FileNotFoundError:
-        print(f"fixture not found: {args.fixture}")
+        print(f"fixture not found: {fixture}")
         return 2
     except (CheckpointError, KeyError, ValueError) as exc:
-        print(f"cannot run parity on {args.fixture}: {type(exc).__name__}: {exc}")
+        print(f"cannot run parity on {fixture}: {type(exc).__name__}: {exc}")
         return 2
     width = max(len(r.name) for r in rows)
     for r in rows:
@@ -113,13 +102,3 @@ def run_parity(args: argparse.Namespace) -> int:
         return 1
     print(f"parity ok: {len(rows)} outputs within tolerance")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_parity_arguments(parser)
-    return run_parity(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

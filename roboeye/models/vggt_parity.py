@@ -1,4 +1,4 @@
-"""``roboeye parity vggt --fixture FILE``: our aggregator + track head against the official outputs.
+"""Parity of our VGGT aggregator + track head against the official outputs.
 
 The fixture format is ``shared/fixtures/vggt_tiny.pt`` (README section 2.3): seeded weights, inputs,
 and what the official code produced. Every stored case is run: the main non-square case, each
@@ -9,7 +9,6 @@ vis/conf 1e-3, DPT feature maps rtol 1e-5 + atol 1e-3; float64 1e-9 everywhere.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import sys
 from dataclasses import dataclass, field
@@ -164,41 +163,21 @@ def format_reports(reports: list[CaseReport]) -> str:
     return "\n".join(lines)
 
 
-def add_parity_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of ``roboeye parity vggt``."""
-    parser.add_argument(
-        "--fixture",
-        required=True,
-        type=Path,
-        help="parity fixture in the format of shared/fixtures/vggt_tiny.pt",
-    )
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-
-
-def run_parity(args: argparse.Namespace) -> int:
-    """Print max differences per output and tracker iteration; 0 if all within tolerance, else 1."""
-    if not args.fixture.is_file():
-        print(f"fixture not found: {args.fixture}", file=sys.stderr)
+def run_parity(fixture: Path, threads: int = 2) -> int:
+    """Print max differences per output and tracker iteration; 0 if all within tolerance, 1 if not,
+    2 if the fixture is missing or unusable."""
+    if not fixture.is_file():
+        print(f"fixture not found: {fixture}", file=sys.stderr)
         return 2
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(threads)
     try:
-        fx = torch.load(args.fixture, map_location="cpu", weights_only=True)
+        fx = torch.load(fixture, map_location="cpu", weights_only=True)
         print(describe_config(config_from_fixture(fx["config"])))
         reports = run_fixture(fx)
     except (KeyError, ValueError, RuntimeError) as exc:  # unsupported config, wrong shapes, bad keys
-        print(f"cannot run parity on {args.fixture}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"cannot run parity on {fixture}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
     print(format_reports(reports))
     ok = all(r.ok for r in reports)
     print("PARITY OK" if ok else "PARITY FAILED")
     return 0 if ok else 1
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_parity_arguments(parser)
-    return run_parity(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""``roboeye train matcher``: train the RoboEye bottleneck adapters of the VGGT matcher.
+"""Train the RoboEye bottleneck adapters of the VGGT matcher.
 
 Method (RoboEye ``VGGTforRerank``): for each training query, the highest-ranked correct candidate
 and the three highest-ranked wrong ones of its 2D top K form four (query, candidate) pairs; their
@@ -17,11 +17,9 @@ continues from the last state.
 
 from __future__ import annotations
 
-import argparse
 import math
 import random
 import re
-import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,9 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from roboeye.errors import CheckpointError
+from indexer.training import MixedPrecision, lr_at
 from roboeye.models.checkpoint_files import torch_save_atomic
-from roboeye.models.vggt.builder import build_matcher, config_for
 from roboeye.models.vggt.checkpoint import adapter_state_dict, check_state_dict, save_adapters
 from roboeye.models.vggt.model import VGGTMatcher
 from roboeye.models.vggt.preprocess import preprocess_pad, sift_keypoints
@@ -142,20 +139,6 @@ def pair_scores(
     return score, fmaps
 
 
-def _lr_lambda(cfg: TrainConfig, steps_per_epoch: int):
-    total = max(1, cfg.epochs * steps_per_epoch)
-    warm = cfg.warmup_epochs * steps_per_epoch
-    floor = cfg.min_lr / cfg.lr if cfg.lr > 0 else 0.0
-
-    def f(step: int) -> float:
-        if warm and step < warm:
-            return (step + 1) / warm
-        t = (step - warm) / max(1, total - warm)
-        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
-
-    return f
-
-
 def train_matcher(
     model: VGGTMatcher,
     samples: Sequence[TrainSample],
@@ -190,10 +173,11 @@ def train_matcher(
         [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
         lr=cfg.lr,
     )
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg, steps_per_epoch))
-    use_amp = device.type == "cuda" and cfg.amp != "off"
-    amp_dtype = torch.float16 if cfg.amp == "fp16" else torch.bfloat16
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
+    total, warmup = max(1, cfg.epochs * steps_per_epoch), cfg.warmup_epochs * steps_per_epoch
+    floor = cfg.min_lr / cfg.lr if cfg.lr > 0 else 0.0
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_at(step, total, warmup, 1.0, floor))
+    precision = MixedPrecision.on(device, cfg.amp)
+    scaler = precision.scaler
     result = TrainResult(step=0, epoch=0, skipped_samples=skipped)
     torch.manual_seed(cfg.seed)
     state_path = out_dir / "train_state.pt"
@@ -245,17 +229,14 @@ def train_matcher(
                 if cfg.cache_features and all(i in cache for i in idx)
                 else None
             )
-            with torch.autocast("cuda", dtype=amp_dtype, enabled=use_amp):
+            with precision.autocast():
                 scores, fm = pair_scores(model, images, points, mask, fmaps)
                 logits = scores.float().view(len(idx), 4)  # (B, 4): [positive, 3 negatives]
                 loss = F.cross_entropy(logits, torch.zeros(len(idx), dtype=torch.long, device=device))
             if cfg.cache_features and fmaps is None:
                 for j, i in enumerate(idx):
                     cache[i] = fm[4 * j : 4 * j + 4].detach().cpu()
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(opt)
-            scaler.update()
+            precision.step(loss, opt)
             sched.step()
             result.step += 1
             result.losses.append(float(loss.detach()))
@@ -321,65 +302,3 @@ def coil100_samples(
             rng.shuffle(cands)
             samples.append(TrainSample(q, cands))
     return samples
-
-
-# -- CLI -------------------------------------------------------------------------------------------
-def add_train_matcher_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of ``roboeye train matcher``."""
-    parser.add_argument(
-        "--checkpoint", required=True, type=Path, help="official VGGT model.pt (or same keys)"
-    )
-    parser.add_argument("--variant", default="vggt_1b", help="vggt_1b (default) or vggt_tiny")
-    parser.add_argument("--out", required=True, type=Path, help="folder for train_state.pt and adapters.pt")
-    parser.add_argument("--coil100", type=Path, help="COIL-100 folder to build training samples from")
-    parser.add_argument(
-        "--objects", type=int, nargs="+", default=list(range(2, 12)), help="COIL-100 object ids"
-    )
-    parser.add_argument(
-        "--query-poses",
-        type=int,
-        nargs="+",
-        default=[30, 60, 120, 150],
-        help="COIL-100 poses used as queries",
-    )
-    parser.add_argument("--image-size", type=int, help="padded image side (default: the variant's img_size)")
-    parser.add_argument("--epochs", type=int, default=30, help="training epochs")
-    parser.add_argument("--batch-size", type=int, default=8, help="queries per step (4 pairs each)")
-    parser.add_argument("--lr", type=float, default=5e-5, help="peak learning rate (AdamW)")
-    parser.add_argument("--warmup-epochs", type=int, default=3, help="linear warmup epochs")
-    parser.add_argument(
-        "--amp", choices=["bf16", "fp16", "off"], default="bf16", help="mixed precision on CUDA"
-    )
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda[:i]")
-    parser.add_argument("--no-resume", action="store_true", help="start afresh even if train_state.pt exists")
-    parser.add_argument("--cache-features", action="store_true", help="cache frozen DPT maps across epochs")
-
-
-def run_train_matcher(args: argparse.Namespace) -> int:
-    """Build samples, train the adapters, write ``<out>/adapters.pt``. Returns a process exit code."""
-    if args.coil100 is None:
-        print(
-            "no training data: pass --coil100 (pipeline-fed 2D top-K samples use train_matcher())",
-            file=sys.stderr,
-        )
-        return 2
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
-    try:
-        model = build_matcher(config_for(args.variant, adapters=True), args.checkpoint, device=device)
-    except CheckpointError as exc:
-        print(f"checkpoint error: {exc}", file=sys.stderr)
-        return 1
-    samples = coil100_samples(args.coil100, args.objects, args.query_poses)
-    cfg = TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        warmup_epochs=args.warmup_epochs,
-        amp=args.amp,
-        cache_features=args.cache_features,
-    )
-    res = train_matcher(model, samples, cfg, args.out, resume=not args.no_resume, image_size=args.image_size)
-    for e, loss in enumerate(res.epoch_losses):
-        print(f"epoch {e}: mean loss {loss:.4f}")
-    print(f"{res.step} steps, {res.skipped_samples} samples skipped; adapters in {args.out / 'adapters.pt'}")
-    return 0

@@ -11,7 +11,7 @@ backend compares unit vectors; RoboEye's ClipLoss takes raw vectors), and every 
 so no in-batch "negative" is in fact a positive.
 
 Data: a folder with ``manifest.csv`` (``path,object_id,view_or_role``), as in ``shared/datasets/*``. Rows
-whose ``view_or_role`` equals ``--ref-view`` are the catalog references; all other rows of those objects
+whose ``view_or_role`` equals ``ref_view`` are the catalog references; all other rows of those objects
 are queries. Checkpoints (``last.pt``) are written atomically and are official-format files the ``beit3``
 backend can load directly (weights under ``model``; optimiser state beside it).
 
@@ -20,7 +20,6 @@ Legend: B batch, C channels.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import re
@@ -35,6 +34,7 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import nn
 
+from indexer.training import MixedPrecision, lr_at
 from roboeye.backends.beit3_embedder import preprocess
 from roboeye.errors import CheckpointError, InvalidInputError
 from roboeye.models.beit3 import (
@@ -53,9 +53,6 @@ __all__ = [
     "train_embedder",
     "clip_loss",
     "param_groups_lrd",
-    "lr_at",
-    "add_train_embedder_arguments",
-    "run_train_embedder",
 ]
 
 LAST_CHECKPOINT = "last.pt"
@@ -171,7 +168,7 @@ def _batch(
 
 
 # ----------------------------------------------------------------------------------------------------
-# Loss, parameter groups, schedule
+# Loss and parameter groups
 # ----------------------------------------------------------------------------------------------------
 
 
@@ -221,14 +218,6 @@ def param_groups_lrd(
     return [groups[k] for k in sorted(groups)]
 
 
-def lr_at(step: int, total: int, warmup: int, base: float, minimum: float) -> float:
-    """Linear warm-up from 0 over ``warmup`` steps, then cosine from ``base`` to ``minimum`` at ``total``."""
-    if step < warmup:
-        return base * (step + 1) / warmup
-    progress = (step - warmup) / max(1, total - warmup)
-    return minimum + 0.5 * (base - minimum) * (1 + math.cos(math.pi * min(1.0, progress)))
-
-
 # ----------------------------------------------------------------------------------------------------
 # Checkpoints
 # ----------------------------------------------------------------------------------------------------
@@ -251,12 +240,19 @@ class _Contrastive(nn.Module):
         return sd
 
 
-def _save(path: Path, net: _Contrastive, opt, scaler, step: int, cfg: TrainConfig) -> None:
+def _save(
+    path: Path,
+    net: _Contrastive,
+    opt: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    step: int,
+    cfg: TrainConfig,
+) -> None:
     torch_save_atomic(
         {
             "model": net.official_state(),  # loadable by the beit3 backend as is
             "optimizer": opt.state_dict(),
-            "scaler": scaler.state_dict() if scaler is not None else None,
+            "scaler": scaler.state_dict(),
             "step": step,
             "torch_rng": torch.get_rng_state(),
             "train_config": asdict(cfg),
@@ -314,16 +310,14 @@ def train_embedder(cfg: TrainConfig, log: Callable[[str], None] = print) -> Trai
         betas=(0.9, 0.999),
         eps=1e-8,
     )
-    use_cuda = device.type == "cuda"
-    amp_dtype = torch.bfloat16 if use_cuda and torch.cuda.is_bf16_supported() else torch.float16
-    scaler = torch.amp.GradScaler("cuda") if use_cuda and amp_dtype == torch.float16 else None
+    precision = MixedPrecision.on(device, "auto")
 
     step = 0
     if resume:
         try:
             opt.load_state_dict(state["optimizer"])
-            if scaler is not None and state.get("scaler"):
-                scaler.load_state_dict(state["scaler"])
+            if state.get("scaler"):  # empty or None when the run had no fp16 loss scaling
+                precision.scaler.load_state_dict(state["scaler"])
             step = int(state["step"])
             torch.set_rng_state(state["torch_rng"])
         except (KeyError, ValueError) as exc:
@@ -337,17 +331,10 @@ def train_embedder(cfg: TrainConfig, log: Callable[[str], None] = print) -> Trai
             g["lr"] = lr_at(step, total, warmup, cfg.lr, cfg.min_lr) * g["lr_scale"]
         queries, refs = _batch(data, cfg, step, batch)
         x = preprocess(queries + refs, img).to(device)  # (2B, 3, s, s)
-        with torch.autocast(device_type="cuda", dtype=amp_dtype, enabled=use_cuda):
+        with precision.autocast():
             emb = net.model(x).embedding.float()  # (2B, C), unit rows
             loss = clip_loss(emb[:batch], emb[batch:], net.logit_scale)
-        opt.zero_grad(set_to_none=True)
-        if scaler is not None:
-            scaler.scale(loss).backward()
-            scaler.step(opt)
-            scaler.update()
-        else:
-            loss.backward()
-            opt.step()
+        precision.step(loss, opt)
         with torch.no_grad():
             net.logit_scale.clamp_(0, math.log(100))  # CLIP's cap on the temperature
         step += 1
@@ -358,97 +345,9 @@ def train_embedder(cfg: TrainConfig, log: Callable[[str], None] = print) -> Trai
         stopping = cfg.stop_after_steps is not None and len(result.losses) >= cfg.stop_after_steps
         periodic = bool(cfg.save_every) and step % cfg.save_every == 0
         if step % steps_per_epoch == 0 or step == total or stopping or periodic:
-            _save(last, net, opt, scaler, step, cfg)
+            _save(last, net, opt, precision.scaler, step, cfg)
             result.checkpoint = last
         if stopping:
             break
     result.step = step
     return result
-
-
-# ----------------------------------------------------------------------------------------------------
-# CLI
-# ----------------------------------------------------------------------------------------------------
-
-
-def add_train_embedder_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of ``roboeye train embedder`` (one per TrainConfig field)."""
-    d = TrainConfig()
-    a = parser.add_argument
-    a("--data-root", required=True, help="dataset folder holding manifest.csv (path,object_id,view_or_role)")
-    a("--ref-view", default=d.ref_view, help=f"view_or_role of the catalog references (default {d.ref_view})")
-    a("--max-objects", type=int, default=None, help="use only the first N objects")
-    a("--no-augment", action="store_true", help="disable RandomResizedCrop + flip")
-    a("--variant", default=d.variant, help=f"model variant (default {d.variant})")
-    a("--checkpoint", default=None, help="official BEiT-3 checkpoint to start from (default: random init)")
-    a("--pooling", choices=("cls", "mean_patch"), default=d.pooling, help="embedding head")
-    a("--img-size", type=int, default=None, help="input side in pixels (default: the variant's)")
-    a("--drop-path", type=float, default=d.drop_path, help=f"stochastic depth (default {d.drop_path})")
-    a("--epochs", type=int, default=d.epochs, help=f"epochs (default {d.epochs})")
-    a("--batch-size", type=int, default=d.batch_size, help=f"items per batch (default {d.batch_size})")
-    a("--lr", type=float, default=d.lr, help=f"peak learning rate (default {d.lr})")
-    a("--min-lr", type=float, default=d.min_lr, help=f"final learning rate (default {d.min_lr})")
-    a("--warmup-epochs", type=float, default=d.warmup_epochs, help="linear warm-up length in epochs")
-    a(
-        "--weight-decay",
-        type=float,
-        default=d.weight_decay,
-        help=f"AdamW weight decay (default {d.weight_decay})",
-    )
-    a(
-        "--layer-decay",
-        type=float,
-        default=d.layer_decay,
-        help=f"layer-wise lr decay (default {d.layer_decay})",
-    )
-    a("--output-dir", default=d.output_dir, help="where last.pt is written")
-    a("--device", default=d.device, help="torch device (mixed precision only on cuda)")
-    a("--seed", type=int, default=d.seed, help="seed of init and batch sampling")
-    a("--no-resume", action="store_true", help="start over even if output-dir/last.pt exists")
-    a("--save-every", type=int, default=0, help="also checkpoint every N steps")
-    a("--stop-after-steps", type=int, default=None, help="stop after N steps of this run")
-
-
-def run_train_embedder(args: argparse.Namespace) -> int:
-    """Run training from parsed flags; 0 on success, 2 on bad input or checkpoint."""
-    cfg = TrainConfig(
-        data_root=args.data_root,
-        ref_view=args.ref_view,
-        max_objects=args.max_objects,
-        augment=not args.no_augment,
-        variant=args.variant,
-        checkpoint=args.checkpoint,
-        pooling=args.pooling,
-        img_size=args.img_size,
-        drop_path=args.drop_path,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        min_lr=args.min_lr,
-        warmup_epochs=args.warmup_epochs,
-        weight_decay=args.weight_decay,
-        layer_decay=args.layer_decay,
-        output_dir=args.output_dir,
-        device=args.device,
-        seed=args.seed,
-        resume=not args.no_resume,
-        save_every=args.save_every,
-        stop_after_steps=args.stop_after_steps,
-    )
-    try:
-        result = train_embedder(cfg)
-    except (InvalidInputError, CheckpointError, ValueError) as exc:
-        print(f"train embedder failed: {type(exc).__name__}: {exc}")
-        return 2
-    print(f"done: step {result.step}, checkpoint {result.checkpoint}")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_train_embedder_arguments(parser)
-    return run_train_embedder(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
