@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _cmd_demo_generate(args: argparse.Namespace) -> int:
-    from roboeye.demo import DemoConfig, generate_demo
+    from indexer.demo import DemoConfig, generate_demo
 
     counts = generate_demo(args.out, DemoConfig(items=args.items, seed=args.seed))
     print(json.dumps(counts))

@@ -14,10 +14,10 @@ from pathlib import Path
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv
+from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import run_queries, summarise
 from indexer.gate_train import train_and_publish
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
-from roboeye.demo import DemoConfig, generate_demo
 from roboeye.gate import GateTrainingConfig
 from roboeye.identification import RerankPolicy
 from services.embed_gate.client import IdentifierClient

@@ -12,10 +12,10 @@ from indexer.csv_files import (
     read_queries_csv,
     seeded_sample,
 )
+from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import local_engine, request_for
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
-from roboeye.demo import DemoConfig, generate_demo
 from roboeye.identification import RerankPolicy
 
 
