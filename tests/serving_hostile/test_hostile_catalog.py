@@ -1,0 +1,174 @@
+"""Hostile catalogs: the watcher on broken pointers, misnamed versions, unlisted or rewritten files,
+the promote step."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from hostile_helpers import reload_counts, serving
+
+from indexer.gate_train import publish_with_gate
+from roboeye.bundle import MANIFEST, POINTER, publish, read_manifest, resolve_bundle, write_atomic
+from roboeye.errors import BundleError
+from roboeye.gate import TrainedGate
+from roboeye.identify import IdentifyCatalog
+from roboeye.v1 import roboeye_pb2 as pb
+from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common.catalog_holder import CatalogHolder
+from services.embed_gate.server import EmbedGateConfig
+from services.embed_gate.server import create_server as create_embed_gate
+
+# -- 4. the catalog watcher -----------------------------------------------------------------------
+
+
+def _wait_for(condition, seconds: float = 10.0) -> bool:
+    until = time.monotonic() + seconds
+    while time.monotonic() < until:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _new_version(root: Path) -> str:
+    bundle = read_manifest(root)
+    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.data["dimension"])
+    return publish_with_gate(bundle, gate, {"note": "hostile"}).version
+
+
+def test_the_watcher_survives_garbage_and_missing_versions_then_follows(root, tmp_path, caplog):
+    root = shutil.copytree(root, tmp_path / "catalog")
+    embed_gate = create_embed_gate(
+        EmbedGateConfig(root, "127.0.0.1:1", watch_seconds=0.05, default_deadline_seconds=5)
+    )
+    try:
+        published = resolve_bundle(root).name
+        pointer = (root / POINTER).read_bytes()
+        before = reload_counts("embed_gate")
+        with caplog.at_level(logging.WARNING, logger="services.common.catalog_holder"):
+            write_atomic(root / POINTER, b"\xff\xfe")
+            assert _wait_for(lambda: reload_counts("embed_gate")["refused"] >= before["refused"] + 1)
+            write_atomic(root / POINTER, b"missing-version\n")
+            assert _wait_for(lambda: reload_counts("embed_gate")["refused"] >= before["refused"] + 2)
+            time.sleep(0.3)  # several polls on the same broken pointer: counted once, not every poll
+            assert reload_counts("embed_gate")["refused"] == before["refused"] + 2
+        assert sum("refused" in r.getMessage() for r in caplog.records) >= 2
+        assert serving(embed_gate.port)
+        write_atomic(root / POINTER, pointer)
+        new = _new_version(root)
+        with grpc.insecure_channel(f"127.0.0.1:{embed_gate.port}") as channel:
+            stub = pb_grpc.IdentifierStub(channel)
+            assert _wait_for(
+                lambda: stub.CatalogInfo(pb.CatalogInfoRequest(), timeout=5).catalog_version == new
+            ), f"still serving {published}: the watcher died"
+    finally:
+        embed_gate.stop(0)
+
+
+@dataclass
+class _Served:
+    manifest: object
+    closed: bool = False
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _tiny_root(tmp_path: Path, versions: list[str]) -> Path:
+    from roboeye.bundle import staged_version, write_manifest
+
+    content = {"embedder": {"backend": "e", "config": {}}, "scorer": {"backend": "s", "config": {}},
+               "dimension": 4, "reference_count": 1}  # fmt: skip
+    for version in versions:
+        with staged_version(tmp_path, version) as (staging, name):
+            (staging / "index.faiss").write_bytes(version.encode())
+            write_manifest(staging, name, content)
+    publish(tmp_path, versions[0])
+    return tmp_path
+
+
+def test_a_misnamed_version_is_refused_once_not_reloaded_every_poll(tmp_path):
+    root = _tiny_root(tmp_path, ["v1", "v2"])
+    loads: list[_Served] = []
+
+    def load(path: Path) -> _Served:
+        loads.append(_Served(read_manifest(path)))
+        return loads[-1]
+
+    holder = CatalogHolder("hostile", root, load)
+    (root / "v2").rename(root / "v3")  # its manifest still says v2
+    write_atomic(root / POINTER, b"v3\n")
+    for _ in range(20):
+        holder.poll()
+    assert len(loads) == 1 and holder.version == "v1"
+
+
+def test_a_replaced_catalog_of_the_same_version_is_closed(tmp_path):
+    root = _tiny_root(tmp_path, ["v1"])
+    loads: list[_Served] = []
+    holder = CatalogHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
+    holder._install(_Served(read_manifest(root)))  # what a same-name reload used to leave behind
+    assert loads[0].closed
+    holder.close()
+
+
+# -- 5. only checksummed files are loaded ---------------------------------------------------------
+
+
+def test_a_codebook_removed_from_the_manifest_is_not_loaded(root, tmp_path):
+    copy = tmp_path / "catalog"
+    shutil.copytree(root, copy)
+    bundle = resolve_bundle(copy)
+    codebook = bundle / "vlad_codebook.npy"
+    np.save(codebook, np.load(codebook)[::-1])  # reversed: changes answers
+    data = json.loads((bundle / MANIFEST).read_text())
+    del data["files"]["vlad_codebook.npy"]
+    (bundle / MANIFEST).write_text(json.dumps(data))
+    publish(copy, bundle.name)  # even re-pinned by someone who can write CURRENT
+    with pytest.raises(BundleError, match="does not list: 'vlad_codebook.npy'"):
+        IdentifyCatalog.load(copy)
+
+
+def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_path):
+    copy = tmp_path / "catalog"
+    shutil.copytree(root, copy)
+    bundle = resolve_bundle(copy)
+    data = json.loads((bundle / MANIFEST).read_text())
+    data["note"] = "rewritten"
+    (bundle / MANIFEST).write_text(json.dumps(data))
+    with pytest.raises(BundleError, match="does not match the hash"):
+        IdentifyCatalog.load(copy)
+
+
+# -- 7. the promote step --------------------------------------------------------------------------
+
+
+def _publish_script():
+    path = Path(__file__).resolve().parents[2] / "deploy" / "k8s" / "base" / "reindex" / "publish.py"
+    spec = importlib.util.spec_from_file_location("reindex_publish", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_promote_refuses_a_bundle_whose_gate_is_null(tmp_path):
+    from roboeye.bundle import staged_version, write_manifest
+
+    staging = tmp_path / ".staging"
+    content = {"embedder": {}, "scorer": {}, "dimension": 4, "reference_count": 1, "gate": None}
+    with staged_version(staging, "v1") as (directory, name):
+        (directory / "index.faiss").write_bytes(b"x")
+        write_manifest(directory, name, content)
+    publish(staging, "v1")
+    with pytest.raises(SystemExit, match="has no gate"):
+        _publish_script().promote(staging, tmp_path / "catalog", keep=2)
+    assert not (tmp_path / "catalog" / POINTER).exists()
