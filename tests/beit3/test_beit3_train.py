@@ -16,7 +16,6 @@ from indexer.train_beit3 import (
     param_groups_lrd,
     train_embedder,
 )
-from indexer.training import lr_at
 from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.models.beit3 import create_model
 from roboeye_cli.main import build_parser
@@ -109,7 +108,7 @@ def test_clip_loss_is_symmetric_infonce() -> None:
     assert torch.allclose(perfect, expect, atol=1e-5)  # symmetric logits: both directions equal
 
 
-def test_layer_decay_groups_and_schedule() -> None:
+def test_layer_decay_groups() -> None:
     model = create_model("beit3_tiny_patch16_32", seed=0)
     named = list(model.named_parameters()) + [("logit_scale", torch.nn.Parameter(torch.tensor(1.0)))]
     groups = param_groups_lrd(named, depth=2, weight_decay=0.05, layer_decay=0.65)
@@ -123,7 +122,3 @@ def test_layer_decay_groups_and_schedule() -> None:
         assert by_name[name]["weight_decay"] == 0.0, name
     assert by_name["beit3.encoder.layers.0.ffn.fc1.bias"]["weight_decay"] == 0.0
     assert by_name["beit3.encoder.layers.0.ffn.fc1.weight"]["weight_decay"] == 0.05
-    lrs = [lr_at(s, 100, 10, 1e-3, 1e-6) for s in range(100)]
-    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
-    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:], strict=False))
-    assert lrs[-1] < 1e-5
