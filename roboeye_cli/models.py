@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
 from pathlib import Path
+from typing import Any, TypeVar
 
 import torch
 
@@ -11,6 +13,8 @@ from indexer import train_beit3, train_vggt
 from indexer.training import AMP_MODES
 from roboeye.models import beit3_parity, vggt_parity
 from roboeye.models.vggt.builder import build_matcher, config_for
+
+Config = TypeVar("Config")
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -48,6 +52,13 @@ def _add_parity_arguments(parser: argparse.ArgumentParser, fixture_format: str) 
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
 
 
+def _config(cls: type[Config], args: argparse.Namespace, **given: Any) -> Config:
+    """A ``cls`` dataclass from the flags named as its fields (``--batch-size`` -> ``batch_size``), then
+    ``given``; a field without a flag keeps its default."""
+    flags = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
+    return cls(**{**flags, **given})
+
+
 def _add_train_embedder_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``roboeye train embedder`` (one per TrainConfig field)."""
     d = train_beit3.TrainConfig()
@@ -77,30 +88,7 @@ def _add_train_embedder_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _train_embedder(args: argparse.Namespace) -> int:
-    cfg = train_beit3.TrainConfig(
-        data_root=args.data_root,
-        ref_view=args.ref_view,
-        max_objects=args.max_objects,
-        augment=not args.no_augment,
-        variant=args.variant,
-        checkpoint=args.checkpoint,
-        pooling=args.pooling,
-        img_size=args.img_size,
-        drop_path=args.drop_path,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        min_lr=args.min_lr,
-        warmup_epochs=args.warmup_epochs,
-        weight_decay=args.weight_decay,
-        layer_decay=args.layer_decay,
-        output_dir=args.output_dir,
-        device=args.device,
-        seed=args.seed,
-        resume=not args.no_resume,
-        save_every=args.save_every,
-        stop_after_steps=args.stop_after_steps,
-    )
+    cfg = _config(train_beit3.TrainConfig, args, augment=not args.no_augment, resume=not args.no_resume)
     result = train_beit3.train_embedder(cfg)
     print(f"done: step {result.step}, checkpoint {result.checkpoint}")
     return 0
@@ -131,14 +119,7 @@ def _train_matcher(args: argparse.Namespace) -> int:
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     model = build_matcher(config_for(args.variant, adapters=True), args.checkpoint, device=device)
     samples = train_vggt.coil100_samples(args.coil100, args.objects, args.query_poses)
-    cfg = train_vggt.TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        warmup_epochs=args.warmup_epochs,
-        amp=args.amp,
-        cache_features=args.cache_features,
-    )
+    cfg = _config(train_vggt.TrainConfig, args)
     res = train_vggt.train_matcher(
         model, samples, cfg, args.out, resume=not args.no_resume, image_size=args.image_size
     )

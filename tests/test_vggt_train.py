@@ -111,7 +111,8 @@ def test_cli_one_epoch(tiny_sd, tmp_path: Path, capsys: pytest.CaptureFixture[st
     run = ["--out", str(tmp_path / "o"), "--objects", "5", "12", "40", "77", "--query-poses", "30"]
     run += ["--epochs", "1", "--batch-size", "4"]
     assert roboeye_main(["train", "matcher", "--checkpoint", str(ckpt), *model, *run]) == 0
-    assert "epoch 0: mean loss" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "epoch 0: mean loss" in printed and "epoch 1:" not in printed  # --epochs 1 reached the config
     assert (tmp_path / "o" / "adapters.pt").is_file()
     missing = tmp_path / "nope.pt"
     out2 = str(tmp_path / "o2")
