@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 
 import pytest
+from deploy_helpers import DEPLOY
+from manifests_helpers import OVERLAYS, render
 
 HERE = Path(__file__).resolve().parent
 
@@ -21,3 +23,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if HERE in Path(str(item.fspath)).resolve().parents:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="package", params=OVERLAYS)
+def rendered(request) -> tuple[str, list[dict]]:
+    """(overlay name, its rendered documents): rendered once per overlay for all the manifest checks."""
+    return request.param, render(DEPLOY / "k8s" / "overlays" / request.param)

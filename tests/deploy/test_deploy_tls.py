@@ -15,7 +15,7 @@ import grpc
 import pytest
 from deploy_helpers import DEPLOY
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from test_deploy_manifests import _container_env, _expand, by_kind, render
+from manifests_helpers import by_kind, container_env, expand, render
 
 from indexer.csv_files import read_queries_csv
 from roboeye.v1 import roboeye_pb2 as pb
@@ -80,7 +80,7 @@ def test_manifest_mtls_serves_reranks_probes_and_refuses(coil_root, coil_protoco
     intruder = _issue(tmp_path, "intruder", ["roboeye-reindex"], ["client auth"])  # same CA, other name
 
     rr, eg = containers["roboeye-reranker"], containers["roboeye-embed-gate"]
-    rr_args = _local(_expand(rr["args"], _container_env(rr, config_maps)), secrets["roboeye-reranker"])
+    rr_args = _local(expand(rr["args"], container_env(rr, config_maps)), secrets["roboeye-reranker"])
     reranker = ServiceProcess("rerank", ["rerank", f"--bundle={coil_root}", "--host=127.0.0.1", *rr_args])
     try:
         port = int(reranker.target.rpartition(":")[2])
@@ -94,7 +94,7 @@ def test_manifest_mtls_serves_reranks_probes_and_refuses(coil_root, coil_protoco
             probe = _probe(rr[name]["exec"]["command"], secrets["roboeye-reranker"], port)
             assert probe.returncode == 0, f"{name}: {probe.stdout}{probe.stderr}"
 
-        eg_args = _expand(eg["args"], _container_env(eg, config_maps))
+        eg_args = expand(eg["args"], container_env(eg, config_maps))
         eg_args = _local(eg_args, secrets["roboeye-embed-gate"], **{"--reranker": reranker.target})
         embed_gate = ServiceProcess(
             "embed-gate", ["embed-gate", f"--bundle={coil_root}", "--host=127.0.0.1", *eg_args]
