@@ -1,1 +1,1 @@
-"""Offline jobs: build and publish index bundles, train the gate, evaluate."""
+"""Offline jobs: build and publish index bundles, train the gate and the deep models, evaluate."""

@@ -57,7 +57,7 @@ class TrainConfig:
     weight_decay: float = 0.05
     warmup_epochs: int = 3
     min_lr: float = 1e-6
-    amp: str = "bf16"  # on CUDA: "bf16", "fp16" (GradScaler) or "off"; CPU is always float32
+    amp: str = "bf16"  # on CUDA, one of training.AMP_MODES ("fp16" adds a GradScaler); CPU: float32
     seed: int = 0
     save_every: int = 0  # steps between checkpoints (0: end of every epoch only)
     cache_features: bool = False  # keep the frozen DPT feature maps per pair in memory across epochs

@@ -5,6 +5,9 @@ Long variants (10,000 fuzz requests) run with --runslow.
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import pytest
 from faults_helpers import ALWAYS
 
@@ -14,6 +17,15 @@ from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
 from services.geometric_rerank.server import RerankConfig
 from services.geometric_rerank.server import create_server as create_reranker
+
+
+@pytest.fixture(scope="module")
+def coil_root(coil_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A private copy of the session's published root: these tests publish new versions into it, which
+    the tests that read the shared root's manifest must not see."""
+    copy = tmp_path_factory.mktemp("faults") / "catalog"
+    shutil.copytree(coil_root, copy)
+    return copy
 
 
 @pytest.fixture(scope="module")
