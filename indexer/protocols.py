@@ -17,6 +17,13 @@ production's, so never the embedder's own capture session) and ``val`` (reported
 - coil100_mv: the coil100 catalog; each query is three views 30 degrees apart
   (p, p+30, p+60), none of them a catalog pose: val starts at 15 and 45 (+ multiples
   of 90), train starts at 5 + multiples of 45, calib at 10 + multiples of 45.
+
+Open set (``unknown_share`` > 0): a seeded share of the items is left out of the
+catalog, as new SKUs not yet indexed. Their references and training photos are
+dropped (the embedder must not learn them); half of them keep their calib queries,
+the other half their val queries, so the items the report calls unknown are ones
+calibration never saw (with a single unknown item, it is in both). Those queries
+must come back NOT_IN_CATALOG. ``unknown_items.csv`` lists them (item_id,split).
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from indexer.csv_files import write_csv
 ETH80_CATALOG_VIEWS = {"000-000", "090-000", "090-090", "090-180", "090-270"}
 QUERY_SPLITS = ("train", "calib", "val")
 CALIBRATION_SEED = 0
+UNKNOWN_SEED = 0
 Split = Callable[[dict[str, str], int], str | None]  # (manifest row, index among the object's rows) -> split
 
 
@@ -79,7 +87,64 @@ def split_per_item(rows: list[list[str]], seed: int) -> tuple[list[list[str]], l
     return [r for r in rows if r[0] in calib_ids], [r for r in rows if r[0] not in calib_ids]
 
 
-def _coil_multiview(folder: Path, out: Path) -> dict[str, int]:
+def unknown_items(
+    items: list[str], queried: dict[str, set[str]], share: float, seed: int = UNKNOWN_SEED
+) -> dict[str, set[str]]:
+    """Split ("calib", "val") -> the items left out of the catalog whose queries that split keeps.
+
+    ``round(share * items)`` items, seeded; half go to calib, the rest to val, each drawn first
+    from the items that have queries in that split (``queried``: split -> item ids).
+    """
+    catalog = sorted(set(items))
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"the unknown share must be in [0, 1), got {share}")
+    count = round(share * len(catalog))
+    if share > 0 and count == 0:
+        raise ValueError(f"an unknown share of {share} leaves none of the {len(catalog)} items out")
+    order = random.Random(f"{seed}:unknown").sample(catalog, len(catalog))
+    chosen: dict[str, set[str]] = {}
+    for part, wanted in (("calib", count // 2), ("val", count - count // 2)):
+        free = [i for i in order if not any(i in c for c in chosen.values())]
+        ranked = [i for i in free if i in queried.get(part, ())] + [
+            i for i in free if i not in queried.get(part, ())
+        ]
+        chosen[part] = set(ranked[:wanted])
+    if not chosen["calib"]:  # a single unknown item: calibration and the report both see it
+        chosen["calib"] = set(chosen["val"])
+    return chosen
+
+
+def _leave_out(
+    catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float
+) -> dict[str, set[str]]:
+    """Drop the unknown items' references and the query rows of theirs each split does not keep."""
+    queried = {part: {row[1] for row in rows} for part, rows in queries.items()}
+    unknown = unknown_items([row[0] for row in catalog], queried, share)
+    left_out = unknown["calib"] | unknown["val"]
+    catalog[:] = [row for row in catalog if row[0] not in left_out]
+    for part, rows in queries.items():
+        kept = unknown.get(part, set())
+        rows[:] = [row for row in rows if row[1] not in left_out or row[1] in kept]
+    return unknown
+
+
+def _write(out: Path, catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float
+           ) -> dict[str, int]:  # fmt: skip
+    unknown = _leave_out(catalog, queries, share) if share > 0 else {}
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
+    for part, part_rows in queries.items():
+        write_csv(out / f"queries_{part}.csv", ["query_id", "item_id", "image"], part_rows)
+    counts = {"catalog": len(catalog), **{part: len({r[0] for r in rows}) for part, rows in queries.items()}}
+    if unknown:
+        rows = [[item, part] for part, items in unknown.items() for item in sorted(items)]
+        write_csv(out / "unknown_items.csv", ["item_id", "split"], rows)
+        for part, items in unknown.items():
+            counts[f"{part}_unknown_queries"] = len({r[0] for r in queries[part] if r[1] in items})
+    return counts
+
+
+def _coil_multiview(folder: Path, out: Path, share: float) -> dict[str, int]:
     """coil100 with 3-view queries (p, p+30, p+60 degrees); rows of a query share its query_id."""
     poses: dict[str, dict[int, str]] = {}
     for row in _manifest(folder):
@@ -104,17 +169,14 @@ def _coil_multiview(folder: Path, out: Path) -> dict[str, int]:
                 qid = f"{part}-mv-{counts[part]:05d}"
                 counts[part] += 1
                 queries[part] += [[qid, obj, by_pose[v]] for v in views]
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
-    for part, part_rows in queries.items():
-        write_csv(out / f"queries_{part}.csv", ["query_id", "item_id", "image"], part_rows)
-    return {"catalog": len(catalog), **counts}
+    return _write(out, catalog, queries, share)
 
 
-def write_protocol(name: str, datasets: Path, out: Path) -> dict[str, int]:
-    """Write ``catalog.csv`` and ``queries_{train,calib,val}.csv``; returns the row counts."""
+def write_protocol(name: str, datasets: Path, out: Path, unknown_share: float = 0.0) -> dict[str, int]:
+    """Write ``catalog.csv`` and ``queries_{train,calib,val}.csv`` (and ``unknown_items.csv`` with an
+    ``unknown_share``); returns the catalog's row count and each split's query count."""
     if name == "coil100_mv":
-        return _coil_multiview((datasets / "coil100").resolve(), out)
+        return _coil_multiview((datasets / "coil100").resolve(), out, unknown_share)
     folders = {
         "grocery": "grocery_store",
         "grocery_packages": "grocery_store",
@@ -149,8 +211,4 @@ def write_protocol(name: str, datasets: Path, out: Path) -> dict[str, int]:
             queries[part].append([f"{part}-{len(queries[part]):05d}", obj, image])
     if folders[name] == "grocery_store":
         queries["calib"], queries["val"] = split_per_item(queries["val"], CALIBRATION_SEED)
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
-    for part, part_rows in queries.items():
-        write_csv(out / f"queries_{part}.csv", ["query_id", "item_id", "image"], part_rows)
-    return {"catalog": len(catalog), **{part: len(rows) for part, rows in queries.items()}}
+    return _write(out, catalog, queries, unknown_share)

@@ -18,7 +18,7 @@ def _cmd_demo_generate(args: argparse.Namespace) -> int:
 def _cmd_protocol(args: argparse.Namespace) -> int:
     from indexer.protocols import write_protocol
 
-    print(json.dumps(write_protocol(args.name, args.datasets, args.out)))
+    print(json.dumps(write_protocol(args.name, args.datasets, args.out, args.unknown_share)))
     return 0
 
 
@@ -38,4 +38,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     protocol.add_argument("--datasets", type=Path, default=Path("../shared/datasets"), help="datasets folder")
     protocol.add_argument("--out", type=Path, required=True, help="output folder for the CSVs")
+    protocol.add_argument(
+        "--unknown-share",
+        type=float,
+        default=0.0,
+        help="leave this seeded share of the items out of the catalog; their calib and val queries "
+        "(half the items each) must come back NOT_IN_CATALOG",
+    )
     protocol.set_defaults(func=_cmd_protocol)
