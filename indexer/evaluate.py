@@ -1,9 +1,12 @@
-"""``roboeye eval``: Recall@k, MRR, stage-one ceiling, gate fire rate and latency of a policy.
+"""``roboeye eval``: Recall@k, MRR, stage-one ceiling, gate fire rate and latency of a policy, and the
+open-set figures of the answers' confidence and verdict.
 
 The same loop runs in process (``IdentifyEngine.identify``) or through a live
 Identifier service: only the ``identify`` callable differs. Galleries are
 global, or per-query containers (a CSV of ``container_id,item_id`` rows, or
-random containers of N items that always hold the true item).
+random containers of N items that always hold the true item). Queries of items the
+catalog does not hold (``roboeye protocol --unknown-share``) count only in the
+open-set figures, where they must come back NOT_IN_CATALOG.
 """
 
 from __future__ import annotations
@@ -11,20 +14,23 @@ from __future__ import annotations
 import csv
 import random
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from roboeye.gate import reciprocal_rank
-from roboeye.identification import Identification, IdentifyRequest, RerankPolicy
+from roboeye.identification import Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
 
 IdentifyFn = Callable[[IdentifyRequest], Identification]
 EVAL_TOP_K = 100  # MRR is computed over this many ranked items
+CALIBRATION_BINS = 10  # equal-width confidence bins of the expected calibration error
+CURVE_POINTS = 50  # at most this many points of the risk-coverage curve
 Galleries = Mapping[str, list[str]]  # query_id -> candidate item ids (absent = global gallery)
 
 
@@ -53,6 +59,94 @@ def precision_recall(predicted: Sequence[bool], actual: Sequence[bool]) -> tuple
     p, a = np.asarray(predicted, bool), np.asarray(actual, bool)
     hits = float((p & a).sum())
     return hits / max(float(p.sum()), 1.0), hits / max(float(a.sum()), 1.0)
+
+
+# ---------------------------------------------------------------- confidence and open-set figures
+
+
+def expected_calibration_error(confidence: Sequence[float], correct: Sequence[bool]) -> float:
+    """Mean |confidence - accuracy| over CALIBRATION_BINS equal-width bins, weighted by their answers."""
+    p, y = np.asarray(confidence, np.float64), np.asarray(correct, np.float64)
+    if len(p) != len(y) or not len(p):
+        raise ValueError(f"need matching non-empty confidences and outcomes, got {len(p)} and {len(y)}")
+    bins = np.minimum((p * CALIBRATION_BINS).astype(int), CALIBRATION_BINS - 1)
+    error = 0.0
+    for b in np.unique(bins):
+        inside = bins == b
+        error += inside.sum() * abs(p[inside].mean() - y[inside].mean())
+    return float(error / len(p))
+
+
+def auroc(scores: Sequence[float], positive: Sequence[bool]) -> float:
+    """Area under the ROC curve of ``scores`` separating positives from negatives (ties count half)."""
+    s, pos = np.asarray(scores, np.float64), np.asarray(positive, bool)
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if len(s) != len(pos) or not n_pos or not n_neg:
+        raise ValueError(f"need both classes, got {n_pos} positives and {n_neg} negatives")
+    values, inverse, counts = np.unique(s, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    ranks = ((ends - counts + 1 + ends) / 2)[inverse]  # 1-based ranks, ties averaged
+    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def risk_coverage(confidence: Sequence[float], correct: Sequence[bool]) -> list[tuple[float, float]]:
+    """(coverage, risk) when only the answers at or above each confidence are kept, most confident
+    first: risk = their share of wrong top items. At most CURVE_POINTS points, the last at coverage 1."""
+    p, y = np.asarray(confidence, np.float64), np.asarray(correct, bool)
+    order = np.argsort(-p, kind="stable")
+    wrong = np.cumsum(~y[order])
+    last = np.r_[np.nonzero(np.diff(p[order]))[0], len(p) - 1]  # the last answer of each distinct p
+    keep = last[np.unique(np.linspace(0, len(last) - 1, min(CURVE_POINTS, len(last))).round().astype(int))]
+    return [(float((k + 1) / len(p)), float(wrong[k] / (k + 1))) for k in keep]
+
+
+def open_set_figures(
+    verdicts: Sequence[Verdict],
+    confidence: Sequence[float],
+    in_catalog: Sequence[float],
+    correct: Sequence[bool],
+    known: Sequence[bool],
+) -> dict[str, Any]:
+    """The figures of calibrated answers: ECE of ``confidence`` (P(top item right)) against ``correct``;
+    AUROC of ``in_catalog`` separating ``known`` queries from those of items the catalog lacks;
+    precision and coverage of IDENTIFIED (coverage: share of all queries); how often unknown items
+    come back NOT_IN_CATALOG; the risk-coverage curve."""
+    verdict = np.array([v.value for v in verdicts])
+    y, is_known = np.asarray(correct, bool), np.asarray(known, bool)
+    identified = verdict == Verdict.IDENTIFIED.value
+    both = is_known.any() and (~is_known).any()
+    return {
+        "queries": len(verdict),
+        "unknown_queries": int((~is_known).sum()),
+        "ece": expected_calibration_error(confidence, y),
+        "auroc_known_vs_unknown": auroc(in_catalog, is_known) if both else None,
+        "identified_precision": float(y[identified].mean()) if identified.any() else None,
+        "identified_coverage": float(identified.mean()),
+        "identified_coverage_of_known": float(identified[is_known].mean()) if is_known.any() else None,
+        "unknown_not_in_catalog_rate": (
+            float((verdict[~is_known] == Verdict.NOT_IN_CATALOG.value).mean()) if (~is_known).any() else None
+        ),
+        "verdicts": {v.value: int((verdict == v.value).sum()) for v in Verdict},
+        "risk_coverage": risk_coverage(confidence, y),
+    }
+
+
+def open_set_markdown(figures: dict[str, Any]) -> str:
+    """``open_set_figures`` as the Markdown lines ``roboeye eval`` prints."""
+
+    def fmt(value: object) -> str:
+        return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+
+    keys = [
+        "queries", "unknown_queries", "ece", "auroc_known_vs_unknown", "identified_precision",
+        "identified_coverage", "identified_coverage_of_known", "unknown_not_in_catalog_rate",
+    ]  # fmt: skip
+    verdicts = ", ".join(f"{name} {count}" for name, count in figures["verdicts"].items())
+    return "\n".join(
+        ["| open set | |", "| --- | ---: |"]
+        + [f"| {key} | {fmt(figures[key])} |" for key in keys]
+        + [f"| verdicts | {verdicts} |", ""]
+    )
 
 
 # ---------------------------------------------------------------- container galleries
@@ -127,13 +221,18 @@ class QueryOutcome:
 
 
 def request_for(
-    query: LabelledQuery, policy: RerankPolicy, top_k: int = EVAL_TOP_K, candidates: Sequence[str] = ()
+    query: LabelledQuery,
+    policy: RerankPolicy,
+    top_k: int = EVAL_TOP_K,
+    candidates: Sequence[str] = (),
+    min_confidence: float | None = None,
 ) -> IdentifyRequest:
     return IdentifyRequest(
         views=[p.read_bytes() for p in query.images],
         candidate_item_ids=list(candidates),
         top_k=top_k,
         policy=policy,
+        min_confidence=min_confidence,
     )
 
 
@@ -143,10 +242,12 @@ def run_queries(
     policy: RerankPolicy,
     top_k: int = EVAL_TOP_K,
     galleries: Galleries | None = None,
+    min_confidence: float | None = None,
 ) -> list[QueryOutcome]:
     outcomes = []
     for query in queries:
-        request = request_for(query, policy, top_k, (galleries or {}).get(query.query_id, ()))
+        candidates = (galleries or {}).get(query.query_id, ())
+        request = request_for(query, policy, top_k, candidates, min_confidence)
         start = time.perf_counter()
         answer = identify(request)
         outcomes.append(QueryOutcome(query, answer, time.perf_counter() - start))
@@ -157,14 +258,22 @@ def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:
     return recall_at_k([o.ranked_items for o in outcomes], [o.query.item_id for o in outcomes], k)
 
 
-def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, float | int]:
+def summarise(
+    all_outcomes: Sequence[QueryOutcome], catalog_items: Collection[str] | None = None
+) -> dict[str, Any]:
     """The figures ``roboeye eval --json`` prints.
 
-    The stage-one ceiling (the true item among the items of the K references re-ranking
-    sees) needs the full 2D ranking, so it is there only for in-process runs.
+    Ranking figures are over the queries whose item is in ``catalog_items`` (None: all); the
+    ``open_set`` figures, when the answers carry a confidence, are over all queries. The stage-one
+    ceiling (the true item among the items of the K references re-ranking sees) needs the full 2D
+    ranking, so it is there only for in-process runs.
     """
-    if not outcomes:
+    if not all_outcomes:
         raise ValueError("no queries were evaluated")
+    known = [catalog_items is None or o.query.item_id in catalog_items for o in all_outcomes]
+    outcomes = [o for o, k in zip(all_outcomes, known, strict=True) if k]
+    if not outcomes:
+        raise ValueError("none of the queries' items is in the catalog")
     truths = [o.query.item_id for o in outcomes]
     seconds = np.array([o.seconds for o in outcomes])
     stage = {
@@ -172,7 +281,7 @@ def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, float | int]:
         for name in ("decode_seconds", "embed_seconds", "search_seconds", "gate_seconds", "rerank_seconds")
     }
     fired = [o.answer.reranked or o.answer.degraded for o in outcomes]
-    summary: dict[str, float | int] = {
+    summary: dict[str, Any] = {
         "queries": len(outcomes),
         "recall@1": recall_at(outcomes, 1),
         "recall@2": recall_at(outcomes, 2),
@@ -192,6 +301,15 @@ def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, float | int]:
             **{"mean_" + name: value for name, value in stage.items()},
         }
     )
+    if all(o.answer.confidence is not None for o in all_outcomes):
+        answers = [o.answer for o in all_outcomes]
+        summary["open_set"] = open_set_figures(
+            [a.verdict for a in answers],
+            [a.confidence for a in answers],
+            [a.confidence if a.in_catalog_confidence is None else a.in_catalog_confidence for a in answers],
+            [o.ranked_items[:1] == [o.query.item_id] for o in all_outcomes],
+            known,
+        )
     return summary
 
 

@@ -12,6 +12,9 @@ geometric score of the 2D top max(K) references, as the ablation collects it):
 When the evidence cannot teach a gate (2D already near perfect, or too few queries
 whose answer re-ranking changes), the stated fallback is published instead: the
 label-free margin rule, firing on the ``fallback_fire_rate`` least certain queries.
+4. the answer's calibrator (``indexer/confidence_training.py``) is fitted on all the
+   queries, those of items left out of the catalog included (steps 1-3 see only the
+   others), and its operating point chosen for a target precision of IDENTIFIED answers.
 The new version's manifest carries every choice and the figures it was made by.
 """
 
@@ -32,10 +35,12 @@ from indexer.calibration import (
     choose_rerank_settings,
     fit_learned_fusion,
 )
+from indexer.confidence_training import fit_calibrator
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
 from roboeye.bundle import Manifest, publish, publish_root_of, share_file, staged_version, write_manifest
 from roboeye.catalog import INDEX_FILE
+from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
     GATE_FILE,
     LABEL_RULES,
@@ -46,7 +51,8 @@ from roboeye.gate import (
     margin_2d,
     train_gate,
 )
-from roboeye.identify import IdentifyCatalog
+from roboeye.identification import RerankPolicy
+from roboeye.identify import IdentifyCatalog, gate_decision
 from roboeye.ranking import Fusion
 from roboeye.rerank import RerankCatalog
 
@@ -105,9 +111,11 @@ def publish_with_gate(
     training: dict,
     rerank: RerankChoice | None = None,
     catalog: IdentifyCatalog | None = None,
+    calibrator: Calibrator | None = None,
 ) -> Manifest:
     """A new version = the old bundle's files plus the gate (and the chosen K and fusion, and, given
-    ``catalog``, its embedder settings and index); the old version stays as it was."""
+    ``catalog``, its embedder settings and index, and the answer's ``calibrator``: without one, the
+    new version has none); the old version stays as it was."""
     root = publish_root_of(bundle.directory)
     content = {
         k: v for k, v in bundle.data.items() if k not in ("format_version", "version", "created_at", "files")
@@ -115,6 +123,9 @@ def publish_with_gate(
     if rerank is not None:
         content["rerank"] = {"pool_size": rerank.pool_size, "fusion": rerank.fusion.as_dict()}
     content["gate"] = {"stats": gate.stats, "training": training, "parent": bundle.version}
+    content.pop("confidence", None)  # the parent's was fitted on other settings
+    if calibrator is not None:
+        content["confidence"] = calibrator.as_dict()
     if isinstance(gate, TrainedGate):
         content["gate"]["threshold"] = gate.threshold
     else:
@@ -150,9 +161,10 @@ def train_and_publish(
     progress: Callable[[str], None] = print,
     galleries: Galleries | None = None,
     max_queries: int | None = None,
+    confidence: ConfidenceConfig | None = None,
 ) -> Manifest:
     """Calibrate on the queries the embedder was not fitted on (a ``config.seed`` sample of
-    ``max_queries``), train the gate, publish."""
+    ``max_queries``), train the gate, fit the answer's calibrator, publish."""
     catalog = IdentifyCatalog.load(bundle_path)
     bundle = catalog.manifest
     rerank = RerankCatalog.load(bundle.directory)
@@ -166,10 +178,16 @@ def train_and_publish(
     if parts is not None:
         table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in part_grid)
         progress(f"stage one: {parts.weights} (2D Recall@1 per candidate: {table})")
-    evidence = collect_evidence(
+    all_evidence = collect_evidence(
         catalog, rerank, embedded, max(config.pool_sizes), galleries, geo_all_max=0, progress=progress
     )
     item_of_reference = catalog.index.item_of_reference
+    catalog_items = set(item_of_reference.tolist())
+    evidence = [e for e in all_evidence if e.truth in catalog_items]  # unknown items teach only step 4
+    if not evidence:
+        raise ValueError("none of the calibration queries' items is in the catalog")
+    if len(evidence) < len(all_evidence):
+        progress(f"{len(all_evidence) - len(evidence)} queries of items not in the catalog: calibrator only")
     choice, grid = choose_rerank_settings(
         evidence, item_of_reference, config.pool_sizes, config.fusion_weights, seed=config.seed
     )
@@ -236,7 +254,21 @@ def train_and_publish(
         "learned_fusion": learned.as_dict() if learned else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }
+    fired = [gate_decision(gate, e.stage, RerankPolicy.AUTO)[0] for e in all_evidence]
+    calibrator, why = fit_calibrator(
+        all_evidence, item_of_reference, choice.pool_size, choice.fusion, fired, confidence
+    )
+    if calibrator is None:
+        progress(f"no calibrator: {why}; answers will have no confidence (verdict UNSPECIFIED)")
+    else:
+        point = calibrator.stats["operating_point"]
+        progress(
+            f"calibrator: {', '.join(h['method'] for h in calibrator.stats['heads'])} heads; threshold "
+            f"{calibrator.threshold:.4f} for precision {calibrator.stats['target_precision']} "
+            f"(out of fold: precision {point['precision']}, coverage {point['coverage']:.3f}), "
+            f"AUROC known vs unknown {calibrator.stats['auroc_known_vs_unknown']}"
+        )
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
-    manifest = publish_with_gate(bundle, gate, training, choice, reweighted)
+    manifest = publish_with_gate(bundle, gate, training, choice, reweighted, calibrator)
     progress(f"published {manifest.directory}")
     return manifest

@@ -1,4 +1,5 @@
-"""``roboeye eval --report DIR``: an HTML page with the ablation table, a Recall@k plot and sample queries.
+"""``roboeye eval --report DIR``: an HTML page with the ablation table, a Recall@k plot, the open-set
+figures with a risk-coverage plot (when the bundle has a calibrator) and sample queries.
 
 Everything is drawn with OpenCV into PNGs beside ``index.html`` (no plotting
 library needed). Sample queries are drawn with a fixed seed, failures of the
@@ -13,6 +14,7 @@ import html
 import random
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -90,6 +92,64 @@ def recall_plot(ablation: Ablation, truths: Sequence[str], names: Sequence[str],
     _save(path, canvas)
 
 
+def risk_coverage_plot(open_set: dict[str, Any], path: Path) -> None:
+    """Risk (share of wrong top items) against coverage (share of answers kept, most confident first),
+    with the operating point's IDENTIFIED answers as a dot."""
+    width, height, left, top, bottom = 560, 380, 60, 20, 50
+    plot_w, plot_h = width - left - 20, height - top - bottom
+    canvas = np.full((height, width, 3), 255, np.uint8)
+    cv2.rectangle(canvas, (left, top), (left + plot_w, top + plot_h), GREY, 1)
+    curve = open_set["risk_coverage"]
+    max_risk = max(0.05, max(r for _, r in curve))  # the y axis reaches the curve's worst risk
+
+    def point(coverage: float, risk: float) -> tuple[int, int]:
+        return left + round(plot_w * coverage), top + plot_h - round(plot_h * risk / max_risk)
+
+    for i in range(6):
+        x, y = point(i / 5, 0)[0], point(0, max_risk * i / 5)[1]
+        cv2.line(canvas, (left, y), (left + plot_w, y), (225, 225, 225), 1)
+        cv2.putText(
+            canvas, f"{max_risk * i / 5:.2f}", (left - 44, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, GREY, 1
+        )
+        cv2.putText(
+            canvas, f"{i / 5:.1f}", (x - 10, top + plot_h + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, GREY, 1
+        )
+    cv2.putText(
+        canvas, "coverage", (left + plot_w // 2 - 30, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, GREY, 1
+    )
+    cv2.putText(canvas, "risk (wrong top item)", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, GREY, 1)
+    points = np.array([point(c, r) for c, r in curve], np.int32)
+    cv2.polylines(canvas, [points], False, PALETTE[0], 2, cv2.LINE_AA)
+    if open_set["identified_precision"] is not None:
+        operating = point(open_set["identified_coverage"], 1 - open_set["identified_precision"])
+        cv2.circle(canvas, operating, 6, PALETTE[3], -1)
+        cv2.putText(
+            canvas,
+            "IDENTIFIED",
+            (operating[0] + 8, operating[1] - 8),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            PALETTE[3],
+            1,
+        )
+    _save(path, canvas)
+
+
+def _open_set_html(open_set: dict[str, Any] | None, out: Path) -> str:
+    if open_set is None:
+        return "<h2>Open set</h2><p>The bundle has no calibrator: answers carry no confidence or verdict.</p>"
+    risk_coverage_plot(open_set, out / "risk_coverage.png")
+    rows = "".join(
+        f"<tr><td>{html.escape(k)}</td><td>{_cell(v)}</td></tr>"
+        for k, v in open_set.items()
+        if k != "risk_coverage"
+    )
+    return (
+        f"<h2>Open set (AUTO answers, the bundle's operating point)</h2><table>{rows}</table>"
+        '<img src="risk_coverage.png" alt="risk against coverage">'
+    )
+
+
 def _matches_image(query: np.ndarray, reference: np.ndarray, pairs: np.ndarray, long_side: int) -> np.ndarray:
     """Query | reference side by side, in the scorer's resized frame, with an inlier line per pair."""
     a, b = resize_long_side(query, long_side), resize_long_side(reference, long_side)
@@ -127,8 +187,10 @@ def write_report(
     title: str,
     samples: int = 12,
     seed: int = 0,
+    open_set: dict[str, Any] | None = None,
 ) -> Path:
-    """Write ``out/index.html`` and its PNGs; returns the page's path."""
+    """Write ``out/index.html`` and its PNGs; returns the page's path. ``open_set``: the figures of
+    ``open_set_figures`` for these queries (None: the bundle has no calibrator)."""
     out.mkdir(parents=True, exist_ok=True)
     items = catalog.index.item_of_reference
     truths = [e.truth for e in evidence]
@@ -219,6 +281,7 @@ def write_report(
         f"gate labels {ablation.label_rule}.</p>"
         f"<h2>Summary</h2><table><tr>{header}</tr>{body}</table>"
         '<h2>Recall@k</h2><img src="recall_at_k.png" alt="Recall at k per configuration">'
+        f"{_open_set_html(open_set, out)}"
         f"<h2>Sample queries (seed {seed}, failures first)</h2>{''.join(sections)}</body></html>"
     )
     return page

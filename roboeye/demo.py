@@ -5,7 +5,10 @@ pattern, barcode). Items come in look-alike families of two that share colours
 and pattern but differ in text and logo, so a global descriptor confuses them
 and keypoint verification tells them apart. Queries add what a robot cell
 sees: perspective change, rotation, scale, cluttered tote, partial occlusion,
-lighting change, blur and JPEG artefacts.
+lighting change, blur and JPEG artefacts. ``unknown_items`` more items are drawn
+the same way but left out of the catalog (new SKUs not yet indexed): the first
+half of them get training queries only, the rest test queries only, so the
+calibrator learns from some and the test sees others it never saw.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ class DemoConfig:
     test_queries_per_item: int = 2
     size: int = 320  # square output images
     seed: int = 0
+    unknown_items: int = 0  # items with queries but no catalog references
 
 
 def _colour(rng: np.random.Generator) -> tuple[int, int, int]:
@@ -85,7 +89,7 @@ class DemoItem:
 def make_items(config: DemoConfig) -> list[DemoItem]:
     rng = np.random.default_rng(config.seed)
     items = []
-    for index in range(config.items):
+    for index in range(config.items + config.unknown_items):
         family_seed = config.seed * 100_003 + index // 2  # look-alike pairs
         front = _face(rng, np.random.default_rng(family_seed), 240, 300)
         side = _face(rng, np.random.default_rng(family_seed + 50_000), 120, 300)
@@ -167,28 +171,40 @@ def render_view(
 
 
 def generate_demo(out: Path, config: DemoConfig | None = None) -> dict[str, int]:
-    """Write ``catalog.csv``, ``queries_train.csv``, ``queries_test.csv`` and their images under ``out``."""
+    """Write ``catalog.csv``, ``queries_train.csv``, ``queries_test.csv`` and their images under ``out``
+    (and ``unknown_items.csv``, item_id,split, with ``unknown_items``)."""
     config = config or DemoConfig()
     rng = np.random.default_rng(config.seed + 1)
-    items = make_items(config)
+    every = make_items(config)
+    items = every[: config.items]  # what the catalog holds, and the clutter in the totes
     (out / "catalog").mkdir(parents=True, exist_ok=True)
     (out / "queries").mkdir(parents=True, exist_ok=True)
     catalog_rows, query_rows = [], {"train": [], "test": []}
+    counts = {"train": config.train_queries_per_item, "test": config.test_queries_per_item}
+
+    def add_queries(item: DemoItem, split: str) -> None:
+        for q in range(counts[split]):
+            query_id = f"{split}-{item.item_id}-{q}"
+            name = f"queries/{query_id}.jpg"
+            image = render_view(item, rng, config.size, True, items)
+            (out / name).write_bytes(encode_image(image, "JPEG", quality=int(rng.integers(35, 85))))
+            query_rows[split].append([query_id, item.item_id, name])
+
     for item in items:
         for view in range(config.reference_views):
             name = f"catalog/{item.item_id}_{view}.png"
             (out / name).write_bytes(encode_image(render_view(item, rng, config.size, False, items), "PNG"))
             catalog_rows.append([item.item_id, name])
-        for split, count in (
-            ("train", config.train_queries_per_item),
-            ("test", config.test_queries_per_item),
-        ):
-            for q in range(count):
-                query_id = f"{split}-{item.item_id}-{q}"
-                name = f"queries/{query_id}.jpg"
-                image = render_view(item, rng, config.size, True, items)
-                (out / name).write_bytes(encode_image(image, "JPEG", quality=int(rng.integers(35, 85))))
-                query_rows[split].append([query_id, item.item_id, name])
+        add_queries(item, "train")
+        add_queries(item, "test")
+    unknown = every[config.items :]
+    unknown_rows = [
+        [item.item_id, "train" if n < len(unknown) // 2 else "test"] for n, item in enumerate(unknown)
+    ]
+    for item, (_, split) in zip(unknown, unknown_rows, strict=True):
+        add_queries(item, split)
+    if unknown:
+        write_csv(out / "unknown_items.csv", ["item_id", "split"], unknown_rows)
     write_csv(out / "catalog.csv", ["item_id", "image"], catalog_rows)
     for split, rows in query_rows.items():
         write_csv(out / f"queries_{split}.csv", ["query_id", "item_id", "image"], rows)
@@ -196,4 +212,5 @@ def generate_demo(out: Path, config: DemoConfig | None = None) -> dict[str, int]
         "items": len(items),
         "references": len(catalog_rows),
         **{k: len(v) for k, v in query_rows.items()},
+        **({"unknown_items": len(unknown)} if unknown else {}),
     }

@@ -14,6 +14,15 @@ class RerankPolicy(enum.Enum):
     NEVER = "never"
 
 
+class Verdict(enum.Enum):
+    """What a robot may do with the answer (``roboeye.confidence`` gives it)."""
+
+    UNSPECIFIED = "unspecified"  # the bundle has no calibrator: only the ranking
+    IDENTIFIED = "identified"  # the top item, with at least the minimum confidence
+    AMBIGUOUS = "ambiguous"  # one of the listed items (2 or more), too close to call
+    NOT_IN_CATALOG = "not_in_catalog"  # no item nor small set of items reaches the minimum confidence
+
+
 @dataclass
 class IdentifyRequest:
     views: list[bytes]
@@ -21,6 +30,7 @@ class IdentifyRequest:
     top_k: int = 0
     policy: RerankPolicy = RerankPolicy.AUTO
     deadline: float | None = None  # time.monotonic() value by which the answer is due
+    min_confidence: float | None = None  # the verdict's operating point; None = the bundle's
 
 
 @dataclass
@@ -56,3 +66,8 @@ class Identification:
     ranking_2d: list[str]  # every searched item in stage-one order
     scores_2d: list[float]  # their stage-one scores
     pool_items: int = 0  # how many of ranking_2d the K re-ranked references cover (0 = unknown)
+    verdict: Verdict = Verdict.UNSPECIFIED
+    confidence: float | None = None  # calibrated P(the top item is the true one); None without a calibrator
+    confidence_threshold: float | None = None  # the minimum confidence the verdict was given at
+    ambiguous_item_ids: list[str] = field(default_factory=list)  # AMBIGUOUS: the items too close to call
+    in_catalog_confidence: float | None = None  # P(the true item is among the first few); not sent

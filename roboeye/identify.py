@@ -20,6 +20,7 @@ import numpy as np
 from roboeye.backends import GlobalEmbedder
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
+from roboeye.confidence import MAX_LISTED, Assessment, Calibrator
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
 from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
@@ -91,6 +92,7 @@ class IdentifyCatalog:
     store: ReferenceStore
     gate: Gate | None
     fusion: Fusion
+    calibrator: Calibrator | None = None  # the answer's confidence and verdict; None: UNSPECIFIED
 
     @property
     def version(self) -> str:
@@ -107,7 +109,9 @@ class IdentifyCatalog:
         embedder = load_embedder(manifest)
         gate = load_gate(manifest, embedder.dim)
         fusion = Fusion.from_manifest(manifest.data["rerank"])
-        return cls(manifest, embedder, load_index(manifest, store.item_ids), store, gate, fusion)
+        calibrator = Calibrator.from_manifest(manifest.data.get("confidence"))
+        index = load_index(manifest, store.item_ids)
+        return cls(manifest, embedder, index, store, gate, fusion, calibrator)
 
     def stage_one(self, embedding: np.ndarray, depth: int, candidate_items: Sequence[str] = ()) -> StageOne:
         """Search the ``depth`` nearest references (of the candidate items only, if any)."""
@@ -120,6 +124,14 @@ class IdentifyCatalog:
         (G,) scores of its first G references (empty: the 2D order)."""
         item_of_reference = self.index.item_of_reference
         return rank_items(stage.ref_scores, stage.ref_ids, item_of_reference, geometric, self.fusion)
+
+    def assess(
+        self, items: Sequence[RankedItem], reranked: bool, min_confidence: float | None = None
+    ) -> Assessment:
+        """The verdict on ``finish``'s answer (UNSPECIFIED, no confidence, without a calibrator)."""
+        if self.calibrator is None:
+            return Assessment()
+        return self.calibrator.assess(items, reranked, min_confidence)
 
 
 class IdentifyEngine:
@@ -144,6 +156,10 @@ class IdentifyEngine:
         if request.top_k < 0 or request.top_k > s.max_top_k:
             raise InvalidInputError(
                 f"top_k is {request.top_k}, it must be in [1, {s.max_top_k}] (0 = default)"
+            )
+        if request.min_confidence is not None and not 0.0 <= request.min_confidence <= 1.0:
+            raise InvalidInputError(
+                f"min_confidence is {request.min_confidence}, it must be in [0, 1] (unset = the bundle's)"
             )
         self.catalog.index.check_candidates(request.candidate_item_ids)  # before any decode or embed
         return request.top_k or s.default_top_k
@@ -178,7 +194,8 @@ class IdentifyEngine:
         t = time.perf_counter()
 
         pool = self.pool_size
-        depth = max(pool, top_k * catalog.index.max_references_per_item)
+        # enough references for the answer's top_k items and for the calibrator's leads over the others
+        depth = max(pool, max(top_k, MAX_LISTED + 1) * catalog.index.max_references_per_item)
         stage = catalog.stage_one(embedding, depth, request.candidate_item_ids)
         timings.search_seconds = time.perf_counter() - t
         t = time.perf_counter()
@@ -196,9 +213,11 @@ class IdentifyEngine:
         timings.rerank_seconds = time.perf_counter() - t
 
         names = catalog.store.names
+        answer = catalog.finish(stage, geometric)
+        assessment = catalog.assess(answer, bool(len(geometric)), request.min_confidence)
         matches = [
             Match(i.item_id, i.score, i.score_2d, i.geometric_score, i.rank_2d, names[i.reference])
-            for i in catalog.finish(stage, geometric)[:top_k]
+            for i in answer[:top_k]
         ]
         timings.total_seconds = time.perf_counter() - start
         return Identification(
@@ -213,6 +232,11 @@ class IdentifyEngine:
             ranking_2d=[item.item_id for item in stage.items],
             scores_2d=stage.scores_2d,
             pool_items=len({catalog.index.item_of_reference[r] for r in stage.ref_ids[:pool].tolist()}),
+            verdict=assessment.verdict,
+            confidence=assessment.confidence,
+            confidence_threshold=assessment.threshold,
+            ambiguous_item_ids=assessment.ambiguous_item_ids,
+            in_catalog_confidence=assessment.in_catalog,
         )
 
     def _rerank(

@@ -10,7 +10,8 @@ from pathlib import Path
 def _cmd_demo_generate(args: argparse.Namespace) -> int:
     from roboeye.demo import DemoConfig, generate_demo
 
-    counts = generate_demo(args.out, DemoConfig(items=args.items, seed=args.seed))
+    config = DemoConfig(items=args.items, seed=args.seed, unknown_items=args.unknown_items)
+    counts = generate_demo(args.out, config)
     print(json.dumps(counts))
     return 0
 
@@ -30,6 +31,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     generate.add_argument("--out", type=Path, required=True, help="output folder")
     generate.add_argument("--items", type=int, default=40, help="number of catalog items")
     generate.add_argument("--seed", type=int, default=0, help="random seed")
+    generate.add_argument(
+        "--unknown-items",
+        type=int,
+        default=0,
+        help="items drawn but left out of the catalog (half in the training queries, half in the test)",
+    )
     generate.set_defaults(func=_cmd_demo_generate)
 
     protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")

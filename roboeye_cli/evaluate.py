@@ -42,7 +42,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.ablation or args.report:
         if args.server:
             raise ValueError("--ablation and --report run in process: give --bundle, not --server")
+        if args.min_confidence is not None:
+            raise ValueError("--min-confidence applies to a policy run; the ablation uses the bundle's")
         return _eval_ablation(args, queries, galleries, gallery)
+    catalog_items = None  # through a server every query counts as one of a catalog item
     if args.server:
         from services.embed_gate.client import IdentifierClient
 
@@ -50,12 +53,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     else:
         from indexer.evaluate import local_engine
 
-        identify = local_engine(args.bundle).identify
-    summary = summarise(run_queries(identify, queries, RerankPolicy(args.policy), galleries=galleries))
+        engine = local_engine(args.bundle)
+        identify, catalog_items = engine.identify, set(engine.catalog.index.item_of_reference.tolist())
+    outcomes = run_queries(
+        identify, queries, RerankPolicy(args.policy), galleries=galleries, min_confidence=args.min_confidence
+    )
+    summary = summarise(outcomes, catalog_items)
     summary = {"policy": args.policy, "gallery": gallery, **summary}
     if not args.json:
+        from indexer.evaluate import open_set_markdown
+
         for key, value in summary.items():
-            print(f"{key:>24}  {value:.4f}" if isinstance(value, float) else f"{key:>24}  {value}")
+            if key != "open_set":
+                print(f"{key:>24}  {value:.4f}" if isinstance(value, float) else f"{key:>24}  {value}")
+        if "open_set" in summary:
+            print(open_set_markdown(summary["open_set"]))
     print(json.dumps(summary))
     return 0
 
@@ -63,6 +75,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | None, gallery: str) -> int:
     from indexer.ablation import EmbeddedQuery, ablation_table, collect_evidence, markdown_table
     from indexer.calibration import part_weight_rankings
+    from indexer.confidence_training import evidence_open_set_figures
+    from indexer.evaluate import open_set_markdown
     from roboeye.identify import IdentifyCatalog
     from roboeye.ranking import Fusion
     from roboeye.rerank import RerankCatalog
@@ -93,14 +107,21 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
         },
     )
     title = f"{args.queries} on {catalog.version}"
+    open_set = evidence_open_set_figures(catalog, evidence, ablation.fired)
     if args.json:
-        print(json.dumps({"title": title, "rows": [r.as_dict() for r in ablation.rows]}))
+        print(
+            json.dumps({"title": title, "rows": [r.as_dict() for r in ablation.rows], "open_set": open_set})
+        )
     else:
         print(markdown_table(ablation, title))
+        if open_set is not None:
+            print(open_set_markdown(open_set))
     if args.report:
         from indexer.report import write_report
 
-        page = write_report(args.report, catalog, rerank, evidence, ablation, title, seed=args.seed)
+        page = write_report(
+            args.report, catalog, rerank, evidence, ablation, title, seed=args.seed, open_set=open_set
+        )
         print(f"report: {page}", file=sys.stderr)
     return 0
 
@@ -139,4 +160,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--fusion-weights", type=float, nargs="*", default=[], help="extra fusion weights w to tabulate at K"
     )
     evaluate.add_argument("--report", type=Path, help="also write an HTML report (with images) to DIR")
+    evaluate.add_argument(
+        "--min-confidence",
+        type=float,
+        help="the verdicts' operating point, in [0, 1] (default: the bundle's; not with --ablation)",
+    )
     evaluate.set_defaults(func=_cmd_eval)

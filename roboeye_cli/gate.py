@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from roboeye.confidence import ConfidenceConfig
 from roboeye.gate import GATE_INPUTS, GateTrainingConfig
 
 
@@ -21,7 +22,9 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         pool_sizes=tuple(args.pool_sizes),
         fusion_weights=tuple(args.fusion_weights),
     )
-    train_and_publish(args.bundle, read_queries_csv(args.queries), config, max_queries=args.max_queries)
+    confidence = ConfidenceConfig(target_precision=args.target_precision, seed=args.seed)
+    queries = read_queries_csv(args.queries)
+    train_and_publish(args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence)
     return 0
 
 
@@ -79,5 +82,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         nargs="+",
         default=list(GateTrainingConfig.fusion_weights),
         help="candidate w of the fused score (1-w)*2D + w*geometric, chosen with K",
+    )
+    train.add_argument(
+        "--target-precision",
+        type=float,
+        default=ConfidenceConfig.target_precision,
+        help="the answers' default operating point: the lowest confidence at which IDENTIFIED answers "
+        "reach this precision on the calibration queries",
     )
     train.set_defaults(func=_cmd_gate_train)

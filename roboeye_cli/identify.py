@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from roboeye.identification import Identification
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
@@ -15,8 +19,10 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         candidate_item_ids=args.candidates or [],
         top_k=args.top_k,
         policy=RerankPolicy(args.policy),
+        min_confidence=args.min_confidence,
     )
     answer = IdentifierClient(args.server).identify(request)
+    print(describe_verdict(answer))
     gate = "-" if answer.gate_probability is None else f"{answer.gate_probability:.3f}"
     print(
         f"catalog {answer.catalog_version}  reranked={answer.reranked}  gate={gate}  "
@@ -30,6 +36,18 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def describe_verdict(answer: Identification) -> str:
+    """One line: the verdict, the confidence and the operating point it was given at."""
+    if answer.confidence is None:
+        return "verdict UNSPECIFIED (the catalog has no calibrator: rank only)"
+    line = f"verdict {answer.verdict.name}  confidence {answer.confidence:.3f}"
+    if answer.confidence_threshold is not None:
+        line += f" (min {answer.confidence_threshold:.3f})"
+    if answer.ambiguous_item_ids:
+        line += "  one of: " + ", ".join(answer.ambiguous_item_ids)
+    return line
+
+
 def add_commands(commands: argparse._SubParsersAction) -> None:
     identify = commands.add_parser("identify", help="send images to a live Identifier and print the answer")
     identify.add_argument("--server", required=True, help="HOST:PORT of the Identifier")
@@ -39,4 +57,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     identify.add_argument("--top-k", type=int, default=5, help="how many items to return")
     identify.add_argument("--candidates", nargs="*", help="restrict the search to these item ids")
+    identify.add_argument(
+        "--min-confidence",
+        type=float,
+        help="the verdict's operating point in [0, 1] (default: the catalog's)",
+    )
     identify.set_defaults(func=_cmd_identify)

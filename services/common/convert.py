@@ -8,7 +8,7 @@ import numpy as np
 
 from roboeye.backends.sift_features import LocalFeatures, settings_of_extractor
 from roboeye.errors import InvalidInputError
-from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
+from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings, Verdict
 from roboeye.v1 import roboeye_pb2 as pb
 
 _POLICY_TO_PROTO = {
@@ -17,6 +17,13 @@ _POLICY_TO_PROTO = {
     RerankPolicy.NEVER: pb.RERANK_POLICY_NEVER,
 }
 _POLICY_FROM_PROTO = {v: k for k, v in _POLICY_TO_PROTO.items()}
+_VERDICT_TO_PROTO = {
+    Verdict.UNSPECIFIED: pb.VERDICT_UNSPECIFIED,
+    Verdict.IDENTIFIED: pb.VERDICT_IDENTIFIED,
+    Verdict.AMBIGUOUS: pb.VERDICT_AMBIGUOUS,
+    Verdict.NOT_IN_CATALOG: pb.VERDICT_NOT_IN_CATALOG,
+}
+_VERDICT_FROM_PROTO = {v: k for k, v in _VERDICT_TO_PROTO.items()}
 _TIMING_FIELDS = [f.name for f in pb.StageTimings.DESCRIPTOR.fields]
 
 
@@ -29,6 +36,7 @@ def from_proto_identify_request(message: pb.IdentifyRequest, seconds_left: float
         top_k=int(message.top_k),
         policy=_POLICY_FROM_PROTO[message.rerank_policy],
         deadline=None if seconds_left is None else time.monotonic() + seconds_left,
+        min_confidence=message.min_confidence if message.HasField("min_confidence") else None,
     )
 
 
@@ -38,6 +46,7 @@ def to_proto_identify_request(request: IdentifyRequest) -> pb.IdentifyRequest:
         candidate_item_ids=request.candidate_item_ids,
         top_k=request.top_k,
         rerank_policy=_POLICY_TO_PROTO[request.policy],
+        min_confidence=request.min_confidence,
     )
 
 
@@ -59,6 +68,10 @@ def to_proto_identification(result: Identification) -> pb.IdentifyResponse:
         degraded_reason=result.degraded_reason,
         catalog_version=result.catalog_version,
         timings=pb.StageTimings(**{name: getattr(result.timings, name) for name in _TIMING_FIELDS}),
+        confidence=result.confidence,
+        verdict=_VERDICT_TO_PROTO[result.verdict],
+        ambiguous_item_ids=result.ambiguous_item_ids,
+        confidence_threshold=result.confidence_threshold,
     )
     if result.gate_probability is not None:
         message.gate_probability = result.gate_probability
@@ -88,6 +101,12 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
         embedding=np.zeros(0, np.float32),
         ranking_2d=[m.item_id for m in sorted(message.matches, key=lambda m: m.rank_2d)],
         scores_2d=sorted((m.score_2d for m in message.matches), reverse=True),
+        verdict=_VERDICT_FROM_PROTO.get(message.verdict, Verdict.UNSPECIFIED),  # a newer server's verdict
+        confidence=message.confidence if message.HasField("confidence") else None,
+        confidence_threshold=(
+            message.confidence_threshold if message.HasField("confidence_threshold") else None
+        ),
+        ambiguous_item_ids=list(message.ambiguous_item_ids),
     )
 
 

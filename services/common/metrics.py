@@ -36,6 +36,11 @@ GATE_DECISIONS = Counter(
     "roboeye_gate_decisions_total", "Re-rank decisions, by policy and outcome.", ["policy", "decision"]
 )
 DEGRADED = Counter("roboeye_degraded_answers_total", "Answers that fell back to the 2D ranking.", ["reason"])
+VERDICTS = Counter(
+    "roboeye_verdicts_total",
+    "Identify answers by verdict (identified, ambiguous, not_in_catalog; unspecified: no calibrator).",
+    ["verdict"],
+)
 BATCH_SIZE = Histogram(
     "roboeye_batch_size",
     "Requests per micro-batch.",

@@ -10,7 +10,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from roboeye.identification import IdentifyRequest, RerankPolicy, StageTimings
+from roboeye.identification import Identification, IdentifyRequest, RerankPolicy
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
@@ -62,12 +62,14 @@ def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> Serv
     return served
 
 
-def _observe(timings: StageTimings, policy: RerankPolicy, fired: bool, reason: str) -> None:
+def _observe(answer: Identification, policy: RerankPolicy) -> None:
     for stage in STAGES:
-        metrics.STAGE_SECONDS.labels(SERVICE, stage).observe(getattr(timings, f"{stage}_seconds"))
+        metrics.STAGE_SECONDS.labels(SERVICE, stage).observe(getattr(answer.timings, f"{stage}_seconds"))
+    fired = answer.reranked or answer.degraded
     metrics.GATE_DECISIONS.labels(policy.value, "rerank" if fired else "keep_2d").inc()
-    if reason:
-        metrics.DEGRADED.labels(reason).inc()
+    if answer.degraded_reason:
+        metrics.DEGRADED.labels(answer.degraded_reason).inc()
+    metrics.VERDICTS.labels(answer.verdict.value).inc()
 
 
 class IdentifierServicer(pb_grpc.IdentifierServicer):
@@ -89,9 +91,7 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
                 embed=lambda images: served.batcher.submit(images, domain_request.deadline, cancelled),
                 cancelled=cancelled,
             )
-        _observe(
-            answer.timings, domain_request.policy, answer.reranked or answer.degraded, answer.degraded_reason
-        )
+        _observe(answer, domain_request.policy)
         return convert.to_proto_identification(answer)
 
     def CatalogInfo(  # noqa: N802

@@ -1,0 +1,211 @@
+"""Fitting the answer's calibrator (``roboeye.confidence``) on calibration evidence, at gate training.
+
+Each calibration query gives two answers: its 2D ranking, and its ranking re-ranked
+with the chosen K and fusion, so the calibrator holds under every policy (whether
+re-ranking ran is one of its features). A query of an item left out of the catalog
+is never right. For each head (the true item among the first m answered items):
+
+- ``logistic``: ``fit_logistic`` on the standardised ``answer_features``;
+- ``isotonic``: the same logistic's logit mapped by isotonic regression
+  (pool-adjacent-violators), which corrects a logistic that is mis-specified.
+
+The one with the lower out-of-fold Brier score (folds by query, so a query's two
+answers fall in the same fold) is refitted on all queries and published. The
+operating point is the lowest threshold at which the IDENTIFIED answers reach the
+target precision, on the out-of-fold confidences of the answers AUTO gives with
+the published gate.
+Legend: N answers (about 2 per query), F = len(ANSWER_FEATURES).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from indexer.ablation import QueryEvidence
+from indexer.calibration import fit_logistic
+from indexer.evaluate import auroc, expected_calibration_error, open_set_figures
+from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
+from roboeye.identify import IdentifyCatalog
+from roboeye.ranking import Fusion, RankedItem, rank_items
+
+METHODS = ("logistic", "isotonic")
+
+
+@dataclass
+class AnswerRows:
+    """Every calibration answer's features and labels, per head."""
+
+    features: np.ndarray  # (MAX_LISTED, N, F)
+    labels: np.ndarray  # (MAX_LISTED, N) 0/1: the true item is among the first m answered items
+    query: np.ndarray  # (N,) index of the answer's query
+    auto: np.ndarray  # (N,) bool: the answer AUTO gives with the published gate
+    known: np.ndarray  # (N,) bool: the query's item is in the catalog
+
+
+def _answer(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int, fusion: Fusion) -> list[RankedItem]:
+    """The query's answer re-ranked at ``pool`` (0: its 2D answer)."""
+    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion)
+
+
+def answer_rows(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    pool: int,
+    fusion: Fusion,
+    fired: Sequence[bool],
+) -> AnswerRows:
+    """The 2D and the re-ranked answer of each query (``fired``: whether AUTO re-ranks it)."""
+    catalog_items = set(item_of_reference.tolist())
+    features, labels, query, auto, known = [], [], [], [], []
+    for n, (ev, fire) in enumerate(zip(evidence, fired, strict=True)):
+        answers = [(_answer(ev, item_of_reference, 0, fusion), False)]
+        if pool and len(ev.geo):
+            answers.append((_answer(ev, item_of_reference, pool, fusion), True))
+        for items, reranked in answers:
+            ids = [i.item_id for i in items]
+            features.append([answer_features(items, m, reranked) for m in range(1, MAX_LISTED + 1)])
+            labels.append([ev.truth in ids[:m] for m in range(1, MAX_LISTED + 1)])
+            query.append(n)
+            auto.append(reranked == (bool(fire) and len(answers) > 1))
+            known.append(ev.truth in catalog_items)
+    return AnswerRows(
+        np.transpose(np.array(features, np.float64), (1, 0, 2)),
+        np.array(labels, np.float64).T,
+        np.array(query),
+        np.array(auto, bool),
+        np.array(known, bool),
+    )
+
+
+def isotonic_knots(z: np.ndarray, y: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Isotonic regression of 0/1 ``y`` on ``z`` (pool-adjacent-violators): (block mean z, block mean y)."""
+    order = np.argsort(z, kind="stable")
+    blocks: list[list[float]] = []  # [sum z, sum y, count]
+    for zi, yi in zip(z[order].tolist(), y[order].tolist(), strict=True):
+        blocks.append([zi, yi, 1.0])
+        while len(blocks) > 1 and blocks[-2][1] / blocks[-2][2] >= blocks[-1][1] / blocks[-1][2]:
+            last = blocks.pop()
+            blocks[-1] = [a + b for a, b in zip(blocks[-1], last, strict=True)]
+    return tuple(b[0] / b[2] for b in blocks), tuple(b[1] / b[2] for b in blocks)
+
+
+def fit_head(x: np.ndarray, y: np.ndarray, listed: int, method: str) -> Head:
+    """One head on (N, F) features and (N,) 0/1 labels."""
+    mean, scale = x.mean(axis=0), x.std(axis=0)
+    scale[scale < 1e-9] = 1.0  # a constant feature (e.g. never re-ranked) carries no weight
+    coefficients = fit_logistic((x - mean) / scale, y)
+    head = Head(listed, tuple(mean.tolist()), tuple(scale.tolist()), tuple(coefficients.tolist()))
+    if method == "isotonic":
+        head = Head(listed, head.mean, head.scale, head.coefficients, isotonic_knots(head.logits(x), y))
+    return head
+
+
+def out_of_fold(
+    x: np.ndarray, y: np.ndarray, query: np.ndarray, listed: int, method: str, folds: int, seed: int
+) -> np.ndarray:
+    """(N,) probabilities of each answer from a head fitted on the other folds' queries."""
+    queries = np.random.default_rng(seed).permutation(int(query.max()) + 1)
+    probabilities = np.zeros(len(y))
+    for held in np.array_split(queries, folds):
+        test = np.isin(query, held)
+        probabilities[test] = fit_head(x[~test], y[~test], listed, method).probabilities(x[test])
+    return probabilities
+
+
+def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[float, dict[str, Any]]:
+    """The lowest threshold whose answers (p >= threshold) reach ``target`` precision, and its figures;
+    UNREACHABLE (nothing IDENTIFIED) when no threshold does."""
+    order = np.argsort(-p, kind="stable")
+    p_sorted, hits = p[order], np.cumsum(correct[order])
+    last = np.r_[np.nonzero(np.diff(p_sorted))[0], len(p) - 1]  # the last answer of each distinct p
+    precision = hits[last] / (last + 1)
+    meets = np.nonzero(precision >= target)[0]
+    if not len(meets):
+        return UNREACHABLE, {"precision": None, "coverage": 0.0, "identified": 0}
+    best = last[meets[-1]]
+    stats = {
+        "precision": float(hits[best] / (best + 1)),
+        "coverage": (best + 1) / len(p),
+        "identified": best + 1,
+    }
+    return float(p_sorted[best]), stats
+
+
+def fit_calibrator(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    pool: int,
+    fusion: Fusion,
+    fired: Sequence[bool],
+    config: ConfidenceConfig | None = None,
+) -> tuple[Calibrator | None, str]:
+    """(the calibrator, "") or (None, why not)."""
+    config = config or ConfidenceConfig()
+    if not 0.0 < config.target_precision <= 1.0:
+        raise ValueError(f"the target precision must be in (0, 1], got {config.target_precision}")
+    if len(evidence) < max(config.min_queries, config.folds):
+        return None, f"{len(evidence)} calibration queries, at least {config.min_queries} are needed"
+    rows = answer_rows(evidence, item_of_reference, pool, fusion, fired)
+    heads, head_stats, oof = [], [], []
+    for m in range(MAX_LISTED):
+        x, y = rows.features[m], rows.labels[m]
+        if y.min() == y.max():
+            return None, (
+                f"every calibration answer is {'right' if y[0] else 'wrong'} for the first {m + 1} "
+                "item(s): nothing to calibrate (add queries of items left out of the catalog)"
+            )
+        scores = {}
+        for method in METHODS:
+            p = out_of_fold(x, y, rows.query, m + 1, method, config.folds, config.seed)
+            scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y))
+        method = min(METHODS, key=lambda name: scores[name][1])
+        heads.append(fit_head(x, y, m + 1, method))
+        oof.append(scores[method][0])
+        head_stats.append(
+            {"listed": m + 1, "method": method}
+            | {f"{name}_brier": s[1] for name, s in scores.items()}
+            | {f"{name}_ece": s[2] for name, s in scores.items()}
+        )
+    auto = rows.auto
+    correct = rows.labels[0][auto]
+    threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
+    in_catalog = np.max([p[auto] for p in oof], axis=0)
+    known = rows.known[auto]
+    stats = {
+        "queries": len(evidence),
+        "unknown_queries": int((~known).sum()),
+        "target_precision": config.target_precision,
+        "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
+        "ece_auto": expected_calibration_error(oof[0][auto], correct),
+        "auroc_known_vs_unknown": auroc(in_catalog, known) if known.any() and (~known).any() else None,
+        "heads": head_stats,
+    }
+    return Calibrator(tuple(heads), threshold, stats), ""
+
+
+def evidence_open_set_figures(
+    catalog: IdentifyCatalog, evidence: Sequence[QueryEvidence], fired: Sequence[bool]
+) -> dict[str, Any] | None:
+    """``open_set_figures`` of the answers the bundle gives (re-ranked where ``fired``), assessed by its
+    calibrator as serving does; None when the bundle has no calibrator."""
+    if catalog.calibrator is None:
+        return None
+    item_of_reference = catalog.index.item_of_reference
+    catalog_items = set(item_of_reference.tolist())
+    assessments, correct = [], []
+    for ev, fire in zip(evidence, fired, strict=True):
+        reranked = bool(fire) and len(ev.geo) > 0
+        answer = _answer(ev, item_of_reference, catalog.pool_size if reranked else 0, catalog.fusion)
+        assessments.append(catalog.assess(answer, reranked))
+        correct.append(answer[0].item_id == ev.truth if answer else False)
+    return open_set_figures(
+        [a.verdict for a in assessments],
+        [a.confidence for a in assessments],
+        [a.in_catalog for a in assessments],
+        correct,
+        [ev.truth in catalog_items for ev in evidence],
+    )

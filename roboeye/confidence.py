@@ -1,0 +1,183 @@
+"""The answer's calibrated confidence and its verdict: identified, ambiguous, or not in the catalog.
+
+A ``Calibrator`` holds one calibrated head per claim "the true item is among the
+first m answered items", m = 1..MAX_LISTED. Each head is a logistic model over
+``answer_features`` of the answer (stage one's top score and lead, the
+geometric score and lead of the claimed items, whether re-ranking ran),
+optionally followed by an isotonic map of its logit; gate training fits it on
+calibration evidence that includes items left out of the catalog (labels: the
+true item is among the first m, never for an unknown item) and chooses the
+operating point ``threshold`` for a target precision of IDENTIFIED answers.
+
+The verdict at a minimum confidence t (the request's, or the bundle's threshold):
+IDENTIFIED when head 1 (the answer's ``confidence``) reaches t; otherwise
+AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
+t; otherwise NOT_IN_CATALOG: no item, nor a set of up to MAX_LISTED, can be
+vouched for at t (an item the catalog does not know, or a photo that does not
+show a known one recognisably). A bundle without a calibrator answers with
+verdict UNSPECIFIED and no confidence.
+Legend: I answered items, F = len(ANSWER_FEATURES).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from roboeye.errors import BundleError
+from roboeye.identification import Verdict
+from roboeye.ranking import RankedItem
+
+ANSWER_FEATURES = ("score_2d", "lead_2d", "geometric", "lead_geometric", "reranked")
+MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
+UNREACHABLE = math.nextafter(1.0, 2.0)  # a threshold no probability reaches: never IDENTIFIED
+
+
+def answer_features(items: Sequence[RankedItem], listed: int, reranked: bool) -> np.ndarray:
+    """(F,) features of the claim "the true item is among the first ``listed`` of ``items``".
+
+    ``items`` is the whole answer in its final order. The leads compare the claimed items
+    with the best of the others (2D over all searched items; geometric over the re-ranked
+    pool). Without re-ranking the geometric features are 0.
+    """
+    head, rest = items[:listed], items[listed:]
+    top_2d = max((i.score_2d for i in head), default=0.0)
+    next_2d = max((i.score_2d for i in rest), default=0.0)
+    geo_head = geo_rest = 0.0
+    if reranked:
+        geo_head = max((i.geometric_score for i in head if i.geometric_score is not None), default=0.0)
+        geo_rest = max((i.geometric_score for i in rest if i.geometric_score is not None), default=0.0)
+    return np.array([top_2d, top_2d - next_2d, geo_head, geo_head - geo_rest, float(reranked)], np.float64)
+
+
+@dataclass(frozen=True)
+class ConfidenceConfig:
+    """How gate training fits the calibrator (``indexer/confidence_training.py``)."""
+
+    target_precision: float = 0.99  # of IDENTIFIED answers, at the published operating point
+    folds: int = 5  # out-of-fold evidence for the method choice and the operating point
+    min_queries: int = 20  # fewer calibration queries: no calibrator is published
+    seed: int = 0
+
+
+def _sigmoid(x: np.ndarray | float) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-np.clip(x, -50, 50)))
+
+
+@dataclass(frozen=True)
+class Head:
+    """P(the true item is among the first ``listed`` answered items)."""
+
+    listed: int
+    mean: tuple[float, ...]  # feature standardisation, one per ANSWER_FEATURES
+    scale: tuple[float, ...]
+    coefficients: tuple[float, ...]  # logistic over the standardised features, then the bias
+    isotonic: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (logits, probabilities) knots
+
+    def logits(self, features: np.ndarray) -> np.ndarray:
+        """(B,) logistic logits of (B, F) features."""
+        c = np.asarray(self.coefficients)
+        return ((features - np.asarray(self.mean)) / np.asarray(self.scale)) @ c[:-1] + c[-1]
+
+    def probabilities(self, features: np.ndarray) -> np.ndarray:
+        """(B,) calibrated probabilities of (B, F) features."""
+        z = self.logits(np.atleast_2d(features))
+        if self.isotonic is None:
+            return _sigmoid(z)
+        return np.interp(z, np.asarray(self.isotonic[0]), np.asarray(self.isotonic[1]))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "listed": self.listed,
+            "method": "logistic" if self.isotonic is None else "isotonic",
+            "mean": list(self.mean),
+            "scale": list(self.scale),
+            "coefficients": list(self.coefficients),
+            "isotonic": None if self.isotonic is None else [list(self.isotonic[0]), list(self.isotonic[1])],
+        }
+
+    @classmethod
+    def from_dict(cls, spec: dict[str, Any]) -> Head:
+        isotonic = spec.get("isotonic")
+        head = cls(
+            int(spec["listed"]),
+            tuple(float(v) for v in spec["mean"]),
+            tuple(float(v) for v in spec["scale"]),
+            tuple(float(v) for v in spec["coefficients"]),
+            None if isotonic is None else (tuple(map(float, isotonic[0])), tuple(map(float, isotonic[1]))),
+        )
+        f = len(ANSWER_FEATURES)
+        if len(head.mean) != f or len(head.scale) != f or len(head.coefficients) != f + 1:
+            raise ValueError(f"a head needs {f} means and scales and {f + 1} coefficients")
+        if isotonic is not None and (len(head.isotonic[0]) != len(head.isotonic[1]) or not head.isotonic[0]):
+            raise ValueError("the isotonic knots need as many logits as probabilities, at least one")
+        return head
+
+
+@dataclass
+class Assessment:
+    """What the calibrator says of one answer."""
+
+    verdict: Verdict = Verdict.UNSPECIFIED
+    confidence: float | None = None  # P(the top item is the true one); None without a calibrator
+    listed_confidences: tuple[float, ...] = ()  # P(the true item is among the first m), m = 1..MAX_LISTED
+    threshold: float | None = None  # the minimum confidence the verdict was given at
+    ambiguous_item_ids: list[str] = field(default_factory=list)  # AMBIGUOUS: the items too close to call
+
+    @property
+    def in_catalog(self) -> float | None:
+        """The best of the listed confidences: how sure the calibrator is that the catalog holds the item."""
+        return max(self.listed_confidences) if self.listed_confidences else None
+
+
+@dataclass(frozen=True)
+class Calibrator:
+    heads: tuple[Head, ...]  # listed = 1, 2, ..., in order
+    threshold: float  # the bundle's operating point: IDENTIFIED when confidence >= threshold
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def assess(
+        self, items: Sequence[RankedItem], reranked: bool, min_confidence: float | None = None
+    ) -> Assessment:
+        """The verdict on ``items`` (the whole answer, final order) at ``min_confidence`` (None: the
+        bundle's threshold)."""
+        t = self.threshold if min_confidence is None else min_confidence
+        if not items:
+            return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t)
+        features = np.stack([answer_features(items, h.listed, reranked) for h in self.heads])
+        listed = tuple(float(h.probabilities(f)[0]) for h, f in zip(self.heads, features, strict=True))
+        if listed[0] >= t:
+            return Assessment(Verdict.IDENTIFIED, listed[0], listed, t)
+        for head, p in zip(self.heads[1:], listed[1:], strict=True):
+            if p >= t and len(items) >= head.listed:
+                ids = [i.item_id for i in items[: head.listed]]
+                return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, ids)
+        return Assessment(Verdict.NOT_IN_CATALOG, listed[0], listed, t)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The manifest's ``confidence`` section."""
+        return {
+            "features": list(ANSWER_FEATURES),
+            "threshold": self.threshold,
+            "heads": [h.as_dict() for h in self.heads],
+            "stats": self.stats,
+        }
+
+    @classmethod
+    def from_manifest(cls, section: dict[str, Any] | None) -> Calibrator | None:
+        """The manifest's ``confidence`` section; None when the bundle has none (older bundles)."""
+        if not section:
+            return None
+        try:
+            if list(section["features"]) != list(ANSWER_FEATURES):
+                raise ValueError(f"its features {section['features']} are not {list(ANSWER_FEATURES)}")
+            heads = tuple(Head.from_dict(h) for h in section["heads"])
+            if [h.listed for h in heads] != list(range(1, len(heads) + 1)):
+                raise ValueError(f"its heads claim {[h.listed for h in heads]} items, not 1, 2, ...")
+            return cls(heads, float(section["threshold"]), dict(section.get("stats", {})))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BundleError(f"the bundle's confidence section is not valid: {exc}") from None
