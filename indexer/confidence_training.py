@@ -126,7 +126,7 @@ def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[
     meets = np.nonzero(precision >= target)[0]
     if not len(meets):
         return UNREACHABLE, {"precision": None, "coverage": 0.0, "identified": 0}
-    best = last[meets[-1]]
+    best = int(last[meets[-1]])
     stats = {
         "precision": float(hits[best] / (best + 1)),
         "coverage": (best + 1) / len(p),

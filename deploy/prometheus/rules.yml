@@ -15,6 +15,10 @@ groups:
         expr: >
           sum(rate(roboeye_degraded_answers_total[5m]))
           / clamp_min(sum(rate(roboeye_gate_decisions_total[5m])), 1e-9)
+      - record: roboeye:not_in_catalog:ratio_rate30m
+        expr: >
+          sum(rate(roboeye_verdicts_total{verdict="not_in_catalog"}[30m]))
+          / clamp_min(sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[30m])), 1e-9)
 
   - name: roboeye.alerts
     rules:
@@ -128,3 +132,25 @@ groups:
           description: >
             A published catalog failed validation (checksums, dimension, backend) and the service kept the
             old one. The service log names the version and the reason.
+
+      - alert: RoboEyeNotInCatalogRateJump
+        expr: >
+          sum(rate(roboeye_verdicts_total{verdict="not_in_catalog"}[30m]))
+          / sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[30m]))
+          > 0.1
+          and
+          sum(rate(roboeye_verdicts_total{verdict="not_in_catalog"}[30m]))
+          / sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[30m]))
+          > 2 * (
+            sum(rate(roboeye_verdicts_total{verdict="not_in_catalog"}[1d]))
+            / sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[1d])))
+        for: 30m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of Identify answers are NOT_IN_CATALOG (more than twice the last day's share)"
+          description: >
+            For 30 minutes more than 10% of the calibrated answers, and more than twice their share over the
+            last day, found no catalog item they could vouch for. Most likely the catalog fell behind the
+            warehouse (new SKUs not indexed yet: run the re-index job), or the cell's cameras, lighting or
+            totes changed (re-calibrate with gate train). Until then such items go to a person.

@@ -242,3 +242,55 @@ tests:
               description: >
                 A published catalog failed validation (checksums, dimension, backend) and the service kept the
                 old one. The service log names the version and the reason.
+
+  # NOT_IN_CATALOG answers: 5% for a day, then 30% (new SKUs arrive unindexed). The jump alerts once
+  # it has lasted 30 minutes; a cell that has always seen 30% does not alert.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="identified"}'
+        values: '0+95x1440 136870+70x179'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="not_in_catalog"}'
+        values: '0+5x1440 7230+30x179'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="unspecified"}'
+        values: '0+50x1619'
+    alert_rule_test:
+      - eval_time: 1400m
+        alertname: RoboEyeNotInCatalogRateJump
+        exp_alerts: []
+      - eval_time: 1460m
+        alertname: RoboEyeNotInCatalogRateJump
+        exp_alerts: []   # pending: not yet 30 minutes
+      - eval_time: 1505m
+        alertname: RoboEyeNotInCatalogRateJump
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "30% of Identify answers are NOT_IN_CATALOG (more than twice the last day's share)"
+              description: >
+                For 30 minutes more than 10% of the calibrated answers, and more than twice their share over the
+                last day, found no catalog item they could vouch for. Most likely the catalog fell behind the
+                warehouse (new SKUs not indexed yet: run the re-index job), or the cell's cameras, lighting or
+                totes changed (re-calibrate with gate train). Until then such items go to a person.
+    promql_expr_test:
+      - expr: roboeye:not_in_catalog:ratio_rate30m
+        eval_time: 1400m
+        exp_samples:
+          - labels: 'roboeye:not_in_catalog:ratio_rate30m'
+            value: 0.05
+      - expr: roboeye:not_in_catalog:ratio_rate30m
+        eval_time: 1505m
+        exp_samples:
+          - labels: 'roboeye:not_in_catalog:ratio_rate30m'
+            value: 0.3
+
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="identified"}'
+        values: '0+70x1619'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="not_in_catalog"}'
+        values: '0+30x1619'
+    alert_rule_test:
+      - eval_time: 1505m
+        alertname: RoboEyeNotInCatalogRateJump
+        exp_alerts: []

@@ -200,6 +200,7 @@ def test_dashboard_structure_and_queries_use_exported_metrics():
         "roboeye_batch_size_bucket",
         "roboeye_queue_depth",
         "roboeye_catalog_info",
+        "roboeye_verdicts_total",
     } <= used
     assert any("histogram_quantile" in t["expr"] and "roboeye_stage_seconds_bucket" in t["expr"]
                for p in dashboard["panels"] for t in p["targets"])  # fmt: skip

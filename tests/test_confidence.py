@@ -1,0 +1,219 @@
+"""The answer's calibrator and verdict (roboeye/confidence.py), its fitting, and the open-set figures."""
+
+import math
+
+import numpy as np
+import pytest
+
+from indexer.ablation import QueryEvidence
+from indexer.confidence_training import fit_calibrator, isotonic_knots, operating_point
+from indexer.csv_files import LabelledQuery
+from indexer.evaluate import auroc, expected_calibration_error, open_set_figures, risk_coverage
+from roboeye.confidence import (
+    ANSWER_FEATURES,
+    MAX_LISTED,
+    UNREACHABLE,
+    Calibrator,
+    ConfidenceConfig,
+    Head,
+    answer_features,
+)
+from roboeye.errors import BundleError
+from roboeye.identification import Verdict
+from roboeye.identify import StageOne
+from roboeye.ranking import Fusion, RankedItem, rank_items
+
+ITEMS = np.array([f"item-{i}" for i in range(12)])  # reference r shows item r
+
+
+def _evidence(truth: str, scores: list[float], geo: list[float]) -> QueryEvidence:
+    order = np.argsort(scores)[::-1]
+    stage = StageOne(np.zeros(4, np.float32), np.array(scores, np.float32)[order], order.astype(np.int64), [])
+    geo_sorted = np.array(geo, np.float32)[order][:8]
+    return QueryEvidence(LabelledQuery(f"q-{truth}", truth), stage, geo_sorted, None, None, 0, 0, 0, 0, 0)
+
+
+def synthetic_evidence(seed: int = 0, known: int = 80, unknown: int = 30) -> list[QueryEvidence]:
+    """Known queries: the true item leads in 2D (a quarter of them barely, behind or beside a look-alike)
+    and geometrically; unknown items' queries: low, flat scores and no geometric support."""
+    rng = np.random.default_rng(seed)
+    evidence = []
+    for n in range(known):
+        t = n % len(ITEMS)
+        scores = rng.uniform(0.2, 0.4, len(ITEMS))
+        geo = rng.uniform(0.0, 0.1, len(ITEMS))
+        hard = n % 4 == 0
+        scores[t] = rng.uniform(0.45, 0.55) if hard else rng.uniform(0.6, 0.9)
+        geo[t] = rng.uniform(0.2, 0.5) if hard else rng.uniform(0.6, 1.0)
+        if hard:  # a look-alike beside it
+            other = (t + 1) % len(ITEMS)
+            scores[other], geo[other] = scores[t] + rng.uniform(-0.03, 0.03), geo[t] + rng.uniform(-0.1, 0.1)
+        evidence.append(_evidence(str(ITEMS[t]), scores.tolist(), geo.tolist()))
+    for n in range(unknown):
+        scores = rng.uniform(0.2, 0.42, len(ITEMS))
+        geo = rng.uniform(0.0, 0.15, len(ITEMS))
+        evidence.append(_evidence(f"new-{n}", scores.tolist(), geo.tolist()))
+    return evidence
+
+
+def _assessments(calibrator: Calibrator, evidence, reranked=True):
+    fusion = Fusion("linear", weight=0.5)
+    out = []
+    for ev in evidence:
+        items = rank_items(ev.ref_scores, ev.ref_ids, ITEMS, ev.geo if reranked else None, fusion)
+        out.append((items, calibrator.assess(items, reranked)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def fitted() -> Calibrator:
+    evidence = synthetic_evidence()
+    calibrator, why = fit_calibrator(evidence, ITEMS, 8, Fusion("linear", weight=0.5), [True] * len(evidence))
+    assert why == "" and calibrator is not None
+    return calibrator
+
+
+def test_fitted_calibrator_identifies_known_and_refuses_unknown_items(fitted):
+    assert len(fitted.heads) == MAX_LISTED and 0.0 < fitted.threshold <= 1.0
+    point = fitted.stats["operating_point"]
+    assert point["precision"] >= 0.99 and point["coverage"] > 0.3
+    assert fitted.stats["unknown_queries"] == 30
+    assert fitted.stats["auroc_known_vs_unknown"] > 0.9
+    for head in fitted.stats["heads"]:
+        assert head["method"] in ("logistic", "isotonic")
+        assert head[f"{head['method']}_brier"] == min(head["logistic_brier"], head["isotonic_brier"])
+    fresh = synthetic_evidence(seed=1)  # other draws of the same world
+    results = _assessments(fitted, fresh)
+    identified = [(items, a) for items, a in results if a.verdict is Verdict.IDENTIFIED]
+    correct = [
+        items[0].item_id == ev.truth
+        for ev, (items, a) in zip(fresh, results, strict=True)
+        if a.verdict is Verdict.IDENTIFIED
+    ]
+    assert len(identified) > 20 and np.mean(correct) >= 0.95
+    unknown = [a for ev, (_, a) in zip(fresh, results, strict=True) if ev.truth.startswith("new-")]
+    assert np.mean([a.verdict is Verdict.NOT_IN_CATALOG for a in unknown]) > 0.9
+
+
+def test_min_confidence_moves_the_operating_point(fitted):
+    items, _ = _assessments(fitted, synthetic_evidence(seed=2, known=1, unknown=0))[0]
+    assert fitted.assess(items, True, min_confidence=0.0).verdict is Verdict.IDENTIFIED
+    strict = fitted.assess(items, True, min_confidence=1.0)
+    assert strict.threshold == 1.0
+    assert (strict.verdict is Verdict.IDENTIFIED) == (strict.confidence >= 1.0)
+
+
+def _constant_head(listed: int, probability: float) -> Head:
+    f = len(ANSWER_FEATURES)
+    logit = math.log(probability / (1 - probability))
+    return Head(listed, (0.0,) * f, (1.0,) * f, (0.0,) * f + (logit,))
+
+
+def _items(*ids: str) -> list[RankedItem]:
+    return [RankedItem(i, 1.0 - n / 10, 1.0 - n / 10, None, n + 1, n) for n, i in enumerate(ids)]
+
+
+def test_verdict_rule_ambiguous_lists_the_smallest_confident_set():
+    calibrator = Calibrator((_constant_head(1, 0.6), _constant_head(2, 0.9), _constant_head(3, 0.995)), 0.99)
+    answer = calibrator.assess(_items("a", "b", "c", "d"), False)
+    assert answer.verdict is Verdict.AMBIGUOUS and answer.ambiguous_item_ids == ["a", "b", "c"]
+    assert answer.confidence == pytest.approx(0.6) and answer.in_catalog == pytest.approx(0.995)
+    lower = calibrator.assess(_items("a", "b", "c", "d"), False, min_confidence=0.85)
+    assert lower.verdict is Verdict.AMBIGUOUS and lower.ambiguous_item_ids == ["a", "b"]
+    assert calibrator.assess(_items("a", "b", "c"), False, min_confidence=0.5).verdict is Verdict.IDENTIFIED
+    refused = Calibrator((_constant_head(1, 0.2), _constant_head(2, 0.3), _constant_head(3, 0.4)), 0.99)
+    answer = refused.assess(_items("a", "b", "c", "d"), False)
+    assert answer.verdict is Verdict.NOT_IN_CATALOG and answer.ambiguous_item_ids == []
+    assert refused.assess([], False).verdict is Verdict.NOT_IN_CATALOG
+
+
+def test_answer_features_compare_the_claimed_items_with_the_others():
+    items = [
+        RankedItem("a", 0.9, 0.8, 0.7, 1, 0),
+        RankedItem("b", 0.8, 0.85, 0.2, 2, 1),
+        RankedItem("c", 0.1, 0.5, None, 3, 2),
+    ]
+    assert answer_features(items, 1, True).tolist() == pytest.approx([0.8, 0.8 - 0.85, 0.7, 0.5, 1.0])
+    assert answer_features(items, 2, True).tolist() == pytest.approx([0.85, 0.35, 0.7, 0.7, 1.0])
+    assert answer_features(items, 1, False).tolist() == pytest.approx([0.8, -0.05, 0.0, 0.0, 0.0])
+
+
+def test_calibrator_round_trips_through_the_manifest_and_refuses_bad_sections(fitted):
+    again = Calibrator.from_manifest(fitted.as_dict())
+    for items, a in _assessments(fitted, synthetic_evidence(seed=3, known=10, unknown=5)):
+        b = again.assess(items, True)
+        assert (b.verdict, b.listed_confidences) == (a.verdict, a.listed_confidences)
+    assert Calibrator.from_manifest(None) is None
+    section = fitted.as_dict()
+    with pytest.raises(BundleError, match="features"):
+        Calibrator.from_manifest({**section, "features": ["score_2d"]})
+    with pytest.raises(BundleError, match="claim"):
+        Calibrator.from_manifest({**section, "heads": section["heads"][1:]})
+    with pytest.raises(BundleError, match="coefficients"):
+        Calibrator.from_manifest({**section, "heads": [{**section["heads"][0], "coefficients": [1.0]}]})
+
+
+def test_no_calibrator_without_wrong_answers_or_enough_queries():
+    easy = [ev for ev in synthetic_evidence(unknown=0) if ev.ref_ids[0] == int(ev.truth.split("-")[1])]
+    easy = [ev for ev in easy if ITEMS[ev.ref_ids[:3]].tolist().count(ev.truth)]  # right first and listed
+    fusion = Fusion("linear", weight=0.5)
+    calibrator, why = fit_calibrator(easy, ITEMS, 0, fusion, [False] * len(easy))
+    assert calibrator is None and "nothing to calibrate" in why
+    few = synthetic_evidence(known=8, unknown=4)
+    calibrator, why = fit_calibrator(
+        few, ITEMS, 8, fusion, [True] * len(few), ConfidenceConfig(min_queries=20)
+    )
+    assert calibrator is None and "at least 20" in why
+    with pytest.raises(ValueError, match="target precision"):
+        fit_calibrator(few, ITEMS, 8, fusion, [True] * len(few), ConfidenceConfig(target_precision=0.0))
+
+
+def test_isotonic_regression_pools_adjacent_violators():
+    z, y = np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.0, 1.0, 0.0, 1.0])
+    knots, values = isotonic_knots(z, y)
+    assert knots == pytest.approx((1.0, 2.5, 4.0)) and values == pytest.approx((0.0, 0.5, 1.0))
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=200)
+    _, values = isotonic_knots(z, (rng.random(200) < 1 / (1 + np.exp(-2 * z))).astype(float))
+    assert np.all(np.diff(values) > 0)
+
+
+def test_operating_point_is_the_lowest_threshold_reaching_the_precision():
+    p, correct = np.array([0.9, 0.8, 0.7, 0.6]), np.array([1, 1, 0, 1], bool)
+    assert operating_point(p, correct, 0.99) == (0.8, {"precision": 1.0, "coverage": 0.5, "identified": 2})
+    assert operating_point(p, correct, 0.7)[0] == 0.6
+    assert operating_point(p, ~correct, 0.99) == (
+        UNREACHABLE,
+        {"precision": None, "coverage": 0.0, "identified": 0},
+    )
+    tied = operating_point(np.array([0.9, 0.9, 0.5]), np.array([1, 0, 1], bool), 0.99)
+    assert tied[0] == UNREACHABLE  # a tie cannot be split
+
+
+def test_calibration_error_auroc_and_risk_coverage():
+    assert expected_calibration_error([0.95] * 20, [True] * 19 + [False]) == pytest.approx(0.0)
+    assert expected_calibration_error([1.0, 0.0], [False, True]) == pytest.approx(1.0)
+    assert auroc([0.9, 0.8, 0.2, 0.1], [True, True, False, False]) == 1.0
+    assert auroc([0.1, 0.2, 0.8], [True, True, False]) == 0.0
+    assert auroc([0.5, 0.5, 0.5, 0.5], [True, False, True, False]) == 0.5
+    with pytest.raises(ValueError, match="both classes"):
+        auroc([0.1, 0.2], [True, True])
+    curve = risk_coverage([0.9, 0.8, 0.7, 0.6], [True, True, False, True])
+    assert curve == [(0.25, 0.0), (0.5, 0.0), (0.75, pytest.approx(1 / 3)), (1.0, 0.25)]
+    long = risk_coverage(np.linspace(0, 1, 500), np.ones(500, bool))
+    assert len(long) <= 50 and long[-1] == (1.0, 0.0)
+
+
+def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
+    V = Verdict
+    figures = open_set_figures(
+        [V.IDENTIFIED, V.IDENTIFIED, V.AMBIGUOUS, V.NOT_IN_CATALOG, V.NOT_IN_CATALOG],
+        [0.99, 0.98, 0.5, 0.1, 0.05],
+        [0.99, 0.99, 0.9, 0.2, 0.1],
+        [True, False, False, False, False],
+        [True, True, True, False, False],
+    )
+    assert figures["identified_precision"] == 0.5 and figures["identified_coverage"] == 0.4
+    assert figures["identified_coverage_of_known"] == pytest.approx(2 / 3)
+    assert figures["unknown_not_in_catalog_rate"] == 1.0 and figures["auroc_known_vs_unknown"] == 1.0
+    assert figures["verdicts"] == {"unspecified": 0, "identified": 2, "ambiguous": 1, "not_in_catalog": 2}
