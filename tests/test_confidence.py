@@ -217,3 +217,18 @@ def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
     assert figures["identified_coverage_of_known"] == pytest.approx(2 / 3)
     assert figures["unknown_not_in_catalog_rate"] == 1.0 and figures["auroc_known_vs_unknown"] == 1.0
     assert figures["verdicts"] == {"unspecified": 0, "identified": 2, "ambiguous": 1, "not_in_catalog": 2}
+
+
+def test_risk_coverage_plot_is_drawn(tmp_path):
+    import cv2
+
+    from indexer.report import risk_coverage_plot
+
+    V = Verdict
+    figures = open_set_figures(
+        [V.IDENTIFIED, V.NOT_IN_CATALOG, V.NOT_IN_CATALOG], [0.99, 0.4, 0.1], [0.99, 0.5, 0.2],
+        [True, True, False], [True, True, False],
+    )  # fmt: skip
+    risk_coverage_plot(figures, tmp_path / "risk.png")
+    image = cv2.imread(str(tmp_path / "risk.png"))
+    assert image is not None and image.shape[2] == 3 and (image < 250).any()
