@@ -10,7 +10,8 @@ from pathlib import Path
 def _cmd_demo_generate(args: argparse.Namespace) -> int:
     from indexer.demo import DemoConfig, generate_demo
 
-    counts = generate_demo(args.out, DemoConfig(items=args.items, seed=args.seed))
+    config = DemoConfig(items=args.items, seed=args.seed, unknown_items=args.unknown_items)
+    counts = generate_demo(args.out, config)
     print(json.dumps(counts))
     return 0
 
@@ -18,7 +19,7 @@ def _cmd_demo_generate(args: argparse.Namespace) -> int:
 def _cmd_protocol(args: argparse.Namespace) -> int:
     from indexer.protocols import write_protocol
 
-    print(json.dumps(write_protocol(args.name, args.datasets, args.out)))
+    print(json.dumps(write_protocol(args.name, args.datasets, args.out, args.unknown_share)))
     return 0
 
 
@@ -30,6 +31,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     generate.add_argument("--out", type=Path, required=True, help="output folder")
     generate.add_argument("--items", type=int, default=40, help="number of catalog items")
     generate.add_argument("--seed", type=int, default=0, help="random seed")
+    generate.add_argument(
+        "--unknown-items",
+        type=int,
+        default=0,
+        help="items drawn but left out of the catalog (half in the training queries, half in the test)",
+    )
     generate.set_defaults(func=_cmd_demo_generate)
 
     protocol = commands.add_parser("protocol", help="write CSVs for a development data set protocol")
@@ -38,4 +45,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     protocol.add_argument("--datasets", type=Path, default=Path("../shared/datasets"), help="datasets folder")
     protocol.add_argument("--out", type=Path, required=True, help="output folder for the CSVs")
+    protocol.add_argument(
+        "--unknown-share",
+        type=float,
+        default=0.0,
+        help="leave this seeded share of the items out of the catalog; their calib and val queries "
+        "(half the items each) must come back NOT_IN_CATALOG",
+    )
     protocol.set_defaults(func=_cmd_protocol)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from roboeye.confidence import ConfidenceConfig
 from roboeye.gate import GATE_INPUTS, GateTrainingConfig
 
 
@@ -22,7 +23,9 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         fusion_weights=tuple(args.fusion_weights),
         cross_fit_folds=args.cross_fit_folds,
     )
-    train_and_publish(args.bundle, read_queries_csv(args.queries), config, max_queries=args.max_queries)
+    confidence = ConfidenceConfig(target_precision=args.target_precision, seed=args.seed)
+    queries = read_queries_csv(args.queries)
+    train_and_publish(args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence)
     return 0
 
 
@@ -87,5 +90,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=GateTrainingConfig.cross_fit_folds,
         help="calibration queries the embedder was fitted on (one labelled set for both) get evidence "
         "from embedders fitted on the other folds; 0 leaves them out",
+    )
+    train.add_argument(
+        "--target-precision",
+        type=float,
+        default=ConfidenceConfig.target_precision,
+        help="the answers' default operating point: the lowest confidence at which IDENTIFIED answers "
+        "reach this precision on the calibration queries",
     )
     train.set_defaults(func=_cmd_gate_train)

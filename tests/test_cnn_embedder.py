@@ -14,7 +14,7 @@ from roboeye.backends.cnn_vlad import CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
 from roboeye.backends.sift_features import LocalFeatures, SiftSettings
 from roboeye.bundle import read_manifest, sha256_file
-from roboeye.demo import DemoConfig, generate_demo
+from indexer.demo import DemoConfig, generate_demo
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
 from roboeye.models.efficientnet_lite import (
     SamePadConv2d,
