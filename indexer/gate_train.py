@@ -37,9 +37,9 @@ from indexer.calibration import (
     choose_rerank_settings,
     fit_learned_fusion,
 )
+from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
-from indexer.confidence_training import fit_calibrator
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
 from roboeye.bundle import Manifest, publish, publish_root_of, share_file, staged_version, write_manifest

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 import roboeye_cli.main as cli
+from indexer.demo import DemoConfig, generate_demo
 from roboeye.backends import embedder_class
 from roboeye.backends.cnn_embedder import LEARNED_WHITENING_FILE, CnnConfig, CnnEmbedder, gem
 from roboeye.backends.cnn_vlad import CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
 from roboeye.backends.sift_features import LocalFeatures, SiftSettings
 from roboeye.bundle import read_manifest, sha256_file
-from indexer.demo import DemoConfig, generate_demo
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
 from roboeye.models.efficientnet_lite import (
     SamePadConv2d,
