@@ -254,11 +254,12 @@ def train_and_publish(
             reason = "the trained gate found no threshold that pays, though re-ranking every query does"
     if reason:
         recall_2d = _recall_and_mrr(evidence, item_of_reference, 0, GEOMETRIC_ORDER)[0]
-        pays = too_easy or choice.recall_at_1 > recall_2d
+        # a tie is no evidence against re-ranking: the budget still goes to the least certain answers
+        pays = too_easy or choice.recall_at_1 >= recall_2d
         if not pays:
             reason += (
-                f"; and re-ranking them all does not raise Recall@1 ({recall_2d:.3f} in 2D, "
-                f"{choice.recall_at_1:.3f} at best), so AUTO does not re-rank"
+                f"; and re-ranking them all lowers Recall@1 at every K and fusion ({recall_2d:.3f} in "
+                f"2D, {choice.recall_at_1:.3f} at best), so AUTO does not re-rank"
             )
         budget = config.max_fire_rate if config.fallback_fire_rate is None else config.fallback_fire_rate
         gate = margin_rule(evidence, budget if pays else 0.0, reason)
