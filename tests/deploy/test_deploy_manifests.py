@@ -175,6 +175,23 @@ def test_every_roboeye_command_parses_with_the_cli(rendered):
     assert checked == 4  # embed-gate, rerank, index build, gate train
 
 
+def test_services_batch_by_their_backend(rendered):
+    """Neither service pins a micro-batch size: each takes its backend's default
+    (services/common/batching.for_backend), so the CPU backends the re-index job builds serve unbatched."""
+    _, docs = rendered
+    config_maps = by_kind(docs, "ConfigMap")
+    services = 0
+    for name, spec in pod_specs(docs):
+        for container in spec["containers"]:
+            if container["command"][:2] != ["roboeye", "serve"]:
+                continue
+            args = _expand(container["command"] + container["args"], _container_env(container, config_maps))
+            parsed = build_parser().parse_args(args[1:])
+            assert parsed.max_batch is None, f"{name} pins --max-batch={parsed.max_batch}"
+            services += 1
+    assert services == 2
+
+
 def test_services_probe_drain_and_resources(rendered):
     name, docs = rendered
     for deployment in by_kind(docs, "Deployment").values():

@@ -6,12 +6,13 @@ metadata:
   name: roboeye-serving
 data:
   WATCH_SECONDS: "30"          # poll /catalog/CURRENT this often; a new version is loaded, checked, swapped
-  EG_MAX_BATCH: "8"
+  # No EG_/RR_MAX_BATCH: each service batches by its backend (services/common/batching.for_backend):
+  # 8 for an embedder that gains from batches (BEiT-3), 1 for the VLAD embedder and the SIFT re-ranker,
+  # which lost throughput to batching (bench: python -m bench.run --only batching).
   EG_MAX_DELAY_MS: "2"
   EG_MAX_QUEUE: "64"
   EG_MAX_CONCURRENT_RPCS: "64"
   EG_DEADLINE_SECONDS: "2"     # deadline of Identify calls that carry none
-  RR_MAX_BATCH: "16"
   RR_MAX_DELAY_MS: "5"
   RR_MAX_QUEUE: "64"
   RR_MAX_CONCURRENT_RPCS: "64"

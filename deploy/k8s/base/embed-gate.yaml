@@ -76,7 +76,6 @@ spec:
             - --reranker-key=/tls/tls.key
             - --reranker-name=roboeye-reranker
             - --watch-seconds=$(WATCH_SECONDS)
-            - --max-batch=$(EG_MAX_BATCH)
             - --max-delay-ms=$(EG_MAX_DELAY_MS)
             - --max-queue=$(EG_MAX_QUEUE)
             - --max-concurrent-rpcs=$(EG_MAX_CONCURRENT_RPCS)

@@ -70,7 +70,6 @@ spec:
             - --port=50052
             - --metrics-port=9100
             - --watch-seconds=$(WATCH_SECONDS)
-            - --max-batch=$(RR_MAX_BATCH)
             - --max-delay-ms=$(RR_MAX_DELAY_MS)
             - --max-queue=$(RR_MAX_QUEUE)
             - --max-concurrent-rpcs=$(RR_MAX_CONCURRENT_RPCS)
