@@ -33,14 +33,15 @@ def test_concurrent_calls_are_grouped_and_answered_in_order():
     assert max(sizes) > 1 and max(sizes) <= 8 and sum(sizes) == 16
 
 
-def test_a_full_queue_refuses_at_once():
+@pytest.mark.parametrize("max_batch", [1, 2])  # 1: on the caller's thread; 2: on the worker
+def test_a_full_queue_refuses_at_once(max_batch):
     release, started = threading.Event(), threading.Event()
 
     def run(items):
         started.set()
         return [release.wait(5) for _ in items]
 
-    batcher = _batcher(run, max_batch=1, max_queue=1)
+    batcher = _batcher(run, max_batch=max_batch, max_queue=1)
     threads = [
         threading.Thread(target=batcher.submit, args=(i,)) for i in range(2)
     ]  # one running, one queued
@@ -61,7 +62,8 @@ def test_a_full_queue_refuses_at_once():
     batcher.close()
 
 
-def test_deadline_and_cancellation_drop_queued_calls():
+@pytest.mark.parametrize("max_batch", [1, 2])
+def test_deadline_and_cancellation_drop_queued_calls(max_batch):
     release = threading.Event()
     ran = []
 
@@ -70,7 +72,7 @@ def test_deadline_and_cancellation_drop_queued_calls():
         ran.extend(items)
         return items
 
-    batcher = _batcher(run, max_batch=1, max_queue=8)
+    batcher = _batcher(run, max_batch=max_batch, max_queue=8)
     blocker = threading.Thread(target=batcher.submit, args=("first",))
     blocker.start()
     time.sleep(0.1)
@@ -88,6 +90,23 @@ def test_deadline_and_cancellation_drop_queued_calls():
     batcher.close()
     assert ran == ["first"]
     assert isinstance(errors[0], CancelledError)
+
+
+def test_without_batching_a_call_runs_on_its_own_thread():
+    """max_batch 1: no hand-off to a worker thread and back; errors still reach only their call."""
+    seen = []
+
+    def run(items):
+        seen.append(threading.current_thread())
+        return [ValueError("bad") if i < 0 else i for i in items]
+
+    batcher = _batcher(run, max_batch=1)
+    assert batcher.submit(7) == 7
+    with pytest.raises(ValueError, match="bad"):
+        batcher.submit(-1)
+    batcher.close()
+    assert seen == [threading.current_thread()] * 2
+    assert not [t for t in threading.enumerate() if t.name.startswith("unit-batcher")]
 
 
 def _error(batcher, item, cancelled):

@@ -5,6 +5,11 @@ whatever arrived within ``max_delay_seconds`` of the first, and runs them as
 one batch. A full queue refuses new calls at once (OverloadedError). Calls
 whose deadline passed or that were cancelled while queued are dropped before
 the batch runs.
+
+At ``max_batch`` 1 there is nothing to group, so a call runs on its caller's
+thread (no hand-off to a worker and back, measured in ``bench/grpc_overhead.py``),
+``workers`` at a time, with the same bounded wait, refusals and drops; a call
+that has started runs to its end, as a worker's batch does.
 """
 
 from __future__ import annotations
@@ -43,19 +48,21 @@ def for_backend(config: BatchingConfig, gains_from_batches: bool) -> BatchingCon
     return replace(config, max_batch=BATCHED_MAX if gains_from_batches else 1)
 
 
+def _dropped(deadline: float | None, cancelled: threading.Event | None) -> Exception | None:
+    """Why a queued call must not run, if it must not."""
+    if cancelled is not None and cancelled.is_set():
+        return CancelledError("the call was cancelled while queued")
+    if deadline is not None and time.monotonic() >= deadline:
+        return DeadlineExceededError("the deadline passed while the call was queued")
+    return None
+
+
 @dataclass
 class _Pending(Generic[T, R]):
     item: T
     deadline: float | None
     cancelled: threading.Event | None
     future: Future = field(default_factory=Future)
-
-    def dropped(self) -> Exception | None:
-        if self.cancelled is not None and self.cancelled.is_set():
-            return CancelledError("the call was cancelled while queued")
-        if self.deadline is not None and time.monotonic() >= self.deadline:
-            return DeadlineExceededError("the deadline passed while the call was queued")
-        return None
 
 
 class MicroBatcher(Generic[T, R]):
@@ -70,38 +77,75 @@ class MicroBatcher(Generic[T, R]):
         if config.max_batch is None or config.max_batch < 1 or config.max_queue < 1 or config.workers < 1:
             raise ValueError(f"batching sizes must be at least 1, got {config}")
         self.service, self.name, self.run, self.config = service, name, run, config
+        self._depth = QUEUE_DEPTH.labels(service, name)  # label lookups once, not per call
+        self._sizes = BATCH_SIZE.labels(service, name)
+        self._refused = REJECTED.labels(service, "queue_full")
         self._queue: queue.Queue[_Pending[T, R] | None] = queue.Queue(maxsize=config.max_queue)
         self._closed = False
+        self._inline = config.max_batch == 1
+        self._slots = threading.BoundedSemaphore(config.workers)  # inline: calls running at once
+        self._waiting = 0  # inline: calls waiting for a slot
+        self._waiting_lock = threading.Lock()
         self._workers = [
             threading.Thread(target=self._work, name=f"{name}-batcher-{i}", daemon=True)
-            for i in range(config.workers)
+            for i in range(0 if self._inline else config.workers)
         ]
         for worker in self._workers:
             worker.start()
 
     @property
     def queue_depth(self) -> int:
-        return self._queue.qsize()
+        return self._waiting if self._inline else self._queue.qsize()
 
     def submit(self, item: T, deadline: float | None = None, cancelled: threading.Event | None = None) -> R:
         """Queue one call and wait for its result (or its error) until ``deadline`` (time.monotonic())."""
         if self._closed:
             raise UnavailableError(f"the {self.name} batcher is shut down")
+        if self._inline:
+            return self._run_inline(item, deadline, cancelled)
         pending: _Pending[T, R] = _Pending(item, deadline, cancelled)
         try:
             self._queue.put_nowait(pending)
         except queue.Full:
-            REJECTED.labels(self.service, "queue_full").inc()
-            raise OverloadedError(
-                f"{self.name} queue is full ({self.config.max_queue} calls waiting); retry later"
-            ) from None
-        QUEUE_DEPTH.labels(self.service, self.name).set(self._queue.qsize())
+            raise self._full() from None
+        self._depth.set(self._queue.qsize())
         timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
         try:
             return pending.future.result(timeout=timeout)
         except TimeoutError:
             pending.future.cancel()
             raise DeadlineExceededError(f"the deadline passed waiting for {self.name}") from None
+
+    def _full(self) -> OverloadedError:
+        self._refused.inc()
+        waiting = self.config.max_queue
+        return OverloadedError(f"{self.name} queue is full ({waiting} calls waiting); retry later")
+
+    def _run_inline(self, item: T, deadline: float | None, cancelled: threading.Event | None) -> R:
+        with self._waiting_lock:
+            if self._waiting >= self.config.max_queue:
+                raise self._full()
+            self._waiting += 1
+            self._depth.set(self._waiting)
+        try:
+            timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            acquired = self._slots.acquire(timeout=timeout)
+        finally:
+            with self._waiting_lock:
+                self._waiting -= 1
+                self._depth.set(self._waiting)
+        if not acquired:
+            raise DeadlineExceededError(f"the deadline passed waiting for {self.name}")
+        try:
+            if (error := _dropped(deadline, cancelled)) is not None:
+                raise error
+            self._sizes.observe(1)
+            (result,) = self.run([item])
+        finally:
+            self._slots.release()
+        if isinstance(result, Exception):
+            raise result
+        return result
 
     def _collect(self) -> list[_Pending[T, R]] | None:
         first = self._queue.get()
@@ -118,14 +162,14 @@ class MicroBatcher(Generic[T, R]):
                 self._queue.put(None)  # let the other workers see the stop too
                 break
             batch.append(nxt)
-        QUEUE_DEPTH.labels(self.service, self.name).set(self._queue.qsize())
+        self._depth.set(self._queue.qsize())
         return batch
 
     def _work(self) -> None:
         while (batch := self._collect()) is not None:
             live = []
             for pending in batch:
-                error = pending.dropped()
+                error = _dropped(pending.deadline, pending.cancelled)
                 if not pending.future.set_running_or_notify_cancel():
                     continue  # its caller gave up already
                 if error is not None:
@@ -134,7 +178,7 @@ class MicroBatcher(Generic[T, R]):
                     live.append(pending)
             if not live:
                 continue
-            BATCH_SIZE.labels(self.service, self.name).observe(len(live))
+            self._sizes.observe(len(live))
             try:
                 results = self.run([p.item for p in live])
             except Exception as exc:  # a failed batch fails each of its calls, not the worker
@@ -148,7 +192,7 @@ class MicroBatcher(Generic[T, R]):
                     pending.future.set_result(result)
 
     def close(self) -> None:
-        """Stop the workers after the calls already queued."""
+        """Refuse new calls; stop the workers after the calls already queued."""
         self._closed = True
         self._queue.put(None)
         for worker in self._workers:
