@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import os
 import platform
 import random
@@ -14,7 +15,9 @@ from pathlib import Path
 
 import cv2
 import faiss
+import numpy as np
 import torch
+from PIL import Image
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv, write_csv
@@ -84,6 +87,21 @@ def interleaved(
             fn()
             samples[name].append(time.perf_counter() - start)
     return {name: _timing(s) for name, s in samples.items()}
+
+
+def jpeg_of_size(image: np.ndarray, target_bytes: int) -> bytes:
+    """Re-encode ``image``, scaled up with sensor-like noise, until its JPEG reaches ``target_bytes``."""
+    rng = np.random.default_rng(0)
+    data = b""
+    for side in (96, 128, 160, 200, 256, 320, 400, 512, 640, 800, 1024, 1280, 1600, 2000, 2400):
+        scaled = np.asarray(Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC), np.float32)
+        noisy = np.clip(scaled + rng.normal(0, 12, scaled.shape), 0, 255).astype(np.uint8)
+        buffer = io.BytesIO()
+        Image.fromarray(noisy).save(buffer, "JPEG", quality=92)
+        data = buffer.getvalue()
+        if len(data) >= target_bytes:
+            break
+    return data
 
 
 def ms(seconds: float) -> str:

@@ -25,15 +25,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short variant (about 3 minutes)")
     parser.add_argument("--only", nargs="*", help="run only these benchmarks (pipeline, search, grpc, ...)")
     args = parser.parse_args(argv)
-    every = ["pipeline", "shared_features", "grpc", "batching", "search", "rerank", "catalogs"]
+    every = [
+        *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching"),
+        *("search", "rerank", "catalogs"),
+    ]
     wanted = set(args.only or every)
     info = machine()
     sections: dict[str, tuple[dict, list[str]]] = {}
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="roboeye-bench-") as tmp:
         workdir = Path(tmp)
-        if wanted & {"pipeline", "shared_features", "grpc", "batching"}:
-            sections.update({k: v for k, v in services.run(args.quick, workdir).items() if k in wanted})
+        sections.update(services.run(args.quick, workdir, wanted))
         if "rerank" in wanted:
             sections["rerank"] = offline.rerank_cost(workdir, repeats=3 if args.quick else 10)
         if "catalogs" in wanted:  # index kinds, incremental add, Ray build vs single process

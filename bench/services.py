@@ -7,7 +7,6 @@ re-ranking changes Recall@1; queries are its val photos.
 
 from __future__ import annotations
 
-import io
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -16,7 +15,8 @@ import grpc
 import numpy as np
 from PIL import Image
 
-from bench.common import built_bundle, interleaved, ms
+from bench.common import built_bundle, interleaved, jpeg_of_size, ms
+from bench.grpc_overhead import run as itemised_overhead
 from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine
 from roboeye.identification import IdentifyRequest, RerankPolicy
@@ -148,21 +148,6 @@ def shared_features(root: Path, queries: list, stack: Stack, pool: int = 16) -> 
     return results, lines
 
 
-def _jpeg_of_size(image: np.ndarray, target_bytes: int) -> bytes:
-    """Re-encode ``image``, scaled up with sensor-like noise, until its JPEG reaches ``target_bytes``."""
-    rng = np.random.default_rng(0)
-    data = b""
-    for side in (96, 128, 160, 200, 256, 320, 400, 512, 640, 800, 1024, 1280, 1600, 2000, 2400):
-        scaled = np.asarray(Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC), np.float32)
-        noisy = np.clip(scaled + rng.normal(0, 12, scaled.shape), 0, 255).astype(np.uint8)
-        buffer = io.BytesIO()
-        Image.fromarray(noisy).save(buffer, "JPEG", quality=92)
-        data = buffer.getvalue()
-        if len(data) >= target_bytes:
-            break
-    return data
-
-
 def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tuple[dict, list[str]]:
     """The same NEVER Identify in process and through the service: 1 and 3 views, 20 KB to 2 MB views.
 
@@ -179,7 +164,7 @@ def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tupl
         "|---|---|---|---|---|",
     ]
     for target in (20_000, 50_000, 200_000, 2_000_000):
-        data = _jpeg_of_size(image, target)
+        data = jpeg_of_size(image, target)
         for count in (1, 3):
             request = IdentifyRequest(views=[data] * count, policy=RerankPolicy.NEVER)
             per_call: list[float] = []
@@ -266,17 +251,25 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
     return results, lines
 
 
-def run(quick: bool, workdir: Path) -> dict[str, tuple[dict, list[str]]]:
+def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
+    """The ``wanted`` ones of pipeline, shared_features, grpc, grpc_overhead and batching."""
     root, paths = built_bundle(workdir, "grocery_packages", items=31, queries_per_item=10)
     queries = read_queries_csv(paths["val"])[: 12 if quick else 60]
-    stack = Stack(root)
-    try:
-        out = {
-            "pipeline": pipeline(root, queries, stack),
-            "shared_features": shared_features(root, queries[: 6 if quick else 30], stack),
-            "grpc": grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
-        }
-    finally:
-        stack.close()
-    out["batching"] = batching(root, queries, quick)
+    benchmarks = {
+        "pipeline": lambda stack: pipeline(root, queries, stack),
+        "shared_features": lambda stack: shared_features(root, queries[: 6 if quick else 30], stack),
+        "grpc": lambda stack: grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
+        "grpc_overhead": lambda stack: itemised_overhead(
+            root, queries[0].images[0], stack.target, repeats=100 if quick else 400
+        ),
+    }
+    out = {}
+    if wanted & set(benchmarks):
+        stack = Stack(root)
+        try:
+            out = {name: bench(stack) for name, bench in benchmarks.items() if name in wanted}
+        finally:
+            stack.close()
+    if "batching" in wanted:
+        out["batching"] = batching(root, queries, quick)
     return out
