@@ -152,10 +152,15 @@ def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed
 
 
 def built_bundle(
-    workdir: Path, name: str = "coil100", items: int = 30, queries_per_item: int = 2
+    workdir: Path,
+    name: str = "coil100",
+    items: int = 30,
+    queries_per_item: int = 2,
+    max_queries: int | None = None,
 ) -> tuple[Path, dict[str, Path]]:
     """A published root over a small real-photo protocol, calibrated on its calibration queries (the
-    README's recipe: catalog-only whitening, ``gate train`` on queries_calib); built once per workdir."""
+    README's recipe: catalog-only whitening, ``gate train`` on queries_calib, on a seeded sample of
+    ``max_queries`` of them when given); built once per workdir."""
     root = workdir / f"{name}-{items}" / "root"
     paths = small_protocol(name, workdir / f"{name}-{items}", items, queries_per_item)
     if not (root / "CURRENT").exists():
@@ -166,6 +171,7 @@ def built_bundle(
             root,
             read_queries_csv(paths["calib"]),
             GateTrainingConfig(),
+            max_queries=max_queries,
             progress=lambda _: None,
         )
     return root, paths

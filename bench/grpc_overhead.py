@@ -122,7 +122,8 @@ def _server(servicer: pb_grpc.IdentifierServicer, interceptors: list | None) -> 
 
 def run(root: Path, image_path: Path, real_target: str, repeats: int) -> tuple[dict, list[str]]:
     """Each row's per-call overhead: the client's latency minus the server's reported total (0 where
-    the servicer does no work), medians over ``repeats`` interleaved rounds."""
+    the servicer does no work), medians over ``repeats`` interleaved rounds (a quarter as many for
+    the rows with work)."""
     view = jpeg_of_size(np.asarray(Image.open(image_path).convert("RGB")), VIEW_BYTES)
     request = IdentifyRequest(views=[view], policy=RerankPolicy.NEVER)
     engine = local_engine(root)
@@ -169,8 +170,9 @@ def run(root: Path, image_path: Path, real_target: str, repeats: int) -> tuple[d
                 call()
         # The rows without work in rounds of their own: a call right after one that computed for tens
         # of milliseconds runs cold, which the work rows measure.
-        for group in (light, [name for name in calls if name not in light]):
-            for _ in range(repeats):
+        heavy = [name for name in calls if name not in light]
+        for group, rounds in ((light, repeats), (heavy, max(20, repeats // 4))):
+            for _ in range(rounds):
                 for name in group:
                     start = time.perf_counter()
                     reported = calls[name]()
@@ -186,14 +188,19 @@ def run(root: Path, image_path: Path, real_target: str, repeats: int) -> tuple[d
         f"| layer ({len(view):,}-byte view) | overhead median ms | p25 | p75 | added ms |",
         "|---|---|---|---|---|",
     ]
-    previous = None
+    # each layer adds to the one before; a row with work adds to the same row without
+    base_of = dict(zip(light[1:], light, strict=False)) | {
+        working[0][0]: "bare",
+        working[1][0]: light[-1],
+        working[2][0]: light[-1],
+        "real service": light[-1],
+    }
     for name, s in samples.items():
         p25, median, p75 = (float(v) for v in np.percentile(s, [25, 50, 75]))
         results["layers"][name] = {"median_s": median, "p25_s": p25, "p75_s": p75}
-        added = "" if previous is None else ms(median - previous)
+        base = results["layers"].get(base_of.get(name, ""))
+        added = "" if base is None else f"{ms(median - base['median_s'])} (vs {base_of[name]})"
         lines.append(f"| {name} | {ms(median)} | {ms(p25)} | {ms(p75)} | {added} |")
-        if name in light:  # the rows after them each compare with the last one without work
-            previous = median
     results["overhead_s"] = results["layers"]["real service"]["median_s"]
     pieces = _pieces(message, canned, answer, request, embedded)
     results["pieces_s"] = pieces

@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="*", help="run only these benchmarks (pipeline, search, grpc, ...)")
     args = parser.parse_args(argv)
     every = [
-        *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching"),
+        *("pipeline", "pipeline_eth80", "shared_features", "grpc", "grpc_overhead", "batching"),
         *("search", "rerank", "catalogs"),
     ]
     wanted = set(args.only or every)

@@ -1,13 +1,14 @@
 """Pipeline cost per policy, shared SIFT features, gRPC overhead and micro-batching, on real photos.
 
-The catalog is grocery Packages (31 items, catalog-only whitening, calibrated on its
-calibration photos), where the gate fires on a real share of the queries and
-re-ranking changes Recall@1; queries are its val photos.
+Catalogs are built and calibrated by the README's recipe (catalog-only whitening, ``gate train`` on
+the calibration photos) and queried with their val photos; see PIPELINES. Packages serves every
+benchmark here; eth80 runs the gated pipeline a second time, on a protocol with more photos.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from PIL import Image
 
 from bench.common import built_bundle, interleaved, jpeg_of_size, ms
 from bench.grpc_overhead import run as itemised_overhead
-from indexer.csv_files import read_queries_csv
+from indexer.csv_files import read_queries_csv, seeded_sample
 from indexer.evaluate import local_engine
 from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
@@ -32,6 +33,16 @@ from services.geometric_rerank.server import RerankConfig
 from services.geometric_rerank.server import create_server as create_reranker
 
 POLICIES = (RerankPolicy.NEVER, RerankPolicy.ALWAYS, RerankPolicy.AUTO)
+
+# benchmark -> protocol, items, queries per item and split, calibration and val queries at most.
+# grocery Packages is the issue's gated benchmark, but its 43 calibration photos teach no gate (the
+# margin rule stands in) and at 57 val queries 0.01 of Recall@1 is less than one query. eth80's
+# calibration photos teach a learned gate (>= 20 queries whose top answer re-ranking changes), and
+# 300 val queries make 0.01 three queries; both were chosen on the calibration photos alone.
+PIPELINES = {
+    "pipeline": ("grocery_packages", 31, 10, None),
+    "pipeline_eth80": ("eth80", 80, 20, 300),
+}
 STAGES = ("decode", "embed", "search", "gate", "rerank")
 
 
@@ -251,10 +262,27 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
     return results, lines
 
 
+def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, list[str]]]]) -> dict:
+    stack = Stack(root)
+    try:
+        return {name: bench(stack) for name, bench in benchmarks.items()}
+    finally:
+        stack.close()
+
+
 def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
-    """The ``wanted`` ones of pipeline, shared_features, grpc, grpc_overhead and batching."""
-    root, paths = built_bundle(workdir, "grocery_packages", items=31, queries_per_item=10)
-    queries = read_queries_csv(paths["val"])[: 12 if quick else 60]
+    """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead and batching."""
+    out: dict[str, tuple[dict, list[str]]] = {}
+    for name in [n for n in PIPELINES if n in wanted and n != "pipeline"]:
+        protocol, items, per_item, max_queries = PIPELINES[name]
+        root, paths = built_bundle(workdir, protocol, items, per_item, max_queries)
+        queries = seeded_sample(read_queries_csv(paths["val"]), 12 if quick else max_queries, seed=0)
+        out |= _stacked(root, {name: lambda stack, r=root, q=queries: pipeline(r, q, stack)})
+    others = {"pipeline", "shared_features", "grpc", "grpc_overhead", "batching"}
+    if not wanted & others:
+        return out
+    root, paths = built_bundle(workdir, *PIPELINES["pipeline"])
+    queries = read_queries_csv(paths["val"])[: 12 if quick else None]
     benchmarks = {
         "pipeline": lambda stack: pipeline(root, queries, stack),
         "shared_features": lambda stack: shared_features(root, queries[: 6 if quick else 30], stack),
@@ -263,13 +291,7 @@ def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, l
             root, queries[0].images[0], stack.target, repeats=100 if quick else 400
         ),
     }
-    out = {}
-    if wanted & set(benchmarks):
-        stack = Stack(root)
-        try:
-            out = {name: bench(stack) for name, bench in benchmarks.items() if name in wanted}
-        finally:
-            stack.close()
+    out |= _stacked(root, {name: bench for name, bench in benchmarks.items() if name in wanted})
     if "batching" in wanted:
         out["batching"] = batching(root, queries, quick)
     return out
