@@ -23,12 +23,17 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short variant (about 3 minutes)")
-    parser.add_argument("--only", nargs="*", help="run only these benchmarks (pipeline, search, grpc, ...)")
-    args = parser.parse_args(argv)
     every = [
-        *("pipeline", "pipeline_eth80", "shared_features", "grpc", "grpc_overhead", "batching"),
+        *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching"),
         *("search", "rerank", "catalogs"),
     ]
+    parser.add_argument(
+        "--only",
+        nargs="*",
+        choices=[*every, "pipeline_eth80"],
+        help="run only these benchmarks; pipeline_eth80 (about an hour on 2 cores) runs only when named",
+    )
+    args = parser.parse_args(argv)
     wanted = set(args.only or every)
     info = machine()
     sections: dict[str, tuple[dict, list[str]]] = {}
