@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import os
 import platform
 import random
@@ -14,7 +15,9 @@ from pathlib import Path
 
 import cv2
 import faiss
+import numpy as np
 import torch
+from PIL import Image
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv, write_csv
@@ -86,6 +89,21 @@ def interleaved(
     return {name: _timing(s) for name, s in samples.items()}
 
 
+def jpeg_of_size(image: np.ndarray, target_bytes: int) -> bytes:
+    """Re-encode ``image``, scaled up with sensor-like noise, until its JPEG reaches ``target_bytes``."""
+    rng = np.random.default_rng(0)
+    data = b""
+    for side in (96, 128, 160, 200, 256, 320, 400, 512, 640, 800, 1024, 1280, 1600, 2000, 2400):
+        scaled = np.asarray(Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC), np.float32)
+        noisy = np.clip(scaled + rng.normal(0, 12, scaled.shape), 0, 255).astype(np.uint8)
+        buffer = io.BytesIO()
+        Image.fromarray(noisy).save(buffer, "JPEG", quality=92)
+        data = buffer.getvalue()
+        if len(data) >= target_bytes:
+            break
+    return data
+
+
 def ms(seconds: float) -> str:
     return f"{seconds * 1000:.2f}"
 
@@ -134,10 +152,15 @@ def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed
 
 
 def built_bundle(
-    workdir: Path, name: str = "coil100", items: int = 30, queries_per_item: int = 2
+    workdir: Path,
+    name: str = "coil100",
+    items: int = 30,
+    queries_per_item: int = 2,
+    max_queries: int | None = None,
 ) -> tuple[Path, dict[str, Path]]:
     """A published root over a small real-photo protocol, calibrated on its calibration queries (the
-    README's recipe: catalog-only whitening, ``gate train`` on queries_calib); built once per workdir."""
+    README's recipe: catalog-only whitening, ``gate train`` on queries_calib, on a seeded sample of
+    ``max_queries`` of them when given); built once per workdir."""
     root = workdir / f"{name}-{items}" / "root"
     paths = small_protocol(name, workdir / f"{name}-{items}", items, queries_per_item)
     if not (root / "CURRENT").exists():
@@ -148,6 +171,7 @@ def built_bundle(
             root,
             read_queries_csv(paths["calib"]),
             GateTrainingConfig(),
+            max_queries=max_queries,
             progress=lambda _: None,
         )
     return root, paths

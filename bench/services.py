@@ -1,14 +1,14 @@
 """Pipeline cost per policy, shared SIFT features, gRPC overhead and micro-batching, on real photos.
 
-The catalog is grocery Packages (31 items, catalog-only whitening, calibrated on its
-calibration photos), where the gate fires on a real share of the queries and
-re-ranking changes Recall@1; queries are its val photos.
+Catalogs are built and calibrated by the README's recipe (catalog-only whitening, ``gate train`` on
+the calibration photos) and queried with their val photos; see PIPELINES. Packages serves every
+benchmark here; eth80 runs the gated pipeline a second time, on a protocol with more photos.
 """
 
 from __future__ import annotations
 
-import io
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -16,8 +16,9 @@ import grpc
 import numpy as np
 from PIL import Image
 
-from bench.common import built_bundle, interleaved, ms
-from indexer.csv_files import read_queries_csv
+from bench.common import built_bundle, interleaved, jpeg_of_size, ms
+from bench.grpc_overhead import run as itemised_overhead
+from indexer.csv_files import read_queries_csv, seeded_sample
 from indexer.evaluate import local_engine
 from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
@@ -32,6 +33,16 @@ from services.geometric_rerank.server import RerankConfig
 from services.geometric_rerank.server import create_server as create_reranker
 
 POLICIES = (RerankPolicy.NEVER, RerankPolicy.ALWAYS, RerankPolicy.AUTO)
+
+# benchmark -> protocol, items, queries per item and split, calibration and val queries at most.
+# grocery Packages is the issue's gated benchmark, but its 43 calibration photos teach no gate (the
+# margin rule stands in) and at 57 val queries 0.01 of Recall@1 is less than one query. eth80's
+# calibration photos teach a learned gate (>= 20 queries whose top answer re-ranking changes), and
+# 300 val queries make 0.01 three queries; both were chosen on the calibration photos alone.
+PIPELINES = {
+    "pipeline": ("grocery_packages", 31, 10, None),
+    "pipeline_eth80": ("eth80", 80, 20, 300),
+}
 STAGES = ("decode", "embed", "search", "gate", "rerank")
 
 
@@ -148,21 +159,6 @@ def shared_features(root: Path, queries: list, stack: Stack, pool: int = 16) -> 
     return results, lines
 
 
-def _jpeg_of_size(image: np.ndarray, target_bytes: int) -> bytes:
-    """Re-encode ``image``, scaled up with sensor-like noise, until its JPEG reaches ``target_bytes``."""
-    rng = np.random.default_rng(0)
-    data = b""
-    for side in (96, 128, 160, 200, 256, 320, 400, 512, 640, 800, 1024, 1280, 1600, 2000, 2400):
-        scaled = np.asarray(Image.fromarray(image).resize((side, side), Image.Resampling.BICUBIC), np.float32)
-        noisy = np.clip(scaled + rng.normal(0, 12, scaled.shape), 0, 255).astype(np.uint8)
-        buffer = io.BytesIO()
-        Image.fromarray(noisy).save(buffer, "JPEG", quality=92)
-        data = buffer.getvalue()
-        if len(data) >= target_bytes:
-            break
-    return data
-
-
 def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tuple[dict, list[str]]:
     """The same NEVER Identify in process and through the service: 1 and 3 views, 20 KB to 2 MB views.
 
@@ -179,7 +175,7 @@ def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tupl
         "|---|---|---|---|---|",
     ]
     for target in (20_000, 50_000, 200_000, 2_000_000):
-        data = _jpeg_of_size(image, target)
+        data = jpeg_of_size(image, target)
         for count in (1, 3):
             request = IdentifyRequest(views=[data] * count, policy=RerankPolicy.NEVER)
             per_call: list[float] = []
@@ -266,17 +262,36 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
     return results, lines
 
 
-def run(quick: bool, workdir: Path) -> dict[str, tuple[dict, list[str]]]:
-    root, paths = built_bundle(workdir, "grocery_packages", items=31, queries_per_item=10)
-    queries = read_queries_csv(paths["val"])[: 12 if quick else 60]
+def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, list[str]]]]) -> dict:
     stack = Stack(root)
     try:
-        out = {
-            "pipeline": pipeline(root, queries, stack),
-            "shared_features": shared_features(root, queries[: 6 if quick else 30], stack),
-            "grpc": grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
-        }
+        return {name: bench(stack) for name, bench in benchmarks.items()}
     finally:
         stack.close()
-    out["batching"] = batching(root, queries, quick)
+
+
+def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
+    """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead and batching."""
+    out: dict[str, tuple[dict, list[str]]] = {}
+    for name in [n for n in PIPELINES if n in wanted and n != "pipeline"]:
+        protocol, items, per_item, max_queries = PIPELINES[name]
+        root, paths = built_bundle(workdir, protocol, items, per_item, max_queries)
+        queries = seeded_sample(read_queries_csv(paths["val"]), 12 if quick else max_queries, seed=0)
+        out |= _stacked(root, {name: lambda stack, r=root, q=queries: pipeline(r, q, stack)})
+    others = {"pipeline", "shared_features", "grpc", "grpc_overhead", "batching"}
+    if not wanted & others:
+        return out
+    root, paths = built_bundle(workdir, *PIPELINES["pipeline"])
+    queries = read_queries_csv(paths["val"])[: 12 if quick else None]
+    benchmarks = {
+        "pipeline": lambda stack: pipeline(root, queries, stack),
+        "shared_features": lambda stack: shared_features(root, queries[: 6 if quick else 30], stack),
+        "grpc": lambda stack: grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
+        "grpc_overhead": lambda stack: itemised_overhead(
+            root, queries[0].images[0], stack.target, repeats=100 if quick else 400
+        ),
+    }
+    out |= _stacked(root, {name: bench for name, bench in benchmarks.items() if name in wanted})
+    if "batching" in wanted:
+        out["batching"] = batching(root, queries, quick)
     return out
