@@ -159,6 +159,17 @@ def encode_image(rgb: np.ndarray, image_format: str = "JPEG", quality: int = 92)
     return buffer.getvalue()
 
 
+def check_rgb(img: object, what: str) -> None:
+    """Refuse anything but a non-empty RGB uint8 (H, W, 3) array, naming ``what``."""
+    if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        desc = type(img).__name__
+        if isinstance(img, np.ndarray):
+            desc = f"{img.dtype} array of shape {img.shape}"
+        raise InvalidInputError(f"{what}: expected an RGB uint8 array of shape (H, W, 3), got {desc}")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise InvalidInputError(f"{what}: empty image of shape {img.shape}")
+
+
 def resize_long_side(rgb: np.ndarray, long_side: int) -> np.ndarray:
     """Resize so the longer side is ``long_side`` px, keeping the aspect ratio (area filter to shrink)."""
     height, width = rgb.shape[:2]

@@ -33,6 +33,7 @@ from roboeye.backends.base import GlobalEmbedder
 from roboeye.bundle import sha256_file
 from roboeye.errors import BundleError, CheckpointError, InvalidInputError
 from roboeye.files import write_atomic
+from roboeye.images import check_rgb
 from roboeye.models.beit3 import (
     LANGUAGE_ONLY_PATTERNS,
     MULTIVIEW_HEAD_PATTERNS,
@@ -64,15 +65,7 @@ def preprocess(images: Sequence[np.ndarray], img_size: int) -> torch.Tensor:
     """N RGB uint8 (H, W, 3) arrays -> (N, 3, img_size, img_size) float32, normalised to [-1, 1]."""
     batch = np.empty((len(images), img_size, img_size, 3), dtype=np.uint8)  # (N, s, s, 3)
     for i, img in enumerate(images):
-        if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            desc = (
-                f"{img.dtype} array of shape {img.shape}"
-                if isinstance(img, np.ndarray)
-                else type(img).__name__
-            )
-            raise InvalidInputError(f"image {i}: expected an RGB uint8 array of shape (H, W, 3), got {desc}")
-        if img.shape[0] == 0 or img.shape[1] == 0:
-            raise InvalidInputError(f"image {i}: empty image of shape {img.shape}")
+        check_rgb(img, f"image {i}")
         pil = Image.fromarray(np.ascontiguousarray(img))  # (H, W, 3) uint8 -> RGB
         batch[i] = np.asarray(pil.resize((img_size, img_size), Image.Resampling.BICUBIC))
     x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)  # (N, 3, s, s) in [0, 1]

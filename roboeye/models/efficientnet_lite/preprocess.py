@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import torch
 
-from roboeye.errors import InvalidInputError
+from roboeye.images import check_rgb
 
 INPUT_MEAN = 127.0  # per channel, on 0..255 pixel values
 INPUT_STD = 128.0
@@ -28,15 +28,7 @@ def preprocess(images: Sequence[np.ndarray], img_size: int) -> torch.Tensor:
     """
     batch = np.empty((len(images), img_size, img_size, 3), dtype=np.float32)  # (N, s, s, 3)
     for i, img in enumerate(images):
-        if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            desc = (
-                f"{img.dtype} array of shape {img.shape}"
-                if isinstance(img, np.ndarray)
-                else type(img).__name__
-            )
-            raise InvalidInputError(f"image {i}: expected an RGB uint8 array of shape (H, W, 3), got {desc}")
-        if img.shape[0] == 0 or img.shape[1] == 0:
-            raise InvalidInputError(f"image {i}: empty image of shape {img.shape}")
+        check_rgb(img, f"image {i}")
         shrink = img.shape[0] * img.shape[1] > img_size * img_size
         interpolation = cv2.INTER_AREA if shrink else cv2.INTER_CUBIC
         batch[i] = cv2.resize(np.ascontiguousarray(img), (img_size, img_size), interpolation=interpolation)
