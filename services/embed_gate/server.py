@@ -62,9 +62,14 @@ def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> Serv
     return served
 
 
+# Made once: every stage's series exists (at 0) from the first scrape, so rate() sees the first
+# requests, and no call pays for the label lookup.
+_STAGE_SECONDS = {stage: metrics.STAGE_SECONDS.labels(SERVICE, stage) for stage in STAGES}
+
+
 def _observe(answer: Identification, policy: RerankPolicy) -> None:
-    for stage in STAGES:
-        metrics.STAGE_SECONDS.labels(SERVICE, stage).observe(getattr(answer.timings, f"{stage}_seconds"))
+    for stage, histogram in _STAGE_SECONDS.items():
+        histogram.observe(getattr(answer.timings, f"{stage}_seconds"))
     fired = answer.reranked or answer.degraded
     metrics.GATE_DECISIONS.labels(policy.value, "rerank" if fired else "keep_2d").inc()
     if answer.degraded_reason:
