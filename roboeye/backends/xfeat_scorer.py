@@ -52,7 +52,9 @@ class XFeatConfig:
     reprojection_px: float = 6.0  # MAGSAC++ threshold in the resized frame
     inlier_midpoint: float = 15.0
     inlier_scale: float = 4.0
-    coverage_power: float = 0.0  # as sift_ransac's; 0 (the count alone) until measured for xfeat
+    # as sift_ransac's; 0 (the count alone): with mutual nearest neighbours, 0.5 moved the geometric
+    # order on Packages by +0.02 (43 calibration photos) and -0.09 (57 val photos), no clear gain
+    coverage_power: float = 0.0
     # runtime
     device: str = "auto"  # "auto", "cpu", "cuda", "cuda:1", ...
     xfeat_weights: str | None = None  # default: the package's weights/xfeat.pt
