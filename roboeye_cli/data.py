@@ -6,9 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
+from indexer.demo import DemoConfig, generate_demo
+
 
 def _cmd_demo_generate(args: argparse.Namespace) -> int:
-    from indexer.demo import DemoConfig, generate_demo
 
     config = DemoConfig(items=args.items, seed=args.seed, unknown_items=args.unknown_items)
     counts = generate_demo(args.out, config)
@@ -29,12 +30,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     generate = demo.add_parser("generate", help="write a seeded synthetic catalog and labelled queries")
     generate.add_argument("--out", type=Path, required=True, help="output folder")
-    generate.add_argument("--items", type=int, default=40, help="number of catalog items")
-    generate.add_argument("--seed", type=int, default=0, help="random seed")
+    generate.add_argument("--items", type=int, default=DemoConfig.items, help="number of catalog items")
+    generate.add_argument("--seed", type=int, default=DemoConfig.seed, help="random seed")
     generate.add_argument(
         "--unknown-items",
         type=int,
-        default=0,
+        default=DemoConfig.unknown_items,
         help="items drawn but left out of the catalog (half in the training queries, half in the test)",
     )
     generate.set_defaults(func=_cmd_demo_generate)

@@ -24,7 +24,7 @@ from roboeye.gate import GateTrainingConfig
 from roboeye.identification import RerankPolicy
 from roboeye_cli.identify import describe_verdict
 from services.embed_gate.client import IdentifierClient
-from services.testing import ServiceProcess
+from services.testing import start_both
 
 UNKNOWN_ITEMS = 4  # demo items left out of the catalog: half in the training queries, half in the test
 
@@ -59,8 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--workdir", type=Path, default=Path("demo"), help="where data and bundles are written"
     )
-    parser.add_argument("--items", type=int, default=40, help="demo catalog size")
-    parser.add_argument("--seed", type=int, default=0, help="demo generator seed")
+    parser.add_argument("--items", type=int, default=DemoConfig.items, help="demo catalog size")
+    parser.add_argument("--seed", type=int, default=DemoConfig.seed, help="demo generator seed")
     args = parser.parse_args(argv)
 
     data, root = args.workdir / "data", args.workdir / "catalog"
@@ -88,15 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     print("== 4. starting both services on loopback")
-    reranker = ServiceProcess("rerank", ["rerank", "--bundle", str(root)])
-    services = [reranker]
+    reranker, embed_gate = start_both(root)
     try:
-        reranker.wait_serving()
-        embed_gate = ServiceProcess(
-            "embed-gate", ["embed-gate", "--bundle", str(root), "--reranker", reranker.target]
-        )
-        services.append(embed_gate)
-        embed_gate.wait_serving()
         print(f"   rerank at {reranker.target}, embed-gate at {embed_gate.target}")
         client = IdentifierClient(embed_gate.target)
         info = client.catalog_info()
@@ -123,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         client.close()
     finally:
         print("== 6. stopping both services")
-        codes = {s.name: s.stop() for s in reversed(services)}
+        codes = {s.name: s.stop() for s in (embed_gate, reranker)}
         print("  ", ", ".join(f"{name} exited {code}" for name, code in codes.items()))
     return 0 if all(code == 0 for code in codes.values()) else 1
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -56,3 +57,22 @@ class ServiceProcess:
         except subprocess.TimeoutExpired:
             self.process.kill()
             return self.process.wait()
+
+
+def start_both(bundle: Path) -> tuple[ServiceProcess, ServiceProcess]:
+    """The re-ranker, then embed-gate pointed at it, both serving ``bundle``; if either fails to come
+    up, whatever was started is stopped before the error goes on."""
+    reranker = ServiceProcess("rerank", ["rerank", "--bundle", str(bundle)])
+    started = [reranker]
+    try:
+        reranker.wait_serving()
+        embed_gate = ServiceProcess(
+            "embed-gate", ["embed-gate", "--bundle", str(bundle), "--reranker", reranker.target]
+        )
+        started.append(embed_gate)
+        embed_gate.wait_serving()
+    except BaseException:
+        for service in reversed(started):
+            service.stop()
+        raise
+    return reranker, embed_gate

@@ -23,7 +23,7 @@ from services.embed_gate.client import IdentifierClient
 from services.embed_gate.server import EmbedGateConfig
 from services.geometric_rerank import server as rerank_server
 from services.geometric_rerank.server import RerankConfig
-from services.testing import ServiceProcess
+from services.testing import start_both
 
 
 @pytest.fixture(scope="module")
@@ -153,15 +153,9 @@ def test_eval_through_the_server_matches_in_process(stack, coil_root, coil_proto
 
 
 def test_services_as_separate_processes(coil_root, test_queries, capsys):
-    reranker = ServiceProcess("rerank", ["rerank", "--bundle", str(coil_root)])
-    processes = [reranker]
+    processes = start_both(coil_root)
+    embed_gate = processes[1]
     try:
-        reranker.wait_serving()
-        embed_gate = ServiceProcess(
-            "embed-gate", ["embed-gate", "--bundle", str(coil_root), "--reranker", reranker.target]
-        )
-        processes.append(embed_gate)
-        embed_gate.wait_serving()
         image = str(test_queries[0].images[0])
         assert cli.main(["identify", "--server", embed_gate.target, "--policy", "always", image]) == 0
         out = capsys.readouterr().out
