@@ -62,12 +62,13 @@ def cross_fitted_evidence(
     images = [
         decode_catalog_image(catalog.store.image_bytes(r), f"reference {r}") for r in range(len(references))
     ]
+    photos = {q.query_id: load_training_photos([q]) for q in fitted}  # decoded once, used by k-1 folds
     evidence: list[QueryEvidence] = []
     for f in range(folds):
         held_out = [q for q in scored if fold[q.query_id] == f]
         if not held_out:
             continue
-        training = load_training_photos([q for q in fitted if fold[q.query_id] != f])
+        training = [photo for q in fitted if fold[q.query_id] != f for photo in photos[q.query_id]]
         embedder = type(catalog.embedder).from_config(catalog.embedder.config())
         try:
             embedder.fit(images, references, training)

@@ -34,26 +34,36 @@ def test_each_fold_is_searched_by_an_embedder_fitted_on_the_others(coil_root, co
     fold = cross_fit.fold_of(fitted, 2)
     small = RootSiftVladEmbedder(VladConfig(codebook_size=16, min_training_photos=4))
     catalog = replace(IdentifyCatalog.load(coil_root), embedder=small)
-    photos_of = {str(p): q.query_id for q in fitted for p in q.images}
+    query_of_photo: dict[int, str] = {}  # id of each decoded photo array -> its query
     calls: list[tuple[set[str], set[str]]] = []  # (trained on, searched)
     real_load, real_collect = cross_fit.load_training_photos, cross_fit.collect_evidence
+    real_fit = RootSiftVladEmbedder.fit
 
     def load(queries):
-        calls.append(({photos_of[str(p)] for q in queries for p in q.images}, set()))
-        return real_load(queries)
+        photos = real_load(queries)
+        loads.extend(q.query_id for q in queries)
+        query_of_photo.update({id(photo): q.query_id for q in queries for photo, _ in photos})
+        return photos
+
+    def fit(self, images, item_ids=(), training=()):
+        calls.append(({query_of_photo[id(photo)] for photo, _ in training}, set()))
+        return real_fit(self, images, item_ids, training)
 
     def collect(fold_catalog, rerank, held_out, *args, **kwargs):
         assert fold_catalog.embedder is not small and fold_catalog.gate is None
         calls[-1][1].update(q.query_id for q in held_out)
         return real_collect(fold_catalog, rerank, held_out, *args, **kwargs)
 
+    loads: list[str] = []
     monkeypatch.setattr(cross_fit, "load_training_photos", load)
+    monkeypatch.setattr(RootSiftVladEmbedder, "fit", fit)
     monkeypatch.setattr(cross_fit, "collect_evidence", collect)
     evidence = cross_fit.cross_fitted_evidence(
         catalog, RerankCatalog.load(coil_root), fitted, scored, 2, 8, progress=lambda _: None
     )
     assert [ev.query.query_id for ev in evidence] == [q.query_id for q in scored]
     assert len(calls) == 2
+    assert sorted(loads) == sorted(q.query_id for q in fitted)  # each query's photos decoded once
     for trained_on, searched in calls:
         (held_fold,) = {fold[q] for q in searched}
         assert trained_on == {q.query_id for q in fitted if fold[q.query_id] != held_fold}
