@@ -226,13 +226,61 @@ def _load(call, concurrency: int, count: int) -> tuple[float, float, int]:
 
 
 def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
-    """Throughput and p99 at concurrency 1..64, with micro-batching (8, 2 ms) and without (batch 1)."""
-    results: dict[str, dict] = {}
-    lines = ["| service | batching | concurrency | calls/s | p99 ms | refused |", "|---|---|---|---|---|---|"]
-    views = [queries[0].images[0].read_bytes()]
+    """Throughput and p99 at concurrency 1..64, with micro-batching (8, 2 ms) and without (batch 1).
+
+    The two settings alternate over rounds (on, off, on, off, ...) so that drift in the machine's load
+    falls on both; each row is the median over rounds, with the rounds' range beside it.
+    """
+    rounds = 1 if quick else 3
     levels = (1, 4, 16) if quick else (1, 4, 16, 64)
-    for label, config in (("on", BatchingConfig(8, 0.002, 256)), ("off", BatchingConfig(1, 0.0, 256))):
-        stack = Stack(root, config)
+    views = [queries[0].images[0].read_bytes()]
+    settings = {"on": BatchingConfig(8, 0.002, 256), "off": BatchingConfig(1, 0.0, 256)}
+    measured: dict[str, list[tuple[float, float, int]]] = {}
+    for _ in range(rounds):
+        for label, config in settings.items():
+            for key, figures in _batching_round(root, views, config, levels, quick).items():
+                measured.setdefault(f"{key[0]}/{label}/c{key[1]}", []).append(figures)
+    results: dict[str, dict] = {}
+    lines = [
+        f"| service | batching | concurrency | calls/s (median of {rounds}) | range | p99 ms | refused |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, runs in sorted(measured.items(), key=lambda kv: kv[0].split("/")[0]):
+        rates = [qps for qps, _, _ in runs]
+        p99 = float(np.median([p for _, p, _ in runs]))
+        refused = sum(r for _, _, r in runs)
+        results[key] = {
+            "calls_per_s": float(np.median(rates)),
+            "calls_per_s_rounds": rates,
+            "p99_s": p99,
+            "refused": refused,
+        }
+        service, label, level = key.split("/")
+        lines.append(
+            f"| {service} | {label} | {level[1:]} | {np.median(rates):.1f} | "
+            f"{min(rates):.1f}-{max(rates):.1f} | {p99 * 1000:.0f} | {refused} |"
+        )
+    for service in ("embed_gate", "geometric_rerank"):
+        gains = [
+            results[f"{service}/on/c{c}"]["calls_per_s"] / results[f"{service}/off/c{c}"]["calls_per_s"]
+            for c in levels
+        ]
+        results[f"{service}/on_over_off"] = dict(zip([f"c{c}" for c in levels], gains, strict=True))
+        lines.append(
+            f"| {service} | on/off | | "
+            + ", ".join(f"c{c} {g:.2f}x" for c, g in zip(levels, gains, strict=True))
+            + " | | | |"
+        )
+    return results, lines
+
+
+def _batching_round(
+    root: Path, views: list[bytes], config: BatchingConfig, levels: tuple[int, ...], quick: bool
+) -> dict[tuple[str, int], tuple[float, float, int]]:
+    """(service, concurrency) -> (calls/s, p99 s, refused) for one stack under ``config``."""
+    stack = Stack(root, config)
+    out: dict[tuple[str, int], tuple[float, float, int]] = {}
+    try:
         with (
             grpc.insecure_channel(stack.target, options=client_options("roboeye.v1.Identifier")) as channel,
             grpc.insecure_channel(
@@ -251,15 +299,11 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
             for service, call in calls.items():
                 call()
                 for concurrency in levels:
-                    count = max(8, 2 * concurrency) if quick else max(16, 3 * concurrency)
-                    qps, p99, refused = _load(call, concurrency, count)
-                    key = f"{service}/{label}/c{concurrency}"
-                    results[key] = {"calls_per_s": qps, "p99_s": p99, "refused": refused}
-                    lines.append(
-                        f"| {service} | {label} | {concurrency} | {qps:.1f} | {p99 * 1000:.0f} | {refused} |"
-                    )
+                    count = max(8, 2 * concurrency) if quick else max(24, 3 * concurrency)
+                    out[(service, concurrency)] = _load(call, concurrency, count)
+    finally:
         stack.close()
-    return results, lines
+    return out
 
 
 def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, list[str]]]]) -> dict:

@@ -152,3 +152,26 @@ def test_the_batch_limit_follows_the_backend_unless_set():
     assert for_backend(BatchingConfig(max_batch=3), gains_from_batches=False).max_batch == 3
     with pytest.raises(ValueError):
         _batcher(lambda items: items)  # an unsettled limit is not a batcher's to guess
+
+
+def test_each_service_batches_by_its_backend(coil_root, monkeypatch):
+    """The served default backends (VLAD, SIFT) batch; a backend that does not claim the gain serves one
+    call at a time."""
+    from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
+    from roboeye.backends.sift_ransac import SiftRansacScorer
+    from services.embed_gate import server as embed_gate
+    from services.embed_gate.remote_reranker import GrpcReranker
+    from services.geometric_rerank import server as rerank
+
+    def limits() -> tuple[int, int]:
+        served_rerank = rerank._load(coil_root, rerank.RerankConfig(coil_root))
+        config = embed_gate.EmbedGateConfig(coil_root, "127.0.0.1:1")
+        served_identify = embed_gate._load(coil_root, config, GrpcReranker(config.reranker))
+        served_rerank.close()
+        served_identify.close()
+        return served_identify.batcher.config.max_batch, served_rerank.batcher.config.max_batch
+
+    assert limits() == (BATCHED_MAX, BATCHED_MAX)
+    monkeypatch.setattr(RootSiftVladEmbedder, "gains_from_batches", False)
+    monkeypatch.setattr(SiftRansacScorer, "gains_from_batches", False)
+    assert limits() == (1, 1)

@@ -168,6 +168,7 @@ class GeometricScorer(ABC):
     """Stage two: a match score in [0, 1] for each query/reference pair."""
 
     backend_id: ClassVar[str]
+    gains_from_batches: ClassVar[bool] = False  # the re-ranker serves more calls/s with micro-batching
 
     @classmethod
     @abstractmethod

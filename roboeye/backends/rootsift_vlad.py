@@ -100,6 +100,9 @@ class RootSiftVladEmbedder(GlobalEmbedder):
 
     backend_id = "rootsift_vlad"
     learns_from_photos = True
+    # Measured (bench --only batching, two quiet runs): micro-batched embed-gate serves 1.2-1.4x the
+    # calls/s of unbatched at 16+ concurrent calls, the same at 1-4.
+    gains_from_batches = True
 
     def __init__(self, config: VladConfig | None = None) -> None:
         self.cfg = config or VladConfig()

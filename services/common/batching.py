@@ -42,7 +42,7 @@ BATCHED_MAX = 8  # the micro-batch limit for backends that gain from batching
 
 def for_backend(config: BatchingConfig, gains_from_batches: bool) -> BatchingConfig:
     """``config`` with its batch limit settled: micro-batching only for a backend that gains from it
-    (measured: the VLAD embedder and the SIFT verifier lose throughput and latency to it)."""
+    (its ``gains_from_batches``, set from ``python -m bench.run --only batching``)."""
     if config.max_batch is not None:
         return config
     return replace(config, max_batch=BATCHED_MAX if gains_from_batches else 1)

@@ -82,18 +82,40 @@ def serve_metrics(port: int, host: str = "127.0.0.1") -> int:
     return server.server_port
 
 
+class _MethodSeries:
+    """One method's label children, looked up once: the per-call cost is then an increment and an observe."""
+
+    def __init__(self, full_method: str) -> None:
+        _, self.service, self.method = full_method.split("/")
+        self.started = GRPC_STARTED.labels(self.service, self.method)
+        self.seconds = GRPC_SECONDS.labels(self.service, self.method)
+        self._handled: dict[grpc.StatusCode, Any] = {}
+
+    def handled(self, code: grpc.StatusCode) -> Any:
+        child = self._handled.get(code)
+        if child is None:
+            child = self._handled.setdefault(code, GRPC_HANDLED.labels(self.service, self.method, code.name))
+        return child
+
+
 class MetricsInterceptor(grpc.ServerInterceptor):
     """Counts and times every unary RPC by method and final status code."""
+
+    def __init__(self) -> None:
+        self._series: dict[str, _MethodSeries] = {}  # by full method name: only registered methods get here
 
     def intercept_service(self, continuation: Callable, handler_call_details: grpc.HandlerCallDetails) -> Any:
         handler = continuation(handler_call_details)
         if handler is None or handler.unary_unary is None:
             return handler
-        _, service, method = handler_call_details.method.split("/")
+        full_method = handler_call_details.method
+        series = self._series.get(full_method)
+        if series is None:
+            series = self._series.setdefault(full_method, _MethodSeries(full_method))
         behaviour = handler.unary_unary
 
         def observed(request: Any, context: grpc.ServicerContext) -> Any:
-            GRPC_STARTED.labels(service, method).inc()
+            series.started.inc()
             start = time.perf_counter()
             code = grpc.StatusCode.UNKNOWN
             try:
@@ -104,8 +126,8 @@ class MetricsInterceptor(grpc.ServerInterceptor):
                 code = context.code() or grpc.StatusCode.UNKNOWN
                 raise
             finally:
-                GRPC_HANDLED.labels(service, method, code.name).inc()
-                GRPC_SECONDS.labels(service, method).observe(time.perf_counter() - start)
+                series.handled(code).inc()
+                series.seconds.observe(time.perf_counter() - start)
 
         return grpc.unary_unary_rpc_method_handler(
             observed,

@@ -81,7 +81,7 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | 
 
 def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
     engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs, config.max_views, config.limits)
-    batching = for_backend(config.batching, gains_from_batches=False)  # _run_jobs scores job by job
+    batching = for_backend(config.batching, engine.catalog.scorer.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), batching)
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
     engine.rerank(engine.catalog.version, [warm], [0])  # warm-up

@@ -46,7 +46,7 @@ def test_every_roboeye_command_parses_with_the_cli(rendered):
 
 def test_services_batch_by_their_backend(rendered):
     """Neither service pins a micro-batch size: each takes its backend's default
-    (services/common/batching.for_backend), so the CPU backends the re-index job builds serve unbatched."""
+    (services/common/batching.for_backend, ``gains_from_batches``)."""
     _, docs = rendered
     config_maps = by_kind(docs, "ConfigMap")
     services = 0
