@@ -1,8 +1,9 @@
 """Growing catalogs through the product path: index kinds at 10^5 and 10^6, incremental add, Ray build.
 
 - ``index_kinds``: ``indexer.build.index_vectors`` builds each kind and measures its recall,
-  the file is written and read back as a service reads it (``roboeye.index_spec.read_index``,
-  exact re-scoring data memory-mapped), queries go through ``CatalogIndex``. Vectors are
+  its files are written as a bundle stores them and read back as a service reads them
+  (``roboeye.index_spec.read_index``: an ivfpq index's exact copy stays on disk, read row by
+  row), queries go through ``CatalogIndex``. Vectors are
   synthetic (``bench.search.synthetic_catalog``: 768-d, BEiT-3's dimension, clustered on a
   48-d latent space, queries are noisy views of catalog items): uniform random unit vectors
   would do for speed, but no index recalls their neighbours, so recall needs structure.
@@ -22,6 +23,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -37,7 +39,14 @@ from indexer.incremental import add_items
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CatalogIndex, load_embedder, load_index, write_reference_files
-from roboeye.index_spec import IndexSpec, apply_search_params, build_index, read_index
+from roboeye.index_spec import (
+    INDEX_FILE,
+    IndexSpec,
+    apply_search_params,
+    build_index,
+    read_index,
+    write_index,
+)
 
 
 def _status_mib() -> dict[str, float]:
@@ -80,8 +89,10 @@ def index_kinds(n: int, workdir: Path, repeats: int) -> dict[str, dict]:
         start = time.perf_counter()
         index, spec = index_vectors(vectors, IndexSettings(kind=kind, min_recall=0.0))
         build = time.perf_counter() - start
-        path = workdir / f"{kind}-{n}.faiss"
-        faiss.write_index(index, str(path))
+        folder = workdir / f"{kind}-{n}"
+        folder.mkdir(exist_ok=True)
+        files = write_index(index, folder)
+        path = folder / INDEX_FILE
         del index
         catalogs[kind] = CatalogIndex(read_index(path, spec), items, spec)
         results[kind] = {
@@ -90,7 +101,7 @@ def index_kinds(n: int, workdir: Path, repeats: int) -> dict[str, dict]:
             "build_s": build,  # train + add + the recall measurement the build records
             "train_add_s": spec.extra["build_seconds"],
             "build_recall_on_references": spec.extra["recall"]["value"] if kind != "exact" else 1.0,
-            "file_mib": path.stat().st_size / 2**20,
+            "file_mib": sum((folder / name).stat().st_size for name in files) / 2**20,
             "resident_mib": _resident(path, spec, workdir / "queries.npy"),
         }
     del vectors
@@ -241,8 +252,8 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
             f"| {n:,} | ivfpq / exact | | {q['qps_batch1']:.1f}x | {q['qps_batch32']:.1f}x | "
             f"{q['anon_memory']:.3f}x | (total {q['total_resident_memory']:.3f}x) | |"
         )
-        for f in workdir.glob("*.faiss"):
-            f.unlink()
+        for kind in ("exact", "ivfpq"):
+            shutil.rmtree(workdir / f"{kind}-{n}")
     inc = incremental(workdir, 10_000 if quick else 100_000, 40 if quick else 200)
     results["incremental"] = inc
     lines += [

@@ -22,9 +22,9 @@ import numpy as np
 from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
 from roboeye.bundle import Manifest, publish, share_file, staged_version, write_manifest
-from roboeye.catalog import INDEX_FILE, write_reference_files
+from roboeye.catalog import write_reference_files
 from roboeye.images import ImageLimits, decode_image
-from roboeye.index_spec import IndexSpec, build_index, choose_spec, recall_against_exact
+from roboeye.index_spec import IndexSpec, build_index, choose_spec, recall_against_exact, write_index
 from roboeye.ranking import Fusion
 
 CATALOG_IMAGE_LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000, max_side=16384)
@@ -192,7 +192,7 @@ def write_version(
         for name, (source, _) in (shared or {}).items():
             share_file(source, staging / name)
         write_files(staging)
-        faiss.write_index(index, str(staging / INDEX_FILE))
+        write_index(index, staging)
         known = {name: meta for name, (_, meta) in (shared or {}).items()}
         manifest = write_manifest(staging, version, content, known=known)
     publish(out_root, version)

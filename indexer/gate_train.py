@@ -26,7 +26,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import faiss
 import numpy as np
 
 from indexer.ablation import GEOMETRIC_ORDER, QueryEvidence, collect_evidence, embed_queries, ranking
@@ -43,7 +42,6 @@ from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
 from roboeye.bundle import Manifest, publish, publish_root_of, share_file, staged_version, write_manifest
-from roboeye.catalog import INDEX_FILE
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
     GATE_FILE,
@@ -57,6 +55,7 @@ from roboeye.gate import (
 )
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyCatalog, gate_decision
+from roboeye.index_spec import INDEX_FILE, VECTORS_FILE, write_index
 from roboeye.ranking import Fusion
 from roboeye.rerank import RerankCatalog
 
@@ -138,7 +137,7 @@ def publish_with_gate(
     replaced = {GATE_FILE}
     if catalog is not None:
         content["embedder"] = {**content["embedder"], "config": catalog.embedder.config()}
-        replaced.add(INDEX_FILE)
+        replaced |= {INDEX_FILE, VECTORS_FILE}
     with staged_version(root) as (staging, version):
         shared = {n: entry for n, entry in bundle.data["files"].items() if n not in replaced}
         for name in shared:
@@ -146,7 +145,7 @@ def publish_with_gate(
         if isinstance(gate, TrainedGate):
             (staging / GATE_FILE).write_bytes(gate.to_bytes())
         if catalog is not None:
-            faiss.write_index(catalog.index.index, str(staging / INDEX_FILE))
+            write_index(catalog.index.index, staging)
         data = write_manifest(staging, version, content, known=shared)
     publish(root, version)
     return Manifest(root / version, data)

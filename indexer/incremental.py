@@ -38,7 +38,7 @@ from roboeye.catalog import (
     write_reference_table,
     write_segment,
 )
-from roboeye.index_spec import IndexSpec, extend_index, refill_index
+from roboeye.index_spec import VECTORS_FILE, IndexSpec, extend_index, refill_index
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ def _load(bundle_path: Path) -> _Published:
     # service re-verifies them when it loads the new version.
     manifest = read_manifest(bundle_path, verify_checksums=False)
     store = load_reference_store(manifest, with_features=False)
-    return _Published(manifest, store, load_index(manifest, store.item_ids, memory_map=False))
+    return _Published(manifest, store, load_index(manifest, store.item_ids, exact_on_disk=False))
 
 
 def _drift_advice(content: dict[str, Any], added_items: int, policy: DriftPolicy) -> list[str]:
@@ -133,7 +133,8 @@ def _publish_change(
     shared = {
         name: (old.manifest.directory / name, meta)
         for name, meta in data["files"].items()
-        if name not in (INDEX_FILE, REFERENCES_FILE) and (name in live or name not in segment_files)
+        if name not in (INDEX_FILE, VECTORS_FILE, REFERENCES_FILE)
+        and (name in live or name not in segment_files)
     }
 
     def write_all(staging: Path) -> None:

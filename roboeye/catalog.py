@@ -17,9 +17,17 @@ from roboeye.backends import GlobalEmbedder, ReferenceData, embedder_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
 from roboeye.images import ImageLimits, decode_image
-from roboeye.index_spec import IndexSpec, build_index, exact_part, kind_of, read_index
+from roboeye.index_spec import (
+    INDEX_FILE,
+    IndexSpec,
+    RescoredIndex,
+    build_index,
+    exact_part,
+    kind_of,
+    read_index,
+    search_among,
+)
 
-INDEX_FILE = "index.faiss"
 REFERENCES_FILE = "references.json"
 IMAGES_FILE = "reference_images.bin"
 FEATURES_FILE = "reference_features.npz"
@@ -41,7 +49,10 @@ class CatalogIndex:
     """
 
     def __init__(
-        self, index: faiss.Index, item_of_reference: Sequence[str], spec: IndexSpec | None = None
+        self,
+        index: faiss.Index | RescoredIndex,
+        item_of_reference: Sequence[str],
+        spec: IndexSpec | None = None,
     ) -> None:
         if index.ntotal != len(item_of_reference):
             raise BundleError(
@@ -91,10 +102,7 @@ class CatalogIndex:
         """Top ``k`` references by inner product: scores (k',) float32, reference ids (k',) int64; k' <= k."""
         query = np.ascontiguousarray(query.reshape(1, -1), dtype=np.float32)
         if candidate_items:
-            allowed = self.references_for(candidate_items)
-            params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed))
-            k = min(k, len(allowed))
-            scores, ids = self.exact.search(query, k, params=params)
+            scores, ids = search_among(self.exact, query, k, self.references_for(candidate_items))
         else:
             k = min(k, self.index.ntotal)
             scores, ids = self.index.search(query, k)
@@ -272,10 +280,10 @@ def load_reference_store(manifest: Manifest, with_features: bool) -> ReferenceSt
     return store
 
 
-def load_index(manifest: Manifest, item_ids: Sequence[str], memory_map: bool = True) -> CatalogIndex:
-    """The bundle's index, of the kind its manifest records (``memory_map``: see ``read_index``)."""
+def load_index(manifest: Manifest, item_ids: Sequence[str], exact_on_disk: bool = True) -> CatalogIndex:
+    """The bundle's index, of the kind its manifest records (``exact_on_disk``: see ``read_index``)."""
     spec = IndexSpec.from_manifest(manifest.data.get("index"))
-    index = read_index(manifest.file(INDEX_FILE), spec, memory_map)
+    index = read_index(manifest.file(INDEX_FILE), spec, exact_on_disk)
     if kind_of(index) != spec.kind:  # an exact index where calibration replaced the recorded kind
         spec = IndexSpec("exact")
     if index.d != manifest.data["dimension"]:

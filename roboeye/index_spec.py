@@ -6,9 +6,12 @@ re-scoring never depend on the approximation:
 
 - ``exact``: ``IDMap2,Flat``, a linear scan (the only kind before issue 15).
 - ``ivfpq``: ``IVF{nlist},PQ{m}x{nbits},RFlat``: an inverted file of PQ codes picks
-  ``k * k_factor`` candidates, re-scored exactly from the flat copy. The service
-  memory-maps the index from the bundle (``IO_FLAG_MMAP_IFC``: codes and flat copy alike),
-  so the hot pages are the codes and the few exact rows each query re-scores.
+  ``k * k_factor`` candidates, re-scored exactly from the flat copy. The bundle stores the
+  two apart: ``INDEX_FILE`` holds the IVF-PQ part, ``VECTORS_FILE`` the exact copy as raw
+  float32 rows. A service holds the codes in memory and reads only the rows it re-scores,
+  with ``pread`` (``StoredRows``): a memory map would not do, as the kernel maps the cached
+  pages around every touched row, and the mapped copy soon counts in full against the
+  service's resident memory. Offline jobs read both back into one ``IndexRefineFlat``.
 - ``hnsw``: ``HNSW{M},Flat``, a graph over the full vectors (fast, not compressed).
 
 Legend: R references, D dimension, Q sampled queries, K neighbours.
@@ -18,6 +21,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import weakref
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -33,6 +38,8 @@ IndexKind = Literal["exact", "ivfpq", "hnsw"]
 INDEX_KINDS: tuple[str, ...] = ("exact", "ivfpq", "hnsw")
 AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan answers in ~10 ms on 2 cores
 LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the manifest "index.type" of bundles before issue 15
+INDEX_FILE = "index.faiss"
+VECTORS_FILE = "index_vectors.f32"  # ivfpq: the exact copy, (R, D) little-endian float32 rows
 
 
 @dataclass(frozen=True)
@@ -66,8 +73,8 @@ class IndexSpec:
         return "IDMap2,Flat"
 
     @property
-    def memory_mapped(self) -> bool:
-        """Whether the service maps the exact vectors from the bundle instead of reading them into RAM."""
+    def exact_on_disk(self) -> bool:
+        """Whether the bundle keeps the exact copy in ``VECTORS_FILE`` for a service to read row by row."""
         return self.kind == "ivfpq"
 
     def params(self) -> dict[str, int]:
@@ -146,8 +153,12 @@ def build_index(spec: IndexSpec, vectors: np.ndarray, seed: int = 0) -> faiss.In
     return index
 
 
-def apply_search_params(spec: IndexSpec, index: faiss.Index) -> None:
+def apply_search_params(spec: IndexSpec, index: faiss.Index | RescoredIndex) -> None:
     """Set the query-time parameters (nprobe, k_factor, efSearch) a loaded index should use."""
+    if isinstance(index, RescoredIndex):
+        index.k_factor = spec.k_factor
+        faiss.extract_index_ivf(index.base).nprobe = spec.nprobe
+        return
     concrete = faiss.downcast_index(index)
     if spec.kind == "ivfpq":
         concrete.k_factor = float(spec.k_factor)
@@ -156,11 +167,79 @@ def apply_search_params(spec: IndexSpec, index: faiss.Index) -> None:
         concrete.hnsw.efSearch = spec.ef_search
 
 
-def exact_part(index: faiss.Index) -> faiss.Index:
+class StoredRows:
+    """The exact copy of an ivfpq index's vectors, read from ``VECTORS_FILE`` a row at a time with
+    ``pread`` (thread-safe, nothing mapped): a service's resident memory holds none of it."""
+
+    def __init__(self, path: Path, dim: int) -> None:
+        self.path, self.d = path, dim
+        self._row_bytes = 4 * dim
+        if not path.is_file():
+            raise BundleError(f"the ivfpq index's exact vectors ({path.name}) are missing")
+        size = path.stat().st_size
+        if size % self._row_bytes:
+            raise BundleError(f"{path.name} holds {size} bytes, not whole rows of {dim} float32")
+        self.ntotal = size // self._row_bytes
+        self._fd = os.open(path, os.O_RDONLY)
+        weakref.finalize(self, os.close, self._fd)
+
+    def reconstruct_batch(self, ids: np.ndarray) -> np.ndarray:
+        """Rows ``ids``: (N, D) float32 (the name and contract of FAISS's, so every kind reads alike)."""
+        out = np.empty((len(ids), self.d), np.float32)
+        for i, row in enumerate(np.asarray(ids, np.int64).tolist()):
+            if not 0 <= row < self.ntotal:
+                raise IndexError(f"row {row} of {self.ntotal}")
+            out[i] = np.frombuffer(os.pread(self._fd, self._row_bytes, row * self._row_bytes), "<f4")
+        return out
+
+
+class RescoredIndex:
+    """What ``IndexRefineFlat`` answers (the IVF-PQ part's ``k * k_factor`` candidates, re-scored by
+    exact inner product), with the exact copy read from disk (``StoredRows``)."""
+
+    def __init__(self, base: faiss.Index, rows: StoredRows, k_factor: int) -> None:
+        if base.ntotal != rows.ntotal or base.d != rows.d:
+            raise BundleError(
+                f"the IVF-PQ part holds {base.ntotal} {base.d}-d vectors, {rows.path.name} "
+                f"{rows.ntotal} {rows.d}-d"
+            )
+        self.base, self.rows, self.k_factor = base, rows, k_factor
+        self.d, self.ntotal = base.d, base.ntotal
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, k) scores and reference ids, -1 where fewer than k were found."""
+        queries = np.ascontiguousarray(queries, dtype=np.float32)  # (Q, D)
+        _, candidates = self.base.search(queries, k * self.k_factor)  # (Q, k * k_factor)
+        scores = np.full((len(queries), k), -np.inf, np.float32)
+        ids = np.full((len(queries), k), -1, np.int64)
+        for q, row in enumerate(candidates):
+            found = row[row >= 0]
+            exact = self.rows.reconstruct_batch(found) @ queries[q]  # (C,)
+            best = np.argsort(-exact, kind="stable")[:k]
+            scores[q, : len(best)], ids[q, : len(best)] = exact[best], found[best]
+        return scores, ids
+
+
+def search_among(
+    exact: faiss.Index | StoredRows, query: np.ndarray, k: int, allowed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact top ``k`` among the ``allowed`` reference ids (a container gallery): (1, k') scores and ids."""
+    query = np.ascontiguousarray(query.reshape(1, -1), dtype=np.float32)
+    k = min(k, len(allowed))
+    if isinstance(exact, StoredRows):
+        scores = exact.reconstruct_batch(allowed) @ query[0]
+        best = np.argsort(-scores, kind="stable")[:k]
+        return scores[best][None], np.asarray(allowed, np.int64)[best][None]
+    return exact.search(query, k, params=faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed)))
+
+
+def exact_part(index: faiss.Index | RescoredIndex) -> faiss.Index | StoredRows:
     """The exact inner-product copy of every vector (ids = reference ids) inside any of the kinds.
 
     The caller must keep ``index`` alive: the part is owned by it.
     """
+    if isinstance(index, RescoredIndex):
+        return index.rows
     concrete = faiss.downcast_index(index)
     if isinstance(concrete, faiss.IndexRefine):
         return faiss.downcast_index(concrete.refine_index)
@@ -169,20 +248,41 @@ def exact_part(index: faiss.Index) -> faiss.Index:
     return concrete
 
 
-def kind_of(index: faiss.Index) -> str:
+def kind_of(index: faiss.Index | RescoredIndex) -> str:
+    if isinstance(index, RescoredIndex):
+        return "ivfpq"
     concrete = faiss.downcast_index(index)
-    if isinstance(concrete, faiss.IndexRefine):
+    if isinstance(concrete, faiss.IndexRefine | faiss.IndexIVF):
         return "ivfpq"
     if isinstance(concrete, faiss.IndexHNSW):
         return "hnsw"
     return "exact"
 
 
-def read_index(path: Path, spec: IndexSpec, memory_map: bool = True) -> faiss.Index:
-    """Read an index file written by ``build_index``; the exact copy of an ivfpq index is memory-mapped
-    unless ``memory_map`` is False (a mapped index cannot be added to)."""
-    flags = faiss.IO_FLAG_MMAP_IFC if memory_map and spec.memory_mapped else 0
-    index = faiss.read_index(str(path), flags)
+def write_index(index: faiss.Index, directory: Path) -> list[str]:
+    """Write ``index`` (as ``build_index`` makes it) into a staging directory the way a bundle stores
+    it; returns the file names. Each file is written under a temporary name and renamed, so a file
+    hard-linked from a published version is replaced, never written through."""
+    concrete = faiss.downcast_index(index)
+    parts: dict[str, faiss.Index | np.ndarray] = {INDEX_FILE: index}
+    if isinstance(concrete, faiss.IndexRefine):
+        refine = faiss.downcast_index(concrete.refine_index)
+        parts = {INDEX_FILE: concrete.base_index, VECTORS_FILE: refine.reconstruct_n(0, refine.ntotal)}
+    for name, part in parts.items():
+        partial = directory / f".{name}.partial"
+        if isinstance(part, np.ndarray):
+            part.astype("<f4", copy=False).tofile(partial)
+        else:
+            faiss.write_index(part, str(partial))
+        os.replace(partial, directory / name)
+    return list(parts)
+
+
+def read_index(path: Path, spec: IndexSpec, exact_on_disk: bool = True) -> faiss.Index | RescoredIndex:
+    """Read the index a bundle stores at ``path`` (its ``INDEX_FILE``; an ivfpq index's exact copy is
+    ``VECTORS_FILE`` beside it): as a service serves it (``exact_on_disk``: the copy is read row by
+    row) or, for offline jobs that change it, all in memory."""
+    index = faiss.read_index(str(path))
     if kind_of(index) == "exact" and spec.kind != "exact":
         # Gate training's part-weight calibration re-publishes an exact index of the re-weighted
         # vectors: its answers are exact, only larger than recorded. Serve it and say so.
@@ -198,6 +298,14 @@ def read_index(path: Path, spec: IndexSpec, memory_map: bool = True) -> faiss.In
             f"{path.name} holds a {kind_of(index)} index but the manifest records {spec.kind}: "
             "rebuild the bundle with roboeye index build"
         )
+    if spec.exact_on_disk and not isinstance(faiss.downcast_index(index), faiss.IndexRefine):
+        rows = StoredRows(path.with_name(VECTORS_FILE), index.d)
+        if exact_on_disk:
+            index = RescoredIndex(index, rows, spec.k_factor)
+        else:
+            flat = faiss.IndexFlatIP(index.d)
+            flat.add(np.fromfile(rows.path, "<f4").reshape(rows.ntotal, rows.d))
+            index = faiss.IndexRefine(index, flat)
     apply_search_params(spec, index)
     return index
 

@@ -7,7 +7,17 @@ import pytest
 from indexer.build import IndexSettings, index_vectors
 from roboeye.catalog import CatalogIndex
 from roboeye.errors import BundleError
-from roboeye.index_spec import IndexSpec, build_index, choose_spec, read_index, recall_against_exact
+from roboeye.index_spec import (
+    INDEX_FILE,
+    VECTORS_FILE,
+    IndexSpec,
+    RescoredIndex,
+    build_index,
+    choose_spec,
+    read_index,
+    recall_against_exact,
+    write_index,
+)
 
 DIM = 32
 
@@ -27,9 +37,15 @@ VECTORS = _clustered(4000)
 ITEMS = [f"item-{i // 4}" for i in range(len(VECTORS))]  # 4 references per item
 
 
-@pytest.fixture(scope="module", params=["exact", "ivfpq", "hnsw"])
-def built(request) -> tuple[CatalogIndex, IndexSpec]:
-    index, spec = index_vectors(VECTORS, IndexSettings(kind=request.param, min_recall=0.9))
+@pytest.fixture(scope="module", params=["exact", "ivfpq", "ivfpq as served", "hnsw"])
+def built(request, tmp_path_factory) -> tuple[CatalogIndex, IndexSpec]:
+    kind, _, served = request.param.partition(" as ")
+    index, spec = index_vectors(VECTORS, IndexSettings(kind=kind, min_recall=0.9))
+    if served:  # written as a bundle stores it and read back as a service reads it
+        folder = tmp_path_factory.mktemp("served")
+        write_index(index, folder)
+        index = read_index(folder / INDEX_FILE, spec)
+        assert isinstance(index, RescoredIndex)
     return CatalogIndex(index, ITEMS, spec), spec
 
 
@@ -66,16 +82,51 @@ def test_stored_vectors_are_exact_on_every_kind(built):
     assert rebuilt.spec == catalog.spec and rebuilt.index.ntotal == len(VECTORS)
 
 
-def test_ivfpq_is_read_back_memory_mapped_and_answers_alike(tmp_path):
+def test_ivfpq_is_stored_apart_and_served_and_read_back_alike(tmp_path):
     index, spec = index_vectors(VECTORS, IndexSettings(kind="ivfpq", min_recall=0.9))
-    faiss.write_index(index, str(tmp_path / "index.faiss"))
-    mapped = read_index(tmp_path / "index.faiss", spec)
-    expected, got = index.search(VECTORS[:20], 16), mapped.search(VECTORS[:20], 16)
-    np.testing.assert_array_equal(got[1], expected[1])
-    assert faiss.downcast_index(mapped).k_factor == spec.k_factor
-    assert faiss.extract_index_ivf(faiss.downcast_index(mapped).base_index).nprobe == spec.nprobe
+    assert sorted(write_index(index, tmp_path)) == sorted(p.name for p in tmp_path.iterdir())
+    assert (tmp_path / VECTORS_FILE).stat().st_size == VECTORS.nbytes  # the exact copy, raw
+    served = read_index(tmp_path / INDEX_FILE, spec)
+    offline = read_index(tmp_path / INDEX_FILE, spec, exact_on_disk=False)
+    expected = index.search(VECTORS[:20], 16)
+    for got in (served.search(VECTORS[:20], 16), offline.search(VECTORS[:20], 16)):
+        np.testing.assert_array_equal(got[1], expected[1])
+        np.testing.assert_allclose(got[0], expected[0], atol=1e-5)
+    assert served.k_factor == spec.k_factor and faiss.extract_index_ivf(served.base).nprobe == spec.nprobe
+    assert faiss.downcast_index(offline).k_factor == spec.k_factor
+    offline.add(VECTORS[:3])  # offline jobs (index add) extend it in memory
+    assert offline.ntotal == len(VECTORS) + 3
     with pytest.raises(BundleError, match="holds a ivfpq index but the manifest records hnsw"):
-        read_index(tmp_path / "index.faiss", IndexSpec("hnsw"))
+        read_index(tmp_path / INDEX_FILE, IndexSpec("hnsw"))
+
+
+def test_a_rewritten_index_replaces_a_shared_file_and_never_writes_through_it(tmp_path):
+    index, _ = index_vectors(VECTORS, IndexSettings(kind="ivfpq", min_recall=0.9))
+    published, staging = tmp_path / "v1", tmp_path / "v2"
+    published.mkdir()
+    staging.mkdir()
+    write_index(index, published)
+    before = {name: (published / name).read_bytes() for name in (INDEX_FILE, VECTORS_FILE)}
+    for name in before:
+        (staging / name).hardlink_to(published / name)  # as a new version shares unchanged files
+    write_index(build_index(IndexSpec("ivfpq", nlist=20, m=8), VECTORS[::-1].copy()), staging)
+    assert {name: (published / name).read_bytes() for name in before} == before
+    assert (staging / VECTORS_FILE).read_bytes() != before[VECTORS_FILE]
+
+
+def test_missing_or_torn_exact_vectors_are_named(tmp_path):
+    index, spec = index_vectors(VECTORS, IndexSettings(kind="ivfpq", min_recall=0.9))
+    write_index(index, tmp_path)
+    vectors = tmp_path / VECTORS_FILE
+    vectors.write_bytes(vectors.read_bytes()[:-4])
+    with pytest.raises(BundleError, match="not whole rows of 32 float32"):
+        read_index(tmp_path / INDEX_FILE, spec)
+    vectors.write_bytes(vectors.read_bytes()[: -4 * DIM + 4])
+    with pytest.raises(BundleError, match="IVF-PQ part holds 4000 32-d vectors"):
+        read_index(tmp_path / INDEX_FILE, spec)
+    vectors.unlink()
+    with pytest.raises(BundleError, match="exact vectors .* are missing"):
+        read_index(tmp_path / INDEX_FILE, spec)
 
 
 def test_an_exact_index_under_a_compressed_record_is_served_exactly(tmp_path, caplog):
