@@ -185,12 +185,19 @@ class StoredRows:
 
     def reconstruct_batch(self, ids: np.ndarray) -> np.ndarray:
         """Rows ``ids``: (N, D) float32 (the name and contract of FAISS's, so every kind reads alike)."""
+        ids = np.asarray(ids, np.int64)
+        if len(ids) == self.ntotal and np.array_equal(ids, np.arange(self.ntotal)):  # all: one read
+            return self.all()
         out = np.empty((len(ids), self.d), np.float32)
-        for i, row in enumerate(np.asarray(ids, np.int64).tolist()):
+        for i, row in enumerate(ids.tolist()):
             if not 0 <= row < self.ntotal:
                 raise IndexError(f"row {row} of {self.ntotal}")
             out[i] = np.frombuffer(os.pread(self._fd, self._row_bytes, row * self._row_bytes), "<f4")
         return out
+
+    def all(self) -> np.ndarray:
+        """Every row: (R, D) float32, read in one go (offline jobs)."""
+        return np.fromfile(self.path, "<f4").reshape(self.ntotal, self.d)
 
 
 class RescoredIndex:
@@ -304,7 +311,7 @@ def read_index(path: Path, spec: IndexSpec, exact_on_disk: bool = True) -> faiss
             index = RescoredIndex(index, rows, spec.k_factor)
         else:
             flat = faiss.IndexFlatIP(index.d)
-            flat.add(np.fromfile(rows.path, "<f4").reshape(rows.ntotal, rows.d))
+            flat.add(rows.all())
             index = faiss.IndexRefine(index, flat)
     apply_search_params(spec, index)
     return index
