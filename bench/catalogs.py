@@ -25,6 +25,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import faiss
@@ -35,7 +36,7 @@ from bench.search import K, recall, synthetic_catalog
 from indexer.build import IndexSettings, build_bundle, index_vectors, read_catalog, write_version
 from indexer.incremental import add_items
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
-from roboeye.bundle import read_manifest
+from roboeye.bundle import Fit, read_manifest
 from roboeye.catalog import CatalogIndex, load_embedder, load_index, write_reference_files
 from roboeye.index_spec import IndexSpec, apply_search_params, build_index, read_index
 
@@ -149,15 +150,12 @@ def incremental(workdir: Path, references: int, fit_photos: int) -> dict:
     blob, features = photo.blobs[0], SiftRansacScorer().precompute_reference(photo.images[0])
     features = {key: value[:16] for key, value in features.items()}  # 16 keypoints: a lighter fixture
     root = workdir / "big"
-    content = {
-        k: v for k, v in seed.data.items() if k not in ("format_version", "version", "created_at", "files")
-    }
     item_ids = [f"item-{i // 3}" for i in range(references)]
-    content.update(reference_count=references, item_count=len(set(item_ids)), index=spec.as_manifest())
-    content["fit"] = {"reference_count": references, "item_count": len(set(item_ids))}
+    counts = {"reference_count": references, "item_count": len(set(item_ids))}
+    content = replace(seed.content, **counts, index=spec.as_manifest(), fit=Fit(**counts))
 
     def write_files(staging: Path) -> None:
-        for name in seed.data["files"]:
+        for name in seed.files:
             if name not in ("index.faiss", "references.json") and not name.startswith("reference_"):
                 (staging / name).write_bytes((seed.directory / name).read_bytes())
         write_reference_files(staging, item_ids, [f"r{i}" for i in range(references)], [blob] * references,
@@ -210,10 +208,10 @@ def ray_build(workdir: Path, items: int) -> dict:
     out["ray_over_single"] = out["ray_2_actors"]["images_per_s"] / out["single"]["images_per_s"]
     a, b = (read_manifest(m.directory) for m in built.values())
     out["features_identical"] = (
-        a.data["files"]["reference_features.npz"] == b.data["files"]["reference_features.npz"]
+        a.files["reference_features.npz"] == b.files["reference_features.npz"]
     )
-    va = load_index(a, [""] * a.data["reference_count"]).vectors()
-    vb = load_index(b, [""] * b.data["reference_count"]).vectors()
+    va = load_index(a, [""] * a.content.reference_count).vectors()
+    vb = load_index(b, [""] * b.content.reference_count).vectors()
     out["max_vector_difference"] = float(np.abs(va - vb).max())
     return out
 

@@ -1,10 +1,10 @@
-"""``roboeye index build``: embed a catalog into a new bundle version and publish it.
+"""``roboeye index build``: embed a catalog into a new bundle version and publish (or stage) it.
 
 The steps, each a function the incremental update (``indexer.incremental``) and
 the Ray build (``indexer.ray_build``) share: read and decode the catalog, fit the
 embedder, embed and extract re-ranking features (``embed_references``, or Ray
 actors), index the vectors with the chosen kind and measure its recall against
-exact search (``index_vectors``), write and publish the version (``write_version``).
+exact search (``index_vectors``), write and publish (or stage) the version (``write_version``).
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
-from roboeye.bundle import Manifest, publish, share_file, staged_version, write_manifest
+from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, release
+from roboeye.bundle import store as bundle_store
 from roboeye.catalog import INDEX_FILE, write_reference_files
 from roboeye.images import ImageLimits, decode_image
 from roboeye.index_spec import IndexSpec, build_index, choose_spec, recall_against_exact
@@ -163,40 +164,49 @@ def manifest_content(
     scorer: GeometricScorer,
     item_ids: Sequence[str],
     spec: IndexSpec,
-    extra: dict[str, Any],
-) -> dict[str, Any]:
-    """The manifest fields describing a catalog (the build adds rerank, gate, fit and source)."""
-    return {
-        "scorer": {"backend": scorer.backend_id, "config": scorer.config()},
-        "dimension": int(embedder.dim),
-        "metric": "inner_product",
-        "reference_count": len(item_ids),
-        "item_count": len(set(item_ids)),
-        "index": spec.as_manifest(),
+    fitted_on_queries: Sequence[str] = (),
+    pool_size: int = 16,
+    fusion_weight: float = 0.5,
+    **extra: Any,
+) -> Content:
+    """The manifest of a freshly built catalog: fitted on itself, not yet calibrated (no gate)."""
+    items = len(set(item_ids))
+    return Content(
+        embedder=Embedder(embedder.backend_id, embedder.config(), tuple(sorted(fitted_on_queries))),
+        scorer=Backend(scorer.backend_id, scorer.config()),
+        dimension=int(embedder.dim),
+        reference_count=len(item_ids),
+        item_count=items,
+        index=spec.as_manifest(),
+        rerank=Rerank(pool_size, Fusion("linear", weight=fusion_weight).as_dict()),
+        fit=Fit(len(item_ids), items),
         **extra,
-    }
+    )
 
 
 def write_version(
     out_root: Path,
     index: faiss.Index,
-    content: dict[str, Any],
+    content: Content,
     write_files: Callable[[Path], None],
-    shared: dict[str, tuple[Path, dict]] | None = None,
+    shared: Manifest | None = None,
+    replaced: frozenset[str] = frozenset(),
     version: str | None = None,
+    staged: bool = False,
 ) -> Manifest:
-    """Stage a version (``write_files`` writes the catalog's own files, ``shared`` names files
-    hard-linked from a published version with their recorded checksums), add the index and the
-    manifest, publish it."""
-    with staged_version(out_root, version) as (staging, version):
-        for name, (source, _) in (shared or {}).items():
-            share_file(source, staging / name)
+    """Write a version (``write_files`` writes the catalog's own files; the files of ``shared`` but
+    the ``replaced`` ones are hard-linked with their recorded checksums), add the index and the
+    manifest, then publish it, or with ``staged`` stage it for ``roboeye bundle promote``."""
+
+    def write_all(staging: Path) -> None:
         write_files(staging)
         faiss.write_index(index, str(staging / INDEX_FILE))
-        known = {name: meta for name, (_, meta) in (shared or {}).items()}
-        manifest = write_manifest(staging, version, content, known=known)
-    publish(out_root, version)
-    return Manifest(out_root / version, manifest)
+
+    manifest = bundle_store.write_version(
+        out_root, content, write_all, shared, replaced | {INDEX_FILE}, version
+    )
+    release(manifest, staged)
+    return manifest
 
 
 def build_bundle(
@@ -211,8 +221,10 @@ def build_bundle(
     index: IndexSettings = IndexSettings(),
     embed_step: EmbedStep = embed_locally,
     engine: str = "local",
+    staged: bool = False,
 ) -> Manifest:
-    """Fit and run the embedder, precompute re-ranking features, index, write a bundle version, publish.
+    """Fit and run the embedder, precompute re-ranking features, index, write a bundle version and
+    publish it (``staged``: stage it, for gate training to calibrate before ``promote``).
 
     ``training_queries``: labelled photos the embedder may learn from (recorded in the manifest,
     so that gate training leaves them out). ``embed_step`` runs the embedding and feature
@@ -236,31 +248,23 @@ def build_bundle(
     faiss_index, spec = index_vectors(vectors, index)
     recall = spec.extra["recall"]
     progress(f"indexed with {spec.kind} ({spec.factory}): recall@{recall['k']} {recall['value']:.4f}")
-    items = len(set(catalog.item_ids))
     content = manifest_content(
         embedder,
         scorer,
         catalog.item_ids,
         spec,
-        {
-            "embedder": {
-                "backend": embedder.backend_id,
-                "config": embedder.config(),
-                "fitted_on_queries": sorted(q.query_id for q in training_queries),
-            },
-            "rerank": {"pool_size": pool_size, "fusion": Fusion("linear", weight=fusion_weight).as_dict()},
-            "gate": None,
-            "source": str(catalog_csv),
-            "fit": {"reference_count": len(catalog.item_ids), "item_count": items},
-            "changes_since_fit": {"added_references": 0, "removed_references": 0, "added_items": 0},
-            "built_with": engine,
-        },
+        [q.query_id for q in training_queries],
+        pool_size,
+        fusion_weight,
+        source=str(catalog_csv),
+        built_with=engine,
     )
 
     def write_files(staging: Path) -> None:
         embedder.save(staging)
         write_reference_files(staging, catalog.item_ids, catalog.names, catalog.blobs, features)
 
-    manifest = write_version(out_root, faiss_index, content, write_files)
-    progress(f"published {manifest.directory} ({time.perf_counter() - start:.1f} s)")
+    manifest = write_version(out_root, faiss_index, content, write_files, staged=staged)
+    done = "staged" if staged else "published"
+    progress(f"{done} {manifest.directory} ({time.perf_counter() - start:.1f} s)")
     return manifest

@@ -1,4 +1,4 @@
-"""``roboeye gate train``: calibrate stage one and re-ranking, train the gate, publish.
+"""``roboeye gate train``: calibrate stage one and re-ranking, train the gate, publish (or stage).
 
 On calibration queries (photos whose 2D errors look like production's, see
 ``indexer/calibration.py``), one pass of evidence per query (2D ranking and the
@@ -42,7 +42,7 @@ from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
-from roboeye.bundle import Manifest, publish, publish_root_of, share_file, staged_version, write_manifest
+from roboeye.bundle import Gate, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.catalog import INDEX_FILE
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
@@ -99,7 +99,7 @@ def margin_rule(evidence: Sequence[QueryEvidence], fire_rate: float, reason: str
 
 def unseen_queries(bundle: Manifest, queries: Sequence[LabelledQuery]) -> list[LabelledQuery]:
     """The queries the bundle's embedder was not fitted on: labels from fitted ones would flatter 2D."""
-    fitted = set(bundle.data["embedder"].get("fitted_on_queries", ()))
+    fitted = set(bundle.content.embedder.fitted_on_queries)
     unseen = [q for q in queries if q.query_id not in fitted]
     if not unseen:
         raise ValueError(
@@ -117,39 +117,40 @@ def publish_with_gate(
     rerank: RerankChoice | None = None,
     catalog: IdentifyCatalog | None = None,
     calibrator: Calibrator | None = None,
+    staged: bool = False,
 ) -> Manifest:
     """A new version = the old bundle's files plus the gate (and the chosen K and fusion, and, given
     ``catalog``, its embedder settings and index, and the answer's ``calibrator``: without one, the
-    new version has none); the old version stays as it was."""
-    root = publish_root_of(bundle.directory)
-    content = {
-        k: v for k, v in bundle.data.items() if k not in ("format_version", "version", "created_at", "files")
-    }
+    new version has none), published or, with ``staged``, staged; the old version stays as it was."""
+    content = bundle.content
+    learned = isinstance(gate, TrainedGate)
+    record = Gate(
+        kind="learned" if learned else "margin_rule",
+        parent=bundle.version,
+        stats=gate.stats,
+        training=training,
+        threshold=gate.threshold if learned else None,
+        max_margin=None if learned else gate.max_margin,
+    )
+    content = replace(content, gate=record, confidence=calibrator.as_dict() if calibrator else None)
     if rerank is not None:
-        content["rerank"] = {"pool_size": rerank.pool_size, "fusion": rerank.fusion.as_dict()}
-    content["gate"] = {"stats": gate.stats, "training": training, "parent": bundle.version}
-    content.pop("confidence", None)  # the parent's was fitted on other settings
-    if calibrator is not None:
-        content["confidence"] = calibrator.as_dict()
-    if isinstance(gate, TrainedGate):
-        content["gate"]["threshold"] = gate.threshold
-    else:
-        content["gate"]["margin_rule"] = {"max_margin": gate.max_margin}  # stats: gate["stats"]
+        content = replace(content, rerank=Rerank(rerank.pool_size, rerank.fusion.as_dict()))
     replaced = {GATE_FILE}
     if catalog is not None:
-        content["embedder"] = {**content["embedder"], "config": catalog.embedder.config()}
+        content = replace(content, embedder=replace(content.embedder, config=catalog.embedder.config()))
         replaced.add(INDEX_FILE)
-    with staged_version(root) as (staging, version):
-        shared = {n: entry for n, entry in bundle.data["files"].items() if n not in replaced}
-        for name in shared:
-            share_file(bundle.directory / name, staging / name)
-        if isinstance(gate, TrainedGate):
+
+    def write_files(staging: Path) -> None:
+        if learned:
             (staging / GATE_FILE).write_bytes(gate.to_bytes())
         if catalog is not None:
             faiss.write_index(catalog.index.index, str(staging / INDEX_FILE))
-        data = write_manifest(staging, version, content, known=shared)
-    publish(root, version)
-    return Manifest(root / version, data)
+
+    manifest = write_version(
+        publish_root_of(bundle.directory), content, write_files, bundle, frozenset(replaced)
+    )
+    release(manifest, staged)
+    return manifest
 
 
 def _recall_and_mrr(evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, k: int, fusion: Fusion
@@ -167,14 +168,15 @@ def train_and_publish(
     galleries: Galleries | None = None,
     max_queries: int | None = None,
     confidence: ConfidenceConfig | None = None,
+    staged: bool = False,
 ) -> Manifest:
     """Calibrate on the queries (a ``config.seed`` sample of ``max_queries``; those the embedder
     was fitted on get cross-fitted evidence, or are left out), train the gate, fit the answer's
-    calibrator, publish."""
+    calibrator, publish (``staged``: stage for ``roboeye bundle promote``)."""
     catalog = IdentifyCatalog.load(bundle_path)
     bundle = catalog.manifest
     rerank = RerankCatalog.load(bundle.directory)
-    fitted_ids = set(bundle.data["embedder"].get("fitted_on_queries", ()))
+    fitted_ids = set(bundle.content.embedder.fitted_on_queries)
     own = [q for q in queries if q.query_id in fitted_ids]  # the embedder's training queries
     if own and not config.cross_fit_folds:
         queries = unseen_queries(bundle, queries)
@@ -293,6 +295,6 @@ def train_and_publish(
             f"AUROC known vs unknown {calibrator.stats['auroc_known_vs_unknown']}"
         )
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
-    manifest = publish_with_gate(bundle, gate, training, choice, reweighted, calibrator)
-    progress(f"published {manifest.directory}")
+    manifest = publish_with_gate(bundle, gate, training, choice, reweighted, calibrator, staged)
+    progress(f"{'staged' if staged else 'published'} {manifest.directory}")
     return manifest

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,7 @@ import numpy as np
 
 from indexer.build import IndexSettings, checked_recall, embed_references, read_catalog, write_version
 from roboeye.backends import scorer_class
-from roboeye.bundle import Manifest, new_version_name, publish_root_of, read_manifest
+from roboeye.bundle import Changes, Content, Manifest, new_version_name, publish_root_of, read_manifest
 from roboeye.catalog import (
     INDEX_FILE,
     REFERENCES_FILE,
@@ -38,7 +38,7 @@ from roboeye.catalog import (
     write_reference_table,
     write_segment,
 )
-from roboeye.index_spec import IndexSpec, extend_index, refill_index
+from roboeye.index_spec import extend_index, refill_index
 
 
 @dataclass(frozen=True)
@@ -74,18 +74,18 @@ def _load(bundle_path: Path) -> _Published:
     return _Published(manifest, store, load_index(manifest, store.item_ids, memory_map=False))
 
 
-def _drift_advice(content: dict[str, Any], added_items: int, policy: DriftPolicy) -> list[str]:
-    fit, changes = content["fit"], content["changes_since_fit"]
-    changed = changes["added_references"] + changes["removed_references"]
-    share = changed / max(1, fit["reference_count"])
+def _drift_advice(content: Content, added_items: int, policy: DriftPolicy) -> list[str]:
+    fit, changes = content.fit, content.changes_since_fit
+    changed = changes.added_references + changes.removed_references
+    share = changed / max(1, fit.reference_count)
     advice = []
     if share > policy.max_changed_share:
         advice.append(
-            f"{changed} references ({share:.0%} of the {fit['reference_count']} the embedder was fitted on) "
+            f"{changed} references ({share:.0%} of the {fit.reference_count} the embedder was fitted on) "
             f"were added or removed since the last full build, over {policy.max_changed_share:.0%}: "
             "run roboeye index build (and gate train) to re-fit the embedder, index and gate"
         )
-    if added_items and content["embedder"].get("fitted_on_queries"):
+    if added_items and content.embedder.fitted_on_queries:
         advice.append(
             f"the embedder learned its whitening from labelled photos, which the {added_items} new item(s) "
             "lack: their 2D ranking is close to random until a full build with --train-queries covering them"
@@ -113,28 +113,26 @@ def _publish_change(
     added_items: int,
     policy: DriftPolicy,
 ) -> tuple[Manifest, list[str]]:
-    data = old.manifest.data
-    content = {k: v for k, v in data.items() if k not in ("format_version", "version", "created_at", "files")}
-    content.setdefault("fit", {"reference_count": data["reference_count"], "item_count": data["item_count"]})
-    changes = dict(content.get("changes_since_fit") or {})
-    for key in ("added_references", "removed_references", "added_items"):
-        changes[key] = changes.get(key, 0) + update.get(key, 0)
-    content.update(
+    content = old.manifest.content
+    before = content.changes_since_fit
+    changes = Changes(
+        before.added_references + update.get("added_references", 0),
+        before.removed_references + update.get("removed_references", 0),
+        before.added_items + update.get("added_items", 0),
+    )
+    content = replace(
+        content,
         reference_count=len(store.item_ids),
         item_count=len(set(store.item_ids)),
         changes_since_fit=changes,
-        index=_checked_recall(index, data.get("index") or IndexSpec("exact").as_manifest()),
+        index=_checked_recall(index, content.index),
         update={**update, "parent": old.manifest.version},
     )
     live = {s.images_file for s in store.segments} | {s.features_file for s in store.segments}
     segment_files = {s.images_file for s in old.store.segments} | {
         s.features_file for s in old.store.segments
     }
-    shared = {
-        name: (old.manifest.directory / name, meta)
-        for name, meta in data["files"].items()
-        if name not in (INDEX_FILE, REFERENCES_FILE) and (name in live or name not in segment_files)
-    }
+    replaced = frozenset({INDEX_FILE, REFERENCES_FILE} | (segment_files - live))
 
     def write_all(staging: Path) -> None:
         write_files(staging)
@@ -142,7 +140,7 @@ def _publish_change(
 
     version = new_version_name()
     root = publish_root_of(old.manifest.directory)
-    manifest = write_version(root, index.index, content, write_all, shared, version)
+    manifest = write_version(root, index.index, content, write_all, old.manifest, replaced, version)
     return manifest, _drift_advice(content, added_items, policy)
 
 
@@ -159,7 +157,7 @@ def add_items(
     new = read_catalog(catalog_csv)
     manifest = old.manifest
     embedder = load_embedder(manifest)
-    scorer = scorer_class(manifest.data["scorer"]["backend"]).from_config(manifest.data["scorer"]["config"])
+    scorer = scorer_class(manifest.content.scorer.backend).from_config(manifest.content.scorer.config)
     vectors, features = embed_references(new.images, embedder, scorer)
     progress(f"embedded {len(vectors)} new references ({time.perf_counter() - start:.1f} s)")
     extend_index(old.index.index, old.index.spec, vectors)

@@ -252,10 +252,10 @@ def load_reference_store(manifest: Manifest, with_features: bool) -> ReferenceSt
         row_of=np.asarray(table["row_of"], np.int64),
         directory=manifest.directory,
     )
-    if len(store.item_ids) != manifest.data["reference_count"]:
+    if len(store.item_ids) != manifest.content.reference_count:
         raise BundleError(
             f"bundle {manifest.version}: reference table has {len(store.item_ids)} rows, "
-            f"manifest says {manifest.data['reference_count']}"
+            f"manifest says {manifest.content.reference_count}"
         )
     counts = np.asarray([len(s.image_offsets) - 1 for s in segments] + [0])  # [-1]: out of range
     segment_of = np.where((store.segment_of >= 0) & (store.segment_of < len(segments)), store.segment_of, -1)
@@ -274,23 +274,23 @@ def load_reference_store(manifest: Manifest, with_features: bool) -> ReferenceSt
 
 def load_index(manifest: Manifest, item_ids: Sequence[str], memory_map: bool = True) -> CatalogIndex:
     """The bundle's index, of the kind its manifest records (``memory_map``: see ``read_index``)."""
-    spec = IndexSpec.from_manifest(manifest.data.get("index"))
+    spec = IndexSpec.from_manifest(manifest.content.index)
     index = read_index(manifest.file(INDEX_FILE), spec, memory_map)
     if kind_of(index) != spec.kind:  # an exact index where calibration replaced the recorded kind
         spec = IndexSpec("exact")
-    if index.d != manifest.data["dimension"]:
+    if index.d != manifest.content.dimension:
         raise BundleError(
-            f"bundle {manifest.version}: index dimension {index.d} != manifest {manifest.data['dimension']}"
+            f"bundle {manifest.version}: index dimension {index.d} != manifest {manifest.content.dimension}"
         )
     return CatalogIndex(index, item_ids, spec)
 
 
 def load_embedder(manifest: Manifest) -> GlobalEmbedder:
-    spec = manifest.data["embedder"]
-    embedder = embedder_class(spec["backend"]).load(manifest.directory, spec["config"])
-    if embedder.dim != manifest.data["dimension"]:
+    spec = manifest.content.embedder
+    embedder = embedder_class(spec.backend).load(manifest.directory, spec.config)
+    if embedder.dim != manifest.content.dimension:
         raise BundleError(
-            f"bundle {manifest.version}: the {spec['backend']} embedder gives {embedder.dim}-d vectors, "
-            f"the index holds {manifest.data['dimension']}-d"
+            f"bundle {manifest.version}: the {spec.backend} embedder gives {embedder.dim}-d vectors, "
+            f"the index holds {manifest.content.dimension}-d"
         )
     return embedder

@@ -77,11 +77,12 @@ def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> t
 
 def load_gate(manifest: Manifest, embedding_dim: int) -> Gate | None:
     """The learned gate (``gate.pt``), the margin rule recorded in the manifest, or None."""
-    if GATE_FILE in manifest.data["files"]:
+    gate = manifest.content.gate
+    if gate is None:
+        return None
+    if gate.kind == "learned":
         return TrainedGate.load(manifest.file(GATE_FILE), embedding_dim)
-    gate = manifest.data.get("gate") or {}
-    rule = gate.get("margin_rule")
-    return MarginRule(float(rule["max_margin"]), dict(gate.get("stats", {}))) if rule else None
+    return MarginRule(gate.max_margin, dict(gate.stats))
 
 
 @dataclass
@@ -100,7 +101,7 @@ class IdentifyCatalog:
 
     @property
     def pool_size(self) -> int:
-        return int(self.manifest.data["rerank"]["pool_size"])
+        return self.manifest.content.rerank.pool_size
 
     @classmethod
     def load(cls, path: Path) -> IdentifyCatalog:
@@ -108,8 +109,8 @@ class IdentifyCatalog:
         store = load_reference_store(manifest, with_features=False)
         embedder = load_embedder(manifest)
         gate = load_gate(manifest, embedder.dim)
-        fusion = Fusion.from_manifest(manifest.data["rerank"])
-        calibrator = Calibrator.from_manifest(manifest.data.get("confidence"))
+        fusion = Fusion.from_dict(manifest.content.rerank.fusion)
+        calibrator = Calibrator.from_manifest(manifest.content.confidence)
         index = load_index(manifest, store.item_ids)
         return cls(manifest, embedder, index, store, gate, fusion, calibrator)
 

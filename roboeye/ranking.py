@@ -61,9 +61,8 @@ class Fusion:
         return {"kind": "learned", "features": list(ITEM_FEATURES), "coefficients": list(self.coefficients)}
 
     @classmethod
-    def from_manifest(cls, rerank: dict[str, Any]) -> Fusion:
-        """The bundle's ``rerank`` section; bundles from before fusion kinds hold only ``fusion_weight``."""
-        spec = rerank.get("fusion") or {"kind": "linear", "weight": rerank["fusion_weight"]}
+    def from_dict(cls, spec: dict[str, Any]) -> Fusion:
+        """The bundle's ``rerank.fusion`` block (``as_dict``), checked."""
         try:
             if spec.get("kind") == "learned" and list(spec.get("features", ())) != list(ITEM_FEATURES):
                 raise ValueError(f"its features {spec.get('features')} are not {list(ITEM_FEATURES)}")

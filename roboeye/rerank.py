@@ -57,8 +57,8 @@ class RerankCatalog:
     @classmethod
     def load(cls, path: Path) -> RerankCatalog:
         manifest = read_manifest(path)
-        spec = manifest.data["scorer"]
-        scorer = scorer_class(spec["backend"]).from_config(spec["config"])
+        spec = manifest.content.scorer
+        scorer = scorer_class(spec.backend).from_config(spec.config)
         return cls(manifest, load_reference_store(manifest, with_features=True), scorer)
 
 

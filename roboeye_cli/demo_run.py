@@ -20,6 +20,7 @@ from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import QueryOutcome, run_queries, summarise
 from indexer.gate_train import train_and_publish
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.bundle import STAGED, promote
 from roboeye.gate import GateTrainingConfig
 from roboeye.identification import RerankPolicy
 from roboeye_cli.identify import describe_verdict
@@ -70,22 +71,25 @@ def main(argv: list[str] | None = None) -> int:
         "  ", generate_demo(data, DemoConfig(items=args.items, seed=args.seed, unknown_items=UNKNOWN_ITEMS))
     )
     catalog_items = {row.item_id for row in read_catalog_csv(data / "catalog.csv")}
-    print(f"== 2. building and publishing its index under {root}")
+    print(f"== 2. building its index under {root} (staged: published once calibrated)")
     build_bundle(
         data / "catalog.csv",
         root,
         RootSiftVladEmbedder(),
         SiftRansacScorer(),
         progress=lambda m: print("  ", m),
+        staged=True,
     )
-    print("== 3. training the gate and the answers' calibrator on the demo training queries")
+    print("== 3. training the gate and the answers' calibrator on the demo training queries, publishing")
     train_queries = read_queries_csv(data / "queries_train.csv")
     train_and_publish(
-        root,
+        root / STAGED,
         train_queries,
         GateTrainingConfig(),
         progress=lambda m: print("  ", m),
+        staged=True,
     )
+    print("  ", f"published {promote(root).version}")
 
     print("== 4. starting both services on loopback")
     reranker, embed_gate = start_both(root)

@@ -87,7 +87,8 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     evidence = collect_evidence(
         catalog, rerank, queries, max(pool_sizes + [catalog.pool_size]), galleries, progress=log
     )
-    learned = ((catalog.manifest.data.get("gate") or {}).get("training") or {}).get("learned_fusion")
+    gate = catalog.manifest.content.gate
+    learned = gate.training.get("learned_fusion") if gate else None
     embedded = [EmbeddedQuery(e.query, e.stage.embedding, e.embed_seconds) for e in evidence]
     ablation = ablation_table(
         evidence,
@@ -98,7 +99,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
         args.label_rule,
         gallery,
         args.fusion_weights,
-        other_fusions={"learned re-scorer (fitted at calibration)": Fusion.from_manifest({"fusion": learned})}
+        other_fusions={"learned re-scorer (fitted at calibration)": Fusion.from_dict(learned)}
         if learned
         else None,
         two_d_variants={

@@ -25,7 +25,9 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
     )
     confidence = ConfidenceConfig(target_precision=args.target_precision, seed=args.seed)
     queries = read_queries_csv(args.queries)
-    train_and_publish(args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence)
+    train_and_publish(
+        args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence, staged=args.stage
+    )
     return 0
 
 
@@ -35,9 +37,21 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     train = gate.add_parser(
         "train",
-        help="calibrate stage one, K and the fusion, train the gate (or fall back), publish a new version",
+        help="calibrate stage one, K and the fusion, train the gate (or fall back), publish (or stage) "
+        "a new version",
     )
-    train.add_argument("--bundle", type=Path, required=True, help="bundle directory or publish root")
+    train.add_argument(
+        "--bundle",
+        type=Path,
+        required=True,
+        help="bundle directory, publish root (its CURRENT) or ROOT/STAGED (the staged version)",
+    )
+    train.add_argument(
+        "--stage",
+        action="store_true",
+        help="stage the calibrated version (ROOT/STAGED) instead of publishing it; `bundle promote` "
+        "publishes it",
+    )
     train.add_argument(
         "--queries",
         type=Path,

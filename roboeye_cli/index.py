@@ -45,6 +45,7 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
         args.fusion_weight,
         training_queries=training,
         index=_index_settings(args),
+        staged=args.stage,
         **engine,
     )
     return 0
@@ -83,9 +84,17 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     index = commands.add_parser("index", help="catalog index bundles").add_subparsers(
         dest="action", required=True
     )
-    build = index.add_parser("build", help="embed a catalog into a new bundle version and publish it")
+    build = index.add_parser(
+        "build", help="embed a catalog into a new bundle version and publish (or stage) it"
+    )
     build.add_argument("--catalog", type=Path, required=True, help="CSV with header item_id,image")
     build.add_argument("--out", type=Path, required=True, help="publish root (created if missing)")
+    build.add_argument(
+        "--stage",
+        action="store_true",
+        help="write the version and point OUT/STAGED at it, not CURRENT: `gate train --bundle OUT/STAGED "
+        "--stage` calibrates it, `bundle promote OUT` publishes the result",
+    )
     build.add_argument("--embedder", default="rootsift_vlad", help="2D backend id")
     build.add_argument("--scorer", default="sift_ransac", help="geometric backend id")
     build.add_argument(

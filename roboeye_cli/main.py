@@ -13,6 +13,7 @@ from roboeye.errors import RoboEyeError
 MODULE_OF_COMMAND = {  # command -> the roboeye_cli module that defines it
     "index": "index",
     "gate": "gate",
+    "bundle": "bundle",
     "eval": "evaluate",
     "identify": "identify",
     "serve": "serve",

@@ -2,30 +2,40 @@ import hashlib
 import json
 import os
 import stat
+from dataclasses import replace
 
+import numpy as np
 import pytest
+from bundle_helpers import GATE, tiny_content
 
 from roboeye.bundle import (
     MANIFEST,
     POINTER,
+    STAGED,
     Pointer,
+    clean,
+    promote,
+    prune,
     publish,
     read_manifest,
     read_pointer,
     resolve_bundle,
+    stage,
     staged_version,
+    versions,
     write_atomic,
     write_manifest,
 )
+from roboeye.bundle.manifest import FileEntry
 from roboeye.errors import BundleError
 
-CONTENT = {"embedder": {}, "scorer": {}, "dimension": 4, "reference_count": 1}
+CONTENT = tiny_content()
 
 
-def _make_version(root, version, payload=b"data"):
+def _make_version(root, version, payload=b"data", content=CONTENT):
     with staged_version(root, version) as (staging, name):
         (staging / "index.faiss").write_bytes(payload)
-        write_manifest(staging, name, CONTENT)
+        write_manifest(staging, name, content)
     return root / version
 
 
@@ -36,7 +46,7 @@ def test_publish_and_resolve(tmp_path):
     assert resolve_bundle(tmp_path / "v1") == tmp_path / "v1"
     manifest = read_manifest(tmp_path)
     assert manifest.version == "v1"
-    assert manifest.data["files"]["index.faiss"]["bytes"] == 4
+    assert manifest.files["index.faiss"] == FileEntry(hashlib.sha256(b"data").hexdigest(), 4)
 
 
 def test_failed_build_leaves_nothing_behind(tmp_path):
@@ -162,3 +172,145 @@ def test_published_files_are_readable_by_other_users(tmp_path):
     assert stat.S_IMODE(bundle.stat().st_mode) == 0o755
     assert stat.S_IMODE((bundle / MANIFEST).stat().st_mode) == 0o644
     assert stat.S_IMODE((tmp_path / POINTER).stat().st_mode) == 0o644
+
+
+# -- the typed manifest and format 1 ---------------------------------------------------------------
+
+
+def _rewrite(bundle, change):
+    data = json.loads((bundle / MANIFEST).read_text())
+    change(data)
+    (bundle / MANIFEST).write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: d.pop("dimension"), "lacks 'dimension'"),
+        (lambda d: d.update(dimension="4"), "dimension is str, expected int"),
+        (lambda d: d.update(colour=1), r"unknown keys \['colour'\]; known: \["),
+        (lambda d: d["rerank"].update(pool_size=True), "rerank: pool_size is bool"),
+        (lambda d: d.update(gate={"kind": "coin", "parent": "", "stats": {}, "training": {}}), "kind 'coin'"),
+        (lambda d: d["embedder"].update(fitted_on_queries=[1]), "not a list of str"),
+        (lambda d: d["files"].update({"x.bin": {"sha256": "0" * 64}}), "files.x.bin lacks 'bytes'"),
+    ],
+)
+def test_a_manifest_that_breaks_the_schema_names_the_key(tmp_path, change, message):
+    bundle = _make_version(tmp_path, "v1")
+    _rewrite(bundle, change)
+    with pytest.raises(BundleError, match=message):
+        read_manifest(bundle, verify_checksums=False)
+
+
+def test_an_early_format_1_manifest_reads_with_what_its_readers_assumed(tmp_path):
+    """Format 1 before index kinds, fusion kinds, fits and training queries: the migration fills them."""
+    bundle = _make_version(tmp_path, "v1")
+
+    def to_early_format_1(data):
+        for key in ("index", "fit", "changes_since_fit", "built_with", "confidence", "update"):
+            data.pop(key)
+        data["embedder"].pop("fitted_on_queries")
+        data.update(format_version=1, rerank={"pool_size": 8, "fusion_weight": 0.25})
+        data["gate"] = {"threshold": 0.4, "stats": {"epochs_run": 3}, "training": {"queries": 9}}
+
+    _rewrite(bundle, to_early_format_1)
+    content = read_manifest(bundle).content
+    assert content.index == {"kind": "exact"} and content.fit.reference_count == 1
+    assert content.changes_since_fit.added_references == 0 and content.embedder.fitted_on_queries == ()
+    assert content.rerank.fusion == {"kind": "linear", "weight": 0.25} and content.rerank.pool_size == 8
+    assert (content.gate.kind, content.gate.threshold, content.gate.training) == (
+        "learned",
+        0.4,
+        {"queries": 9},
+    )
+    assert content.gate.parent == "" and content.confidence is None
+
+
+def _as_format_1(data):
+    """The layout main wrote before the typed manifest (git show a4968d5:indexer/gate_train.py): no gate
+    kind, a margin rule as its own block, no confidence key without a calibrator, no update key."""
+    gate = data["gate"]
+    kind, max_margin = gate.pop("kind"), gate.pop("max_margin")
+    if kind == "margin_rule":
+        gate.pop("threshold")
+        gate["margin_rule"] = {"max_margin": max_margin}
+    for key in ("confidence", "update"):
+        if data[key] is None:
+            data.pop(key)
+    data["format_version"] = 1
+
+
+def test_a_calibrated_bundle_written_in_format_1_loads_as_it_was_built(coil_root, tmp_path):
+    import shutil
+
+    from roboeye.identify import IdentifyCatalog
+
+    copy = tmp_path / "root"
+    shutil.copytree(coil_root, copy)
+    bundle = resolve_bundle(copy)
+    _rewrite(bundle, _as_format_1)
+    assert json.loads((bundle / MANIFEST).read_text())["gate"]["threshold"] is not None  # a learned gate
+    publish(copy, bundle.name)  # re-pin the rewritten manifest
+    old, new = IdentifyCatalog.load(copy), IdentifyCatalog.load(coil_root)
+    assert old.manifest.content == new.manifest.content
+    assert (old.fusion, old.pool_size, old.gate.threshold) == (new.fusion, new.pool_size, new.gate.threshold)
+    vector = new.index.vectors(np.arange(1))[0]
+    assert old.stage_one(vector, 8).ref_ids.tolist() == new.stage_one(vector, 8).ref_ids.tolist()
+
+
+def test_a_margin_rule_survives_the_round_trip_through_format_1(tmp_path):
+    bundle = _make_version(tmp_path, "v1", content=tiny_content(gate=GATE))
+    _rewrite(bundle, _as_format_1)
+    assert json.loads((bundle / MANIFEST).read_text())["gate"]["margin_rule"] == {"max_margin": 0.01}
+    assert read_manifest(bundle).content.gate == GATE
+
+
+# -- staging, promote, prune, clean ----------------------------------------------------------------
+
+
+def _stage(root, version, gate=None):
+    stage(replace(read_manifest(_make_version(root, version, content=tiny_content(gate=gate))), sha256=""))
+
+
+def test_a_staged_version_is_not_served_until_promoted(tmp_path):
+    _make_version(tmp_path, "v1", content=tiny_content(gate=GATE))
+    publish(tmp_path, "v1")
+    _stage(tmp_path, "v2")  # the build: no gate yet
+    assert resolve_bundle(tmp_path).name == "v1" and resolve_bundle(tmp_path / STAGED).name == "v2"
+    with pytest.raises(BundleError, match="v2 has no gate: run `roboeye gate train"):
+        promote(tmp_path)
+    _stage(tmp_path, "v3", GATE)  # the gate training: the never-served build version goes
+    assert not (tmp_path / "v2").exists() and resolve_bundle(tmp_path).name == "v1"
+    assert promote(tmp_path).version == "v3"
+    assert read_manifest(tmp_path).version == "v3" and not (tmp_path / STAGED).exists()
+    with pytest.raises(BundleError, match="nothing is staged"):
+        promote(tmp_path)
+
+
+def test_promote_refuses_a_staged_version_changed_after_staging(tmp_path):
+    _stage(tmp_path, "v1", GATE)
+    (tmp_path / "v1" / "index.faiss").write_bytes(b"late")
+    with pytest.raises(BundleError, match="checksum mismatch"):
+        promote(tmp_path)
+    assert not (tmp_path / POINTER).exists()
+
+
+def test_prune_keeps_the_newest_and_never_the_served_or_staged_ones(tmp_path):
+    for version in ("v1", "v2", "v3", "v4"):
+        _make_version(tmp_path, version)
+    publish(tmp_path, "v1")  # rolled back to the oldest
+    _stage(tmp_path, "v5")
+    assert prune(tmp_path, keep=2) == ["v2", "v3"]
+    assert versions(tmp_path) == ["v1", "v4", "v5"]
+    with pytest.raises(BundleError, match="keep at least 2"):
+        prune(tmp_path, keep=1)
+
+
+def test_clean_drops_what_an_unfinished_reindex_left(tmp_path):
+    _make_version(tmp_path, "v1", content=tiny_content(gate=GATE))
+    publish(tmp_path, "v1")
+    _stage(tmp_path, "v2")
+    (tmp_path / ".staging-v3-abc").mkdir()  # a write killed before its rename
+    assert clean(tmp_path) == [".staging-v3-abc", "v2"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [POINTER, "v1"]
+    assert clean(tmp_path) == [] and clean(tmp_path / "absent") == []

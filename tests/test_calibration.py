@@ -77,16 +77,16 @@ def test_evidence_that_cannot_teach_publishes_the_margin_rule(fresh_root, coil_p
     manifest = train_and_publish(
         fresh_root, read_queries_csv(coil_protocol[1]), GateTrainingConfig(), progress=lambda _: None
     )
-    gate = manifest.data["gate"]
-    assert GATE_FILE not in manifest.data["files"] and "threshold" not in gate
-    assert gate["stats"]["reason"]  # says why: too few queries change (16 in all)
+    gate = manifest.content.gate
+    assert GATE_FILE not in manifest.files and gate.kind == "margin_rule" and gate.threshold is None
+    assert gate.stats["reason"]  # says why: too few queries change (16 in all)
     catalog = IdentifyCatalog.load(manifest.directory)
     assert isinstance(catalog.gate, MarginRule)
-    assert catalog.gate.max_margin == gate["margin_rule"]["max_margin"]
+    assert catalog.gate.max_margin == gate.max_margin
     # the chosen colour weight is the published one, with the index re-weighted to match
-    chosen = gate["training"]["part_weights"]["chosen"]["colour_weight"]
-    assert manifest.data["embedder"]["config"]["colour_weight"] == chosen
-    parent = IdentifyCatalog.load(fresh_root / gate["parent"])
+    chosen = gate.training["part_weights"]["chosen"]["colour_weight"]
+    assert manifest.content.embedder.config["colour_weight"] == chosen
+    parent = IdentifyCatalog.load(fresh_root / gate.parent)
     expected, _ = reweight_catalog(parent, {"colour_weight": chosen})
     probe = expected.index.index.reconstruct(0)
     np.testing.assert_allclose(catalog.index.index.reconstruct(0), probe, atol=1e-6)

@@ -15,7 +15,7 @@ from indexer.csv_files import (
 from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import local_engine, request_for
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
-from roboeye.bundle import read_manifest
+from roboeye.bundle import POINTER, STAGED, read_manifest, versions
 from roboeye.identification import RerankPolicy
 
 
@@ -123,18 +123,18 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     options = ["--embedder-option", "codebook_size=16", "--embedder-option", "min_training_photos=8"]
     build = ["index", "build", "--catalog", str(catalog), "--out", str(root), *options]
     assert cli.main([*build, "--train-queries", str(train), "--train-share", "0.5"]) == 0
-    fitted = read_manifest(root).data["embedder"]["fitted_on_queries"]
+    fitted = read_manifest(root).content.embedder.fitted_on_queries
     train_ids = {q.query_id for q in read_queries_csv(train)}
     assert len(fitted) == 8 and set(fitted) < train_ids  # the first of each item's two poses
-    assert "vlad_learned_whitening.faiss" in read_manifest(root).data["files"]
+    assert "vlad_learned_whitening.faiss" in read_manifest(root).files
 
     train_gate = ["gate", "train", "--bundle", str(root), "--queries", str(train)]
     assert cli.main([*train_gate, "--cross-fit-folds", "0"]) == 0
-    training = read_manifest(root).data["gate"]["training"]
+    training = read_manifest(root).content.gate.training
     assert training["queries"] == len(train_ids) - 8  # only the queries the embedder never saw
     assert training["cross_fitted_queries"] == 0
     assert cli.main(train_gate) == 0  # the 8 it was fitted on get cross-fitted evidence
-    training = read_manifest(root).data["gate"]["training"]
+    training = read_manifest(root).content.gate.training
     assert training["queries"] == len(train_ids) and training["cross_fitted_queries"] == 8
     assert training["config"]["input_kind"] == "profile"
     answer = local_engine(root).identify(request_for(read_queries_csv(test)[0], RerankPolicy.AUTO))
@@ -146,7 +146,7 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     assert cli.main([*train_all, "--cross-fit-folds", "0"]) == 2
     assert "all 16 queries were used to fit the embedder" in capsys.readouterr().err
     assert cli.main([*train_all, "--cross-fit-folds", "2"]) == 0
-    assert read_manifest(tmp_path / "all").data["gate"]["training"]["cross_fitted_queries"] == 16
+    assert read_manifest(tmp_path / "all").content.gate.training["cross_fitted_queries"] == 16
 
     class PhotoBlindEmbedder(RootSiftVladEmbedder):  # as the deep backends are
         learns_from_photos = False
@@ -159,3 +159,21 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
             SiftRansacScorer(),
             training_queries=read_queries_csv(train),
         )
+
+
+def test_a_reindex_stages_the_build_and_the_gate_and_publishes_once(tmp_path, coil_protocol, capsys):
+    catalog, train, _ = coil_protocol
+    root = tmp_path / "root"
+    build = ["index", "build", "--catalog", str(catalog), "--out", str(root), "--stage"]
+    assert cli.main([*build, "--embedder-option", "codebook_size=16"]) == 0
+    assert not (root / POINTER).exists()
+    gate = ["gate", "train", "--bundle", str(root / STAGED), "--queries", str(train), "--stage"]
+    assert cli.main(gate) == 0 and not (root / POINTER).exists()
+    staged = read_manifest(root / STAGED)
+    capsys.readouterr()
+    assert cli.main(["bundle", "promote", str(root), "--keep", "2"]) == 0
+    assert capsys.readouterr().out == f"published {staged.version} in {root}\n"
+    assert read_manifest(root).content == staged.content and versions(root) == [staged.version]
+    assert cli.main(["bundle", "promote", str(root)]) == 2
+    assert capsys.readouterr().err == f"roboeye: error: {root / STAGED} does not exist: nothing is staged " \
+        "(index build --stage)\n"  # fmt: skip

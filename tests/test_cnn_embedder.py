@@ -194,9 +194,10 @@ def test_index_build_and_eval_run_the_backend_on_the_demo_catalog(tmp_path, caps
     root = tmp_path / "bundle"
     build = ["index", "build", "--catalog", str(tmp_path / "demo" / "catalog.csv"), "--out", str(root)]
     assert cli.main([*build, "--embedder", backend, "--embedder-option", option]) == 0
-    manifest = read_manifest(root).data
-    assert manifest["embedder"]["backend"] == backend
-    recorded = manifest["embedder"]["config"] if backend == "cnn" else manifest["embedder"]["config"]["cnn"]
+    manifest = read_manifest(root)
+    assert manifest.content.embedder.backend == backend
+    config = manifest.content.embedder.config
+    recorded = config if backend == "cnn" else config["cnn"]
     assert recorded["img_size"] == 128 and recorded["weights_sha256"] == sha256_file(package_weights())
     assert recorded["weights"] is None  # the installed package's file, found again wherever it is installed
     queries = str(tmp_path / "demo" / "queries_test.csv")

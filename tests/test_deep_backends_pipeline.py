@@ -53,9 +53,9 @@ def test_deep_backends_serve_through_the_same_engine(deep_root, coil_protocol):
     assert answer.reranked and len(answer.matches) == 5
     geometric = [m.geometric_score for m in answer.matches if m.geometric_score is not None]
     assert geometric and all(0.0 <= g <= 1.0 for g in geometric)
-    manifest = engine.catalog.manifest.data
-    assert manifest["embedder"]["backend"] == "beit3" and manifest["scorer"]["backend"] == "vggt"
-    assert len(manifest["embedder"]["config"]["checkpoint_sha256"]) == 64
+    content = engine.catalog.manifest.content
+    assert content.embedder.backend == "beit3" and content.scorer.backend == "vggt"
+    assert len(content.embedder.config["checkpoint_sha256"]) == 64
 
 
 def test_a_changed_checkpoint_is_refused(deep_root, tiny_checkpoints):

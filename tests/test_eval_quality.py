@@ -214,10 +214,10 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
 
 def test_gate_training_publishes_the_chosen_pool_and_fusion(coil_root):
     manifest = read_manifest(coil_root)
-    grid = manifest.data["gate"]["training"]["rerank_grid"]
+    grid = manifest.content.gate.training["rerank_grid"]
     best = max(grid, key=lambda c: (c["recall_at_1"], c["mrr"], -c["pool_size"]))
-    assert manifest.data["rerank"]["pool_size"] == best["pool_size"]
-    assert Fusion.from_manifest(manifest.data["rerank"]).describe() == best["fusion"]
+    assert manifest.content.rerank.pool_size == best["pool_size"]
+    assert Fusion.from_dict(manifest.content.rerank.fusion).describe() == best["fusion"]
     assert {c["pool_size"] for c in grid} == set(GateTrainingConfig().pool_sizes)
 
 

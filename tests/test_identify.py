@@ -193,10 +193,10 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     queries = read_queries_csv(train_csv) + read_queries_csv(test_csv)  # 40, 10 of them of unknown items
     config = GateTrainingConfig(pool_sizes=(8,), fusion_weights=(0.1,))  # the fallback K and w
     manifest = train_and_publish(root, queries, config, progress=lambda _: None)
-    section = read_manifest(manifest.directory).data["confidence"]
+    section = read_manifest(manifest.directory).content.confidence
     assert section["stats"]["queries"] == 40 and section["stats"]["unknown_queries"] == 10
     assert section["stats"]["target_precision"] == 0.99 and 0.0 < section["threshold"] <= 1.0
-    assert manifest.data["gate"]["training"]["queries"] == 30  # the gate learns from known items only
+    assert manifest.content.gate.training["queries"] == 30  # the gate learns from known items only
     engine = local_engine(root)
     outcomes = run_queries(engine.identify, queries, RerankPolicy.AUTO, top_k=5)
     figures = summarise(outcomes, set(items))["open_set"]

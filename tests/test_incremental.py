@@ -46,14 +46,14 @@ def test_add_shares_unchanged_files_and_keeps_embedder_and_gate(added):
     before, change, _ = added
     after = change.manifest
     assert read_manifest(after.directory.parent).version == after.version  # published, pinned, checksums ok
-    shared = [n for n in before.data["files"] if n not in ("index.faiss", "references.json")]
+    shared = [n for n in before.files if n not in ("index.faiss", "references.json")]
     assert "gate.pt" in shared and "reference_features.npz" in shared
     for name in shared:  # hard links: the same inode, nothing re-written
         assert os.stat(before.directory / name).st_ino == os.stat(after.directory / name).st_ino, name
-    assert after.data["gate"] == before.data["gate"] and after.data["embedder"] == before.data["embedder"]
-    assert after.data["reference_count"] == before.data["reference_count"] + change.added_references == 36
-    assert after.data["update"]["parent"] == before.version
-    assert after.data["changes_since_fit"]["added_items"] == 2
+    assert after.content.gate == before.content.gate and after.content.embedder == before.content.embedder
+    assert after.content.reference_count == before.content.reference_count + change.added_references == 36
+    assert after.content.update["parent"] == before.version
+    assert after.content.changes_since_fit.added_items == 2
 
 
 def test_added_catalog_answers_like_a_full_rebuild_with_the_same_fit(added, coil_protocol):

@@ -24,17 +24,17 @@ def test_ray_build_equals_the_single_process_build(coil_protocol, tmp_path):
         engine="ray (local)",
         **quiet,
     )
-    assert on_ray.data["built_with"] == "ray (local)" and local.data["built_with"] == "local"
+    assert on_ray.content.built_with == "ray (local)" and local.content.built_with == "local"
     stores = [load_reference_store(m, with_features=True) for m in (local, on_ray)]
     assert stores[0].item_ids == stores[1].item_ids and stores[0].names == stores[1].names
     vectors = [load_index(m, s.item_ids).vectors() for m, s in zip((local, on_ray), stores, strict=True)]
-    assert vectors[0].shape == (32, local.data["dimension"])
+    assert vectors[0].shape == (32, local.content.dimension)
     np.testing.assert_allclose(vectors[1], vectors[0], atol=1e-5)
     for ref in range(32):
         a, b = stores[0].reference(ref).arrays, stores[1].reference(ref).arrays
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), ref
     for name in ("reference_images.bin", "reference_features.npz", "references.json"):
-        assert local.data["files"][name]["sha256"] == on_ray.data["files"][name]["sha256"], name
+        assert local.files[name].sha256 == on_ray.files[name].sha256, name
 
 
 def test_bad_ray_settings_are_named():

@@ -67,24 +67,23 @@ class ServedEngine(Generic[E]):
 
 def publish_catalog_metrics(service: str, served: Served) -> None:
     """The catalog-info gauges for the version just swapped in."""
-    data = served.manifest.data
+    manifest = served.manifest
     metrics.set_catalog(
         service,
-        served.manifest.version,
-        data["embedder"]["backend"],
-        data["scorer"]["backend"],
-        int(data["item_count"]),
-        datetime.fromisoformat(data["created_at"]).timestamp(),
+        manifest.version,
+        manifest.content.embedder.backend,
+        manifest.content.scorer.backend,
+        manifest.content.item_count,
+        datetime.fromisoformat(manifest.created_at).timestamp(),
     )
 
 
 def backend_identity(manifest: Manifest) -> dict[str, Any]:
     """What must not change across a swap: backend ids and the checksums of any weights they load."""
     identity: dict[str, Any] = {}
-    for stage in ("embedder", "scorer"):
-        spec = manifest.data[stage]
-        identity[stage] = spec["backend"]
-        for key, value in spec["config"].items():
+    for stage, spec in (("embedder", manifest.content.embedder), ("scorer", manifest.content.scorer)):
+        identity[stage] = spec.backend
+        for key, value in spec.config.items():
             if key.endswith("sha256"):
                 identity[f"{stage}.{key}"] = value
     return identity

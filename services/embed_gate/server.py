@@ -104,15 +104,15 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
     ) -> pb.CatalogInfoResponse:
         with self.holder.lease() as served:
             engine = served.engine
-        data = engine.catalog.manifest.data
+        manifest = engine.catalog.manifest
         return pb.CatalogInfoResponse(
             catalog_version=engine.catalog.version,
-            created_at=data["created_at"],
+            created_at=manifest.created_at,
             item_count=engine.catalog.index.item_count,
-            reference_count=data["reference_count"],
-            embedder_backend=data["embedder"]["backend"],
-            scorer_backend=data["scorer"]["backend"],
-            dimension=data["dimension"],
+            reference_count=manifest.content.reference_count,
+            embedder_backend=manifest.content.embedder.backend,
+            scorer_backend=manifest.content.scorer.backend,
+            dimension=manifest.content.dimension,
             gate_loaded=engine.catalog.gate is not None,
             rerank_pool_size=engine.pool_size,
         )

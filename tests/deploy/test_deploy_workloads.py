@@ -1,10 +1,10 @@
 """The rendered workloads: every roboeye command parses, probes, drain and resources, selectors, the
-reindex CronJob and its publish script, the metric the HPA asks for."""
+reindex CronJob's steps run for real, the metric the HPA asks for."""
 
 from __future__ import annotations
 
 import os
-import shutil
+import re
 import subprocess
 import sys
 
@@ -35,13 +35,10 @@ def test_every_roboeye_command_parses_with_the_cli(rendered):
             args = expand(
                 container["command"] + container.get("args", []), container_env(container, config_maps)
             )
-            if args[0] == "roboeye":
-                parsed = parser.parse_args(args[1:])
-                assert parsed.func is not None
-                checked += 1
-            else:
-                assert args[:2] == ["python", "/scripts/publish.py"], args
-    assert checked == 4  # embed-gate, rerank, index build, gate train
+            assert args[0] == "roboeye", args
+            assert parser.parse_args(args[1:]).func is not None
+            checked += 1
+    assert checked == 6  # embed-gate, rerank, and the re-index steps: clean, index build, gate train, promote
 
 
 def test_services_batch_by_their_backend(rendered):
@@ -187,38 +184,63 @@ def test_reindex_cronjob_publishes_to_the_watched_volume(rendered):
             "name": "catalog",
             "persistentVolumeClaim": {"claimName": "roboeye-catalog", "readOnly": True},
         } in volumes
-    scripts = next(v for v in spec["volumes"] if v["name"] == "scripts")["configMap"]["name"]
-    assert scripts in by_kind(docs, "ConfigMap"), "generated ConfigMap name (with hash) is referenced"
 
 
-def test_publish_script_promotes_a_gated_version_atomically(coil_root, tmp_path):
-    """The CronJob's promote step on a real bundle: staged version moves into the root, CURRENT follows."""
-    from roboeye.bundle import read_manifest, resolve_bundle
+def _reindex_steps(docs: list[dict], paths: dict[str, str]) -> list[tuple[str, list[str]]]:
+    """The CronJob's steps as (name, roboeye arguments), ConfigMap values substituted and the pod's
+    paths (``/catalog``, ``/source/...``) replaced by ``paths``."""
+    (cron,) = by_kind(docs, "CronJob").values()
+    spec = cron["spec"]["jobTemplate"]["spec"]["template"]["spec"]
+    config_maps = by_kind(docs, "ConfigMap")
+    pod_path = re.compile("|".join(re.escape(p) for p in sorted(paths, key=len, reverse=True)))
+    steps = []
+    for container in spec["initContainers"] + spec["containers"]:
+        args = expand(container["command"] + container.get("args", []), container_env(container, config_maps))
+        args = [pod_path.sub(lambda m: paths[m.group()], a) for a in args]
+        assert args[0] == "roboeye", args
+        steps.append((container["name"], args[1:]))
+    return steps
 
-    script = DEPLOY / "k8s" / "base" / "reindex" / "publish.py"
-    staging, root = tmp_path / "catalog" / ".staging", tmp_path / "catalog"
-    shutil.copytree(coil_root, staging)
-    staged_version = resolve_bundle(staging).name
 
-    def run(*args: str) -> subprocess.CompletedProcess:
+def test_the_reindex_job_publishes_once_with_the_gate(coil_protocol, tmp_path):
+    """The CronJob's own steps, run for real on a small catalog: the build and the gate are staged, only
+    the calibrated version is ever named by CURRENT, and a promote without a gate changes nothing."""
+    from roboeye.bundle import POINTER, STAGED, read_manifest, versions
+
+    catalog, train, _ = coil_protocol
+    root = tmp_path / "catalog"
+    paths = {
+        "/source/catalog.csv": str(catalog),
+        "/source/queries_train.csv": str(train),
+        "/catalog": str(root),
+    }
+    steps = dict(_reindex_steps(render(DEPLOY / "k8s" / "base"), paths))
+    assert list(steps) == ["clean", "build", "gate", "promote"]
+
+    def run(step: str) -> subprocess.CompletedProcess:
         return subprocess.run(
-            [sys.executable, str(script), *args],
+            [sys.executable, "-m", "roboeye_cli", *steps[step]],
             capture_output=True,
             text=True,
-            timeout=120,
+            timeout=600,
             cwd=DEPLOY.parent,
-            env={**os.environ, "PYTHONPATH": str(DEPLOY.parent)},
+            env={**os.environ, "PYTHONPATH": str(DEPLOY.parent), "OMP_NUM_THREADS": "1"},
         )
 
-    result = run("promote", f"--staging={staging}", f"--root={root}", "--keep=2")
-    assert result.returncode == 0, result.stderr
-    assert resolve_bundle(root).name == staged_version
-    assert "gate" in read_manifest(resolve_bundle(root)).data
-    assert not staging.exists()
-    # clean is idempotent; promoting from nothing fails loudly and leaves CURRENT alone
-    assert run("clean", f"--staging={staging}").returncode == 0
-    failed = run("promote", f"--staging={staging}", f"--root={root}")
-    assert failed.returncode != 0 and resolve_bundle(root).name == staged_version
+    for step in ("clean", "build"):
+        result = run(step)
+        assert result.returncode == 0, result.stderr
+    built = read_manifest(root / STAGED).version
+    refused = run("promote")  # the gate step did not run: nothing may be published
+    assert refused.returncode != 0 and "has no gate" in refused.stderr and not (root / POINTER).exists()
+    for step in ("gate", "promote"):
+        result = run(step)
+        assert result.returncode == 0, result.stderr
+    published = read_manifest(root)  # pinned, every checksum verified
+    assert published.content.gate is not None and published.content.gate.parent == built
+    assert versions(root) == [published.version] and not (root / STAGED).exists()  # the build's is gone
+    assert run("promote").returncode != 0 and read_manifest(root).version == published.version
+    assert run("clean").returncode == 0 and versions(root) == [published.version]
 
 
 def test_prometheus_adapter_serves_the_metric_the_hpa_asks_for():

@@ -57,7 +57,7 @@ def test_reranker_killed_mid_load_degrades_then_recovers(stack, coil_root, query
 
 def _publish_new_version(root: Path) -> str:
     bundle = read_manifest(root)
-    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.data["dimension"])
+    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.content.dimension)
     return publish_with_gate(bundle, gate, {"note": "swap test"}).version
 
 

@@ -1,23 +1,34 @@
 """Hostile catalogs: the watcher on broken pointers, misnamed versions, unlisted or rewritten files,
-the promote step."""
+staged versions."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import grpc
 import numpy as np
 import pytest
+from bundle_helpers import GATE, tiny_content
 from hostile_helpers import reload_counts, serving
 
 from indexer.gate_train import publish_with_gate
-from roboeye.bundle import MANIFEST, POINTER, publish, read_manifest, resolve_bundle, write_atomic
+from roboeye.bundle import (
+    MANIFEST,
+    POINTER,
+    promote,
+    publish,
+    read_manifest,
+    resolve_bundle,
+    stage,
+    staged_version,
+    write_atomic,
+    write_manifest,
+)
 from roboeye.errors import BundleError
 from roboeye.gate import TrainedGate
 from roboeye.identify import IdentifyCatalog
@@ -41,7 +52,7 @@ def _wait_for(condition, seconds: float = 10.0) -> bool:
 
 def _new_version(root: Path) -> str:
     bundle = read_manifest(root)
-    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.data["dimension"])
+    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.content.dimension)
     return publish_with_gate(bundle, gate, {"note": "hostile"}).version
 
 
@@ -84,14 +95,10 @@ class _Served:
 
 
 def _tiny_root(tmp_path: Path, versions: list[str]) -> Path:
-    from roboeye.bundle import staged_version, write_manifest
-
-    content = {"embedder": {"backend": "e", "config": {}}, "scorer": {"backend": "s", "config": {}},
-               "dimension": 4, "reference_count": 1}  # fmt: skip
     for version in versions:
         with staged_version(tmp_path, version) as (staging, name):
             (staging / "index.faiss").write_bytes(version.encode())
-            write_manifest(staging, name, content)
+            write_manifest(staging, name, tiny_content())
     publish(tmp_path, versions[0])
     return tmp_path
 
@@ -149,26 +156,20 @@ def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_
         IdentifyCatalog.load(copy)
 
 
-# -- 7. the promote step --------------------------------------------------------------------------
+# -- 7. staged versions ---------------------------------------------------------------------------
 
 
-def _publish_script():
-    path = Path(__file__).resolve().parents[2] / "deploy" / "k8s" / "base" / "reindex" / "publish.py"
-    spec = importlib.util.spec_from_file_location("reindex_publish", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_promote_refuses_a_bundle_whose_gate_is_null(tmp_path):
-    from roboeye.bundle import staged_version, write_manifest
-
-    staging = tmp_path / ".staging"
-    content = {"embedder": {}, "scorer": {}, "dimension": 4, "reference_count": 1, "gate": None}
-    with staged_version(staging, "v1") as (directory, name):
-        (directory / "index.faiss").write_bytes(b"x")
-        write_manifest(directory, name, content)
-    publish(staging, "v1")
-    with pytest.raises(SystemExit, match="has no gate"):
-        _publish_script().promote(staging, tmp_path / "catalog", keep=2)
-    assert not (tmp_path / "catalog" / POINTER).exists()
+def test_the_watcher_serves_a_staged_version_only_once_promoted(tmp_path):
+    root = _tiny_root(tmp_path, ["v1"])
+    loads: list[_Served] = []
+    holder = CatalogHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
+    with staged_version(root, "v2") as (staging, name):
+        (staging / "index.faiss").write_bytes(b"v2")
+        written = write_manifest(staging, name, tiny_content(gate=GATE))
+    stage(replace(written, directory=root / "v2"))
+    holder.poll()
+    assert holder.version == "v1" and len(loads) == 1
+    promote(root)
+    holder.poll()
+    assert holder.version == "v2" and [s.manifest.version for s in loads] == ["v1", "v2"]
+    holder.close()

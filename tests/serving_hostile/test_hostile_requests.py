@@ -58,7 +58,7 @@ def slow_pairs(monkeypatch) -> float:
 
 def _heavy_and_light(root: Path, query_views: list[bytes]) -> tuple[pb.RerankRequest, pb.RerankRequest]:
     version = resolve_bundle(root).name
-    ids = list(range(min(64, read_manifest(root).data["reference_count"])))
+    ids = list(range(min(64, read_manifest(root).content.reference_count)))
     heavy = pb.RerankRequest(catalog_version=version, views=query_views[:1] * 3, reference_ids=ids)
     light = pb.RerankRequest(catalog_version=version, views=query_views[:1], reference_ids=[0])
     return heavy, light

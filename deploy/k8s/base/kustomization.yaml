@@ -15,11 +15,6 @@ resources:
   - reranker.yaml
   - reindex.yaml
   - networkpolicy.yaml
-configMapGenerator:
-  # The re-index CronJob's clean and promote steps (see reindex/publish.py).
-  - name: roboeye-reindex-scripts
-    files:
-      - reindex/publish.py
 images:
   - name: roboeye/embed-gate
     newTag: 0.1.0

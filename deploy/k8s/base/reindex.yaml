@@ -1,11 +1,11 @@
 # Re-index: build a new catalog version from the source volume, train its gate, and publish it to the
 # publish root both services watch. Steps run in order as (init) containers of one pod:
-#   clean   remove what a failed earlier run left in the staging root
-#   build   roboeye index build   -> /catalog/.staging (a publish root of its own)
-#   gate    roboeye gate train    -> a second staging version with the gate
-#   promote check every checksum, move that version into /catalog (same volume: a rename), switch
-#           /catalog/CURRENT atomically, prune old versions
-# So the services never see the gate-less intermediate version. Run one now:
+#   clean   roboeye bundle clean    drop the staged version and unfinished writes a failed run left
+#   build   roboeye index build --stage   a new version in /catalog, named by /catalog/STAGED only
+#   gate    roboeye gate train --stage    the calibrated version made from it replaces it as STAGED
+#   promote roboeye bundle promote  check the pin and every checksum, refuse a gate-less version,
+#           switch /catalog/CURRENT atomically, prune old versions
+# The services watch CURRENT only, so they never see the gate-less intermediate version. Run one now:
 #   kubectl create job --from=cronjob/roboeye-reindex roboeye-reindex-manual
 apiVersion: batch/v1
 kind: CronJob
@@ -49,8 +49,8 @@ spec:
           initContainers:
             - name: clean
               image: roboeye/embed-gate
-              command: [python, /scripts/publish.py]
-              args: [clean, --staging=/catalog/.staging]
+              command: [roboeye, bundle, clean]
+              args: [/catalog]
               securityContext: &restricted
                 allowPrivilegeEscalation: false
                 readOnlyRootFilesystem: true
@@ -65,9 +65,6 @@ spec:
                 - name: models
                   mountPath: /models
                   readOnly: true
-                - name: scripts
-                  mountPath: /scripts
-                  readOnly: true
                 - name: tmp
                   mountPath: /tmp
               resources: &small
@@ -81,7 +78,8 @@ spec:
               command: [roboeye, --log-level=INFO, index, build]
               args:
                 - --catalog=$(CATALOG_CSV)
-                - --out=/catalog/.staging
+                - --out=/catalog
+                - --stage
                 - --embedder=$(EMBEDDER)
                 - --scorer=$(SCORER)
                 - --pool-size=$(POOL_SIZE)
@@ -105,7 +103,8 @@ spec:
               image: roboeye/embed-gate
               command: [roboeye, --log-level=INFO, gate, train]
               args:
-                - --bundle=/catalog/.staging
+                - --bundle=/catalog/STAGED
+                - --stage
                 - --queries=$(QUERIES_CSV)
                 - --max-queries=$(MAX_QUERIES)
               envFrom: *reindex-env
@@ -116,11 +115,9 @@ spec:
           containers:
             - name: promote
               image: roboeye/embed-gate
-              command: [python, /scripts/publish.py]
+              command: [roboeye, bundle, promote]
               args:
-                - promote
-                - --staging=/catalog/.staging
-                - --root=/catalog
+                - /catalog
                 - --keep=$(KEEP_VERSIONS)
               envFrom: *reindex-env
               env: *home
@@ -139,9 +136,6 @@ spec:
               persistentVolumeClaim:
                 claimName: roboeye-models
                 readOnly: true
-            - name: scripts
-              configMap:
-                name: roboeye-reindex-scripts
             - name: tmp
               emptyDir:
                 sizeLimit: 2Gi

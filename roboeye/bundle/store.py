@@ -1,21 +1,21 @@
-"""Versioned index bundles: writing, atomic publishing, loading with validation.
+"""Bundle versions on disk: staging, checksums, reading a version back with validation.
 
-A publish root holds one directory per version and a ``CURRENT`` file naming
-the published one::
+A publish root holds one directory per version and pointer files naming versions::
 
     ROOT/CURRENT                      "20261213T001500Z-3fa2c1 <sha256 of its manifest.json>"
+    ROOT/STAGED                       the same, for a version built but not yet published
     ROOT/20261213T001500Z-3fa2c1/     manifest.json, index.faiss, references.json, ...
 
-A version directory is written under a temporary name, fsynced, renamed into
-place, and only then named by ``CURRENT`` (itself replaced by rename). A
-published directory is never modified; a new gate or catalog is a new version.
+A version directory is written under a temporary name, fsynced, and renamed into
+place (``write_version``); only then may a pointer name it (``roboeye.bundle.publish``).
+A written directory is never modified; a new gate or catalog is a new version.
 
 What a loaded bundle may be: its directory is named after its manifest's
 version, it holds exactly the files its manifest lists (plain names, each
-checksummed), and when reached through ``CURRENT`` its manifest hashes to the
-value ``CURRENT`` pins, so a directory copied or rewritten after publishing
-cannot pose as the published one. A one-line ``CURRENT`` (no hash, written
-before pinning) is still read.
+checksummed), and when reached through a pointer its manifest hashes to the
+value the pointer pins, so a directory copied or rewritten after publishing
+cannot pose as the published one. A one-line pointer (no hash, written before
+pinning) is still read.
 """
 
 from __future__ import annotations
@@ -27,19 +27,20 @@ import re
 import secrets
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
+from roboeye.bundle.manifest import Content, FileEntry, Manifest, parse_manifest
 from roboeye.errors import BundleError
-from roboeye.files import fsync_dir, write_atomic
+from roboeye.files import fsync_dir, sha256_file, write_atomic
 
 MANIFEST = "manifest.json"
-POINTER = "CURRENT"
-FORMAT_VERSION = 1
+POINTER = "CURRENT"  # the published version: what services load
+STAGED = "STAGED"  # a version built (and calibrated) but not yet published: ``promote`` publishes it
+POINTERS = (POINTER, STAGED)
 VERSION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _MAX_POINTER_BYTES = 512
@@ -62,21 +63,13 @@ def check_file_name(name: str) -> str:
     return name
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def new_version_name() -> str:
     return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
 
 
 @contextmanager
 def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Path, str]]:
-    """Yield a private staging directory; on success it is renamed to ``root/version`` (not yet published).
+    """Yield a private staging directory; on success it is renamed to ``root/version`` (no pointer moves).
 
     On any error the staging directory is removed and nothing under ``root`` changes.
     """
@@ -103,7 +96,7 @@ def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Pat
 
 
 def share_file(source: Path, target: Path) -> None:
-    """Published files are immutable, so a new version may share them by hard link (copy if it cannot)."""
+    """Written files are immutable, so a new version may share them by hard link (copy if it cannot)."""
     try:
         os.link(source, target)
     except OSError:
@@ -111,52 +104,56 @@ def share_file(source: Path, target: Path) -> None:
 
 
 def write_manifest(
-    directory: Path, version: str, content: dict[str, Any], known: dict[str, dict] | None = None
-) -> dict[str, Any]:
+    directory: Path, version: str, content: Content, known: Mapping[str, FileEntry] | None = None
+) -> Manifest:
     """Checksum every file already in ``directory`` and write the manifest last.
 
-    ``known``: name -> the manifest entry of a file shared from a published version (``share_file``);
-    its recorded checksum is reused rather than re-hashing gigabytes, and still verified on load.
+    ``known``: name -> the entry of a file shared from another version (``share_file``); its
+    recorded checksum is reused rather than re-hashing gigabytes, and still verified on load.
     """
     known = known or {}
     files = {
-        p.name: dict(known[p.name])
-        if p.name in known
-        else {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+        p.name: known[p.name] if p.name in known else FileEntry(sha256_file(p), p.stat().st_size)
         for p in sorted(directory.iterdir())
         if p.is_file() and p.name != MANIFEST
     }
-    manifest = {
-        "format_version": FORMAT_VERSION,
-        "version": version,
-        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
-        **content,
-        "files": files,
-    }
-    write_atomic(directory / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True).encode())
+    created = datetime.now(UTC).isoformat(timespec="seconds")
+    manifest = Manifest(directory, version, created, content, files)
+    write_atomic(directory / MANIFEST, json.dumps(manifest.as_json(), indent=2, sort_keys=True).encode())
     return manifest
 
 
-def publish(root: Path, version: str) -> None:
-    """Point ``root/CURRENT`` at a complete ``root/version`` (atomic rename), pinning its manifest hash."""
-    check_version_name(version)
-    manifest = root / version / MANIFEST
-    if not manifest.is_file():
-        raise BundleError(f"cannot publish {version}: {manifest} does not exist")
-    write_atomic(root / POINTER, f"{version} {sha256_file(manifest)}\n".encode())
+def write_version(
+    root: Path,
+    content: Content,
+    write_files: Callable[[Path], None],
+    shared: Manifest | None = None,
+    replaced: frozenset[str] = frozenset(),
+    version: str | None = None,
+) -> Manifest:
+    """Write a complete version under ``root`` (no pointer moves): every file of ``shared`` but the
+    ``replaced`` ones hard-linked with its recorded checksum, then ``write_files(directory)`` writes
+    the rest, then the manifest."""
+    with staged_version(root, version) as (staging, version):
+        kept = {n: e for n, e in (shared.files if shared else {}).items() if n not in replaced}
+        for name in kept:
+            share_file(shared.directory / name, staging / name)
+        write_files(staging)
+        manifest = write_manifest(staging, version, content, known=kept)
+    return Manifest(root / version, version, manifest.created_at, content, manifest.files)
 
 
 @dataclass(frozen=True)
 class Pointer:
-    """What ``CURRENT`` says: the published version and the sha256 of its manifest (None: unpinned)."""
+    """What a pointer file says: a version and the sha256 of its manifest (None: unpinned)."""
 
     version: str
     manifest_sha256: str | None
 
 
-def read_pointer(root: Path) -> Pointer:
-    """Parse ``root/CURRENT``; its content is never quoted back (it may be any file)."""
-    path = root / POINTER
+def read_pointer(root: Path, name: str = POINTER) -> Pointer:
+    """Parse ``root/name``; its content is never quoted back (it may be any file)."""
+    path = root / name
     try:
         with open(path, "rb") as handle:
             raw = handle.read(_MAX_POINTER_BYTES + 1)
@@ -177,13 +174,22 @@ def is_publish_root(path: Path) -> bool:
     return (path / POINTER).is_file()
 
 
+def _pointer_file(path: Path) -> tuple[Path, str] | None:
+    """(root, pointer name) when ``path`` is read through a pointer: a publish root or a pointer file."""
+    if path.name in POINTERS and path.is_file():
+        return path.parent, path.name
+    return (path, POINTER) if is_publish_root(path) else None
+
+
 def resolve_bundle(path: Path) -> Path:
-    """Accept a bundle directory or a publish root; return the bundle directory."""
-    if is_publish_root(path):
-        version = read_pointer(path).version
-        bundle = path / version
+    """Accept a bundle directory, a publish root (its CURRENT) or a pointer file; return the directory."""
+    through = _pointer_file(path)
+    if through is not None:
+        root, name = through
+        version = read_pointer(root, name).version
+        bundle = root / version
         if not (bundle / MANIFEST).is_file():
-            raise BundleError(f"{path / POINTER} names {version}, which has no {MANIFEST}")
+            raise BundleError(f"{root / name} names {version}, which has no {MANIFEST}")
         return bundle
     if (path / MANIFEST).is_file():
         return path
@@ -191,70 +197,46 @@ def resolve_bundle(path: Path) -> Path:
 
 
 def publish_root_of(bundle: Path) -> Path:
-    """The root a bundle was published in (its parent), where sibling versions are written."""
+    """The root a bundle was written in (its parent), where sibling versions are written."""
     return bundle.parent
-
-
-@dataclass(frozen=True)
-class Manifest:
-    directory: Path
-    data: dict[str, Any]
-    sha256: str = ""  # of manifest.json as read
-
-    @property
-    def version(self) -> str:
-        return self.data["version"]
-
-    def file(self, name: str) -> Path:
-        if name not in self.data["files"]:
-            raise BundleError(f"bundle {self.version} has no file {name!r}")
-        return self.directory / check_file_name(name)
 
 
 def read_manifest(path: Path, verify_checksums: bool = True) -> Manifest:
     """Read and validate a bundle's manifest; with ``verify_checksums`` every file is re-hashed.
 
-    Through a publish root, the manifest must hash to what ``CURRENT`` pins.
+    Through a pointer (a publish root, or ``ROOT/STAGED``), the manifest must hash to what it pins.
     """
     bundle = resolve_bundle(path)
-    pinned = read_pointer(path).manifest_sha256 if is_publish_root(path) else None
+    through = _pointer_file(path)
+    pinned = read_pointer(*through).manifest_sha256 if through else None
     try:
         raw = (bundle / MANIFEST).read_bytes()
         data = json.loads(raw)
     except (OSError, ValueError):
         raise BundleError(f"cannot read {bundle / MANIFEST}: not a readable JSON manifest") from None
     digest = hashlib.sha256(raw).hexdigest()
-    if pinned is not None and digest != pinned:
+    if through and pinned is not None and digest != pinned:
         raise BundleError(
-            f"{bundle / MANIFEST} does not match the hash {path / POINTER} pins: "
+            f"{bundle / MANIFEST} does not match the hash {through[0] / through[1]} pins: "
             "the version directory was changed or replaced after publishing"
         )
-    if not isinstance(data, dict):
-        raise BundleError(f"{bundle / MANIFEST} is not a JSON object")
-    if data.get("format_version") != FORMAT_VERSION:
+    manifest = parse_manifest(data, bundle, digest)
+    if manifest.version != bundle.name:
         raise BundleError(
-            f"{bundle} has bundle format {data.get('format_version')!r}, this build reads {FORMAT_VERSION}"
-        )
-    for key in ("version", "files", "embedder", "scorer", "dimension", "reference_count"):
-        if key not in data:
-            raise BundleError(f"{bundle / MANIFEST} lacks {key!r}")
-    if data["version"] != bundle.name:
-        raise BundleError(
-            f"{bundle} holds manifest version {str(data['version'])[:80]!r}: "
+            f"{bundle} holds manifest version {manifest.version[:80]!r}: "
             "a version directory must be named after its manifest version"
         )
-    files = data["files"]
-    for name in files:
+    for name in manifest.files:
         check_file_name(name)
-    unlisted = sorted(p.name for p in bundle.iterdir() if p.name != MANIFEST and p.name not in files)
+    unlisted = sorted(p.name for p in bundle.iterdir() if p.name != MANIFEST and p.name not in manifest.files)
     if unlisted:
         shown = ", ".join(repr(n[:80]) for n in unlisted[:5])
         raise BundleError(f"bundle {bundle.name} holds files its manifest does not list: {shown}")
     if verify_checksums:
-        for name, meta in files.items():
+        for name, entry in manifest.files.items():
             file = bundle / name
             if not file.is_file() or file.is_symlink():
-                raise BundleError(f"bundle {data['version']} is incomplete: {name} is missing")
-            if sha256_file(file) != meta["sha256"]:
-                raise BundleError(f"bundle {data['version']}: checksum mismatch for {name}")
-    return Manifest(bundle, data, digest)
+                raise BundleError(f"bundle {manifest.version} is incomplete: {name} is missing")
+            if sha256_file(file) != entry.sha256:
+                raise BundleError(f"bundle {manifest.version}: checksum mismatch for {name}")
+    return manifest
