@@ -3,6 +3,7 @@
 
 from roboeye.bundle.manifest import (
     FORMAT_VERSION,
+    MANIFEST,
     Backend,
     Changes,
     Content,
@@ -12,16 +13,15 @@ from roboeye.bundle.manifest import (
     Gate,
     Manifest,
     Rerank,
+    check_file_name,
     migrate_v1,
     parse_manifest,
 )
 from roboeye.bundle.publish import clean, promote, prune, publish, release, stage, staged_version_of, versions
 from roboeye.bundle.store import (
-    MANIFEST,
     POINTER,
     STAGED,
     Pointer,
-    check_file_name,
     check_version_name,
     is_publish_root,
     new_version_name,

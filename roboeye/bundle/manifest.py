@@ -19,8 +19,16 @@ from typing import Any, Literal
 
 from roboeye.errors import BundleError
 
+MANIFEST = "manifest.json"
 FORMAT_VERSION = 2
 GATE_KINDS = ("learned", "margin_rule")
+
+
+def check_file_name(name: str) -> str:
+    """A manifest entry must be a plain file name inside the bundle: no '/', '\\', '..' or absolute path."""
+    if not name or "/" in name or "\\" in name or ".." in name or name.startswith(".") or name == MANIFEST:
+        raise BundleError(f"manifest lists an invalid file name {name[:80]!r}: plain names only")
+    return name
 
 
 @dataclass(frozen=True)
@@ -116,8 +124,6 @@ class Manifest:
     sha256: str = ""  # of manifest.json as read
 
     def file(self, name: str) -> Path:
-        from roboeye.bundle.store import check_file_name
-
         if name not in self.files:
             raise BundleError(f"bundle {self.version} has no file {name!r}")
         return self.directory / check_file_name(name)
@@ -135,7 +141,7 @@ class Manifest:
 def parse_manifest(data: Any, directory: Path, sha256: str = "") -> Manifest:
     """A ``Manifest`` from the JSON of ``manifest.json`` (format 1 is migrated first); BundleError
     naming the first key that is missing, unknown or of the wrong type."""
-    where = f"{directory / 'manifest.json'}"
+    where = str(directory / MANIFEST)
     if not isinstance(data, dict):
         raise BundleError(f"{where} is not a JSON object")
     if data.get("format_version") == 1:

@@ -13,8 +13,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from roboeye.bundle.manifest import Manifest
-from roboeye.bundle.store import MANIFEST, POINTER, STAGED, check_version_name, read_manifest, read_pointer
+from roboeye.bundle.manifest import MANIFEST, Manifest
+from roboeye.bundle.store import POINTER, STAGED, check_version_name, read_manifest, read_pointer
 from roboeye.errors import BundleError
 from roboeye.files import fsync_dir, sha256_file, write_atomic
 

@@ -33,11 +33,10 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from roboeye.bundle.manifest import Content, FileEntry, Manifest, parse_manifest
+from roboeye.bundle.manifest import MANIFEST, Content, FileEntry, Manifest, check_file_name, parse_manifest
 from roboeye.errors import BundleError
 from roboeye.files import fsync_dir, sha256_file, write_atomic
 
-MANIFEST = "manifest.json"
 POINTER = "CURRENT"  # the published version: what services load
 STAGED = "STAGED"  # a version built (and calibrated) but not yet published: ``promote`` publishes it
 POINTERS = (POINTER, STAGED)
@@ -53,13 +52,6 @@ def check_version_name(name: str) -> str:
         raise BundleError(
             "a version name is 1-128 letters, digits, '.', '_' or '-', starting with a letter or digit"
         )
-    return name
-
-
-def check_file_name(name: str) -> str:
-    """A manifest entry must be a plain file name inside the bundle: no '/', '\\', '..' or absolute path."""
-    if not name or "/" in name or "\\" in name or ".." in name or name.startswith(".") or name == MANIFEST:
-        raise BundleError(f"manifest lists an invalid file name {name[:80]!r}: plain names only")
     return name
 
 
