@@ -207,9 +207,7 @@ def ray_build(workdir: Path, items: int) -> dict:
         out[name] = {"seconds": seconds, "images_per_s": count / seconds}
     out["ray_over_single"] = out["ray_2_actors"]["images_per_s"] / out["single"]["images_per_s"]
     a, b = (read_manifest(m.directory) for m in built.values())
-    out["features_identical"] = (
-        a.files["reference_features.npz"] == b.files["reference_features.npz"]
-    )
+    out["features_identical"] = a.files["reference_features.npz"] == b.files["reference_features.npz"]
     va = load_index(a, [""] * a.content.reference_count).vectors()
     vb = load_index(b, [""] * b.content.reference_count).vectors()
     out["max_vector_difference"] = float(np.abs(va - vb).max())

@@ -97,7 +97,7 @@ class _Served:
 
 
 class _Holder:
-    """CatalogHolder's ``lease`` over one object (the servicer needs nothing else)."""
+    """BundleHolder's ``lease`` over one object (the servicer needs nothing else)."""
 
     def __init__(self, served: _Served) -> None:
         self.served = served

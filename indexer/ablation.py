@@ -9,7 +9,7 @@ pool-size sweep) is then a re-ordering of the same numbers, so the whole table
 costs about one ALWAYS run at the largest K.
 
 Stage one, the gate decision and the orderings are the engine's own
-(``IdentifyCatalog.stage_one``, ``gate_decision``, ``roboeye.ranking.rank_items``),
+(``IdentifyBundle.stage_one``, ``gate_decision``, ``roboeye.ranking.rank_items``),
 so each row is what serving would answer with those settings.
 
 Legend: R references searched for a query, G references with a geometric score.
@@ -27,10 +27,10 @@ from indexer.csv_files import LabelledQuery
 from indexer.evaluate import EVAL_TOP_K, Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
 from roboeye.gate import LABEL_RULES, topk_score
 from roboeye.identification import RerankPolicy
-from roboeye.identify import IdentifyCatalog, StageOne, gate_decision
+from roboeye.identify import IdentifyBundle, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, rank_items
-from roboeye.rerank import RerankCatalog, scorer_takes_features
+from roboeye.rerank import RerankBundle, scorer_takes_features
 
 POOL_SIZES = (4, 8, 16, 32, 64)
 GEO_ALL_MAX_REFERENCES = 128  # galleries up to this many references get geometric scores for all of them
@@ -83,20 +83,20 @@ def _decode(query: LabelledQuery) -> list[np.ndarray]:
     ]
 
 
-def ranked_depth(catalog: IdentifyCatalog) -> int:
+def ranked_depth(catalog: IdentifyBundle) -> int:
     """References searched for a query's 2D ranking: enough for its first EVAL_TOP_K items (what
     ``eval`` scores MRR over), not the whole of a large catalog."""
     return min(catalog.index.index.ntotal, EVAL_TOP_K * catalog.index.max_references_per_item)
 
 
-def _embed(catalog: IdentifyCatalog, query: LabelledQuery, images: list[np.ndarray]) -> EmbeddedQuery:
+def _embed(catalog: IdentifyBundle, query: LabelledQuery, images: list[np.ndarray]) -> EmbeddedQuery:
     t = time.perf_counter()
     embedding, features = catalog.embedder.embed_queries_and_features([images])[0]
     return EmbeddedQuery(query, embedding, time.perf_counter() - t, features)
 
 
 def embed_queries(
-    catalog: IdentifyCatalog, queries: Sequence[LabelledQuery], progress: Callable[[str], None] | None = None
+    catalog: IdentifyBundle, queries: Sequence[LabelledQuery], progress: Callable[[str], None] | None = None
 ) -> list[EmbeddedQuery]:
     """Decode and embed every query once."""
     embedded, start = [], time.perf_counter()
@@ -108,8 +108,8 @@ def embed_queries(
 
 
 def collect_evidence(
-    catalog: IdentifyCatalog,
-    rerank: RerankCatalog,
+    catalog: IdentifyBundle,
+    rerank: RerankBundle,
     queries: Sequence[LabelledQuery] | Sequence[EmbeddedQuery],
     geo_depth: int = max(POOL_SIZES),
     galleries: Galleries | None = None,

@@ -29,7 +29,7 @@ from indexer.ablation import QueryEvidence
 from indexer.calibration import fit_logistic
 from indexer.evaluate import auroc, expected_calibration_error, open_set_figures
 from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
-from roboeye.identify import IdentifyCatalog
+from roboeye.identify import IdentifyBundle
 from roboeye.ranking import Fusion, RankedItem, rank_items
 
 METHODS = ("logistic", "isotonic")
@@ -188,7 +188,7 @@ def fit_calibrator(
 
 
 def evidence_open_set_figures(
-    catalog: IdentifyCatalog, evidence: Sequence[QueryEvidence], fired: Sequence[bool]
+    catalog: IdentifyBundle, evidence: Sequence[QueryEvidence], fired: Sequence[bool]
 ) -> dict[str, Any] | None:
     """``open_set_figures`` of the answers the bundle gives (re-ranked where ``fired``), assessed by its
     calibrator as serving does; None when the bundle has no calibrator."""

@@ -22,8 +22,8 @@ from indexer.build import decode_catalog_image, embed_images, load_training_phot
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries
 from roboeye.catalog import CatalogIndex, build_flat_index
-from roboeye.identify import IdentifyCatalog
-from roboeye.rerank import RerankCatalog
+from roboeye.identify import IdentifyBundle
+from roboeye.rerank import RerankBundle
 
 GATE_INPUT = "profile"
 
@@ -43,8 +43,8 @@ def fold_of(queries: Sequence[LabelledQuery], folds: int) -> dict[str, int]:
 
 
 def cross_fitted_evidence(
-    catalog: IdentifyCatalog,
-    rerank: RerankCatalog,
+    catalog: IdentifyBundle,
+    rerank: RerankBundle,
     fitted: Sequence[LabelledQuery],
     scored: Sequence[LabelledQuery],
     folds: int,

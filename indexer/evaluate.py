@@ -24,8 +24,8 @@ import numpy as np
 from indexer.csv_files import LabelledQuery
 from roboeye.gate import reciprocal_rank
 from roboeye.identification import Identification, IdentifyRequest, RerankPolicy, Verdict
-from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
-from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
+from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
+from roboeye.rerank import LocalReranker, RerankBundle, RerankEngine
 
 IdentifyFn = Callable[[IdentifyRequest], Identification]
 EVAL_TOP_K = 100  # MRR is computed over this many ranked items
@@ -316,5 +316,5 @@ def summarise(
 def local_engine(bundle: Path, settings: IdentifySettings | None = None) -> IdentifyEngine:
     """Both stages in this process, on the same domain code the services run."""
     return IdentifyEngine(
-        IdentifyCatalog.load(bundle), LocalReranker(RerankEngine(RerankCatalog.load(bundle))), settings
+        IdentifyBundle.load(bundle), LocalReranker(RerankEngine(RerankBundle.load(bundle))), settings
     )

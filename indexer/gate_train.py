@@ -56,9 +56,9 @@ from roboeye.gate import (
     train_gate,
 )
 from roboeye.identification import RerankPolicy
-from roboeye.identify import IdentifyCatalog, gate_decision
+from roboeye.identify import IdentifyBundle, gate_decision
 from roboeye.ranking import Fusion
-from roboeye.rerank import RerankCatalog
+from roboeye.rerank import RerankBundle
 
 
 def label_evidence(
@@ -115,7 +115,7 @@ def publish_with_gate(
     gate: TrainedGate | MarginRule,
     training: dict,
     rerank: RerankChoice | None = None,
-    catalog: IdentifyCatalog | None = None,
+    catalog: IdentifyBundle | None = None,
     calibrator: Calibrator | None = None,
     staged: bool = False,
 ) -> Manifest:
@@ -173,9 +173,9 @@ def train_and_publish(
     """Calibrate on the queries (a ``config.seed`` sample of ``max_queries``; those the embedder
     was fitted on get cross-fitted evidence, or are left out), train the gate, fit the answer's
     calibrator, publish (``staged``: stage for ``roboeye bundle promote``)."""
-    catalog = IdentifyCatalog.load(bundle_path)
+    catalog = IdentifyBundle.load(bundle_path)
     bundle = catalog.manifest
-    rerank = RerankCatalog.load(bundle.directory)
+    rerank = RerankBundle.load(bundle.directory)
     fitted_ids = set(bundle.content.embedder.fitted_on_queries)
     own = [q for q in queries if q.query_id in fitted_ids]  # the embedder's training queries
     if own and not config.cross_fit_folds:

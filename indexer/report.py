@@ -21,9 +21,9 @@ import numpy as np
 
 from indexer.ablation import Ablation, QueryEvidence
 from indexer.evaluate import recall_at_k
-from roboeye.identify import IdentifyCatalog
+from roboeye.identify import IdentifyBundle
 from roboeye.images import ImageLimits, decode_image, resize_long_side
-from roboeye.rerank import RerankCatalog
+from roboeye.rerank import RerankBundle
 
 THUMB = 120  # thumbnail side, pixels
 PLOT_K = 10  # Recall@1..PLOT_K on the plot
@@ -180,8 +180,8 @@ def _sample(
 
 def write_report(
     out: Path,
-    catalog: IdentifyCatalog,
-    rerank: RerankCatalog,
+    catalog: IdentifyBundle,
+    rerank: RerankBundle,
     evidence: Sequence[QueryEvidence],
     ablation: Ablation,
     title: str,

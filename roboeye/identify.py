@@ -86,7 +86,7 @@ def load_gate(manifest: Manifest, embedding_dim: int) -> Gate | None:
 
 
 @dataclass
-class IdentifyCatalog:
+class IdentifyBundle:
     manifest: Manifest
     embedder: GlobalEmbedder
     index: CatalogIndex
@@ -104,7 +104,7 @@ class IdentifyCatalog:
         return self.manifest.content.rerank.pool_size
 
     @classmethod
-    def load(cls, path: Path) -> IdentifyCatalog:
+    def load(cls, path: Path) -> IdentifyBundle:
         manifest = read_manifest(path)
         store = load_reference_store(manifest, with_features=False)
         embedder = load_embedder(manifest)
@@ -137,7 +137,7 @@ class IdentifyCatalog:
 
 class IdentifyEngine:
     def __init__(
-        self, catalog: IdentifyCatalog, reranker: Reranker, settings: IdentifySettings | None = None
+        self, catalog: IdentifyBundle, reranker: Reranker, settings: IdentifySettings | None = None
     ) -> None:
         self.catalog = catalog
         self.reranker = reranker

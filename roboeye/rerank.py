@@ -45,7 +45,7 @@ class Reranker(Protocol):
 
 
 @dataclass
-class RerankCatalog:
+class RerankBundle:
     manifest: Manifest
     store: ReferenceStore
     scorer: GeometricScorer
@@ -55,7 +55,7 @@ class RerankCatalog:
         return self.manifest.version
 
     @classmethod
-    def load(cls, path: Path) -> RerankCatalog:
+    def load(cls, path: Path) -> RerankBundle:
         manifest = read_manifest(path)
         spec = manifest.content.scorer
         scorer = scorer_class(spec.backend).from_config(spec.config)
@@ -68,7 +68,7 @@ class RerankEngine:
 
     def __init__(
         self,
-        catalog: RerankCatalog,
+        catalog: RerankBundle,
         max_pairs: int = 64,
         max_views: int = 3,
         limits: ImageLimits | None = None,

@@ -12,8 +12,8 @@ from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.vggt_scorer import VGGTScorer
 from roboeye.errors import CheckpointError
 from roboeye.identification import IdentifyRequest, RerankPolicy
-from roboeye.identify import IdentifyCatalog
-from roboeye.rerank import RerankCatalog
+from roboeye.identify import IdentifyBundle
+from roboeye.rerank import RerankBundle
 
 FIXTURES = SHARED / "fixtures"
 
@@ -66,10 +66,8 @@ def test_a_changed_checkpoint_is_refused(deep_root, tiny_checkpoints):
     torch.save(weights, vggt)
     try:
         with pytest.raises(CheckpointError, match="the bundle was built with"):
-            RerankCatalog.load(deep_root)
-        assert isinstance(
-            IdentifyCatalog.load(deep_root).embedder, Beit3Embedder
-        )  # the 2D side is unaffected
+            RerankBundle.load(deep_root)
+        assert isinstance(IdentifyBundle.load(deep_root).embedder, Beit3Embedder)  # the 2D side is unaffected
     finally:
         vggt.write_bytes(original)
-    assert isinstance(RerankCatalog.load(deep_root).scorer, VGGTScorer)
+    assert isinstance(RerankBundle.load(deep_root).scorer, VGGTScorer)

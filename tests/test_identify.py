@@ -20,7 +20,7 @@ from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
 from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import GateTrainingConfig, MarginRule
 from roboeye.identification import IdentifyRequest, RerankPolicy, Verdict
-from roboeye.identify import IdentifyCatalog, IdentifyEngine
+from roboeye.identify import IdentifyBundle, IdentifyEngine
 from services.embed_gate import server as embed_gate_server
 
 
@@ -71,7 +71,7 @@ def test_auto_follows_the_gate(engine, query):
 
 
 def test_auto_follows_the_margin_rule_when_the_bundle_has_one(coil_root, query):
-    catalog = IdentifyCatalog.load(coil_root)
+    catalog = IdentifyBundle.load(coil_root)
     never = IdentifyEngine(catalog, _FailingReranker()).identify(_request(query, policy=RerankPolicy.NEVER))
     margin = never.scores_2d[0] - never.scores_2d[1]
     for max_margin, fires in ((margin + 1e-6, True), (margin - 1e-6, False)):
@@ -124,7 +124,7 @@ class _FailingReranker:
 
 
 def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
-    failing = IdentifyEngine(IdentifyCatalog.load(coil_root), _FailingReranker())
+    failing = IdentifyEngine(IdentifyBundle.load(coil_root), _FailingReranker())
     answer = failing.identify(_request(query, policy=RerankPolicy.ALWAYS))
     expected = engine.identify(_request(query, policy=RerankPolicy.NEVER))
     assert answer.degraded and answer.degraded_reason == "reranker_unavailable" and not answer.reranked
@@ -134,7 +134,7 @@ def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
 
 def test_no_time_left_skips_reranking(coil_root, query):
     reranker = _FailingReranker()
-    engine = IdentifyEngine(IdentifyCatalog.load(coil_root), reranker)
+    engine = IdentifyEngine(IdentifyBundle.load(coil_root), reranker)
     answer = engine.identify(_request(query, policy=RerankPolicy.ALWAYS, deadline=time.monotonic() - 1))
     assert answer.degraded and answer.degraded_reason == "deadline" and reranker.calls == 0
 

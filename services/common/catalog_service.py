@@ -17,7 +17,7 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import metrics
 from services.common.auth import AccessPolicy, AuthorizationInterceptor, describe_caller, is_loopback
-from services.common.catalog_holder import CatalogHolder
+from services.common.bundle_holder import BundleHolder
 from services.common.server import RunningServer, start_server
 from services.common.tls import ServerTls
 
@@ -57,7 +57,7 @@ def service_policy(
 
 
 class AdminServicer(pb_grpc.AdminServicer):
-    def __init__(self, holder: CatalogHolder) -> None:
+    def __init__(self, holder: BundleHolder) -> None:
         self.holder = holder
 
     def Reload(self, request: pb.ReloadRequest, context: grpc.ServicerContext) -> pb.ReloadResponse:  # noqa: N802
@@ -65,7 +65,7 @@ class AdminServicer(pb_grpc.AdminServicer):
         return pb.ReloadResponse(previous_version=previous, catalog_version=current, changed=changed)
 
 
-def start_admin(holder: CatalogHolder, config: AdminConfig) -> RunningServer:
+def start_admin(holder: BundleHolder, config: AdminConfig) -> RunningServer:
     def register(server: grpc.Server) -> None:
         pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
 
@@ -85,7 +85,7 @@ def start_admin(holder: CatalogHolder, config: AdminConfig) -> RunningServer:
 
 
 def start_catalog_service(
-    holder: CatalogHolder,
+    holder: BundleHolder,
     address: str,
     add_servicer: Callable[[grpc.Server], None],
     service_names: list[str],

@@ -11,13 +11,13 @@ import grpc
 import numpy as np
 
 from roboeye.identification import Identification, IdentifyRequest, RerankPolicy
-from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
+from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert, metrics
 from services.common.batching import BatchingConfig, MicroBatcher, for_backend
-from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
+from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
 from services.common.server import RunningServer
 from services.common.tls import ChannelTls, ServerTls
@@ -52,7 +52,7 @@ ServedIdentify = ServedEngine[IdentifyEngine]
 
 
 def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
-    engine = IdentifyEngine(IdentifyCatalog.load(bundle), reranker, config.settings)
+    engine = IdentifyEngine(IdentifyBundle.load(bundle), reranker, config.settings)
     embedder = engine.catalog.embedder
     batching = for_backend(config.batching, embedder.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, batching)
@@ -78,7 +78,7 @@ def _observe(answer: Identification, policy: RerankPolicy) -> None:
 
 
 class IdentifierServicer(pb_grpc.IdentifierServicer):
-    def __init__(self, holder: CatalogHolder[ServedIdentify], config: EmbedGateConfig) -> None:
+    def __init__(self, holder: BundleHolder[ServedIdentify], config: EmbedGateConfig) -> None:
         self.holder = holder
         self.config = config
 
@@ -121,7 +121,7 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
 def create_server(config: EmbedGateConfig) -> RunningServer:
     """Load and warm the catalog, connect to the re-ranker, then start serving (SERVING once ready)."""
     reranker = GrpcReranker(config.reranker, tls=config.reranker_tls)
-    holder = CatalogHolder(
+    holder = BundleHolder(
         SERVICE,
         config.bundle,
         lambda b: _load(b, config, reranker),

@@ -20,12 +20,12 @@ import numpy as np
 
 from roboeye.backends.sift_features import LocalFeatures
 from roboeye.images import ImageLimits
-from roboeye.rerank import RerankCatalog, RerankEngine
+from roboeye.rerank import RerankBundle, RerankEngine
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig, MicroBatcher, for_backend
-from services.common.catalog_holder import CatalogHolder, ServedEngine, publish_catalog_metrics
+from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
 from services.common.convert import from_proto_view_features
 from services.common.server import RunningServer
@@ -80,7 +80,7 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | 
 
 
 def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
-    engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs, config.max_views, config.limits)
+    engine = RerankEngine(RerankBundle.load(bundle), config.max_pairs, config.max_views, config.limits)
     batching = for_backend(config.batching, gains_from_batches=False)  # _run_jobs scores job by job
     batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), batching)
     warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
@@ -89,7 +89,7 @@ def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
 
 
 class RerankerServicer(pb_grpc.RerankerServicer):
-    def __init__(self, holder: CatalogHolder[ServedRerank], config: RerankConfig) -> None:
+    def __init__(self, holder: BundleHolder[ServedRerank], config: RerankConfig) -> None:
         self.holder = holder
         self.config = config
 
@@ -113,7 +113,7 @@ class RerankerServicer(pb_grpc.RerankerServicer):
 
 def create_server(config: RerankConfig) -> RunningServer:
     """Load and warm the bundle's references, then start serving (SERVING once ready)."""
-    holder = CatalogHolder(
+    holder = BundleHolder(
         SERVICE,
         config.bundle,
         lambda b: _load(b, config),

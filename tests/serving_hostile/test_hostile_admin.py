@@ -99,7 +99,7 @@ def test_reload_errors_never_echo_a_pointer_file(stack, tmp_path):
 
 def test_every_reload_is_logged_at_warning_with_the_caller_and_counted(stack, caplog):
     before = reload_counts("embed_gate")
-    with caplog.at_level(logging.WARNING, logger="services.common.catalog_holder"):
+    with caplog.at_level(logging.WARNING, logger="services.common.bundle_holder"):
         reload(stack.embed_gate.admin_port)
         status_of(lambda: reload(stack.embed_gate.admin_port, "no-such-version"))
     after = reload_counts("embed_gate")

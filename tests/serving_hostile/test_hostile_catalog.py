@@ -31,10 +31,10 @@ from roboeye.bundle import (
 )
 from roboeye.errors import BundleError
 from roboeye.gate import TrainedGate
-from roboeye.identify import IdentifyCatalog
+from roboeye.identify import IdentifyBundle
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common.catalog_holder import CatalogHolder
+from services.common.bundle_holder import BundleHolder
 from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
 
@@ -65,7 +65,7 @@ def test_the_watcher_survives_garbage_and_missing_versions_then_follows(root, tm
         published = resolve_bundle(root).name
         pointer = (root / POINTER).read_bytes()
         before = reload_counts("embed_gate")
-        with caplog.at_level(logging.WARNING, logger="services.common.catalog_holder"):
+        with caplog.at_level(logging.WARNING, logger="services.common.bundle_holder"):
             write_atomic(root / POINTER, b"\xff\xfe")
             assert _wait_for(lambda: reload_counts("embed_gate")["refused"] >= before["refused"] + 1)
             write_atomic(root / POINTER, b"missing-version\n")
@@ -111,7 +111,7 @@ def test_a_misnamed_version_is_refused_once_not_reloaded_every_poll(tmp_path):
         loads.append(_Served(read_manifest(path)))
         return loads[-1]
 
-    holder = CatalogHolder("hostile", root, load)
+    holder = BundleHolder("hostile", root, load)
     (root / "v2").rename(root / "v3")  # its manifest still says v2
     write_atomic(root / POINTER, b"v3\n")
     for _ in range(20):
@@ -122,7 +122,7 @@ def test_a_misnamed_version_is_refused_once_not_reloaded_every_poll(tmp_path):
 def test_a_replaced_catalog_of_the_same_version_is_closed(tmp_path):
     root = _tiny_root(tmp_path, ["v1"])
     loads: list[_Served] = []
-    holder = CatalogHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
+    holder = BundleHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
     holder._install(_Served(read_manifest(root)))  # what a same-name reload used to leave behind
     assert loads[0].closed
     holder.close()
@@ -142,7 +142,7 @@ def test_a_codebook_removed_from_the_manifest_is_not_loaded(root, tmp_path):
     (bundle / MANIFEST).write_text(json.dumps(data))
     publish(copy, bundle.name)  # even re-pinned by someone who can write CURRENT
     with pytest.raises(BundleError, match="does not list: 'vlad_codebook.npy'"):
-        IdentifyCatalog.load(copy)
+        IdentifyBundle.load(copy)
 
 
 def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_path):
@@ -153,7 +153,7 @@ def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_
     data["note"] = "rewritten"
     (bundle / MANIFEST).write_text(json.dumps(data))
     with pytest.raises(BundleError, match="does not match the hash"):
-        IdentifyCatalog.load(copy)
+        IdentifyBundle.load(copy)
 
 
 # -- 7. staged versions ---------------------------------------------------------------------------
@@ -162,7 +162,7 @@ def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_
 def test_the_watcher_serves_a_staged_version_only_once_promoted(tmp_path):
     root = _tiny_root(tmp_path, ["v1"])
     loads: list[_Served] = []
-    holder = CatalogHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
+    holder = BundleHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
     with staged_version(root, "v2") as (staging, name):
         (staging / "index.faiss").write_bytes(b"v2")
         written = write_manifest(staging, name, tiny_content(gate=GATE))

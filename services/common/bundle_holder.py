@@ -89,7 +89,7 @@ def backend_identity(manifest: Manifest) -> dict[str, Any]:
     return identity
 
 
-class CatalogHolder(Generic[S]):
+class BundleHolder(Generic[S]):
     """Holds the served catalog object (and, with ``keep`` > 1, the previous ones by version).
 
     ``source`` is a publish root, or a version directory (then its parent is the root reloads name
