@@ -2,7 +2,6 @@ import hashlib
 import json
 import os
 import stat
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -269,7 +268,7 @@ def test_a_margin_rule_survives_the_round_trip_through_format_1(tmp_path):
 
 
 def _stage(root, version, gate=None):
-    stage(replace(read_manifest(_make_version(root, version, content=tiny_content(gate=gate))), sha256=""))
+    stage(read_manifest(_make_version(root, version, content=tiny_content(gate=gate))))
 
 
 def test_a_staged_version_is_not_served_until_promoted(tmp_path):
@@ -304,6 +303,8 @@ def test_prune_keeps_the_newest_and_never_the_served_or_staged_ones(tmp_path):
     assert versions(tmp_path) == ["v1", "v4", "v5"]
     with pytest.raises(BundleError, match="keep at least 2"):
         prune(tmp_path, keep=1)
+    with pytest.raises(BundleError, match="no such directory"):
+        prune(tmp_path / "absent", keep=2)
 
 
 def test_clean_drops_what_an_unfinished_reindex_left(tmp_path):

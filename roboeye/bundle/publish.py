@@ -77,6 +77,8 @@ def promote(root: Path, keep: int | None = None) -> Manifest:
 
 def versions(root: Path) -> list[str]:
     """The version directories under ``root``, oldest first (names start with their UTC creation time)."""
+    if not root.is_dir():
+        raise BundleError(f"{root} is not a publish root: no such directory")
     return sorted(
         p.name
         for p in root.iterdir()
