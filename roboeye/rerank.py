@@ -45,7 +45,7 @@ class Reranker(Protocol):
 
 
 @dataclass
-class RerankCatalog:
+class RerankBundle:
     manifest: Manifest
     store: ReferenceStore
     scorer: GeometricScorer
@@ -55,10 +55,10 @@ class RerankCatalog:
         return self.manifest.version
 
     @classmethod
-    def load(cls, path: Path) -> RerankCatalog:
+    def load(cls, path: Path) -> RerankBundle:
         manifest = read_manifest(path)
-        spec = manifest.data["scorer"]
-        scorer = scorer_class(spec["backend"]).from_config(spec["config"])
+        spec = manifest.content.scorer
+        scorer = scorer_class(spec.backend).from_config(spec.config)
         return cls(manifest, load_reference_store(manifest, with_features=True), scorer)
 
 
@@ -68,7 +68,7 @@ class RerankEngine:
 
     def __init__(
         self,
-        catalog: RerankCatalog,
+        catalog: RerankBundle,
         max_pairs: int = 64,
         max_views: int = 3,
         limits: ImageLimits | None = None,

@@ -20,7 +20,7 @@ from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
 from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import GateTrainingConfig, MarginRule
 from roboeye.identification import IdentifyRequest, RerankPolicy, Verdict
-from roboeye.identify import IdentifyCatalog, IdentifyEngine
+from roboeye.identify import IdentifyBundle, IdentifyEngine
 from services.embed_gate import server as embed_gate_server
 
 
@@ -71,7 +71,7 @@ def test_auto_follows_the_gate(engine, query):
 
 
 def test_auto_follows_the_margin_rule_when_the_bundle_has_one(coil_root, query):
-    catalog = IdentifyCatalog.load(coil_root)
+    catalog = IdentifyBundle.load(coil_root)
     never = IdentifyEngine(catalog, _FailingReranker()).identify(_request(query, policy=RerankPolicy.NEVER))
     margin = never.scores_2d[0] - never.scores_2d[1]
     for max_margin, fires in ((margin + 1e-6, True), (margin - 1e-6, False)):
@@ -124,7 +124,7 @@ class _FailingReranker:
 
 
 def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
-    failing = IdentifyEngine(IdentifyCatalog.load(coil_root), _FailingReranker())
+    failing = IdentifyEngine(IdentifyBundle.load(coil_root), _FailingReranker())
     answer = failing.identify(_request(query, policy=RerankPolicy.ALWAYS))
     expected = engine.identify(_request(query, policy=RerankPolicy.NEVER))
     assert answer.degraded and answer.degraded_reason == "reranker_unavailable" and not answer.reranked
@@ -134,7 +134,7 @@ def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
 
 def test_no_time_left_skips_reranking(coil_root, query):
     reranker = _FailingReranker()
-    engine = IdentifyEngine(IdentifyCatalog.load(coil_root), reranker)
+    engine = IdentifyEngine(IdentifyBundle.load(coil_root), reranker)
     answer = engine.identify(_request(query, policy=RerankPolicy.ALWAYS, deadline=time.monotonic() - 1))
     assert answer.degraded and answer.degraded_reason == "deadline" and reranker.calls == 0
 
@@ -193,10 +193,10 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     queries = read_queries_csv(train_csv) + read_queries_csv(test_csv)  # 40, 10 of them of unknown items
     config = GateTrainingConfig(pool_sizes=(8,), fusion_weights=(0.1,))  # the fallback K and w
     manifest = train_and_publish(root, queries, config, progress=lambda _: None)
-    section = read_manifest(manifest.directory).data["confidence"]
+    section = read_manifest(manifest.directory).content.confidence
     assert section["stats"]["queries"] == 40 and section["stats"]["unknown_queries"] == 10
     assert section["stats"]["target_precision"] == 0.99 and 0.0 < section["threshold"] <= 1.0
-    assert manifest.data["gate"]["training"]["queries"] == 30  # the gate learns from known items only
+    assert manifest.content.gate.training["queries"] == 30  # the gate learns from known items only
     engine = local_engine(root)
     outcomes = run_queries(engine.identify, queries, RerankPolicy.AUTO, top_k=5)
     figures = summarise(outcomes, set(items))["open_set"]

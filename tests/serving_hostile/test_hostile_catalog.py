@@ -1,29 +1,40 @@
 """Hostile catalogs: the watcher on broken pointers, misnamed versions, unlisted or rewritten files,
-the promote step."""
+staged versions."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import grpc
 import numpy as np
 import pytest
+from bundle_helpers import GATE, tiny_content
 from hostile_helpers import reload_counts, serving
 
 from indexer.gate_train import publish_with_gate
-from roboeye.bundle import MANIFEST, POINTER, publish, read_manifest, resolve_bundle, write_atomic
+from roboeye.bundle import (
+    MANIFEST,
+    POINTER,
+    promote,
+    publish,
+    read_manifest,
+    resolve_bundle,
+    stage,
+    staged_version,
+    write_atomic,
+    write_manifest,
+)
 from roboeye.errors import BundleError
 from roboeye.gate import TrainedGate
-from roboeye.identify import IdentifyCatalog
+from roboeye.identify import IdentifyBundle
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common.catalog_holder import CatalogHolder
+from services.common.bundle_holder import BundleHolder
 from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
 
@@ -41,7 +52,7 @@ def _wait_for(condition, seconds: float = 10.0) -> bool:
 
 def _new_version(root: Path) -> str:
     bundle = read_manifest(root)
-    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.data["dimension"])
+    gate = TrainedGate.load(bundle.file("gate.pt"), bundle.content.dimension)
     return publish_with_gate(bundle, gate, {"note": "hostile"}).version
 
 
@@ -54,7 +65,7 @@ def test_the_watcher_survives_garbage_and_missing_versions_then_follows(root, tm
         published = resolve_bundle(root).name
         pointer = (root / POINTER).read_bytes()
         before = reload_counts("embed_gate")
-        with caplog.at_level(logging.WARNING, logger="services.common.catalog_holder"):
+        with caplog.at_level(logging.WARNING, logger="services.common.bundle_holder"):
             write_atomic(root / POINTER, b"\xff\xfe")
             assert _wait_for(lambda: reload_counts("embed_gate")["refused"] >= before["refused"] + 1)
             write_atomic(root / POINTER, b"missing-version\n")
@@ -84,14 +95,10 @@ class _Served:
 
 
 def _tiny_root(tmp_path: Path, versions: list[str]) -> Path:
-    from roboeye.bundle import staged_version, write_manifest
-
-    content = {"embedder": {"backend": "e", "config": {}}, "scorer": {"backend": "s", "config": {}},
-               "dimension": 4, "reference_count": 1}  # fmt: skip
     for version in versions:
         with staged_version(tmp_path, version) as (staging, name):
             (staging / "index.faiss").write_bytes(version.encode())
-            write_manifest(staging, name, content)
+            write_manifest(staging, name, tiny_content())
     publish(tmp_path, versions[0])
     return tmp_path
 
@@ -104,7 +111,7 @@ def test_a_misnamed_version_is_refused_once_not_reloaded_every_poll(tmp_path):
         loads.append(_Served(read_manifest(path)))
         return loads[-1]
 
-    holder = CatalogHolder("hostile", root, load)
+    holder = BundleHolder("hostile", root, load)
     (root / "v2").rename(root / "v3")  # its manifest still says v2
     write_atomic(root / POINTER, b"v3\n")
     for _ in range(20):
@@ -115,7 +122,7 @@ def test_a_misnamed_version_is_refused_once_not_reloaded_every_poll(tmp_path):
 def test_a_replaced_catalog_of_the_same_version_is_closed(tmp_path):
     root = _tiny_root(tmp_path, ["v1"])
     loads: list[_Served] = []
-    holder = CatalogHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
+    holder = BundleHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
     holder._install(_Served(read_manifest(root)))  # what a same-name reload used to leave behind
     assert loads[0].closed
     holder.close()
@@ -135,7 +142,7 @@ def test_a_codebook_removed_from_the_manifest_is_not_loaded(root, tmp_path):
     (bundle / MANIFEST).write_text(json.dumps(data))
     publish(copy, bundle.name)  # even re-pinned by someone who can write CURRENT
     with pytest.raises(BundleError, match="does not list: 'vlad_codebook.npy'"):
-        IdentifyCatalog.load(copy)
+        IdentifyBundle.load(copy)
 
 
 def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_path):
@@ -146,29 +153,23 @@ def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_
     data["note"] = "rewritten"
     (bundle / MANIFEST).write_text(json.dumps(data))
     with pytest.raises(BundleError, match="does not match the hash"):
-        IdentifyCatalog.load(copy)
+        IdentifyBundle.load(copy)
 
 
-# -- 7. the promote step --------------------------------------------------------------------------
+# -- 7. staged versions ---------------------------------------------------------------------------
 
 
-def _publish_script():
-    path = Path(__file__).resolve().parents[2] / "deploy" / "k8s" / "base" / "reindex" / "publish.py"
-    spec = importlib.util.spec_from_file_location("reindex_publish", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_promote_refuses_a_bundle_whose_gate_is_null(tmp_path):
-    from roboeye.bundle import staged_version, write_manifest
-
-    staging = tmp_path / ".staging"
-    content = {"embedder": {}, "scorer": {}, "dimension": 4, "reference_count": 1, "gate": None}
-    with staged_version(staging, "v1") as (directory, name):
-        (directory / "index.faiss").write_bytes(b"x")
-        write_manifest(directory, name, content)
-    publish(staging, "v1")
-    with pytest.raises(SystemExit, match="has no gate"):
-        _publish_script().promote(staging, tmp_path / "catalog", keep=2)
-    assert not (tmp_path / "catalog" / POINTER).exists()
+def test_the_watcher_serves_a_staged_version_only_once_promoted(tmp_path):
+    root = _tiny_root(tmp_path, ["v1"])
+    loads: list[_Served] = []
+    holder = BundleHolder("hostile", root, lambda p: loads.append(_Served(read_manifest(p))) or loads[-1])
+    with staged_version(root, "v2") as (staging, name):
+        (staging / "index.faiss").write_bytes(b"v2")
+        written = write_manifest(staging, name, tiny_content(gate=GATE))
+    stage(replace(written, directory=root / "v2"))
+    holder.poll()
+    assert holder.version == "v1" and len(loads) == 1
+    promote(root)
+    holder.poll()
+    assert holder.version == "v2" and [s.manifest.version for s in loads] == ["v1", "v2"]
+    holder.close()
