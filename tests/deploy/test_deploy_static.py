@@ -16,7 +16,8 @@ from roboeye_cli.main import build_parser
 from services.common import metrics
 from services.common.healthcheck import main as healthcheck_main
 
-DOCKERFILES = sorted((DEPLOY / "docker").glob("*.Dockerfile"))
+# The two service images; the Ray image of the re-index addon is checked in test_deploy_rayjob.py.
+DOCKERFILES = [DEPLOY / "docker" / f"{name}.Dockerfile" for name in ("embed-gate", "reranker")]
 
 
 def exported_metrics() -> dict[str, set[str]]:
