@@ -10,7 +10,13 @@ import torch
 import roboeye_cli.main as cli
 from indexer.demo import DemoConfig, generate_demo
 from roboeye.backends import embedder_class
-from roboeye.backends.cnn_embedder import LEARNED_WHITENING_FILE, CnnConfig, CnnEmbedder, gem
+from roboeye.backends.cnn_embedder import (
+    LEARNED_WHITENING_FILE,
+    CnnConfig,
+    CnnEmbedder,
+    foreground_weights,
+    gem,
+)
 from roboeye.backends.cnn_vlad import CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
 from roboeye.backends.sift_features import LocalFeatures, SiftSettings
@@ -65,6 +71,52 @@ def test_gem_lies_between_the_mean_and_the_max():
     assert pooled.shape == (2, 4)
     assert torch.all(pooled >= x.mean(dim=(2, 3)) - 1e-6) and torch.all(pooled <= x.amax(dim=(2, 3)) + 1e-6)
     torch.testing.assert_close(gem(x, 1.0), x.clamp(min=1e-6).mean(dim=(2, 3)))
+    weights = torch.zeros(2, 1, 3, 5)
+    weights[0, 0, 1, 2] = 0.5  # image 0: one position only; image 1: none, so all alike
+    torch.testing.assert_close(gem(x, 3.0, weights)[0], x[0, :, 1, 2])
+    torch.testing.assert_close(gem(x, 3.0, weights)[1], pooled[1])
+    torch.testing.assert_close(gem(x, 2.0, torch.full((2, 1, 3, 5), 7.0)), gem(x, 2.0))
+
+
+def test_white_background_is_left_out_of_the_pooling():
+    img = np.full((64, 64, 3), 255, np.uint8)
+    img[:32, :32] = (40, 250, 250)  # one channel below the threshold: foreground
+    img[32:, 32:] = 240  # light grey: below 250, not below 235
+    weights = foreground_weights(preprocess([img], 64), 235, (2, 2))
+    torch.testing.assert_close(weights[0, 0], torch.tensor([[1.0, 0.0], [0.0, 0.0]]))
+    weights = foreground_weights(preprocess([img], 64), 250, (2, 4))
+    torch.testing.assert_close(weights[0, 0], torch.tensor([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]]))
+
+    object_on_white = np.full((128, 128, 3), 255, np.uint8)
+    object_on_white[32:96, 40:88] = _images(1, seed=4, size=(64, 48))[0]
+    masked = CnnEmbedder(CnnConfig(img_size=96))
+    plain = CnnEmbedder(CnnConfig(img_size=96, background_threshold=None))
+    no_white = _images(2, seed=5)  # blocky noise: hardly a pixel at 235 or more in every channel
+    np.testing.assert_allclose(masked.embed(no_white), plain.embed(no_white), atol=2e-3)
+    assert float(masked.embed([object_on_white])[0] @ plain.embed([object_on_white])[0]) < 0.99
+
+
+def test_extra_sizes_sum_the_unit_vectors_of_each_size():
+    images = _images(3, seed=6)
+    both = CnnEmbedder(CnnConfig(img_size=64, extra_sizes=(96,))).embed(images)
+    alone = [CnnEmbedder(CnnConfig(img_size=size)).embed(images) for size in (64, 96)]
+    expected = alone[0] + alone[1]
+    np.testing.assert_allclose(both, expected / np.linalg.norm(expected, axis=1, keepdims=True), atol=1e-5)
+    assert json.loads(json.dumps(CnnEmbedder(CnnConfig(extra_sizes=(96,))).config()))["extra_sizes"] == [96]
+    assert CnnEmbedder.from_options({"extra_sizes": [96, 128]}).cfg.sizes == (224, 96, 128)
+    with pytest.raises(OptionError, match=r"at least 32, got \(224, 16\)"):
+        CnnEmbedder.from_options({"extra_sizes": [16]})
+
+
+def test_a_bundle_recorded_before_background_masking_keeps_pooling_every_position():
+    recorded = CnnEmbedder(CnnConfig(img_size=64)).config()
+    assert recorded["background_threshold"] == 235 and recorded["gem_p"] == 1.0
+    assert CnnEmbedder.from_config(recorded).cfg.background_threshold == 235
+    del recorded["background_threshold"], recorded["extra_sizes"]  # a bundle built before the options
+    assert CnnEmbedder.from_config(recorded).cfg.background_threshold is None
+    assert CnnEmbedder.from_config(recorded).cfg.extra_sizes == ()
+    with pytest.raises(OptionError, match="background_threshold must be in 1..255 or None, got 300"):
+        CnnEmbedder.from_options({"background_threshold": 300})
 
 
 def test_same_padding_gives_ceil_of_input_over_stride_with_the_extra_pad_after():
