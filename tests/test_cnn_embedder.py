@@ -14,6 +14,7 @@ from roboeye.backends.cnn_embedder import (
     LEARNED_WHITENING_FILE,
     CnnConfig,
     CnnEmbedder,
+    centre_window,
     foreground_weights,
     gem,
 )
@@ -89,11 +90,30 @@ def test_white_background_is_left_out_of_the_pooling():
 
     object_on_white = np.full((128, 128, 3), 255, np.uint8)
     object_on_white[32:96, 40:88] = _images(1, seed=4, size=(64, 48))[0]
-    masked = CnnEmbedder(CnnConfig(img_size=96))
-    plain = CnnEmbedder(CnnConfig(img_size=96, background_threshold=None))
+    masked = CnnEmbedder(CnnConfig(img_size=96, centre_weight=0))  # the centre holds the object alone
+    plain = CnnEmbedder(CnnConfig(img_size=96, centre_weight=0, background_threshold=None))
     no_white = _images(2, seed=5)  # blocky noise: hardly a pixel at 235 or more in every channel
     np.testing.assert_allclose(masked.embed(no_white), plain.embed(no_white), atol=2e-3)
     assert float(masked.embed([object_on_white])[0] @ plain.embed([object_on_white])[0]) < 0.99
+
+
+def test_the_centre_window_is_pooled_again_and_added():
+    assert centre_window((7, 7), 0.45) == (slice(2, 5), slice(2, 5))
+    assert centre_window((10, 9), 0.45) == (slice(3, 7), slice(2, 6))
+    assert centre_window((2, 3), 0.1) == (slice(0, 1), slice(1, 2))
+    images = _images(3, seed=7)
+    embedder = CnnEmbedder(CnnConfig(img_size=160, background_threshold=None, centre_weight=0.5, gem_p=2))
+    with torch.inference_mode():
+        features = embedder.model.forward_features(preprocess(images, 160))  # (3, C, 5, 5)
+    whole, centre = gem(features, 2.0), gem(features[:, :, 1:3, 1:3], 2.0)  # round(0.45 * 5) = 2 cells
+    expected = torch.nn.functional.normalize(whole, dim=1) + 0.5 * torch.nn.functional.normalize(
+        centre, dim=1
+    )
+    np.testing.assert_allclose(
+        embedder.embed(images), torch.nn.functional.normalize(expected, dim=1), atol=1e-5
+    )
+    with pytest.raises(OptionError, match=r"centre_side in \(0, 1\] \(got 1.5\)"):
+        CnnEmbedder.from_options({"centre_side": 1.5})
 
 
 def test_extra_sizes_sum_the_unit_vectors_of_each_size():
@@ -108,12 +128,13 @@ def test_extra_sizes_sum_the_unit_vectors_of_each_size():
         CnnEmbedder.from_options({"extra_sizes": [16]})
 
 
-def test_a_bundle_recorded_before_background_masking_keeps_pooling_every_position():
+def test_a_bundle_recorded_before_the_pooling_options_keeps_pooling_the_whole_map_alike():
     recorded = CnnEmbedder(CnnConfig(img_size=64)).config()
     assert recorded["background_threshold"] == 235 and recorded["gem_p"] == 1.0
     assert CnnEmbedder.from_config(recorded).cfg.background_threshold == 235
-    del recorded["background_threshold"], recorded["extra_sizes"]  # a bundle built before the options
+    del recorded["background_threshold"], recorded["extra_sizes"], recorded["centre_weight"]  # built before
     assert CnnEmbedder.from_config(recorded).cfg.background_threshold is None
+    assert CnnEmbedder.from_config(recorded).cfg.centre_weight == 0.0
     assert CnnEmbedder.from_config(recorded).cfg.extra_sizes == ()
     with pytest.raises(OptionError, match="background_threshold must be in 1..255 or None, got 300"):
         CnnEmbedder.from_options({"background_threshold": 300})

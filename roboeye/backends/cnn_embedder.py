@@ -3,7 +3,8 @@
 The last feature map (1280 channels) is pooled by generalised mean (Radenovic et al. 2018, "Fine-tuning
 CNN image retrieval with no human annotation", GeM) and L2-normalised. Near-white pixels are left out of
 the pooling (``background_threshold``): catalog images are products on white, the photos are not, and
-the white margins otherwise weigh on every catalog vector. ``extra_sizes`` adds the image at other input
+the white margins otherwise weigh on every catalog vector. The centre of the map is pooled again and
+added (``centre_weight``): the product sits mid-photo. ``extra_sizes`` adds the image at other input
 sizes (the sum of the unit vectors). The defaults were chosen on the grocery calibration photos
 (README, "Stage one"). Given labelled
 training photos (``--train-queries``), ``fit`` learns Radenovic et al.'s whitening from them
@@ -59,6 +60,10 @@ class CnnConfig:
     gem_p: float = 1.0  # generalised-mean exponent: 1 = average pooling, large = max pooling
     # positions weighted by their share of pixels with a channel below this (0..255); None: all alike
     background_threshold: int | None = 235
+    # the centred window covering centre_side of each side, pooled again: its unit vector is added to
+    # the whole map's with this weight (0: off). Products sit mid-photo, shelves around them.
+    centre_weight: float = 1.0
+    centre_side: float = 0.45  # 3 of the 7 x 7 cells at img_size 224
     # learned whitening, when training photos are given
     whitening_dim: int = 512  # directions kept
     learned_pre_dim: int = 1280  # plain PCA of catalog + training vectors before learning
@@ -76,6 +81,11 @@ class CnnConfig:
         if self.background_threshold is not None and not 1 <= self.background_threshold <= 255:
             raise OptionError(
                 f"cnn background_threshold must be in 1..255 or None, got {self.background_threshold}"
+            )
+        if self.centre_weight < 0 or not 0 < self.centre_side <= 1:
+            raise OptionError(
+                f"cnn centre_weight must be >= 0 (got {self.centre_weight}) and centre_side in (0, 1] "
+                f"(got {self.centre_side})"
             )
         if self.gem_p < 1.0:
             raise OptionError(f"cnn gem_p must be at least 1, got {self.gem_p}")
@@ -103,6 +113,15 @@ def gem(
     total = weights.sum(dim=(2, 3), keepdim=True)  # (N, 1, 1, 1)
     weights = torch.where(total > eps, weights / total.clamp(min=eps), 1.0 / weights[0, 0].numel())
     return (powered * weights).sum(dim=(2, 3)).pow(1.0 / p)
+
+
+def centre_window(grid: tuple[int, int], side: float) -> tuple[slice, slice]:
+    """Rows and columns of the centred window covering ``side`` of each side of an (h, w) grid
+    (at least one cell)."""
+    return tuple(
+        slice((n - cells) // 2, (n - cells) // 2 + cells)
+        for n, cells in ((n, max(1, round(side * n))) for n in grid)
+    )
 
 
 def foreground_weights(x: torch.Tensor, threshold: int, grid: tuple[int, int]) -> torch.Tensor:
@@ -168,7 +187,16 @@ class CnnEmbedder(GlobalEmbedder):
                 x = preprocess(batch, size).to(self.device)  # (n, 3, s, s)
                 features = self.model.forward_features(x)  # (n, C, h, w)
                 weights = None if threshold is None else foreground_weights(x, threshold, features.shape[-2:])
-                out[start : start + len(x)] = gem(features, self.cfg.gem_p, weights).float().cpu().numpy()
+                pooled = F.normalize(gem(features, self.cfg.gem_p, weights), dim=1)  # (n, C)
+                if self.cfg.centre_weight:
+                    rows, cols = centre_window(features.shape[-2:], self.cfg.centre_side)
+                    centre = gem(
+                        features[..., rows, cols],
+                        self.cfg.gem_p,
+                        None if weights is None else weights[..., rows, cols],
+                    )  # (n, C)
+                    pooled = pooled + self.cfg.centre_weight * F.normalize(centre, dim=1)
+                out[start : start + len(x)] = pooled.float().cpu().numpy()
         return out
 
     def fit(
@@ -203,10 +231,11 @@ class CnnEmbedder(GlobalEmbedder):
     def from_config(cls, config: dict[str, Any]) -> CnnEmbedder:
         """Build from options or from a bundle's recorded ``config()``: a recorded config carries the
         weights' sha256, and a weight file found with another one is refused. One recorded before
-        ``background_threshold`` existed pooled every position alike, and keeps doing so."""
+        ``background_threshold`` and ``centre_weight`` existed pooled the whole map alike, and keeps
+        doing so."""
         options = {k: v for k, v in config.items() if k not in _RECORD_ONLY}
         if "weights_sha256" in config:
-            options = {"background_threshold": None, **options}
+            options = {"background_threshold": None, "centre_weight": 0.0, **options}
         return cls(CnnConfig(**options), expected_sha256=config.get("weights_sha256"))
 
     def config(self) -> dict[str, Any]:
