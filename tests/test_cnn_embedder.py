@@ -1,6 +1,7 @@
 """The ``cnn`` (EfficientNet-Lite0 + GeM) and ``cnn_vlad`` 2D backends: contract, weights, options, CLI."""
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -196,6 +197,18 @@ def test_unknown_options_are_refused_with_the_known_ones_listed():
         embedder_class("cnn_vlad").from_options({"cnn": {"codebook_size": 16}})
     with pytest.raises(OptionError, match="gem_p must be at least 1"):
         embedder_class("cnn").from_options({"gem_p": 0.5})
+    for options, message in [
+        ({"centre_weight": "abc"}, "cnn option centre_weight has the wrong type: got 'abc', expected float"),
+        ({"img_size": 64.0}, "cnn option img_size has the wrong type: got 64.0, expected int"),
+        ({"background_threshold": True}, "background_threshold has the wrong type"),
+        ({"extra_sizes": 96}, "extra_sizes has the wrong type: got 96"),
+    ]:
+        with pytest.raises(OptionError, match=re.escape(message)):
+            embedder_class("cnn").from_options(options)
+    with pytest.raises(OptionError, match=r"numbers in \[0, 1\], got 'x'"):
+        embedder_class("cnn_vlad").from_options({"cnn_weight": "x"})
+    with pytest.raises(OptionError, match="cnn_weight_candidates must be a list of numbers, got 0.5"):
+        embedder_class("cnn_vlad").from_options({"cnn_weight_candidates": 0.5})
     combined = embedder_class("cnn_vlad").from_options(
         {"cnn_weight": 0.25, "cnn": {"gem_p": 2}, "vlad": {"codebook_size": 16}}
     )

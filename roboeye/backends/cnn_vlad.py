@@ -42,9 +42,13 @@ class CnnVladEmbedder(GlobalEmbedder):
         cnn_weight_candidates: Sequence[float] = DEFAULT_CANDIDATES,
     ) -> None:
         """``cnn_weight``: the CNN part's share of the squared norm, in [0, 1]."""
+        if isinstance(cnn_weight_candidates, (str, bytes)) or not isinstance(cnn_weight_candidates, Sequence):
+            raise OptionError(
+                "cnn_weight_candidates must be a list of numbers, got " + repr(cnn_weight_candidates)
+            )
         for w in (cnn_weight, *cnn_weight_candidates):
-            if not 0.0 <= w <= 1.0:
-                raise OptionError(f"cnn_weight and its candidates must be in [0, 1], got {w}")
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= w <= 1.0:
+                raise OptionError(f"cnn_weight and its candidates must be numbers in [0, 1], got {w!r}")
         self.cnn, self.vlad = cnn, vlad
         self.cnn_weight = float(cnn_weight)
         self.cnn_weight_candidates = tuple(float(w) for w in cnn_weight_candidates)
