@@ -6,7 +6,7 @@ the pooling (``background_threshold``): catalog images are products on white, th
 the white margins otherwise weigh on every catalog vector. The centre of the map is pooled again and
 added (``centre_weight``): the product sits mid-photo. ``extra_sizes`` adds the image at other input
 sizes (the sum of the unit vectors). The defaults were chosen on the grocery calibration photos
-(README, "Stage one"). Given labelled
+(README, Backends). Given labelled
 training photos (``--train-queries``), ``fit`` learns Radenovic et al.'s whitening from them
 (``backends/whitening.py``, the same code as the VLAD embedder's); without them nothing is fitted and the
 pooled vector is the embedding. Multi-view queries: the base class's mean of unit vectors.
