@@ -30,6 +30,7 @@ _EMBEDDERS = {
 }
 _SCORERS = {
     "sift_ransac": "roboeye.backends.sift_ransac:SiftRansacScorer",
+    "teblid": "roboeye.backends.teblid_scorer:TeblidScorer",
     "vggt": "roboeye.backends.vggt_scorer:VGGTScorer",
     "xfeat": "roboeye.backends.xfeat_scorer:XFeatScorer",
 }
