@@ -85,7 +85,7 @@ class TeblidScorer(InlierVerifier):
 
     def _detector(self) -> cv2.Feature2D:
         # made per call: OpenCV's Feature2D objects are not documented as thread-safe, and serving
-        # prepares queries on several threads; making one costs microseconds
+        # prepares queries on several threads; making one costs about a microsecond
         if self.cfg.keypoints == "orb":
             return cv2.ORB_create(nfeatures=self.cfg.max_keypoints)
         return cv2.SIFT_create(
@@ -102,8 +102,9 @@ class TeblidScorer(InlierVerifier):
         if descriptors is None or not keypoints:
             empty = np.zeros((0, self.cfg.descriptor_bytes), np.uint8)
             return PreparedQuery(np.zeros((0, 2), np.float32), empty)
-        points = np.array([kp.pt for kp in keypoints], np.float32)  # (N, 2)
-        return PreparedQuery(points, np.ascontiguousarray(descriptors, np.uint8))
+        keep = self.cfg.max_keypoints  # SIFT may add a second orientation past nfeatures
+        points = np.array([kp.pt for kp in keypoints[:keep]], np.float32)  # (N, 2)
+        return PreparedQuery(points, np.ascontiguousarray(descriptors[:keep], np.uint8))
 
     def precompute_reference(self, image: np.ndarray) -> dict[str, np.ndarray]:
         prepared = self.features(image)
