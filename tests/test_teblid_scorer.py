@@ -117,7 +117,7 @@ def test_a_teblid_bundle_reranks_through_the_engine(tmp_path: Path, coil_protoco
             "--scorer-option", "max_keypoints=500", "--pool-size", "4"]  # fmt: skip
     assert cli.main(args) == 0
     engine = local_engine(tmp_path)
-    assert engine.catalog.manifest.data["scorer"]["config"]["max_keypoints"] == 500
+    assert engine.catalog.manifest.content.scorer.config["max_keypoints"] == 500
     _, item, query = test_queries.read_text().splitlines()[1].split(",")
     answer = engine.identify(IdentifyRequest(views=[Path(query).read_bytes()], policy=RerankPolicy.ALWAYS))
     verified = [m for m in answer.matches if m.geometric_score is not None]  # the K references' items
