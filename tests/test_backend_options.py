@@ -10,8 +10,9 @@ from roboeye.backends.base import GeometricScorer, GlobalEmbedder
 from roboeye.errors import OptionError
 from roboeye.images import ImageLimits, decode_image
 
-BACKENDS = [embedder_class("rootsift_vlad"), embedder_class("beit3"), scorer_class("sift_ransac"),
-            scorer_class("teblid"), scorer_class("vggt")]  # fmt: skip
+BACKENDS = [embedder_class("rootsift_vlad"), embedder_class("beit3"), embedder_class("cnn"),
+            embedder_class("cnn_vlad"), scorer_class("sift_ransac"), scorer_class("teblid"),
+            scorer_class("xfeat"), scorer_class("vggt")]  # fmt: skip
 SAMPLES = ("box.png", "box_in_scene.png", "graf1.png")  # the catalogued box, a photo of it, another picture
 
 
