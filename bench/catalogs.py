@@ -42,6 +42,7 @@ from roboeye.bundle import Fit, read_manifest
 from roboeye.catalog import CatalogIndex, load_embedder, load_index, write_reference_files
 from roboeye.index_spec import (
     INDEX_FILE,
+    INDEX_FILES,
     IndexSpec,
     apply_search_params,
     build_index,
@@ -167,7 +168,7 @@ def incremental(workdir: Path, references: int, fit_photos: int) -> dict:
 
     def write_files(staging: Path) -> None:
         for name in seed.files:
-            if name not in ("index.faiss", "references.json") and not name.startswith("reference_"):
+            if name not in INDEX_FILES | {"references.json"} and not name.startswith("reference_"):
                 (staging / name).write_bytes((seed.directory / name).read_bytes())
         write_reference_files(staging, item_ids, [f"r{i}" for i in range(references)], [blob] * references,
                               [features] * references)  # fmt: skip

@@ -23,10 +23,10 @@ from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
 from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, release
 from roboeye.bundle import store as bundle_store
-from roboeye.catalog import INDEX_FILE, write_reference_files
+from roboeye.catalog import write_reference_files
 from roboeye.images import ImageLimits, decode_image
 from roboeye.index_spec import (
-    VECTORS_FILE,
+    INDEX_FILES,
     IndexSpec,
     build_index,
     choose_spec,
@@ -210,7 +210,7 @@ def write_version(
         write_index(index, staging)
 
     manifest = bundle_store.write_version(
-        out_root, content, write_all, shared, replaced | {INDEX_FILE, VECTORS_FILE}, version
+        out_root, content, write_all, shared, replaced | INDEX_FILES, version
     )
     release(manifest, staged)
     return manifest

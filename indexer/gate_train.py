@@ -55,7 +55,7 @@ from roboeye.gate import (
 )
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, gate_decision
-from roboeye.index_spec import INDEX_FILE, VECTORS_FILE, write_index
+from roboeye.index_spec import INDEX_FILES, write_index
 from roboeye.ranking import Fusion
 from roboeye.rerank import RerankBundle
 
@@ -137,7 +137,7 @@ def publish_with_gate(
     replaced = {GATE_FILE}
     if catalog is not None:
         content = replace(content, embedder=replace(content.embedder, config=catalog.embedder.config()))
-        replaced |= {INDEX_FILE, VECTORS_FILE}
+        replaced |= INDEX_FILES
 
     def write_files(staging: Path) -> None:
         if learned:

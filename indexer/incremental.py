@@ -28,7 +28,6 @@ from indexer.build import IndexSettings, checked_recall, embed_references, read_
 from roboeye.backends import scorer_class
 from roboeye.bundle import Changes, Content, Manifest, new_version_name, publish_root_of, read_manifest
 from roboeye.catalog import (
-    INDEX_FILE,
     REFERENCES_FILE,
     CatalogIndex,
     ReferenceStore,
@@ -38,7 +37,7 @@ from roboeye.catalog import (
     write_reference_table,
     write_segment,
 )
-from roboeye.index_spec import VECTORS_FILE, extend_index, refill_index
+from roboeye.index_spec import INDEX_FILES, extend_index, refill_index
 
 
 @dataclass(frozen=True)
@@ -132,7 +131,7 @@ def _publish_change(
     segment_files = {s.images_file for s in old.store.segments} | {
         s.features_file for s in old.store.segments
     }
-    replaced = frozenset({INDEX_FILE, VECTORS_FILE, REFERENCES_FILE} | (segment_files - live))
+    replaced = INDEX_FILES | {REFERENCES_FILE} | (segment_files - live)
 
     def write_all(staging: Path) -> None:
         write_files(staging)

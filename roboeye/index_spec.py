@@ -40,6 +40,8 @@ AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan answers in ~1
 LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the manifest "index.type" of bundles before issue 15
 INDEX_FILE = "index.faiss"
 VECTORS_FILE = "index_vectors.f32"  # ivfpq: the exact copy, (R, D) little-endian float32 rows
+# Every file an index may occupy: a version whose index is rewritten shares none of them from its parent.
+INDEX_FILES = frozenset({INDEX_FILE, VECTORS_FILE})
 
 
 @dataclass(frozen=True)
