@@ -1,4 +1,5 @@
-"""Re-ranking cost per pair (precomputed reference features or not)."""
+"""Offline stage costs: stage one per photo for each 2D backend, re-ranking per pair (precomputed
+reference features or not)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from pathlib import Path
 from bench.common import interleaved, ms, small_protocol
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
-from roboeye.backends import ReferenceData, SiftRansacScorer
+from roboeye.backends import ReferenceData, SiftRansacScorer, embedder_class
 from roboeye.images import ImageLimits, decode_image
 
 
@@ -38,4 +39,39 @@ def rerank_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
         lines.append(
             f"| {k} | {ms(t['precomputed'].median / k)} | {ms(t['both_sides'].median / k)} | {ratio:.1f} |"
         )
+    return results, lines
+
+
+STAGE_ONE_BACKENDS = ("rootsift_vlad", "cnn", "cnn_vlad")
+
+
+def stage_one_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
+    """Seconds to embed one grocery val photo (one view) per 2D backend, fitted on a 16-item catalog."""
+    paths = small_protocol("grocery", workdir / "stage-one-cost", items=16, queries_per_item=1)
+    _, item_ids, _, images = load_catalog_images(paths["catalog"])
+    photos = [
+        decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])
+    ]
+    variants = {}
+    for backend in STAGE_ONE_BACKENDS:
+        embedder = embedder_class(backend).from_options({})
+        embedder.fit(images, item_ids)
+
+        def embed_each(embedder=embedder) -> None:
+            for photo in photos:
+                embedder.embed_views([photo])
+
+        variants[backend] = embed_each
+    t = interleaved(variants, repeats=repeats)
+    base = t["rootsift_vlad"].median
+    results = {
+        name: {"s_per_photo": t[name].median / len(photos), "over_rootsift_vlad": t[name].median / base}
+        for name in STAGE_ONE_BACKENDS
+    }
+    lines = [f"{len(photos)} photos a round, {repeats} rounds interleaved", "",
+             "| 2D backend | ms per photo | over rootsift_vlad |", "|---|---|---|"]  # fmt: skip
+    lines += [
+        f"| {name} | {ms(figures['s_per_photo'])} | {figures['over_rootsift_vlad']:.2f} |"
+        for name, figures in results.items()
+    ]
     return results, lines

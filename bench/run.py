@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short variant (about 3 minutes)")
     every = [
         *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching"),
-        *("search", "rerank", "catalogs"),
+        *("search", "stage_one", "rerank", "catalogs"),
     ]
     parser.add_argument(
         "--only",
@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="roboeye-bench-") as tmp:
         workdir = Path(tmp)
         sections.update(services.run(args.quick, workdir, wanted))
+        if "stage_one" in wanted:
+            sections["stage_one"] = offline.stage_one_cost(workdir, repeats=2 if args.quick else 5)
         if "rerank" in wanted:
             sections["rerank"] = offline.rerank_cost(workdir, repeats=3 if args.quick else 10)
         if "catalogs" in wanted:  # index kinds, incremental add, Ray build vs single process

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER
 from roboeye_cli.options import parse_options as _options
 
 
@@ -95,8 +96,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         help="write the version and point OUT/STAGED at it, not CURRENT: `gate train --bundle OUT/STAGED "
         "--stage` calibrates it, `bundle promote OUT` publishes the result",
     )
-    build.add_argument("--embedder", default="rootsift_vlad", help="2D backend id")
-    build.add_argument("--scorer", default="sift_ransac", help="geometric backend id")
+    build.add_argument("--embedder", default=DEFAULT_EMBEDDER, help="2D backend id")
+    build.add_argument("--scorer", default=DEFAULT_SCORER, help="geometric backend id")
     build.add_argument(
         "--embedder-option",
         action="append",

@@ -18,7 +18,8 @@ data:
   RR_MAX_CONCURRENT_RPCS: "64"
 ---
 # What the re-index CronJob builds: the catalog and training queries CSVs on the source volume, and the
-# backends (rootsift_vlad / sift_ransac need no weights; deep backends read /models checkpoints).
+# backends (cnn_vlad's weights ship in the image, inside its efficientnet-lite0 wheel; rootsift_vlad and
+# sift_ransac need none; beit3 and vggt read /models checkpoints).
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -27,7 +28,7 @@ data:
   CATALOG_CSV: /source/catalog.csv        # item_id,image (paths relative to the CSV)
   QUERIES_CSV: /source/queries_train.csv  # query_id,item_id,image: labelled queries for the gate
   MAX_QUERIES: "2000"
-  EMBEDDER: rootsift_vlad
+  EMBEDDER: cnn_vlad
   SCORER: sift_ransac
   POOL_SIZE: "16"
   FUSION_WEIGHT: "0.5"
