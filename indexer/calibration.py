@@ -6,12 +6,19 @@ them as ``queries_calib.csv``). From them, in this order:
 
 1. stage one's part weights (the VLAD embedder's colour weight) by 2D Recall@1;
 2. the pool size K and the fusion (linear weights, the geometric order, reciprocal
-   rank fusion, a learned re-scorer judged out of fold) by ALWAYS Recall@1;
-3. whether the evidence can teach a gate at all (``cannot_teach``).
+   rank fusion, a learned re-scorer judged out of fold) by ALWAYS Recall@1, where
+   the evidence shows it: a stated default holds unless a candidate beats it by
+   more than chance (``beats``: a paired sign test over the queries where the two
+   differ), since a few hundred, often a few dozen, calibration queries rank the
+   grid's neighbours by noise;
+3. whether the evidence can teach a gate at all (``cannot_teach``), and the share of
+   them a fallback fires on so that a fire budget holds in production
+   (``budgeted_share``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -171,25 +178,53 @@ def _out_of_fold_learned(
     return rankings  # type: ignore[return-value]
 
 
+ONE_SIDED_5_PERCENT = 1.645  # standard deviations: what calibration counts as beyond chance
+
+
+def beats(hits: np.ndarray, other: np.ndarray, z: float = ONE_SIDED_5_PERCENT) -> bool:
+    """Whether the answers right in ``hits`` (bool per query) beat ``other``'s by more than chance: of
+    the queries where exactly one is right, ``hits`` wins more, by at least ``z`` standard deviations
+    of a fair coin's count (the sign test's normal approximation)."""
+    wins, losses = int((hits & ~other).sum()), int((~hits & other).sum())
+    return wins > losses and wins - losses >= z * math.sqrt(wins + losses)
+
+
+def top1_hits(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    pool: int = 0,
+    fusion: Fusion | None = None,
+) -> np.ndarray:
+    """(Q,) whether each query's top answer is its item, re-ranking the 2D top ``pool`` (0: 2D order)."""
+    return np.array([ranking(e, item_of_reference, pool, fusion)[:1] == [e.truth] for e in evidence])
+
+
 def choose_rerank_settings(
     evidence: Sequence[QueryEvidence],
     item_of_reference: np.ndarray,
     pool_sizes: Sequence[int],
     fusion_weights: Sequence[float],
+    default: tuple[int, Fusion],
     learned_folds: int = 4,
     seed: int = 0,
-) -> tuple[RerankChoice, list[RerankChoice]]:
-    """The (K, fusion) whose ALWAYS ranking has the best Recall@1, then MRR, then the smallest K; and
-    the grid. Fusions: linear with each weight (1 = geometric order), RRF, and, with ``learned_folds``
-    >= 2 and enough queries, the learned re-scorer, judged out of fold and refitted on all."""
+) -> tuple[RerankChoice, list[RerankChoice], bool]:
+    """The (K, fusion) whose ALWAYS ranking has the best Recall@1, then MRR, then the smallest K, among
+    ``default`` and the candidates that ``beats`` it; the grid; whether the default held because none
+    did. Fusions: linear with each weight (1 = geometric order), RRF, and, with ``learned_folds`` >= 2
+    and enough queries, the learned re-scorer, judged out of fold and refitted on all."""
     if not evidence or not pool_sizes or not fusion_weights:
         raise ValueError("need queries, pool sizes and fusion weights to choose the re-ranking settings")
     truths = [e.truth for e in evidence]
-    grid = []
+    grid: list[RerankChoice] = []
+    hits: list[np.ndarray] = []
 
     def add(k: int, fusion: Fusion, ranked: list[list[str]]) -> None:
         recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
         grid.append(RerankChoice(k, fusion, recall, mrr))
+        hits.append(np.array([r[:1] == [t] for r, t in zip(ranked, truths, strict=True)]))
+
+    def key(c: RerankChoice) -> tuple[float, float, int]:
+        return round(c.recall_at_1, 9), round(c.mrr, 9), -c.pool_size
 
     for k in sorted(set(pool_sizes)):
         for fusion in [Fusion("linear", weight=w) for w in sorted(set(fusion_weights))] + [Fusion("rrf")]:
@@ -199,8 +234,12 @@ def choose_rerank_settings(
             fitted = fit_learned_fusion(evidence, item_of_reference, k)
             if ranked is not None and fitted is not None:
                 add(k, fitted, ranked)
-    best = max(grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), -c.pool_size))
-    return best, grid
+    if default not in [(c.pool_size, c.fusion) for c in grid]:  # a grid without the default's K or w
+        add(*default, [ranking(e, item_of_reference, *default) for e in evidence])
+    at_default = [(c.pool_size, c.fusion) for c in grid].index(default)
+    winners = [i for i in range(len(grid)) if beats(hits[i], hits[at_default])]
+    best = max((grid[i] for i in winners or [at_default]), key=key)
+    return best, grid, not winners
 
 
 def cannot_teach(
@@ -213,10 +252,8 @@ def cannot_teach(
     """(too easy, why) this evidence cannot teach a gate ("" when it can). Too easy: its 2D Recall@1
     is ``max_recall`` or more, so it cannot choose K and the fusion either. Otherwise re-ranking with
     ``choice`` may change the top answer's correctness on fewer than ``min_changed`` queries."""
-    hit_2d = np.array([ranking(e, item_of_reference)[:1] == [e.truth] for e in evidence])
-    hit_after = np.array(
-        [ranking(e, item_of_reference, choice.pool_size, choice.fusion)[:1] == [e.truth] for e in evidence]
-    )
+    hit_2d = top1_hits(evidence, item_of_reference)
+    hit_after = top1_hits(evidence, item_of_reference, choice.pool_size, choice.fusion)
     if hit_2d.mean() >= max_recall:
         return True, (
             f"2D Recall@1 is {hit_2d.mean():.3f} on these queries: they look like the photos the embedder "
@@ -229,3 +266,12 @@ def cannot_teach(
             f"queries (at least {min_changed} are needed to learn when it helps)"
         )
     return False, ""
+
+
+def budgeted_share(budget: float, queries: int, z: float = ONE_SIDED_5_PERCENT) -> float:
+    """The share of ``queries`` calibration queries to fire on so that the fire rate on production's
+    stays within ``budget`` beyond chance: the budget less ``z`` standard errors of a share measured on
+    that many queries (43 queries, budget 0.5: 0.375), never below 0."""
+    if not 0.0 <= budget <= 1.0 or queries < 1:
+        raise ValueError(f"need a budget in [0, 1] and at least one query, got {budget} and {queries}")
+    return max(0.0, budget - z * math.sqrt(budget * (1.0 - budget) / queries))

@@ -117,13 +117,19 @@ def out_of_fold(
 
 
 def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[float, dict[str, Any]]:
-    """The lowest threshold whose answers (p >= threshold) reach ``target`` precision, and its figures;
-    UNREACHABLE (nothing IDENTIFIED) when no threshold does."""
+    """The lowest threshold, ``target`` or above, whose answers (p >= threshold) reach ``target``
+    precision, and its figures; UNREACHABLE (nothing IDENTIFIED) when no threshold does.
+
+    Not below ``target``: the precision of answers down to a lower threshold is paid for by the
+    confident ones, and holds only for the calibration queries' mix. A production with more items
+    the catalog lacks (say, a catalog that fell behind) would get more wrong IDENTIFIED answers;
+    answers each calibrated to ``target`` keep it whatever the mix.
+    """
     order = np.argsort(-p, kind="stable")
     p_sorted, hits = p[order], np.cumsum(correct[order])
     last = np.r_[np.nonzero(np.diff(p_sorted))[0], len(p) - 1]  # the last answer of each distinct p
     precision = hits[last] / (last + 1)
-    meets = np.nonzero(precision >= target)[0]
+    meets = np.nonzero((precision >= target) & (p_sorted[last] >= target))[0]
     if not len(meets):
         return UNREACHABLE, {"precision": None, "coverage": 0.0, "identified": 0}
     best = int(last[meets[-1]])

@@ -11,7 +11,8 @@ geometric score of the 2D top max(K) references, as the ablation collects it):
    held-out (or cross-fitted) queries within the fire budget.
 When the evidence cannot teach a gate (2D already near perfect, or too few queries
 whose answer re-ranking changes), the stated fallback is published instead: the
-label-free margin rule, firing on the ``fallback_fire_rate`` least certain queries.
+label-free margin rule, firing on the least certain queries, as many as keep the
+``fallback_fire_rate`` budget beyond chance (``calibration.budgeted_share``).
 4. the answer's calibrator (``indexer/confidence_training.py``) is fitted on all the
    queries, those of items left out of the catalog included (steps 1-3 see only the
    others), and its operating point chosen for a target precision of IDENTIFIED answers.
@@ -31,10 +32,13 @@ import numpy as np
 from indexer.ablation import GEOMETRIC_ORDER, QueryEvidence, collect_evidence, embed_queries, ranking
 from indexer.calibration import (
     RerankChoice,
+    beats,
+    budgeted_share,
     cannot_teach,
     choose_part_weights,
     choose_rerank_settings,
     fit_learned_fusion,
+    top1_hits,
 )
 from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
@@ -211,8 +215,9 @@ def train_and_publish(
         raise ValueError("none of the calibration queries' items is in the catalog")
     if len(evidence) < len(all_evidence):
         progress(f"{len(all_evidence) - len(evidence)} queries of items not in the catalog: calibrator only")
-    choice, grid = choose_rerank_settings(
-        evidence, item_of_reference, config.pool_sizes, config.fusion_weights, seed=config.seed
+    default = (config.fallback_pool_size, Fusion("linear", weight=config.fallback_fusion_weight))
+    choice, grid, default_held = choose_rerank_settings(
+        evidence, item_of_reference, config.pool_sizes, config.fusion_weights, default, seed=config.seed
     )
     learned = (  # for the ablation's row
         choice.fusion
@@ -223,16 +228,12 @@ def train_and_publish(
         evidence, item_of_reference, choice, config.max_teachable_recall, config.min_changed_queries
     )
     if too_easy:
-        fallback = Fusion("linear", weight=config.fallback_fusion_weight)
-        choice = RerankChoice(
-            config.fallback_pool_size, fallback,
-            *_recall_and_mrr(evidence, item_of_reference, config.fallback_pool_size, fallback),
-        )  # fmt: skip
+        choice = next(c for c in grid if (c.pool_size, c.fusion) == default)
     progress(
         f"re-ranking settings: K={choice.pool_size}, {choice.fusion.describe()} "
         f"(ALWAYS Recall@1 {choice.recall_at_1:.3f} on {len(evidence)} calibration queries; "
         f"the grid ranged {min(c.recall_at_1 for c in grid):.3f}-{max(c.recall_at_1 for c in grid):.3f})"
-        + (" [fallback]" if too_easy else "")
+        + (" [fallback]" if too_easy else " [the default: none beat it beyond chance]" * default_held)
     )
     gate: TrainedGate | MarginRule
     if not reason:
@@ -255,15 +256,17 @@ def train_and_publish(
             reason = "the trained gate found no threshold that pays, though re-ranking every query does"
     if reason:
         recall_2d = _recall_and_mrr(evidence, item_of_reference, 0, GEOMETRIC_ORDER)[0]
-        # a tie is no evidence against re-ranking: the budget still goes to the least certain answers
-        pays = too_easy or choice.recall_at_1 >= recall_2d
+        # only a loss beyond chance is evidence against re-ranking: otherwise the budget still goes
+        # to the least certain answers
+        hits = top1_hits(evidence, item_of_reference, choice.pool_size, choice.fusion)
+        pays = too_easy or not beats(top1_hits(evidence, item_of_reference), hits)
         if not pays:
             reason += (
-                f"; and re-ranking them all lowers Recall@1 at every K and fusion ({recall_2d:.3f} in "
-                f"2D, {choice.recall_at_1:.3f} at best), so AUTO does not re-rank"
+                f"; and re-ranking them all lowers Recall@1 beyond chance ({recall_2d:.3f} in 2D, "
+                f"{choice.recall_at_1:.3f} with these settings), so AUTO does not re-rank"
             )
         budget = config.max_fire_rate if config.fallback_fire_rate is None else config.fallback_fire_rate
-        gate = margin_rule(evidence, budget if pays else 0.0, reason)
+        gate = margin_rule(evidence, budgeted_share(budget, len(evidence)) if pays else 0.0, reason)
         rule = (
             f"re-rank when the 2D top item leads by at most {gate.max_margin:.4f} "
             f"({gate.stats['fire_rate']:.2f} of these queries)"
@@ -276,6 +279,8 @@ def train_and_publish(
         "cross_fitted_queries": len(own_scored),
         "config": asdict(config),
         "rerank_grid": [c.as_dict() for c in grid],
+        # the settings that hold unless a grid point beats them beyond chance (calibration.beats)
+        "rerank_default": {"pool_size": default[0], "fusion": default[1].describe(), "held": default_held},
         "learned_fusion": learned.as_dict() if learned else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }

@@ -180,7 +180,8 @@ class GateTrainingConfig:
     max_teachable_recall: float = 0.98
     min_changed_queries: int = 20
     # what is published then
-    # the margin rule fires on this share of the calibration queries (None: the fire budget, max_fire_rate)
+    # the margin rule's fire budget (None: max_fire_rate); it fires on the share of the calibration
+    # queries that keeps it beyond chance (indexer.calibration.budgeted_share)
     fallback_fire_rate: float | None = None
     fallback_pool_size: int = 8  # K and w when the evidence cannot choose them either
     fallback_fusion_weight: float = 0.1  # the weight that lowered Recall@1 on no development protocol

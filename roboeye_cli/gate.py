@@ -81,8 +81,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--fallback-fire-rate",
         type=float,
         default=GateTrainingConfig.fallback_fire_rate,
-        help="when the queries cannot teach a gate, the margin rule re-ranks this share of them "
-        "(default: --max-fire-rate)",
+        help="when the queries cannot teach a gate, the margin rule's fire budget: it re-ranks the least "
+        "certain queries, as many as keep this share beyond chance (default: --max-fire-rate)",
     )
     train.add_argument(
         "--pool-sizes",

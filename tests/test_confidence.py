@@ -178,10 +178,13 @@ def test_isotonic_regression_pools_adjacent_violators():
     assert np.all(np.diff(values) > 0)
 
 
-def test_operating_point_is_the_lowest_threshold_reaching_the_precision():
-    p, correct = np.array([0.9, 0.8, 0.7, 0.6]), np.array([1, 1, 0, 1], bool)
-    assert operating_point(p, correct, 0.99) == (0.8, {"precision": 1.0, "coverage": 0.5, "identified": 2})
-    assert operating_point(p, correct, 0.7)[0] == 0.6
+def test_operating_point_is_the_lowest_threshold_reaching_the_precision_and_the_target_itself():
+    p, correct = np.array([0.999, 0.995, 0.993, 0.991]), np.array([1, 1, 0, 1], bool)
+    assert operating_point(p, correct, 0.99) == (0.995, {"precision": 1.0, "coverage": 0.5, "identified": 2})
+    p = np.array([0.9, 0.8, 0.7, 0.6])
+    assert operating_point(p, correct, 0.7)[0] == 0.8  # 3 of 4 down to 0.6 reach 0.7, but 0.6 < 0.7
+    assert operating_point(p, correct, 0.5)[0] == 0.6
+    assert operating_point(np.array([0.999, 0.98]), np.array([1, 1], bool), 0.99)[0] == 0.999
     assert operating_point(p, ~correct, 0.99) == (
         UNREACHABLE,
         {"precision": None, "coverage": 0.0, "identified": 0},

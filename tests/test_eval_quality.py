@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from indexer.ablation import QueryEvidence, ablation_table, collect_evidence, markdown_table, ranking
-from indexer.calibration import choose_rerank_settings
+from indexer.calibration import beats, budgeted_share, choose_rerank_settings
 from indexer.csv_files import LabelledQuery, read_queries_csv
 from indexer.evaluate import (
     container_galleries,
@@ -194,16 +194,19 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
     scores, geo = [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2]
     wants_b, wants_a = _evidence(items, scores, geo, truth="b"), _evidence(items, scores, geo, truth="a")
     # the whole-gallery geometric order puts a first (its second reference has geo 1.0), and so
-    # does RRF over a pool of 2 (a tie, kept in 2D order): the smaller pool wins
-    best, grid = choose_rerank_settings([wants_a], items, (2, 4), (0.5, 1.0))
+    # does RRF over a pool of 2 (a tie, kept in 2D order): the smaller pool wins. The default
+    # (K=4, w=0.5) answers b: three queries are beyond chance against it
+    best, grid, held = choose_rerank_settings([wants_a] * 3, items, (2, 4), (0.5, 1.0), (4, HALF))
     assert len(grid) == 6  # 2 pool sizes x (2 weights + RRF); too few queries for the learned one
     hits = {(c.pool_size, c.fusion.describe()) for c in grid if c.recall_at_1 == 1.0}
     assert hits == {(4, "geometric order"), (4, "rrf k=10"), (2, "rrf k=10")}
-    assert (best.pool_size, best.fusion) == (2, Fusion("rrf"))
-    # K=2 (any w) and K=4, w=0.5 all reach 2/3 with the same MRR: the smaller pool wins
-    best, _ = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4, 2), (1.0, 0.5))
-    assert (best.pool_size, best.fusion) == (2, HALF)
-    assert best.recall_at_1 == pytest.approx(2 / 3) and best.mrr == pytest.approx((1 + 1 + 0.5) / 3)
+    assert (best.pool_size, best.fusion) == (2, Fusion("rrf")) and not held
+    # K=2 (any w) and K=4, w=0.5 all reach 8/9 with the same MRR: the smaller pool wins
+    geometric = Fusion("linear", weight=1.0)
+    queries = [wants_b] * 8 + [wants_a]
+    best, _, held = choose_rerank_settings(queries, items, (4, 2), (1.0, 0.5), (4, geometric))
+    assert (best.pool_size, best.fusion) == (2, HALF) and not held
+    assert best.recall_at_1 == pytest.approx(8 / 9) and best.mrr == pytest.approx((8 + 0.5) / 9)
     features, labels, (hit_2d, hit_reranked) = label_evidence(
         [wants_b, wants_a], items, best, "mrr", "embedding+margin"
     )
@@ -212,13 +215,48 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
     assert labels.tolist() == [1, 0] and hit_2d.tolist() == [0, 1] and hit_reranked.tolist() == [1, 0]
 
 
+def test_the_default_settings_hold_unless_beaten_beyond_chance():
+    assert beats(np.array([1, 1, 1, 0], bool), np.array([0, 0, 0, 0], bool))  # 3 wins, no loss
+    assert not beats(np.array([1, 1, 0, 0], bool), np.array([0, 0, 0, 0], bool))  # 2 wins: a coin could
+    assert not beats(np.array([1, 1, 1, 1, 1, 0], bool), np.array([0, 0, 0, 0, 1, 1], bool))  # 4 to 1
+    assert beats(np.array([1] * 6 + [0], bool), np.array([0] * 6 + [1], bool))  # 6 to 1
+    items = np.array(["a", "a", "b", "c"], dtype=object)
+    scores, geo = [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2]
+    wants_b, wants_a = _evidence(items, scores, geo, truth="b"), _evidence(items, scores, geo, truth="a")
+    # K=2 reaches 2/3 and the default (K=4, geometric order) 1/3: 2 wins to 1 loss, within chance
+    geometric = Fusion("linear", weight=1.0)
+    best, grid, held = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4, 2), (1.0, 0.5),
+                                              (4, geometric))  # fmt: skip
+    assert held and (best.pool_size, best.fusion) == (4, geometric)
+    assert best.recall_at_1 == pytest.approx(1 / 3)
+    assert max(c.recall_at_1 for c in grid) == pytest.approx(2 / 3)
+    # a default outside the grid is scored too
+    best, grid, held = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4,), (0.5,),
+                                              (2, geometric))  # fmt: skip
+    assert held and (best.pool_size, best.fusion) == (2, geometric) and len(grid) == 3
+
+
+def test_a_fallback_fires_on_fewer_calibration_queries_than_its_budget_the_fewer_there_are():
+    assert budgeted_share(0.5, 43) == pytest.approx(0.5 - 1.645 * 0.5 / 43**0.5)
+    assert budgeted_share(0.5, 20) < budgeted_share(0.5, 300) < budgeted_share(0.5, 10**6) < 0.5
+    assert budgeted_share(0.05, 5) == 0.0 and budgeted_share(1.0, 5) == 1.0 and budgeted_share(0.0, 5) == 0.0
+    with pytest.raises(ValueError, match="budget in"):
+        budgeted_share(1.5, 10)
+
+
 def test_gate_training_publishes_the_chosen_pool_and_fusion(coil_root):
     manifest = read_manifest(coil_root)
-    grid = manifest.content.gate.training["rerank_grid"]
+    training = manifest.content.gate.training
+    grid, default = training["rerank_grid"], training["rerank_default"]
+    config = GateTrainingConfig()
+    assert {c["pool_size"] for c in grid} == set(config.pool_sizes)
+    assert (default["pool_size"], default["fusion"]) == (config.fallback_pool_size, "fused w=0.1")
     best = max(grid, key=lambda c: (c["recall_at_1"], c["mrr"], -c["pool_size"]))
-    assert manifest.content.rerank.pool_size == best["pool_size"]
-    assert Fusion.from_dict(manifest.content.rerank.fusion).describe() == best["fusion"]
-    assert {c["pool_size"] for c in grid} == set(GateTrainingConfig().pool_sizes)
+    expected = default if default["held"] else best
+    published = manifest.content.rerank
+    assert (published.pool_size, Fusion.from_dict(published.fusion).describe()) == (
+        expected["pool_size"], expected["fusion"]
+    )
 
 
 @pytest.fixture(scope="module")
