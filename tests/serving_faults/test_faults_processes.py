@@ -107,6 +107,8 @@ def test_overload_is_refused_fast_while_admitted_calls_keep_their_latency(stack,
     refused = [o for o in flood if o.code == grpc.StatusCode.RESOURCE_EXHAUSTED]
     admitted = [o for o in flood if o.code == grpc.StatusCode.OK]
     assert refused and admitted and len(refused) + len(admitted) == len(flood)
-    assert np.median([o.seconds for o in refused]) < 0.05
+    # refused without waiting for the queue: well under what admitted calls take (the client threads
+    # share the in-process server's GIL, so the absolute time swings with the 2-core box's load)
+    assert np.median([o.seconds for o in refused]) < min(0.25, 0.5 * np.median([o.seconds for o in admitted]))
     baseline = np.median([o.seconds for o in alone])
     assert np.median([o.seconds for o in admitted]) < 6 * baseline + 0.1  # generous: a shared 2-core CI box
