@@ -23,8 +23,9 @@ from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv, write_csv
 from indexer.gate_train import train_and_publish
 from indexer.protocols import write_protocol
-from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.backends import embedder_class, scorer_class
 from roboeye.gate import GateTrainingConfig
+from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER
 
 THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
 
@@ -158,14 +159,18 @@ def built_bundle(
     queries_per_item: int = 2,
     max_queries: int | None = None,
 ) -> tuple[Path, dict[str, Path]]:
-    """A published root over a small real-photo protocol, calibrated on its calibration queries (the
-    README's recipe: catalog-only whitening, ``gate train`` on queries_calib, on a seeded sample of
-    ``max_queries`` of them when given); built once per workdir."""
+    """A published root over a small real-photo protocol on the default backends, calibrated on its
+    calibration queries (the README's recipe: catalog-only whitening, ``gate train`` on queries_calib,
+    on a seeded sample of ``max_queries`` of them when given); built once per workdir."""
     root = workdir / f"{name}-{items}" / "root"
     paths = small_protocol(name, workdir / f"{name}-{items}", items, queries_per_item)
     if not (root / "CURRENT").exists():
         build_bundle(
-            paths["catalog"], root, RootSiftVladEmbedder(), SiftRansacScorer(), progress=lambda _: None
+            paths["catalog"],
+            root,
+            embedder_class(DEFAULT_EMBEDDER).from_options({}),
+            scorer_class(DEFAULT_SCORER).from_options({}),
+            progress=lambda _: None,
         )
         train_and_publish(
             root,

@@ -48,9 +48,22 @@ def _service_options(args: argparse.Namespace) -> dict:
     }
 
 
+def _limit_torch_threads(count: int) -> None:
+    """Calls run on worker threads, where torch's own intra-op threads only contend with the rest:
+    inside the embed-gate service on 2 cores, cnn_vlad embedded a grocery photo in 98-152 ms with one,
+    157-209 ms with two (medians of 20 calls, 3 runs each). Worker threads follow what the main thread
+    sets."""
+    if count < 1:
+        raise ValueError(f"--torch-threads must be at least 1, got {count}")
+    import torch
+
+    torch.set_num_threads(count)
+
+
 def _cmd_serve_rerank(args: argparse.Namespace) -> int:
     from services.geometric_rerank.server import RerankConfig, serve
 
+    _limit_torch_threads(args.torch_threads)
     serve(RerankConfig(**_service_options(args)), args.metrics_port)
     return 0
 
@@ -61,6 +74,7 @@ def _cmd_serve_embed_gate(args: argparse.Namespace) -> int:
     reranker_tls = None
     if args.reranker_ca:
         reranker_tls = ChannelTls(args.reranker_ca, args.reranker_cert, args.reranker_key, args.reranker_name)
+    _limit_torch_threads(args.torch_threads)
     config = EmbedGateConfig(
         reranker=args.reranker,
         default_deadline_seconds=args.deadline_seconds,
@@ -89,6 +103,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
             "--max-delay-ms", type=float, default=2.0, help="micro-batch wait after the first call"
         )
         sub.add_argument("--max-queue", type=int, default=64, help="queued calls before RESOURCE_EXHAUSTED")
+        sub.add_argument(
+            "--torch-threads",
+            type=int,
+            default=1,
+            help="torch intra-op threads per call (the CNN embedder, the gate, deep backends on CPU): calls "
+            "run side by side, and more than one each were slower",
+        )
         sub.add_argument(
             "--max-concurrent-rpcs", type=int, default=64, help="calls in flight before refusing"
         )

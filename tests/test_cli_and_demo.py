@@ -178,3 +178,20 @@ def test_a_reindex_stages_the_build_and_the_gate_and_publishes_once(tmp_path, co
     assert cli.main(["bundle", "promote", str(root)]) == 2
     assert capsys.readouterr().err == f"roboeye: error: {root / STAGED} does not exist: nothing is staged " \
         "(index build --stage)\n"  # fmt: skip
+
+
+@pytest.mark.parametrize("service, module", [("rerank", "geometric_rerank"), ("embed-gate", "embed_gate")])
+def test_serve_sets_torch_threads_before_the_service_starts(monkeypatch, tmp_path, service, module):
+    import torch
+
+    seen = []
+    monkeypatch.setattr(f"services.{module}.server.serve", lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    args = ["serve", service, "--bundle", str(tmp_path), "--port", "0"]
+    args += ["--reranker", "127.0.0.1:1"] if service == "embed-gate" else []
+    try:
+        assert cli.main([*args, "--torch-threads", "3"]) == 0 and seen == [3]
+        assert cli.main(args) == 0 and seen == [3, 1]  # one a call by default
+        assert cli.main([*args, "--torch-threads", "0"]) == 2
+    finally:
+        torch.set_num_threads(before)
