@@ -14,6 +14,7 @@ from pathlib import Path
 
 import grpc
 import numpy as np
+import torch
 from PIL import Image
 
 from bench.common import built_bundle, interleaved, jpeg_of_size, ms
@@ -23,6 +24,7 @@ from indexer.evaluate import local_engine
 from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from roboeye_cli.serve import TORCH_THREADS as SERVE_TORCH_THREADS
 from services.common.batching import BatchingConfig
 from services.common.convert import to_proto_view_features
 from services.common.server import client_options
@@ -315,7 +317,17 @@ def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, lis
 
 
 def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
-    """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead and batching."""
+    """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead and batching, with torch
+    on ``roboeye serve``'s threads per call (the services run in this process; in-process rows alike)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(SERVE_TORCH_THREADS)
+    try:
+        return _run(quick, workdir, wanted)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
     out: dict[str, tuple[dict, list[str]]] = {}
     for name in [n for n in PIPELINES if n in wanted and n != "pipeline"]:
         protocol, items, per_item, max_queries = PIPELINES[name]

@@ -48,6 +48,9 @@ def _service_options(args: argparse.Namespace) -> dict:
     }
 
 
+TORCH_THREADS = 1  # torch intra-op threads per call, by default (see _limit_torch_threads)
+
+
 def _limit_torch_threads(count: int) -> None:
     """Calls run on worker threads, where torch's own intra-op threads only contend with the rest:
     inside the embed-gate service on 2 cores, cnn_vlad embedded a grocery photo in 98-152 ms with one,
@@ -106,7 +109,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         sub.add_argument(
             "--torch-threads",
             type=int,
-            default=1,
+            default=TORCH_THREADS,
             help="torch intra-op threads per call (the CNN embedder, the gate, deep backends on CPU): calls "
             "run side by side, and more than one each were slower",
         )
