@@ -96,8 +96,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         help="write the version and point OUT/STAGED at it, not CURRENT: `gate train --bundle OUT/STAGED "
         "--stage` calibrates it, `bundle promote OUT` publishes the result",
     )
-    build.add_argument("--embedder", default=DEFAULT_EMBEDDER, help="2D backend id")
-    build.add_argument("--scorer", default=DEFAULT_SCORER, help="geometric backend id")
+    build.add_argument("--embedder", default=DEFAULT_EMBEDDER, help="2D backend id (default: %(default)s)")
+    build.add_argument("--scorer", default=DEFAULT_SCORER, help="geometric backend id (default: %(default)s)")
     build.add_argument(
         "--embedder-option",
         action="append",
