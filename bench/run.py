@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
         "--only",
         nargs="*",
         choices=[*every, "pipeline_eth80"],
-        help="run only these benchmarks; pipeline_eth80 (about an hour on 2 cores) runs only when named",
+        help="run only these benchmarks; pipeline_eth80 (about 7 minutes on 2 cores) runs only when named",
     )
     args = parser.parse_args(argv)
     wanted = set(args.only or every)
