@@ -243,17 +243,12 @@ def choose_rerank_settings(
 
 
 def cannot_teach(
-    evidence: Sequence[QueryEvidence],
-    item_of_reference: np.ndarray,
-    choice: RerankChoice,
-    max_recall: float,
-    min_changed: int,
+    hit_2d: np.ndarray, hit_after: np.ndarray, max_recall: float, min_changed: int
 ) -> tuple[bool, str]:
-    """(too easy, why) this evidence cannot teach a gate ("" when it can). Too easy: its 2D Recall@1
-    is ``max_recall`` or more, so it cannot choose K and the fusion either. Otherwise re-ranking with
-    ``choice`` may change the top answer's correctness on fewer than ``min_changed`` queries."""
-    hit_2d = top1_hits(evidence, item_of_reference)
-    hit_after = top1_hits(evidence, item_of_reference, choice.pool_size, choice.fusion)
+    """(too easy, why) evidence whose top answers are right in ``hit_2d`` (2D) and ``hit_after``
+    (re-ranked with the chosen settings; ``top1_hits``) cannot teach a gate ("" when it can). Too easy:
+    its 2D Recall@1 is ``max_recall`` or more, so it cannot choose K and the fusion either. Otherwise
+    re-ranking may change the top answer's correctness on fewer than ``min_changed`` queries."""
     if hit_2d.mean() >= max_recall:
         return True, (
             f"2D Recall@1 is {hit_2d.mean():.3f} on these queries: they look like the photos the embedder "
@@ -262,7 +257,7 @@ def cannot_teach(
     changed = int((hit_2d != hit_after).sum())
     if changed < min_changed:
         return False, (
-            f"re-ranking changes the top answer's correctness on only {changed} of {len(evidence)} "
+            f"re-ranking changes the top answer's correctness on only {changed} of {len(hit_2d)} "
             f"queries (at least {min_changed} are needed to learn when it helps)"
         )
     return False, ""

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.ablation import GEOMETRIC_ORDER, QueryEvidence, collect_evidence, embed_queries, ranking
+from indexer.ablation import QueryEvidence, collect_evidence, embed_queries, ranking
 from indexer.calibration import (
     RerankChoice,
     beats,
@@ -44,7 +44,7 @@ from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
-from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
+from indexer.evaluate import Galleries
 from roboeye.bundle import Gate, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
@@ -156,13 +156,6 @@ def publish_with_gate(
     return manifest
 
 
-def _recall_and_mrr(evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, k: int, fusion: Fusion
-                    ) -> tuple[float, float]:  # fmt: skip
-    ranked = [ranking(e, item_of_reference, k, fusion) for e in evidence]
-    truths = [e.truth for e in evidence]
-    return recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
-
-
 def train_and_publish(
     bundle_path: Path,
     queries: Sequence[LabelledQuery],
@@ -224,8 +217,10 @@ def train_and_publish(
         if choice.fusion.kind == "learned"
         else fit_learned_fusion(evidence, item_of_reference, choice.pool_size)
     )
+    hit_2d = top1_hits(evidence, item_of_reference)
+    hit_choice = top1_hits(evidence, item_of_reference, choice.pool_size, choice.fusion)
     too_easy, reason = cannot_teach(
-        evidence, item_of_reference, choice, config.max_teachable_recall, config.min_changed_queries
+        hit_2d, hit_choice, config.max_teachable_recall, config.min_changed_queries
     )
     if too_easy:
         choice = next(c for c in grid if (c.pool_size, c.fusion) == default)
@@ -255,14 +250,12 @@ def train_and_publish(
         if selection["fire_rate"] == 0.0 and hits[1].mean() > hits[0].mean():
             reason = "the trained gate found no threshold that pays, though re-ranking every query does"
     if reason:
-        recall_2d = _recall_and_mrr(evidence, item_of_reference, 0, GEOMETRIC_ORDER)[0]
         # only a loss beyond chance is evidence against re-ranking: otherwise the budget still goes
-        # to the least certain answers
-        hits = top1_hits(evidence, item_of_reference, choice.pool_size, choice.fusion)
-        pays = too_easy or not beats(top1_hits(evidence, item_of_reference), hits)
+        # to the least certain answers (too easy: the choice is the default, and it always pays)
+        pays = too_easy or not beats(hit_2d, hit_choice)
         if not pays:
             reason += (
-                f"; and re-ranking them all lowers Recall@1 beyond chance ({recall_2d:.3f} in 2D, "
+                f"; and re-ranking them all lowers Recall@1 beyond chance ({hit_2d.mean():.3f} in 2D, "
                 f"{choice.recall_at_1:.3f} with these settings), so AUTO does not re-rank"
             )
         budget = config.max_fire_rate if config.fallback_fire_rate is None else config.fallback_fire_rate
@@ -279,8 +272,8 @@ def train_and_publish(
         "cross_fitted_queries": len(own_scored),
         "config": asdict(config),
         "rerank_grid": [c.as_dict() for c in grid],
-        # the settings that hold unless a grid point beats them beyond chance (calibration.beats)
-        "rerank_default": {"pool_size": default[0], "fusion": default[1].describe(), "held": default_held},
+        # whether config's fallback K and w held, no grid point beating them beyond chance
+        "rerank_default_held": default_held,
         "learned_fusion": learned.as_dict() if learned else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }

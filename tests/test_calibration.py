@@ -8,11 +8,11 @@ import pytest
 from indexer.ablation import collect_evidence, embed_queries, ranking
 from indexer.build import build_bundle, load_catalog_images
 from indexer.calibration import (
-    RerankChoice,
     cannot_teach,
     choose_part_weights,
     fit_logistic,
     reweight_catalog,
+    top1_hits,
     two_d_rankings,
 )
 from indexer.csv_files import read_queries_csv
@@ -98,11 +98,12 @@ def test_cannot_teach_names_its_reason(coil_root, coil_protocol):
     queries = read_queries_csv(coil_protocol[2])[:6]
     evidence = collect_evidence(catalog, RerankBundle.load(coil_root), queries)
     items = catalog.index.item_of_reference
-    hits = np.mean([ranking(e, items)[:1] == [e.truth] for e in evidence])
-    choice = RerankChoice(4, Fusion(weight=0.5), 0.0, 0.0)
-    if hits >= 0.5:
-        too_easy, reason = cannot_teach(evidence, items, choice, max_recall=0.5, min_changed=0)
+    hit_2d = top1_hits(evidence, items)
+    assert hit_2d.tolist() == [ranking(e, items)[:1] == [e.truth] for e in evidence]
+    hit_after = top1_hits(evidence, items, 4, Fusion(weight=0.5))
+    if hit_2d.mean() >= 0.5:
+        too_easy, reason = cannot_teach(hit_2d, hit_after, max_recall=0.5, min_changed=0)
         assert too_easy and reason.startswith("2D Recall@1")
-    too_easy, reason = cannot_teach(evidence, items, choice, max_recall=1.01, min_changed=7)
-    assert not too_easy and "only" in reason
-    assert cannot_teach(evidence, items, choice, max_recall=1.01, min_changed=0) == (False, "")
+    too_easy, reason = cannot_teach(hit_2d, hit_after, max_recall=1.01, min_changed=7)
+    assert not too_easy and "only" in reason and "of 6 queries" in reason
+    assert cannot_teach(hit_2d, hit_after, max_recall=1.01, min_changed=0) == (False, "")

@@ -247,16 +247,13 @@ def test_a_fallback_fires_on_fewer_calibration_queries_than_its_budget_the_fewer
 def test_gate_training_publishes_the_chosen_pool_and_fusion(coil_root):
     manifest = read_manifest(coil_root)
     training = manifest.content.gate.training
-    grid, default = training["rerank_grid"], training["rerank_default"]
-    config = GateTrainingConfig()
-    assert {c["pool_size"] for c in grid} == set(config.pool_sizes)
-    assert (default["pool_size"], default["fusion"]) == (config.fallback_pool_size, "fused w=0.1")
+    grid, config = training["rerank_grid"], training["config"]
+    assert {c["pool_size"] for c in grid} == set(GateTrainingConfig().pool_sizes)
     best = max(grid, key=lambda c: (c["recall_at_1"], c["mrr"], -c["pool_size"]))
-    expected = default if default["held"] else best
+    default = (config["fallback_pool_size"], f"fused w={config['fallback_fusion_weight']:g}")
+    expected = default if training["rerank_default_held"] else (best["pool_size"], best["fusion"])
     published = manifest.content.rerank
-    assert (published.pool_size, Fusion.from_dict(published.fusion).describe()) == (
-        expected["pool_size"], expected["fusion"]
-    )
+    assert (published.pool_size, Fusion.from_dict(published.fusion).describe()) == expected
 
 
 @pytest.fixture(scope="module")
