@@ -24,7 +24,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from indexer.csv_files import LabelledQuery
-from indexer.evaluate import EVAL_TOP_K, Galleries, mean_reciprocal_rank, precision_recall, recall_at_k
+from indexer.evaluate import (
+    EVAL_TOP_K,
+    Galleries,
+    beyond_chance,
+    mean_reciprocal_rank,
+    precision_recall,
+    recall_at_k,
+)
 from roboeye.gate import LABEL_RULES, topk_score
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, StageOne, gate_decision
@@ -193,6 +200,16 @@ class AblationRow:
     seconds_per_query: float  # estimated from the measured per-stage costs
     gate_precision: float | None = None
     gate_recall: float | None = None
+    vs_2d: tuple[int, int] | None = None  # (queries whose top answer it made right, made wrong) against 2D
+
+    @property
+    def vs_2d_verdict(self) -> str:
+        """Whether the row is "better" or "worse" than 2D by more than chance (``beyond_chance``); "" if
+        neither (and on 2D's own row)."""
+        if self.vs_2d is None:
+            return ""
+        fixed, broken = self.vs_2d
+        return "better" if beyond_chance(fixed, broken) else "worse" if beyond_chance(broken, fixed) else ""
 
     def as_dict(self) -> dict[str, float | int | str | None]:
         return {
@@ -206,6 +223,8 @@ class AblationRow:
             "fire_rate": self.fire_rate,
             "gate_precision": self.gate_precision,
             "gate_recall": self.gate_recall,
+            "fixed_vs_2d": None if self.vs_2d is None else self.vs_2d[0],
+            "broken_vs_2d": None if self.vs_2d is None else self.vs_2d[1],
             "seconds_per_query": self.seconds_per_query,
         }
 
@@ -267,11 +286,15 @@ def ablation_table(
         ceiling = None
         if pool is not None:
             ceiling = float(np.mean([e.truth in pool_items(e, item_of_reference, pool) for e in evidence]))
+        hits = np.array([r[:1] == [t] for r, t in zip(ranked, truths, strict=True)])
+        vs_2d = None
+        if rows:  # the first row is 2D's
+            vs_2d = (int((hits & ~two_d_hits).sum()), int((~hits & two_d_hits).sum()))
         rows.append(
             AblationRow(
                 name, pool, tuple(recall_at_k(ranked, truths, k) for k in (1, 2, 3)),
                 mean_reciprocal_rank(ranked, truths), ceiling, float(np.mean(fired)),
-                float(np.mean(seconds)), precision, recall,
+                float(np.mean(seconds)), precision, recall, vs_2d,
             )
         )  # fmt: skip
 
@@ -285,6 +308,7 @@ def ablation_table(
 
     none, every = np.zeros(len(evidence), bool), np.ones(len(evidence), bool)
     two_d = [ranking(e, item_of_reference) for e in evidence]
+    two_d_hits = np.array([r[:1] == [t] for r, t in zip(two_d, truths, strict=True)])
     add("2D only", two_d, None, none, base)
     for label, ranked in (two_d_variants or {}).items():
         add(f"2D only, {label}", ranked, None, none, base)
@@ -336,13 +360,17 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
         f"fusion {ablation.fusion.describe()}, gate labels: {ablation.label_rule}; seconds are "
         "per query on this machine, estimated from the measured per-stage costs.",
         "",
-        "| configuration | K | R@1 | R@2 | R@3 | MRR | ceiling R@K | fire rate | gate P | gate R | s/query |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| configuration | K | R@1 | vs 2D (R@1) | R@2 | R@3 | MRR | ceiling R@K | fire rate "
+        "| gate P | gate R | s/query |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in ablation.rows:
+        vs_2d = "-" if r.vs_2d is None else f"+{r.vs_2d[0]} -{r.vs_2d[1]}"
+        if r.vs_2d_verdict:
+            vs_2d += f", {r.vs_2d_verdict}"
         lines.append(
             f"| {r.name} | {r.pool if r.pool is not None else '-'} "
-            f"| {_fmt(r.recall[0])} | {_fmt(r.recall[1])} "
+            f"| {_fmt(r.recall[0])} | {vs_2d} | {_fmt(r.recall[1])} "
             f"| {_fmt(r.recall[2])} | {_fmt(r.mrr)} | {_fmt(r.ceiling)} | {_fmt(r.fire_rate, 2)} "
             f"| {_fmt(r.gate_precision, 2)} | {_fmt(r.gate_recall, 2)} | {_fmt(r.seconds_per_query, 3)} |"
         )

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from indexer.ablation import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
-from indexer.evaluate import Galleries, mean_reciprocal_rank, recall_at_k
+from indexer.evaluate import ONE_SIDED_5_PERCENT, Galleries, beats, mean_reciprocal_rank, recall_at_k
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyBundle
 from roboeye.ranking import Fusion, item_features, rank_items
@@ -176,17 +176,6 @@ def _out_of_fold_learned(
         for i in held.tolist():
             rankings[i] = ranking(evidence[i], item_of_reference, pool, fusion)
     return rankings  # type: ignore[return-value]
-
-
-ONE_SIDED_5_PERCENT = 1.645  # standard deviations: what calibration counts as beyond chance
-
-
-def beats(hits: np.ndarray, other: np.ndarray, z: float = ONE_SIDED_5_PERCENT) -> bool:
-    """Whether the answers right in ``hits`` (bool per query) beat ``other``'s by more than chance: of
-    the queries where exactly one is right, ``hits`` wins more, by at least ``z`` standard deviations
-    of a fair coin's count (the sign test's normal approximation)."""
-    wins, losses = int((hits & ~other).sum()), int((~hits & other).sum())
-    return wins > losses and wins - losses >= z * math.sqrt(wins + losses)
 
 
 def top1_hits(

@@ -27,7 +27,7 @@ import numpy as np
 
 from indexer.ablation import QueryEvidence
 from indexer.calibration import fit_logistic
-from indexer.evaluate import auroc, expected_calibration_error, open_set_figures
+from indexer.evaluate import auroc, expected_calibration_error, open_set_figures, precision_lower_bound
 from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
 from roboeye.identify import IdentifyBundle
 from roboeye.ranking import Fusion, RankedItem, rank_items
@@ -131,10 +131,11 @@ def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[
     precision = hits[last] / (last + 1)
     meets = np.nonzero((precision >= target) & (p_sorted[last] >= target))[0]
     if not len(meets):
-        return UNREACHABLE, {"precision": None, "coverage": 0.0, "identified": 0}
+        return UNREACHABLE, {"precision": None, "precision_lower_95": None, "coverage": 0.0, "identified": 0}
     best = int(last[meets[-1]])
     stats = {
         "precision": float(hits[best] / (best + 1)),
+        "precision_lower_95": precision_lower_bound(int(hits[best]), best + 1),
         "coverage": (best + 1) / len(p),
         "identified": best + 1,
     }

@@ -12,6 +12,7 @@ open-set figures, where they must come back NOT_IN_CATALOG.
 from __future__ import annotations
 
 import csv
+import math
 import random
 import time
 from collections.abc import Callable, Collection, Mapping, Sequence
@@ -31,6 +32,8 @@ IdentifyFn = Callable[[IdentifyRequest], Identification]
 EVAL_TOP_K = 100  # MRR is computed over this many ranked items
 CALIBRATION_BINS = 10  # equal-width confidence bins of the expected calibration error
 CURVE_POINTS = 50  # at most this many points of the risk-coverage curve
+ONE_SIDED_5_PERCENT = 1.645  # standard deviations: what counts as beyond chance
+SAMPLING_DRAWS = 1000  # seeded draws behind the figures of what sampling alone gives
 Galleries = Mapping[str, list[str]]  # query_id -> candidate item ids (absent = global gallery)
 
 
@@ -52,6 +55,18 @@ def mean_reciprocal_rank(rankings: Sequence[Sequence[str]], truths: Sequence[str
             f"need matching non-empty rankings and truths, got {len(rankings)} and {len(truths)}"
         )
     return float(np.mean([reciprocal_rank(list(r), t) for r, t in zip(rankings, truths, strict=True)]))
+
+
+def beyond_chance(wins: int, losses: int, z: float = ONE_SIDED_5_PERCENT) -> bool:
+    """Whether ``wins`` against ``losses`` (of paired queries where exactly one side is right) is more
+    than chance: more wins, by at least ``z`` standard deviations of a fair coin's count (the sign
+    test's normal approximation)."""
+    return wins > losses and wins - losses >= z * math.sqrt(wins + losses)
+
+
+def beats(hits: np.ndarray, other: np.ndarray, z: float = ONE_SIDED_5_PERCENT) -> bool:
+    """Whether the answers right in ``hits`` (bool per query) beat ``other``'s by more than chance."""
+    return beyond_chance(int((hits & ~other).sum()), int((~hits & other).sum()), z)
 
 
 def precision_recall(predicted: Sequence[bool], actual: Sequence[bool]) -> tuple[float, float]:
@@ -89,6 +104,46 @@ def auroc(scores: Sequence[float], positive: Sequence[bool]) -> float:
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+def calibrated_ece(confidence: Sequence[float], draws: int = SAMPLING_DRAWS, seed: int = 0) -> float:
+    """The mean ECE a perfectly calibrated model with these confidences scores on this many answers
+    (outcomes drawn with the confidences as probabilities, seeded): what sampling alone gives. On a few
+    dozen answers it is near 0.1, so a measured ECE near it cannot tell a calibrator from a calibrated one."""
+    p = np.asarray(confidence, np.float64)
+    rng = np.random.default_rng(seed)
+    return float(np.mean([expected_calibration_error(p, rng.random(len(p)) < p) for _ in range(draws)]))
+
+
+def auroc_interval(
+    scores: Sequence[float], positive: Sequence[bool], draws: int = SAMPLING_DRAWS, seed: int = 0
+) -> tuple[float, float]:
+    """The 5th and 95th percentiles of ``auroc`` over bootstrap resamples of the queries (positives and
+    negatives resampled apart, so each resample keeps both)."""
+    s, pos = np.asarray(scores, np.float64), np.asarray(positive, bool)
+    positives, negatives = s[pos], s[~pos]
+    if not len(positives) or not len(negatives):
+        raise ValueError(f"need both classes, got {len(positives)} positives and {len(negatives)} negatives")
+    rng = np.random.default_rng(seed)
+    labels = np.r_[np.ones(len(positives), bool), np.zeros(len(negatives), bool)]
+    values = [
+        auroc(np.r_[rng.choice(positives, len(positives)), rng.choice(negatives, len(negatives))], labels)
+        for _ in range(draws)
+    ]
+    return float(np.percentile(values, 5)), float(np.percentile(values, 95))
+
+
+def precision_lower_bound(hits: int, answers: int, z: float = ONE_SIDED_5_PERCENT) -> float | None:
+    """The one-sided lower confidence bound (Wilson score, ``z`` standard deviations) of a precision of
+    ``hits`` right among ``answers``: 13 of 13 right bounds it only at 0.83. None without answers."""
+    if not 0 <= hits <= answers:
+        raise ValueError(f"need 0 <= hits <= answers, got {hits} and {answers}")
+    if not answers:
+        return None
+    share, z2 = hits / answers, z * z
+    centre = share + z2 / (2 * answers)
+    spread = z * math.sqrt(share * (1 - share) / answers + z2 / (4 * answers * answers))
+    return float((centre - spread) / (1 + z2 / answers))
+
+
 def risk_coverage(confidence: Sequence[float], correct: Sequence[bool]) -> list[tuple[float, float]]:
     """(coverage, risk) when only the answers at or above each confidence are kept, most confident
     first: risk = their share of wrong top items. At most CURVE_POINTS points, the last at coverage 1."""
@@ -107,20 +162,25 @@ def open_set_figures(
     correct: Sequence[bool],
     known: Sequence[bool],
 ) -> dict[str, Any]:
-    """The figures of calibrated answers: ECE of ``confidence`` (P(top item right)) against ``correct``;
-    AUROC of ``in_catalog`` separating ``known`` queries from those of items the catalog lacks;
-    precision and coverage of IDENTIFIED (coverage: share of all queries); how often unknown items
-    come back NOT_IN_CATALOG; the risk-coverage curve."""
+    """The figures of calibrated answers: ECE of ``confidence`` (P(top item right)) against ``correct``,
+    beside ``calibrated_ece``; AUROC of ``in_catalog`` separating ``known`` queries from those of items
+    the catalog lacks, with its ``auroc_interval``; precision (and its ``precision_lower_bound``) and
+    coverage of IDENTIFIED (coverage: share of all queries); how often unknown items come back
+    NOT_IN_CATALOG; the risk-coverage curve."""
     verdict = np.array([v.value for v in verdicts])
     y, is_known = np.asarray(correct, bool), np.asarray(known, bool)
     identified = verdict == Verdict.IDENTIFIED.value
+    identified_right = int(y[identified].sum())
     both = is_known.any() and (~is_known).any()
     return {
         "queries": len(verdict),
         "unknown_queries": int((~is_known).sum()),
         "ece": expected_calibration_error(confidence, y),
+        "ece_if_calibrated": calibrated_ece(confidence),
         "auroc_known_vs_unknown": auroc(in_catalog, is_known) if both else None,
+        "auroc_interval_90": list(auroc_interval(in_catalog, is_known)) if both else None,
         "identified_precision": float(y[identified].mean()) if identified.any() else None,
+        "identified_precision_lower_95": precision_lower_bound(identified_right, int(identified.sum())),
         "identified_coverage": float(identified.mean()),
         "identified_coverage_of_known": float(identified[is_known].mean()) if is_known.any() else None,
         "unknown_not_in_catalog_rate": (
@@ -135,11 +195,14 @@ def open_set_markdown(figures: dict[str, Any]) -> str:
     """``open_set_figures`` as the Markdown lines ``roboeye eval`` prints."""
 
     def fmt(value: object) -> str:
+        if isinstance(value, list):
+            return "-".join(fmt(v) for v in value)
         return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
 
     keys = [
-        "queries", "unknown_queries", "ece", "auroc_known_vs_unknown", "identified_precision",
-        "identified_coverage", "identified_coverage_of_known", "unknown_not_in_catalog_rate",
+        "queries", "unknown_queries", "ece", "ece_if_calibrated", "auroc_known_vs_unknown",
+        "auroc_interval_90", "identified_precision", "identified_precision_lower_95", "identified_coverage",
+        "identified_coverage_of_known", "unknown_not_in_catalog_rate",
     ]  # fmt: skip
     verdicts = ", ".join(f"{name} {count}" for name, count in figures["verdicts"].items())
     return "\n".join(

@@ -32,7 +32,6 @@ import numpy as np
 from indexer.ablation import QueryEvidence, collect_evidence, embed_queries, ranking
 from indexer.calibration import (
     RerankChoice,
-    beats,
     budgeted_share,
     cannot_teach,
     choose_part_weights,
@@ -44,7 +43,7 @@ from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
-from indexer.evaluate import Galleries
+from indexer.evaluate import Galleries, beats
 from roboeye.bundle import Gate, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
@@ -288,7 +287,8 @@ def train_and_publish(
         progress(
             f"calibrator: {', '.join(h['method'] for h in calibrator.stats['heads'])} heads; threshold "
             f"{calibrator.threshold:.4f} for precision {calibrator.stats['target_precision']} "
-            f"(out of fold: precision {point['precision']}, coverage {point['coverage']:.3f}), "
+            f"(out of fold: precision {point['precision']}, {point['identified']} answers, 95% lower bound "
+            f"{point['precision_lower_95']}, coverage {point['coverage']:.3f}), "
             f"AUROC known vs unknown {calibrator.stats['auroc_known_vs_unknown']}"
         )
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed

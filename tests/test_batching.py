@@ -146,7 +146,6 @@ def test_bad_config_is_refused():
 
 def test_the_batch_limit_follows_the_backend_unless_set():
 
-
     assert for_backend(BatchingConfig(), gains_from_batches=True).max_batch == BATCHED_MAX
     assert for_backend(BatchingConfig(), gains_from_batches=False).max_batch == 1
     assert for_backend(BatchingConfig(max_batch=3), gains_from_batches=False).max_batch == 3

@@ -8,7 +8,15 @@ import pytest
 from indexer.ablation import QueryEvidence
 from indexer.confidence_training import fit_calibrator, isotonic_knots, operating_point
 from indexer.csv_files import LabelledQuery
-from indexer.evaluate import auroc, expected_calibration_error, open_set_figures, risk_coverage
+from indexer.evaluate import (
+    auroc,
+    auroc_interval,
+    calibrated_ece,
+    expected_calibration_error,
+    open_set_figures,
+    precision_lower_bound,
+    risk_coverage,
+)
 from roboeye.confidence import (
     ANSWER_FEATURES,
     MAX_LISTED,
@@ -180,14 +188,16 @@ def test_isotonic_regression_pools_adjacent_violators():
 
 def test_operating_point_is_the_lowest_threshold_reaching_the_precision_and_the_target_itself():
     p, correct = np.array([0.999, 0.995, 0.993, 0.991]), np.array([1, 1, 0, 1], bool)
-    assert operating_point(p, correct, 0.99) == (0.995, {"precision": 1.0, "coverage": 0.5, "identified": 2})
+    threshold, point = operating_point(p, correct, 0.99)
+    assert (threshold, point["precision"], point["coverage"], point["identified"]) == (0.995, 1.0, 0.5, 2)
+    assert point["precision_lower_95"] == pytest.approx(precision_lower_bound(2, 2))
     p = np.array([0.9, 0.8, 0.7, 0.6])
     assert operating_point(p, correct, 0.7)[0] == 0.8  # 3 of 4 down to 0.6 reach 0.7, but 0.6 < 0.7
     assert operating_point(p, correct, 0.5)[0] == 0.6
     assert operating_point(np.array([0.999, 0.98]), np.array([1, 1], bool), 0.99)[0] == 0.999
     assert operating_point(p, ~correct, 0.99) == (
         UNREACHABLE,
-        {"precision": None, "coverage": 0.0, "identified": 0},
+        {"precision": None, "precision_lower_95": None, "coverage": 0.0, "identified": 0},
     )
     tied = operating_point(np.array([0.9, 0.9, 0.5]), np.array([1, 0, 1], bool), 0.99)
     assert tied[0] == UNREACHABLE  # a tie cannot be split
@@ -207,6 +217,41 @@ def test_calibration_error_auroc_and_risk_coverage():
     assert len(long) <= 50 and long[-1] == (1.0, 0.0)
 
 
+def test_precision_lower_bound_is_wilsons_and_tightens_with_answers():
+    assert precision_lower_bound(13, 13) == pytest.approx(13 / (13 + 1.645**2))  # all right: n / (n + z^2)
+    assert precision_lower_bound(0, 0) is None
+    bounds = [precision_lower_bound(n, n) for n in (10, 100, 1000)]
+    assert bounds == sorted(bounds) and bounds[-1] > 0.99 > bounds[1]
+    assert precision_lower_bound(50, 100) == pytest.approx(0.4185, abs=1e-3)
+    with pytest.raises(ValueError, match="hits <= answers"):
+        precision_lower_bound(3, 2)
+
+
+def test_calibrated_ece_is_what_sampling_alone_gives_and_shrinks_with_answers():
+    rng = np.random.default_rng(1)
+    few, many = rng.uniform(0.3, 1.0, 49), rng.uniform(0.3, 1.0, 2000)
+    assert 0.07 < calibrated_ece(few) < 0.16  # a few dozen answers: near 0.1 from chance alone
+    assert calibrated_ece(many) < 0.03
+    assert calibrated_ece(few) == calibrated_ece(few)  # seeded
+    assert calibrated_ece(np.ones(30)) == 0.0  # sure answers that are always right
+
+
+def test_auroc_interval_brackets_the_auroc_and_narrows_with_queries():
+    rng = np.random.default_rng(2)
+
+    def sample(n: int) -> tuple[np.ndarray, np.ndarray]:
+        known = rng.random(n) < 0.8
+        return rng.normal(size=n) + 1.5 * known, known
+
+    scores, known = sample(60)
+    low, high = auroc_interval(scores, known)
+    assert low <= auroc(scores, known) <= high and high - low > 0.1
+    big_low, big_high = auroc_interval(*sample(3000))
+    assert big_high - big_low < 0.05 and big_low < 0.86 < big_high  # the true AUROC of 1.5 sd: 0.856
+    with pytest.raises(ValueError, match="both classes"):
+        auroc_interval([0.1, 0.2], [True, True])
+
+
 def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
     V = Verdict
     figures = open_set_figures(
@@ -220,6 +265,8 @@ def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
     assert figures["identified_coverage_of_known"] == pytest.approx(2 / 3)
     assert figures["unknown_not_in_catalog_rate"] == 1.0 and figures["auroc_known_vs_unknown"] == 1.0
     assert figures["verdicts"] == {"unspecified": 0, "identified": 2, "ambiguous": 1, "not_in_catalog": 2}
+    assert figures["identified_precision_lower_95"] == pytest.approx(precision_lower_bound(1, 2))
+    assert figures["auroc_interval_90"] == [1.0, 1.0] and figures["ece_if_calibrated"] > 0
 
 
 def test_risk_coverage_plot_is_drawn(tmp_path):

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from indexer.ablation import QueryEvidence, ablation_table, collect_evidence, markdown_table, ranking
-from indexer.calibration import beats, budgeted_share, choose_rerank_settings
+from indexer.calibration import budgeted_share, choose_rerank_settings
 from indexer.csv_files import LabelledQuery, read_queries_csv
 from indexer.evaluate import (
+    beats,
     container_galleries,
     local_engine,
     mean_reciprocal_rank,
@@ -175,6 +176,23 @@ def test_fused_ranking_by_hand():
     assert rows["always re-rank top 2, fused w=0.5"].ceiling == 1.0
     # pool of 2: a 1/11 + 1/12 ties b 1/12 + 1/11, and ties keep the 2D order
     assert rows["always re-rank top 2, rrf k=10"].recall[0] == 0.0
+    # against 2D: gating made this query right, a single query is not beyond chance, six are
+    assert rows["2D only"].vs_2d is None and (gated.vs_2d, gated.vs_2d_verdict) == ((1, 0), "")
+    six = {r.name: r for r in ablation_table([ev] * 6, items, HALF, bundle_pool=2, pool_sizes=(2,)).rows}
+    assert (six["gated, top 2 fused w=0.5"].vs_2d, six["gated, top 2 fused w=0.5"].vs_2d_verdict) == (
+        (6, 0),
+        "better",
+    )
+    assert six["always re-rank top 2, rrf k=10"].vs_2d == (0, 0)
+    wants_a = _evidence(items, [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2], truth="a")
+    broke = {
+        r.name: r for r in ablation_table([wants_a] * 6, items, HALF, bundle_pool=2, pool_sizes=(2,)).rows
+    }
+    assert (broke["gated, top 2 fused w=0.5"].vs_2d, broke["gated, top 2 fused w=0.5"].vs_2d_verdict) == (
+        (0, 6),
+        "worse",
+    )
+    assert "| +6 -0, better |" in markdown_table(ablation_table([ev] * 6, items, HALF, 2, (2,)))
 
 
 def test_learned_fusion_scores_pool_items_by_their_features():

@@ -166,7 +166,9 @@ def test_services_as_separate_processes(coil_root, test_queries, capsys):
         assert err.startswith("roboeye: INVALID_ARGUMENT: view 1") and "\n" not in err
         client = subprocess.run(  # a client command starts without loading torch
             [sys.executable, "-c", "import sys, services.embed_gate.client; print('torch' in sys.modules)"],
-            capture_output=True, text=True, check=True,
+            capture_output=True,
+            text=True,
+            check=True,
         )
         assert client.stdout.strip() == "False"
     finally:

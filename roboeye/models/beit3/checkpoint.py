@@ -137,5 +137,3 @@ def load_checkpoint_into(
     require_fit(own, state, "BEiT-3 checkpoint", to_checkpoint_key, may_be_missing)
     model.load_state_dict(state, strict=False)
     return [k for k in own if k not in state]
-
-
