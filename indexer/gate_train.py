@@ -283,13 +283,17 @@ def train_and_publish(
     if calibrator is None:
         progress(f"no calibrator: {why}; answers will have no confidence (verdict UNSPECIFIED)")
     else:
-        point = calibrator.stats["operating_point"]
+        point, stats = calibrator.stats["operating_point"], calibrator.stats
+
+        def figure(value: float | None) -> str:
+            return "none" if value is None else f"{value:.3f}"
+
         progress(
-            f"calibrator: {', '.join(h['method'] for h in calibrator.stats['heads'])} heads; threshold "
-            f"{calibrator.threshold:.4f} for precision {calibrator.stats['target_precision']} "
-            f"(out of fold: precision {point['precision']}, {point['identified']} answers, 95% lower bound "
-            f"{point['precision_lower_95']}, coverage {point['coverage']:.3f}), "
-            f"AUROC known vs unknown {calibrator.stats['auroc_known_vs_unknown']}"
+            f"calibrator: {', '.join(h['method'] for h in stats['heads'])} heads; threshold "
+            f"{calibrator.threshold:.4f} for precision {stats['target_precision']} (out of fold: precision "
+            f"{figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
+            f"{figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
+            f"AUROC known vs unknown {figure(stats['auroc_known_vs_unknown'])}"
         )
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
     manifest = publish_with_gate(bundle, gate, training, choice, reweighted, calibrator, staged)
