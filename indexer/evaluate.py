@@ -144,6 +144,14 @@ def precision_lower_bound(hits: int, answers: int, z: float = ONE_SIDED_5_PERCEN
     return float((centre - spread) / (1 + z2 / answers))
 
 
+def answers_to_show(precision: float, z: float = ONE_SIDED_5_PERCENT) -> int | None:
+    """How many IDENTIFIED answers, all right, it takes for ``precision_lower_bound`` to reach
+    ``precision`` (0.99: 268); None for a precision of 1, which no sample can show."""
+    if not 0.0 < precision <= 1.0:
+        raise ValueError(f"need a precision in (0, 1], got {precision}")
+    return None if precision == 1.0 else math.ceil(precision * z * z / (1.0 - precision))
+
+
 def risk_coverage(confidence: Sequence[float], correct: Sequence[bool]) -> list[tuple[float, float]]:
     """(coverage, risk) when only the answers at or above each confidence are kept, most confident
     first: risk = their share of wrong top items. At most CURVE_POINTS points, the last at coverage 1."""

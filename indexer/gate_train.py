@@ -43,7 +43,7 @@ from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
-from indexer.evaluate import Galleries, beats
+from indexer.evaluate import Galleries, answers_to_show, beats
 from roboeye.bundle import Gate, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
@@ -295,6 +295,14 @@ def train_and_publish(
             f"{figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
             f"AUROC known vs unknown {figure(stats['auroc_known_vs_unknown'])}"
         )
+        target, lower = stats["target_precision"], point["precision_lower_95"]
+        if lower is None or lower < target:
+            needed = answers_to_show(target)
+            progress(
+                f"these calibration answers cannot show precision {target} "
+                + (f"(that takes {needed} right IDENTIFIED answers): " if needed else "(no sample can): ")
+                + "IDENTIFIED rests on the calibrator's probabilities; calibrate on more photos to check it"
+            )
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
     manifest = publish_with_gate(bundle, gate, training, choice, reweighted, calibrator, staged)
     progress(f"{'staged' if staged else 'published'} {manifest.directory}")

@@ -9,6 +9,7 @@ from indexer.ablation import QueryEvidence
 from indexer.confidence_training import fit_calibrator, isotonic_knots, operating_point
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import (
+    answers_to_show,
     auroc,
     auroc_interval,
     calibrated_ece,
@@ -225,6 +226,15 @@ def test_precision_lower_bound_is_wilsons_and_tightens_with_answers():
     assert precision_lower_bound(50, 100) == pytest.approx(0.4185, abs=1e-3)
     with pytest.raises(ValueError, match="hits <= answers"):
         precision_lower_bound(3, 2)
+
+
+def test_answers_to_show_a_precision_are_where_its_lower_bound_reaches_it():
+    for target in (0.9, 0.99, 0.999):
+        n = answers_to_show(target)
+        assert precision_lower_bound(n, n) >= target > precision_lower_bound(n - 1, n - 1)
+    assert answers_to_show(0.99) == 268 and answers_to_show(1.0) is None
+    with pytest.raises(ValueError, match="precision in"):
+        answers_to_show(0.0)
 
 
 def test_calibrated_ece_is_what_sampling_alone_gives_and_shrinks_with_answers():

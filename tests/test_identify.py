@@ -192,9 +192,13 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     )
     queries = read_queries_csv(train_csv) + read_queries_csv(test_csv)  # 40, 10 of them of unknown items
     config = GateTrainingConfig(pool_sizes=(8,), fusion_weights=(0.1,))  # the fallback K and w
-    manifest = train_and_publish(root, queries, config, progress=lambda _: None)
+    said: list[str] = []
+    manifest = train_and_publish(root, queries, config, progress=said.append)
     section = read_manifest(manifest.directory).content.confidence
     assert section["stats"]["queries"] == 40 and section["stats"]["unknown_queries"] == 10
+    point = section["stats"]["operating_point"]  # 40 queries cannot show a precision of 0.99
+    assert point["precision_lower_95"] is None or point["precision_lower_95"] < 0.99
+    assert any("cannot show precision 0.99 (that takes 268 right IDENTIFIED answers)" in m for m in said)
     assert section["stats"]["target_precision"] == 0.99 and 0.0 < section["threshold"] <= 1.0
     assert manifest.content.gate.training["queries"] == 30  # the gate learns from known items only
     engine = local_engine(root)
