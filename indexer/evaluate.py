@@ -199,13 +199,15 @@ def open_set_figures(
     }
 
 
+def format_figure(value: object) -> str:
+    """A figure as reports print it: floats to 3 decimals, an interval as "low-high", None as "-"."""
+    if isinstance(value, list | tuple):
+        return "-".join(format_figure(v) for v in value)
+    return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
 def open_set_markdown(figures: dict[str, Any]) -> str:
     """``open_set_figures`` as the Markdown lines ``roboeye eval`` prints."""
-
-    def fmt(value: object) -> str:
-        if isinstance(value, list):
-            return "-".join(fmt(v) for v in value)
-        return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
 
     keys = [
         "queries", "unknown_queries", "ece", "ece_if_calibrated", "auroc_known_vs_unknown",
@@ -215,7 +217,7 @@ def open_set_markdown(figures: dict[str, Any]) -> str:
     verdicts = ", ".join(f"{name} {count}" for name, count in figures["verdicts"].items())
     return "\n".join(
         ["| open set | |", "| --- | ---: |"]
-        + [f"| {key} | {fmt(figures[key])} |" for key in keys]
+        + [f"| {key} | {format_figure(figures[key])} |" for key in keys]
         + [f"| verdicts | {verdicts} |", ""]
     )
 

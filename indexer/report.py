@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from indexer.ablation import Ablation, QueryEvidence
-from indexer.evaluate import recall_at_k
+from indexer.evaluate import format_figure, recall_at_k
 from roboeye.identify import IdentifyBundle
 from roboeye.images import ImageLimits, decode_image, resize_long_side
 from roboeye.rerank import RerankBundle
@@ -288,6 +288,4 @@ def write_report(
 
 
 def _cell(value: object) -> str:
-    if isinstance(value, float):
-        return f"{value:.3f}"
-    return html.escape("-" if value is None else str(value))
+    return html.escape(format_figure(value))

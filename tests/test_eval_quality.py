@@ -13,6 +13,7 @@ from indexer.evaluate import (
     container_galleries,
     local_engine,
     mean_reciprocal_rank,
+    open_set_figures,
     precision_recall,
     random_galleries,
     read_containers_csv,
@@ -24,7 +25,7 @@ from indexer.evaluate import (
 from indexer.gate_train import label_evidence
 from roboeye.bundle import read_manifest
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
-from roboeye.identification import RerankPolicy
+from roboeye.identification import RerankPolicy, Verdict
 from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, rank_items
 from roboeye.rerank import RerankBundle
@@ -340,10 +341,18 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
         table,
         "t",
         samples=2,
+        open_set=open_set_figures(
+            [Verdict.IDENTIFIED, Verdict.NOT_IN_CATALOG, Verdict.NOT_IN_CATALOG],
+            [0.99, 0.4, 0.1],
+            [0.99, 0.5, 0.2],
+            [True, True, False],
+            [True, True, False],
+        ),  # fmt: skip
     )
     text = page.read_text()
+    assert "<td>auroc_interval_90</td><td>1.000-1.000</td>" in text  # an interval, printed as one
     images = re.findall(r'src="([^"]+)"', text)
-    assert "recall_at_k.png" in images and len(images) == 1 + 2 * 3
+    assert "recall_at_k.png" in images and len(images) == 2 + 2 * 3  # with the risk-coverage plot
     for name in images:
         assert (page.parent / name).stat().st_size > 1000
     assert "<table>" in text and "2D only" in text
