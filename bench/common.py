@@ -23,9 +23,8 @@ from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv, write_csv
 from indexer.gate_train import train_and_publish
 from indexer.protocols import write_protocol
-from roboeye.backends import embedder_class, scorer_class
 from roboeye.gate import GateTrainingConfig
-from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER
+from roboeye_cli.options import default_backends
 
 THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
 
@@ -168,8 +167,7 @@ def built_bundle(
         build_bundle(
             paths["catalog"],
             root,
-            embedder_class(DEFAULT_EMBEDDER).from_options({}),
-            scorer_class(DEFAULT_SCORER).from_options({}),
+            *default_backends(),
             progress=lambda _: None,
         )
         train_and_publish(

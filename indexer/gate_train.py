@@ -43,7 +43,7 @@ from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
-from indexer.evaluate import Galleries, answers_to_show, beats
+from indexer.evaluate import Galleries, answers_to_show, beats, format_figure
 from roboeye.bundle import Gate, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
@@ -284,16 +284,12 @@ def train_and_publish(
         progress(f"no calibrator: {why}; answers will have no confidence (verdict UNSPECIFIED)")
     else:
         point, stats = calibrator.stats["operating_point"], calibrator.stats
-
-        def figure(value: float | None) -> str:
-            return "none" if value is None else f"{value:.3f}"
-
         progress(
             f"calibrator: {', '.join(h['method'] for h in stats['heads'])} heads; threshold "
             f"{calibrator.threshold:.4f} for precision {stats['target_precision']} (out of fold: precision "
-            f"{figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
-            f"{figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
-            f"AUROC known vs unknown {figure(stats['auroc_known_vs_unknown'])}"
+            f"{format_figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
+            f"{format_figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
+            f"AUROC known vs unknown {format_figure(stats['auroc_known_vs_unknown'])}"
         )
         target, lower = stats["target_precision"], point["precision_lower_95"]
         if lower is None or lower < target:

@@ -19,12 +19,11 @@ from indexer.csv_files import read_catalog_csv, read_queries_csv
 from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import QueryOutcome, run_queries, summarise
 from indexer.gate_train import train_and_publish
-from roboeye.backends import embedder_class, scorer_class
 from roboeye.bundle import STAGED, promote
 from roboeye.gate import GateTrainingConfig
 from roboeye.identification import RerankPolicy
 from roboeye_cli.identify import describe_verdict
-from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER
+from roboeye_cli.options import default_backends
 from services.embed_gate.client import IdentifierClient
 from services.testing import start_both
 
@@ -76,8 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     build_bundle(
         data / "catalog.csv",
         root,
-        embedder_class(DEFAULT_EMBEDDER).from_options({}),
-        scorer_class(DEFAULT_SCORER).from_options({}),
+        *default_backends(),
         progress=lambda m: print("  ", m),
         staged=True,
     )

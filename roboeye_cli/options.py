@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from roboeye.backends import GeometricScorer, GlobalEmbedder
 
 # Chosen by measurement (README, Backends): cnn_vlad's catalog-only Recall@1 is 0.10-0.23 above
 # rootsift_vlad's on the grocery protocols for about 1.4x its stage-one time; sift_ransac holds its own
 # against teblid and xfeat at a fraction of xfeat's cost.
 DEFAULT_EMBEDDER = "cnn_vlad"
 DEFAULT_SCORER = "sift_ransac"
+
+
+def default_backends() -> tuple[GlobalEmbedder, GeometricScorer]:
+    """The default embedder and scorer with their default settings (what a build names none gets)."""
+    from roboeye.backends import embedder_class, scorer_class  # loads no backend until asked
+
+    return embedder_class(DEFAULT_EMBEDDER).from_options({}), scorer_class(DEFAULT_SCORER).from_options({})
 
 
 def parse_options(pairs: list[str]) -> dict:
