@@ -28,6 +28,7 @@ import numpy as np
 from indexer.ablation import QueryEvidence
 from indexer.calibration import fit_logistic
 from indexer.evaluate import auroc, expected_calibration_error, open_set_figures, precision_lower_bound
+from roboeye.catalog import CatalogIndex
 from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
 from roboeye.identify import IdentifyBundle
 from roboeye.ranking import Fusion, RankedItem, rank_items
@@ -53,12 +54,13 @@ def _answer(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int, fusion:
 
 def answer_rows(
     evidence: Sequence[QueryEvidence],
-    item_of_reference: np.ndarray,
+    index: CatalogIndex,
     pool: int,
     fusion: Fusion,
     fired: Sequence[bool],
 ) -> AnswerRows:
     """The 2D and the re-ranked answer of each query (``fired``: whether AUTO re-ranks it)."""
+    item_of_reference, siblings = index.item_of_reference, index.sibling_similarity
     catalog_items = set(item_of_reference.tolist())
     features, labels, query, auto, known = [], [], [], [], []
     for n, (ev, fire) in enumerate(zip(evidence, fired, strict=True)):
@@ -67,7 +69,7 @@ def answer_rows(
             answers.append((_answer(ev, item_of_reference, pool, fusion), True))
         for items, reranked in answers:
             ids = [i.item_id for i in items]
-            features.append([answer_features(items, m, reranked) for m in range(1, MAX_LISTED + 1)])
+            features.append([answer_features(items, m, reranked, siblings) for m in range(1, MAX_LISTED + 1)])
             labels.append([ev.truth in ids[:m] for m in range(1, MAX_LISTED + 1)])
             query.append(n)
             auto.append(reranked == (bool(fire) and len(answers) > 1))
@@ -144,7 +146,7 @@ def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[
 
 def fit_calibrator(
     evidence: Sequence[QueryEvidence],
-    item_of_reference: np.ndarray,
+    index: CatalogIndex,
     pool: int,
     fusion: Fusion,
     fired: Sequence[bool],
@@ -156,7 +158,7 @@ def fit_calibrator(
         raise ValueError(f"the target precision must be in (0, 1], got {config.target_precision}")
     if len(evidence) < max(config.min_queries, config.folds):
         return None, f"{len(evidence)} calibration queries, at least {config.min_queries} are needed"
-    rows = answer_rows(evidence, item_of_reference, pool, fusion, fired)
+    rows = answer_rows(evidence, index, pool, fusion, fired)
     heads, head_stats, oof = [], [], []
     for m in range(MAX_LISTED):
         x, y = rows.features[m], rows.labels[m]

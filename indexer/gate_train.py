@@ -278,7 +278,7 @@ def train_and_publish(
     }
     fired = [gate_decision(gate, e.stage, RerankPolicy.AUTO)[0] for e in all_evidence]
     calibrator, why = fit_calibrator(
-        all_evidence, item_of_reference, choice.pool_size, choice.fusion, fired, confidence
+        all_evidence, catalog.index, choice.pool_size, choice.fusion, fired, confidence
     )
     if calibrator is None:
         progress(f"no calibrator: {why}; answers will have no confidence (verdict UNSPECIFIED)")

@@ -68,6 +68,26 @@ class CatalogIndex:
             self.references_of_item.setdefault(item, []).append(ref_id)
         self.references_of_item = {k: np.asarray(v, np.int64) for k, v in self.references_of_item.items()}
         self.max_references_per_item = max((len(v) for v in self.references_of_item.values()), default=0)
+        self.sibling_similarity = self._sibling_similarity()
+
+    def _sibling_similarity(self) -> np.ndarray:
+        """(R,) float32: each reference's inner product with the nearest other reference of its item,
+        how alike the item's own views are. A reference whose item has no other gets the median of
+        the others (0 when no item has two): a typical item's."""
+        similarity = np.full(len(self.item_of_reference), np.nan, np.float32)
+        by_count: dict[int, list[np.ndarray]] = {}
+        for refs in self.references_of_item.values():
+            by_count.setdefault(len(refs), []).append(refs)
+        for count, groups in by_count.items():
+            if count > 1:  # items with as many references at once: (G, count) references
+                refs = np.stack(groups)
+                vectors = self.vectors(refs.ravel()).reshape(*refs.shape, -1)
+                gram = np.einsum("gid,gjd->gij", vectors, vectors)
+                gram[:, np.arange(count), np.arange(count)] = -np.inf
+                similarity[refs] = gram.max(axis=2)
+        known = ~np.isnan(similarity)
+        similarity[~known] = np.median(similarity[known]) if known.any() else 0.0
+        return similarity
 
     @property
     def item_count(self) -> int:

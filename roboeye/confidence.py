@@ -2,8 +2,9 @@
 
 A ``Calibrator`` holds one calibrated head per claim "the true item is among the
 first m answered items", m = 1..MAX_LISTED. Each head is a logistic model over
-``answer_features`` of the answer (stage one's top score and lead, the
-geometric score and lead of the claimed items, whether re-ranking ran),
+``answer_features`` of the answer (stage one's top score and lead, that score over
+how alike the item's own catalog views are, the geometric score and lead of the
+claimed items, whether re-ranking ran),
 optionally followed by an isotonic map of its logit; gate training fits it on
 calibration evidence that includes items left out of the catalog (labels: the
 true item is among the first m, never for an unknown item) and chooses the
@@ -32,26 +33,34 @@ from roboeye.errors import BundleError
 from roboeye.identification import Verdict
 from roboeye.ranking import RankedItem
 
-ANSWER_FEATURES = ("score_2d", "lead_2d", "geometric", "lead_geometric", "reranked")
+ANSWER_FEATURES = ("score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d")
 MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
 UNREACHABLE = math.nextafter(1.0, 2.0)  # a threshold no probability reaches: never IDENTIFIED
 
 
-def answer_features(items: Sequence[RankedItem], listed: int, reranked: bool) -> np.ndarray:
+def answer_features(
+    items: Sequence[RankedItem], listed: int, reranked: bool, sibling_similarity: np.ndarray
+) -> np.ndarray:
     """(F,) features of the claim "the true item is among the first ``listed`` of ``items``".
 
     ``items`` is the whole answer in its final order. The leads compare the claimed items
     with the best of the others (2D over all searched items; geometric over the re-ranked
-    pool). Without re-ranking the geometric features are 0.
+    pool). Without re-ranking the geometric features are 0. ``over_siblings_2d``: the best
+    claimed 2D score minus its reference's ``sibling_similarity`` (``CatalogIndex``), so that
+    an item whose catalog views are far apart is not taken for one the catalog lacks.
     """
     head, rest = items[:listed], items[listed:]
-    top_2d = max((i.score_2d for i in head), default=0.0)
+    best = max(head, key=lambda i: i.score_2d, default=None)
+    top_2d = best.score_2d if best else 0.0
+    over_siblings = top_2d - float(sibling_similarity[best.reference]) if best else 0.0
     next_2d = max((i.score_2d for i in rest), default=0.0)
     geo_head = geo_rest = 0.0
     if reranked:
         geo_head = max((i.geometric_score for i in head if i.geometric_score is not None), default=0.0)
         geo_rest = max((i.geometric_score for i in rest if i.geometric_score is not None), default=0.0)
-    return np.array([top_2d, top_2d - next_2d, geo_head, geo_head - geo_rest, float(reranked)], np.float64)
+    return np.array(
+        [top_2d, top_2d - next_2d, geo_head, geo_head - geo_rest, float(reranked), over_siblings], np.float64
+    )
 
 
 @dataclass(frozen=True)
@@ -73,7 +82,7 @@ class Head:
     """P(the true item is among the first ``listed`` answered items)."""
 
     listed: int
-    mean: tuple[float, ...]  # feature standardisation, one per ANSWER_FEATURES
+    mean: tuple[float, ...]  # feature standardisation, one per feature of its calibrator
     scale: tuple[float, ...]
     coefficients: tuple[float, ...]  # logistic over the standardised features, then the bias
     isotonic: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (logits, probabilities) knots
@@ -101,7 +110,8 @@ class Head:
         }
 
     @classmethod
-    def from_dict(cls, spec: dict[str, Any]) -> Head:
+    def from_dict(cls, spec: dict[str, Any], f: int) -> Head:
+        """``f``: how many features its calibrator has."""
         isotonic = spec.get("isotonic")
         head = cls(
             int(spec["listed"]),
@@ -110,9 +120,8 @@ class Head:
             tuple(float(v) for v in spec["coefficients"]),
             None if isotonic is None else (tuple(map(float, isotonic[0])), tuple(map(float, isotonic[1]))),
         )
-        f = len(ANSWER_FEATURES)
         if len(head.mean) != f or len(head.scale) != f or len(head.coefficients) != f + 1:
-            raise ValueError(f"a head needs {f} means and scales and {f + 1} coefficients")
+            raise ValueError(f"a head of {f} features needs {f} means and scales and {f + 1} coefficients")
         if isotonic is not None and (len(head.isotonic[0]) != len(head.isotonic[1]) or not head.isotonic[0]):
             raise ValueError("the isotonic knots need as many logits as probabilities, at least one")
         return head
@@ -139,16 +148,24 @@ class Calibrator:
     heads: tuple[Head, ...]  # listed = 1, 2, ..., in order
     threshold: float  # the bundle's operating point: IDENTIFIED when confidence >= threshold
     stats: dict[str, Any] = field(default_factory=dict)
+    features: tuple[str, ...] = ANSWER_FEATURES  # those its heads read, in order (older bundles: fewer)
 
     def assess(
-        self, items: Sequence[RankedItem], reranked: bool, min_confidence: float | None = None
+        self,
+        items: Sequence[RankedItem],
+        reranked: bool,
+        sibling_similarity: np.ndarray,
+        min_confidence: float | None = None,
     ) -> Assessment:
-        """The verdict on ``items`` (the whole answer, final order) at ``min_confidence`` (None: the
-        bundle's threshold)."""
+        """The verdict on ``items`` (the whole answer, final order; ``sibling_similarity`` of the
+        catalog's references) at ``min_confidence`` (None: the bundle's threshold)."""
         t = self.threshold if min_confidence is None else min_confidence
         if not items:
             return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t)
-        features = np.stack([answer_features(items, h.listed, reranked) for h in self.heads])
+        columns = [ANSWER_FEATURES.index(name) for name in self.features]
+        features = np.stack(
+            [answer_features(items, h.listed, reranked, sibling_similarity)[columns] for h in self.heads]
+        )
         listed = tuple(float(h.probabilities(f)[0]) for h, f in zip(self.heads, features, strict=True))
         if listed[0] >= t:
             return Assessment(Verdict.IDENTIFIED, listed[0], listed, t)
@@ -161,7 +178,7 @@ class Calibrator:
     def as_dict(self) -> dict[str, Any]:
         """The manifest's ``confidence`` section."""
         return {
-            "features": list(ANSWER_FEATURES),
+            "features": list(self.features),
             "threshold": self.threshold,
             "heads": [h.as_dict() for h in self.heads],
             "stats": self.stats,
@@ -173,11 +190,13 @@ class Calibrator:
         if not section:
             return None
         try:
-            if list(section["features"]) != list(ANSWER_FEATURES):
-                raise ValueError(f"its features {section['features']} are not {list(ANSWER_FEATURES)}")
-            heads = tuple(Head.from_dict(h) for h in section["heads"])
+            features = tuple(section["features"])
+            unknown = [name for name in features if name not in ANSWER_FEATURES]
+            if unknown or len(set(features)) != len(features) or not features:
+                raise ValueError(f"its features {list(features)} are not distinct ones of {ANSWER_FEATURES}")
+            heads = tuple(Head.from_dict(h, len(features)) for h in section["heads"])
             if [h.listed for h in heads] != list(range(1, len(heads) + 1)):
                 raise ValueError(f"its heads claim {[h.listed for h in heads]} items, not 1, 2, ...")
-            return cls(heads, float(section["threshold"]), dict(section.get("stats", {})))
+            return cls(heads, float(section["threshold"]), dict(section.get("stats", {})), features)
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"the bundle's confidence section is not valid: {exc}") from None

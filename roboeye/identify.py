@@ -132,7 +132,7 @@ class IdentifyBundle:
         """The verdict on ``finish``'s answer (UNSPECIFIED, no confidence, without a calibrator)."""
         if self.calibrator is None:
             return Assessment()
-        return self.calibrator.assess(items, reranked, min_confidence)
+        return self.calibrator.assess(items, reranked, self.index.sibling_similarity, min_confidence)
 
 
 class IdentifyEngine:

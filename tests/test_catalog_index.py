@@ -53,3 +53,14 @@ def test_index_and_table_must_agree():
     index, _ = _index()
     with pytest.raises(BundleError, match="holds 7 vectors but the reference table 3 rows"):
         CatalogIndex(index.index, ["a", "b", "c"])
+
+
+def test_sibling_similarity_is_the_nearest_other_view_of_the_same_item():
+    index, vectors = _index()
+    gram = vectors @ vectors.T
+    assert index.sibling_similarity[0] == pytest.approx(gram[0, 1])
+    assert index.sibling_similarity[3] == pytest.approx(max(gram[3, 4], gram[3, 5]))
+    views = index.sibling_similarity[[0, 1, 3, 4, 5]]
+    assert index.sibling_similarity[2] == index.sibling_similarity[6] == pytest.approx(np.median(views))
+    single = CatalogIndex(build_flat_index(vectors[:3]), ["a", "b", "c"])
+    assert single.sibling_similarity.tolist() == [0.0, 0.0, 0.0]

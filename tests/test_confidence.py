@@ -18,6 +18,7 @@ from indexer.evaluate import (
     precision_lower_bound,
     risk_coverage,
 )
+from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
     ANSWER_FEATURES,
     MAX_LISTED,
@@ -33,6 +34,8 @@ from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, RankedItem, rank_items
 
 ITEMS = np.array([f"item-{i}" for i in range(12)])  # reference r shows item r
+INDEX = CatalogIndex(build_flat_index(np.eye(len(ITEMS), dtype=np.float32)), ITEMS.tolist())
+SIBLINGS = INDEX.sibling_similarity  # one view an item: 0
 
 
 def _evidence(truth: str, scores: list[float], geo: list[float]) -> QueryEvidence:
@@ -70,14 +73,14 @@ def _assessments(calibrator: Calibrator, evidence, reranked=True):
     out = []
     for ev in evidence:
         items = rank_items(ev.ref_scores, ev.ref_ids, ITEMS, ev.geo if reranked else None, fusion)
-        out.append((items, calibrator.assess(items, reranked)))
+        out.append((items, calibrator.assess(items, reranked, SIBLINGS)))
     return out
 
 
 @pytest.fixture(scope="module")
 def fitted() -> Calibrator:
     evidence = synthetic_evidence()
-    calibrator, why = fit_calibrator(evidence, ITEMS, 8, Fusion("linear", weight=0.5), [True] * len(evidence))
+    calibrator, why = fit_calibrator(evidence, INDEX, 8, Fusion("linear", weight=0.5), [True] * len(evidence))
     assert why == "" and calibrator is not None
     return calibrator
 
@@ -106,14 +109,13 @@ def test_fitted_calibrator_identifies_known_and_refuses_unknown_items(fitted):
 
 def test_min_confidence_moves_the_operating_point(fitted):
     items, _ = _assessments(fitted, synthetic_evidence(seed=2, known=1, unknown=0))[0]
-    assert fitted.assess(items, True, min_confidence=0.0).verdict is Verdict.IDENTIFIED
-    strict = fitted.assess(items, True, min_confidence=1.0)
+    assert fitted.assess(items, True, SIBLINGS, min_confidence=0.0).verdict is Verdict.IDENTIFIED
+    strict = fitted.assess(items, True, SIBLINGS, min_confidence=1.0)
     assert strict.threshold == 1.0
     assert (strict.verdict is Verdict.IDENTIFIED) == (strict.confidence >= 1.0)
 
 
-def _constant_head(listed: int, probability: float) -> Head:
-    f = len(ANSWER_FEATURES)
+def _constant_head(listed: int, probability: float, f: int = len(ANSWER_FEATURES)) -> Head:
     logit = math.log(probability / (1 - probability))
     return Head(listed, (0.0,) * f, (1.0,) * f, (0.0,) * f + (logit,))
 
@@ -124,16 +126,17 @@ def _items(*ids: str) -> list[RankedItem]:
 
 def test_verdict_rule_ambiguous_lists_the_smallest_confident_set():
     calibrator = Calibrator((_constant_head(1, 0.6), _constant_head(2, 0.9), _constant_head(3, 0.995)), 0.99)
-    answer = calibrator.assess(_items("a", "b", "c", "d"), False)
+    answer = calibrator.assess(_items("a", "b", "c", "d"), False, SIBLINGS)
     assert answer.verdict is Verdict.AMBIGUOUS and answer.ambiguous_item_ids == ["a", "b", "c"]
     assert answer.confidence == pytest.approx(0.6) and answer.in_catalog == pytest.approx(0.995)
-    lower = calibrator.assess(_items("a", "b", "c", "d"), False, min_confidence=0.85)
+    lower = calibrator.assess(_items("a", "b", "c", "d"), False, SIBLINGS, min_confidence=0.85)
     assert lower.verdict is Verdict.AMBIGUOUS and lower.ambiguous_item_ids == ["a", "b"]
-    assert calibrator.assess(_items("a", "b", "c"), False, min_confidence=0.5).verdict is Verdict.IDENTIFIED
+    identified = calibrator.assess(_items("a", "b", "c"), False, SIBLINGS, min_confidence=0.5)
+    assert identified.verdict is Verdict.IDENTIFIED
     refused = Calibrator((_constant_head(1, 0.2), _constant_head(2, 0.3), _constant_head(3, 0.4)), 0.99)
-    answer = refused.assess(_items("a", "b", "c", "d"), False)
+    answer = refused.assess(_items("a", "b", "c", "d"), False, SIBLINGS)
     assert answer.verdict is Verdict.NOT_IN_CATALOG and answer.ambiguous_item_ids == []
-    assert refused.assess([], False).verdict is Verdict.NOT_IN_CATALOG
+    assert refused.assess([], False, SIBLINGS).verdict is Verdict.NOT_IN_CATALOG
 
 
 def test_answer_features_compare_the_claimed_items_with_the_others():
@@ -142,15 +145,16 @@ def test_answer_features_compare_the_claimed_items_with_the_others():
         RankedItem("b", 0.8, 0.85, 0.2, 2, 1),
         RankedItem("c", 0.1, 0.5, None, 3, 2),
     ]
-    assert answer_features(items, 1, True).tolist() == pytest.approx([0.8, 0.8 - 0.85, 0.7, 0.5, 1.0])
-    assert answer_features(items, 2, True).tolist() == pytest.approx([0.85, 0.35, 0.7, 0.7, 1.0])
-    assert answer_features(items, 1, False).tolist() == pytest.approx([0.8, -0.05, 0.0, 0.0, 0.0])
+    sib = np.array([0.5, 0.3, 0.9])  # of references 0, 1, 2
+    assert answer_features(items, 1, True, sib).tolist() == pytest.approx([0.8, -0.05, 0.7, 0.5, 1.0, 0.3])
+    assert answer_features(items, 2, True, sib).tolist() == pytest.approx([0.85, 0.35, 0.7, 0.7, 1.0, 0.55])
+    assert answer_features(items, 1, False, sib).tolist() == pytest.approx([0.8, -0.05, 0, 0, 0, 0.3])
 
 
 def test_calibrator_round_trips_through_the_manifest_and_refuses_bad_sections(fitted):
     again = Calibrator.from_manifest(fitted.as_dict())
     for items, a in _assessments(fitted, synthetic_evidence(seed=3, known=10, unknown=5)):
-        b = again.assess(items, True)
+        b = again.assess(items, True, SIBLINGS)
         assert (b.verdict, b.listed_confidences) == (a.verdict, a.listed_confidences)
     assert Calibrator.from_manifest(None) is None
     section = fitted.as_dict()
@@ -162,19 +166,32 @@ def test_calibrator_round_trips_through_the_manifest_and_refuses_bad_sections(fi
         Calibrator.from_manifest({**section, "heads": [{**section["heads"][0], "coefficients": [1.0]}]})
 
 
+def test_an_older_bundles_calibrator_reads_the_features_it_was_fitted_on():
+    old = ["score_2d", "lead_2d", "geometric", "lead_geometric", "reranked"]  # before over_siblings_2d
+    head = Head(1, (0.0,) * 5, (1.0,) * 5, (10.0, 0.0, 0.0, 0.0, 0.0, -5.0))  # logit 10 * score_2d - 5
+    section = {"features": old, "threshold": 0.5, "heads": [head.as_dict()]}
+    calibrator = Calibrator.from_manifest(section)
+    assert calibrator.features == tuple(old) and calibrator.as_dict()["features"] == old
+    answer = calibrator.assess(_items("a", "b"), False, np.array([5.0, 5.0]))  # siblings unread
+    assert answer.confidence == pytest.approx(1 / (1 + math.exp(-5.0)))
+    for bad in (["score_2d", "colour"], ["score_2d", "score_2d"], []):
+        with pytest.raises(BundleError, match="features"):
+            Calibrator.from_manifest({**section, "features": bad})
+
+
 def test_no_calibrator_without_wrong_answers_or_enough_queries():
     easy = [ev for ev in synthetic_evidence(unknown=0) if ev.ref_ids[0] == int(ev.truth.split("-")[1])]
     easy = [ev for ev in easy if ITEMS[ev.ref_ids[:3]].tolist().count(ev.truth)]  # right first and listed
     fusion = Fusion("linear", weight=0.5)
-    calibrator, why = fit_calibrator(easy, ITEMS, 0, fusion, [False] * len(easy))
+    calibrator, why = fit_calibrator(easy, INDEX, 0, fusion, [False] * len(easy))
     assert calibrator is None and "nothing to calibrate" in why
     few = synthetic_evidence(known=8, unknown=4)
     calibrator, why = fit_calibrator(
-        few, ITEMS, 8, fusion, [True] * len(few), ConfidenceConfig(min_queries=20)
+        few, INDEX, 8, fusion, [True] * len(few), ConfidenceConfig(min_queries=20)
     )
     assert calibrator is None and "at least 20" in why
     with pytest.raises(ValueError, match="target precision"):
-        fit_calibrator(few, ITEMS, 8, fusion, [True] * len(few), ConfidenceConfig(target_precision=0.0))
+        fit_calibrator(few, INDEX, 8, fusion, [True] * len(few), ConfidenceConfig(target_precision=0.0))
 
 
 def test_isotonic_regression_pools_adjacent_violators():
