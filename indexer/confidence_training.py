@@ -217,4 +217,5 @@ def evidence_open_set_figures(
         [a.in_catalog for a in assessments],
         correct,
         [ev.truth in catalog_items for ev in evidence],
+        [ev.truth for ev in evidence],
     )

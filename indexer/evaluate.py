@@ -113,21 +113,38 @@ def calibrated_ece(confidence: Sequence[float], draws: int = SAMPLING_DRAWS, see
     return float(np.mean([expected_calibration_error(p, rng.random(len(p)) < p) for _ in range(draws)]))
 
 
+def _groups_of(groups: np.ndarray, side: np.ndarray) -> list[np.ndarray]:
+    """The indices of ``side``'s queries, one array per group."""
+    indices = np.nonzero(side)[0]
+    _, group = np.unique(groups[indices], return_inverse=True)
+    return np.split(indices[np.argsort(group, kind="stable")], np.cumsum(np.bincount(group))[:-1])
+
+
 def auroc_interval(
-    scores: Sequence[float], positive: Sequence[bool], draws: int = SAMPLING_DRAWS, seed: int = 0
+    scores: Sequence[float],
+    positive: Sequence[bool],
+    groups: Sequence[str] | None = None,
+    draws: int = SAMPLING_DRAWS,
+    seed: int = 0,
 ) -> tuple[float, float]:
-    """The 5th and 95th percentiles of ``auroc`` over bootstrap resamples of the queries (positives and
-    negatives resampled apart, so each resample keeps both)."""
+    """The 5th and 95th percentiles of ``auroc`` over bootstrap resamples of the ``groups`` (default:
+    each query its own), positives' and negatives' apart, so each resample keeps both. Resample the
+    queries' items: the photos of one item are alike, and a few unknown items decide the AUROC."""
     s, pos = np.asarray(scores, np.float64), np.asarray(positive, bool)
-    positives, negatives = s[pos], s[~pos]
-    if not len(positives) or not len(negatives):
-        raise ValueError(f"need both classes, got {len(positives)} positives and {len(negatives)} negatives")
+    if pos.all() or not pos.any():
+        raise ValueError(
+            f"need both classes, got {int(pos.sum())} positives and {int((~pos).sum())} negatives"
+        )
+    g = np.arange(len(s)) if groups is None else np.asarray(groups)
+    sides = [_groups_of(g, pos), _groups_of(g, ~pos)]
     rng = np.random.default_rng(seed)
-    labels = np.r_[np.ones(len(positives), bool), np.zeros(len(negatives), bool)]
-    values = [
-        auroc(np.r_[rng.choice(positives, len(positives)), rng.choice(negatives, len(negatives))], labels)
-        for _ in range(draws)
-    ]
+    values = []
+    for _ in range(draws):
+        picked = [
+            np.concatenate([side[i] for i in rng.integers(len(side), size=len(side))]) for side in sides
+        ]
+        labels = np.r_[np.ones(len(picked[0]), bool), np.zeros(len(picked[1]), bool)]
+        values.append(auroc(s[np.r_[picked[0], picked[1]]], labels))
     return float(np.percentile(values, 5)), float(np.percentile(values, 95))
 
 
@@ -169,12 +186,13 @@ def open_set_figures(
     in_catalog: Sequence[float],
     correct: Sequence[bool],
     known: Sequence[bool],
+    items: Sequence[str],
 ) -> dict[str, Any]:
     """The figures of calibrated answers: ECE of ``confidence`` (P(top item right)) against ``correct``,
     beside ``calibrated_ece``; AUROC of ``in_catalog`` separating ``known`` queries from those of items
-    the catalog lacks, with its ``auroc_interval``; precision (and its ``precision_lower_bound``) and
-    coverage of IDENTIFIED (coverage: share of all queries); how often unknown items come back
-    NOT_IN_CATALOG; the risk-coverage curve."""
+    the catalog lacks, with its ``auroc_interval`` over the queries' true ``items``; precision (and
+    its ``precision_lower_bound``) and coverage of IDENTIFIED (coverage: share of all queries); how
+    often unknown items come back NOT_IN_CATALOG; the risk-coverage curve."""
     verdict = np.array([v.value for v in verdicts])
     y, is_known = np.asarray(correct, bool), np.asarray(known, bool)
     identified = verdict == Verdict.IDENTIFIED.value
@@ -186,7 +204,7 @@ def open_set_figures(
         "ece": expected_calibration_error(confidence, y),
         "ece_if_calibrated": calibrated_ece(confidence),
         "auroc_known_vs_unknown": auroc(in_catalog, is_known) if both else None,
-        "auroc_interval_90": list(auroc_interval(in_catalog, is_known)) if both else None,
+        "auroc_interval_90": list(auroc_interval(in_catalog, is_known, items)) if both else None,
         "identified_precision": float(y[identified].mean()) if identified.any() else None,
         "identified_precision_lower_95": precision_lower_bound(identified_right, int(identified.sum())),
         "identified_coverage": float(identified.mean()),
@@ -382,6 +400,7 @@ def summarise(
             [a.confidence if a.in_catalog_confidence is None else a.in_catalog_confidence for a in answers],
             [o.ranked_items[:1] == [o.query.item_id] for o in all_outcomes],
             known,
+            [o.query.item_id for o in all_outcomes],
         )
     return summary
 

@@ -279,6 +279,17 @@ def test_auroc_interval_brackets_the_auroc_and_narrows_with_queries():
         auroc_interval([0.1, 0.2], [True, True])
 
 
+def test_auroc_interval_over_items_is_wider_when_an_items_photos_are_alike():
+    rng = np.random.default_rng(3)
+    items = np.repeat([f"known-{i}" for i in range(12)] + [f"new-{i}" for i in range(4)], 10)
+    known = np.char.startswith(items.astype(str), "known")
+    offset = {i: rng.normal() for i in set(items)}  # what one item's photos share
+    scores = np.array([offset[i] + 0.3 * rng.normal() for i in items]) + 1.5 * known
+    by_query, by_item = auroc_interval(scores, known), auroc_interval(scores, known, items)
+    assert by_item[0] <= auroc(scores, known) <= by_item[1]
+    assert by_item[1] - by_item[0] > 1.5 * (by_query[1] - by_query[0])
+
+
 def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
     V = Verdict
     figures = open_set_figures(
@@ -287,6 +298,7 @@ def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
         [0.99, 0.99, 0.9, 0.2, 0.1],
         [True, False, False, False, False],
         [True, True, True, False, False],
+        ["a", "b", "c", "x", "y"],
     )
     assert figures["identified_precision"] == 0.5 and figures["identified_coverage"] == 0.4
     assert figures["identified_coverage_of_known"] == pytest.approx(2 / 3)
@@ -304,7 +316,7 @@ def test_risk_coverage_plot_is_drawn(tmp_path):
     V = Verdict
     figures = open_set_figures(
         [V.IDENTIFIED, V.NOT_IN_CATALOG, V.NOT_IN_CATALOG], [0.99, 0.4, 0.1], [0.99, 0.5, 0.2],
-        [True, True, False], [True, True, False],
+        [True, True, False], [True, True, False], ["a", "b", "x"],
     )  # fmt: skip
     risk_coverage_plot(figures, tmp_path / "risk.png")
     image = cv2.imread(str(tmp_path / "risk.png"))

@@ -347,6 +347,7 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
             [0.99, 0.5, 0.2],
             [True, True, False],
             [True, True, False],
+            ["a", "b", "x"],
         ),  # fmt: skip
     )
     text = page.read_text()
