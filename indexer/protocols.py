@@ -115,11 +115,11 @@ def unknown_items(
 
 
 def _leave_out(
-    catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float
+    catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float, seed: int
 ) -> dict[str, set[str]]:
     """Drop the unknown items' references and the query rows of theirs each split does not keep."""
     queried = {part: {row[1] for row in rows} for part, rows in queries.items()}
-    unknown = unknown_items([row[0] for row in catalog], queried, share)
+    unknown = unknown_items([row[0] for row in catalog], queried, share, seed)
     left_out = unknown["calib"] | unknown["val"]
     catalog[:] = [row for row in catalog if row[0] not in left_out]
     for part, rows in queries.items():
@@ -128,9 +128,9 @@ def _leave_out(
     return unknown
 
 
-def _write(out: Path, catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float
-           ) -> dict[str, int]:  # fmt: skip
-    unknown = _leave_out(catalog, queries, share) if share > 0 else {}
+def _write(out: Path, catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float,
+           seed: int) -> dict[str, int]:  # fmt: skip
+    unknown = _leave_out(catalog, queries, share, seed) if share > 0 else {}
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
     for part, part_rows in queries.items():
@@ -144,7 +144,7 @@ def _write(out: Path, catalog: list[list[str]], queries: dict[str, list[list[str
     return counts
 
 
-def _coil_multiview(folder: Path, out: Path, share: float) -> dict[str, int]:
+def _coil_multiview(folder: Path, out: Path, share: float, seed: int) -> dict[str, int]:
     """coil100 with 3-view queries (p, p+30, p+60 degrees); rows of a query share its query_id."""
     poses: dict[str, dict[int, str]] = {}
     for row in _manifest(folder):
@@ -169,14 +169,17 @@ def _coil_multiview(folder: Path, out: Path, share: float) -> dict[str, int]:
                 qid = f"{part}-mv-{counts[part]:05d}"
                 counts[part] += 1
                 queries[part] += [[qid, obj, by_pose[v]] for v in views]
-    return _write(out, catalog, queries, share)
+    return _write(out, catalog, queries, share, seed)
 
 
-def write_protocol(name: str, datasets: Path, out: Path, unknown_share: float = 0.0) -> dict[str, int]:
+def write_protocol(
+    name: str, datasets: Path, out: Path, unknown_share: float = 0.0, unknown_seed: int = UNKNOWN_SEED
+) -> dict[str, int]:
     """Write ``catalog.csv`` and ``queries_{train,calib,val}.csv`` (and ``unknown_items.csv`` with an
-    ``unknown_share``); returns the catalog's row count and each split's query count."""
+    ``unknown_share``, the items ``unknown_seed`` draws); returns the catalog's row count and each
+    split's query count."""
     if name == "coil100_mv":
-        return _coil_multiview((datasets / "coil100").resolve(), out, unknown_share)
+        return _coil_multiview((datasets / "coil100").resolve(), out, unknown_share, unknown_seed)
     folders = {
         "grocery": "grocery_store",
         "grocery_packages": "grocery_store",
@@ -211,4 +214,4 @@ def write_protocol(name: str, datasets: Path, out: Path, unknown_share: float = 
             queries[part].append([f"{part}-{len(queries[part]):05d}", obj, image])
     if folders[name] == "grocery_store":
         queries["calib"], queries["val"] = split_per_item(queries["val"], CALIBRATION_SEED)
-    return _write(out, catalog, queries, unknown_share)
+    return _write(out, catalog, queries, unknown_share, unknown_seed)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from indexer.demo import DemoConfig, generate_demo
+from indexer.protocols import UNKNOWN_SEED, write_protocol
 
 
 def _cmd_demo_generate(args: argparse.Namespace) -> int:
@@ -18,9 +19,9 @@ def _cmd_demo_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_protocol(args: argparse.Namespace) -> int:
-    from indexer.protocols import write_protocol
-
-    print(json.dumps(write_protocol(args.name, args.datasets, args.out, args.unknown_share)))
+    print(
+        json.dumps(write_protocol(args.name, args.datasets, args.out, args.unknown_share, args.unknown_seed))
+    )
     return 0
 
 
@@ -52,5 +53,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=0.0,
         help="leave this seeded share of the items out of the catalog; their calib and val queries "
         "(half the items each) must come back NOT_IN_CATALOG",
+    )
+    protocol.add_argument(
+        "--unknown-seed",
+        type=int,
+        default=UNKNOWN_SEED,
+        help="which items --unknown-share leaves out: repeat an evaluation over a few seeds to see how "
+        "much its figures depend on the few unknown items",
     )
     protocol.set_defaults(func=_cmd_protocol)

@@ -51,3 +51,7 @@ def test_coil100_protocol_leaves_items_out_of_the_catalog_and_training(tmp_path)
         items = {q.item_id for q in read_queries_csv(tmp_path / f"queries_{split}.csv")}
         assert items - catalog == unknown[split]
         assert counts[f"{split}_unknown_queries"] > 0
+    write_protocol("coil100", datasets, tmp_path / "seed1", unknown_share=0.2, unknown_seed=1)
+    with open(tmp_path / "seed1" / "unknown_items.csv", newline="") as handle:
+        other = {row["item_id"] for row in csv.DictReader(handle)}
+    assert len(other) == len(left_out) and other != left_out
