@@ -7,6 +7,7 @@ from shared_data import require_datasets
 
 from indexer.csv_files import read_catalog_csv, read_queries_csv
 from indexer.protocols import unknown_items, write_protocol
+from roboeye_cli.main import main as roboeye_main
 
 ITEMS = [f"item-{i:02d}" for i in range(20)]
 
@@ -51,7 +52,8 @@ def test_coil100_protocol_leaves_items_out_of_the_catalog_and_training(tmp_path)
         items = {q.item_id for q in read_queries_csv(tmp_path / f"queries_{split}.csv")}
         assert items - catalog == unknown[split]
         assert counts[f"{split}_unknown_queries"] > 0
-    write_protocol("coil100", datasets, tmp_path / "seed1", unknown_share=0.2, unknown_seed=1)
+    argv = ["--datasets", str(datasets), "--out", str(tmp_path / "seed1"), "--unknown-share", "0.2"]
+    assert roboeye_main(["protocol", "coil100", *argv, "--unknown-seed", "1"]) == 0
     with open(tmp_path / "seed1" / "unknown_items.csv", newline="") as handle:
         other = {row["item_id"] for row in csv.DictReader(handle)}
     assert len(other) == len(left_out) and other != left_out
