@@ -33,6 +33,7 @@ IMAGES_FILE = "reference_images.bin"
 FEATURES_FILE = "reference_features.npz"
 MAX_CANDIDATE_IDS = 10_000  # a container gallery; the whole catalog is searched with none
 MAX_ITEM_ID_CHARS = 256
+SIBLING_CHUNK_ITEMS = 4096  # items whose views are compared at once: bounds the copy of their vectors
 
 
 def build_flat_index(vectors: np.ndarray) -> faiss.Index:
@@ -79,8 +80,8 @@ class CatalogIndex:
         for refs in self.references_of_item.values():
             by_count.setdefault(len(refs), []).append(refs)
         for count, groups in by_count.items():
-            if count > 1:  # items with as many references at once: (G, count) references
-                refs = np.stack(groups)
+            for start in range(0, len(groups) if count > 1 else 0, SIBLING_CHUNK_ITEMS):
+                refs = np.stack(groups[start : start + SIBLING_CHUNK_ITEMS])  # (G, count)
                 vectors = self.vectors(refs.ravel()).reshape(*refs.shape, -1)
                 gram = np.einsum("gid,gjd->gij", vectors, vectors)
                 gram[:, np.arange(count), np.arange(count)] = -np.inf

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from roboeye import catalog
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.errors import BundleError, InvalidInputError
 
@@ -64,3 +65,12 @@ def test_sibling_similarity_is_the_nearest_other_view_of_the_same_item():
     assert index.sibling_similarity[2] == index.sibling_similarity[6] == pytest.approx(np.median(views))
     single = CatalogIndex(build_flat_index(vectors[:3]), ["a", "b", "c"])
     assert single.sibling_similarity.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_sibling_similarity_is_the_same_in_chunks(monkeypatch):
+    rng = np.random.default_rng(1)
+    vectors = rng.normal(size=(30, 8)).astype(np.float32)
+    items = [f"item-{r % 7}" for r in range(30)]  # 4 or 5 references an item
+    whole = CatalogIndex(build_flat_index(vectors), items).sibling_similarity
+    monkeypatch.setattr(catalog, "SIBLING_CHUNK_ITEMS", 2)
+    assert np.array_equal(CatalogIndex(build_flat_index(vectors), items).sibling_similarity, whole)
