@@ -104,7 +104,7 @@ class IdentifyBundle:
         return self.manifest.content.rerank.pool_size
 
     @classmethod
-    def load(cls, path: Path) -> IdentifyBundle:
+    def load(cls, path: Path | str) -> IdentifyBundle:
         manifest = read_manifest(path)
         store = load_reference_store(manifest, with_features=False)
         embedder = load_embedder(manifest)

@@ -55,7 +55,7 @@ class RerankBundle:
         return self.manifest.version
 
     @classmethod
-    def load(cls, path: Path) -> RerankBundle:
+    def load(cls, path: Path | str) -> RerankBundle:
         manifest = read_manifest(path)
         spec = manifest.content.scorer
         scorer = scorer_class(spec.backend).from_config(spec.config)

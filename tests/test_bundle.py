@@ -44,7 +44,7 @@ def test_publish_and_resolve(tmp_path):
     assert resolve_bundle(tmp_path) == tmp_path / "v1"
     assert resolve_bundle(tmp_path / "v1") == tmp_path / "v1"
     manifest = read_manifest(tmp_path)
-    assert manifest.version == "v1"
+    assert manifest.version == "v1" and read_manifest(str(tmp_path)).version == "v1"
     assert manifest.files["index.faiss"] == FileEntry(hashlib.sha256(b"data").hexdigest(), 4)
 
 

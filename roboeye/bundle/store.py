@@ -193,11 +193,12 @@ def publish_root_of(bundle: Path) -> Path:
     return bundle.parent
 
 
-def read_manifest(path: Path, verify_checksums: bool = True) -> Manifest:
+def read_manifest(path: Path | str, verify_checksums: bool = True) -> Manifest:
     """Read and validate a bundle's manifest; with ``verify_checksums`` every file is re-hashed.
 
     Through a pointer (a publish root, or ``ROOT/STAGED``), the manifest must hash to what it pins.
     """
+    path = Path(path)
     bundle = resolve_bundle(path)
     through = _pointer_file(path)
     pinned = read_pointer(*through).manifest_sha256 if through else None
