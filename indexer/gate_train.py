@@ -289,7 +289,8 @@ def train_and_publish(
             f"{calibrator.threshold:.4f} for precision {stats['target_precision']} (out of fold: precision "
             f"{format_figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
             f"{format_figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
-            f"AUROC known vs unknown {format_figure(stats['auroc_known_vs_unknown'])}"
+            f"AUROC known vs unknown {format_figure(stats['auroc_known_vs_unknown'])} "
+            f"(90% interval over items {format_figure(stats['auroc_interval_90'])})"
         )
         target, lower = stats["target_precision"], point["precision_lower_95"]
         if lower is None or lower < target:

@@ -91,6 +91,8 @@ def test_fitted_calibrator_identifies_known_and_refuses_unknown_items(fitted):
     assert point["precision"] >= 0.99 and point["coverage"] > 0.3
     assert fitted.stats["unknown_queries"] == 30
     assert fitted.stats["auroc_known_vs_unknown"] > 0.9
+    low, high = fitted.stats["auroc_interval_90"]
+    assert low <= fitted.stats["auroc_known_vs_unknown"] <= high
     for head in fitted.stats["heads"]:
         assert head["method"] in ("logistic", "isotonic")
         assert head[f"{head['method']}_brier"] == min(head["logistic_brier"], head["isotonic_brier"])

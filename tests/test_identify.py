@@ -199,6 +199,8 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     point = section["stats"]["operating_point"]  # 40 queries cannot show a precision of 0.99
     assert point["precision_lower_95"] is None or point["precision_lower_95"] < 0.99
     assert any("cannot show precision 0.99 (that takes 268 right IDENTIFIED answers)" in m for m in said)
+    low, high = section["stats"]["auroc_interval_90"]
+    assert any(f"(90% interval over items {low:.3f}-{high:.3f})" in m for m in said)
     assert section["stats"]["target_precision"] == 0.99 and 0.0 < section["threshold"] <= 1.0
     assert manifest.content.gate.training["queries"] == 30  # the gate learns from known items only
     engine = local_engine(root)
