@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import faiss
@@ -69,12 +70,13 @@ class CatalogIndex:
             self.references_of_item.setdefault(item, []).append(ref_id)
         self.references_of_item = {k: np.asarray(v, np.int64) for k, v in self.references_of_item.items()}
         self.max_references_per_item = max((len(v) for v in self.references_of_item.values()), default=0)
-        self.sibling_similarity = self._sibling_similarity()
 
-    def _sibling_similarity(self) -> np.ndarray:
+    @cached_property
+    def sibling_similarity(self) -> np.ndarray:
         """(R,) float32: each reference's inner product with the nearest other reference of its item,
         how alike the item's own views are. A reference whose item has no other gets the median of
-        the others (0 when no item has two): a typical item's."""
+        the others (0 when no item has two): a typical item's. Computed on first use, so only a
+        calibrated catalog pays for it (the embed-gate's warm-up answers a query before it serves)."""
         similarity = np.full(len(self.item_of_reference), np.nan, np.float32)
         by_count: dict[int, list[np.ndarray]] = {}
         for refs in self.references_of_item.values():
