@@ -28,9 +28,8 @@ import numpy as np
 from indexer.ablation import QueryEvidence
 from indexer.calibration import fit_logistic
 from indexer.evaluate import (
-    auroc,
-    auroc_interval,
     expected_calibration_error,
+    known_vs_unknown,
     open_set_figures,
     precision_lower_bound,
 )
@@ -190,16 +189,13 @@ def fit_calibrator(
     threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
     in_catalog = np.max([p[auto] for p in oof], axis=0)
     known = rows.known[auto]
-    both = known.any() and (~known).any()
-    items = [evidence[q].truth for q in rows.query[auto]]
     stats = {
         "queries": len(evidence),
         "unknown_queries": int((~known).sum()),
         "target_precision": config.target_precision,
         "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
         "ece_auto": expected_calibration_error(oof[0][auto], correct),
-        "auroc_known_vs_unknown": auroc(in_catalog, known) if both else None,
-        "auroc_interval_90": list(auroc_interval(in_catalog, known, items)) if both else None,
+        **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[auto]]),
         "heads": head_stats,
     }
     return Calibrator(tuple(heads), threshold, stats), ""

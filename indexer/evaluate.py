@@ -148,6 +148,20 @@ def auroc_interval(
     return float(np.percentile(values, 5)), float(np.percentile(values, 95))
 
 
+def known_vs_unknown(
+    in_catalog: Sequence[float], known: Sequence[bool], items: Sequence[str]
+) -> dict[str, Any]:
+    """``auroc_known_vs_unknown`` of ``in_catalog`` and its ``auroc_interval_90`` over the queries' true
+    ``items``; None each without both known and unknown queries."""
+    is_known = np.asarray(known, bool)
+    if is_known.all() or not is_known.any():
+        return {"auroc_known_vs_unknown": None, "auroc_interval_90": None}
+    return {
+        "auroc_known_vs_unknown": auroc(in_catalog, is_known),
+        "auroc_interval_90": list(auroc_interval(in_catalog, is_known, items)),
+    }
+
+
 def precision_lower_bound(hits: int, answers: int, z: float = ONE_SIDED_5_PERCENT) -> float | None:
     """The one-sided lower confidence bound (Wilson score, ``z`` standard deviations) of a precision of
     ``hits`` right among ``answers``: 13 of 13 right bounds it only at 0.83. None without answers."""
@@ -197,14 +211,12 @@ def open_set_figures(
     y, is_known = np.asarray(correct, bool), np.asarray(known, bool)
     identified = verdict == Verdict.IDENTIFIED.value
     identified_right = int(y[identified].sum())
-    both = is_known.any() and (~is_known).any()
     return {
         "queries": len(verdict),
         "unknown_queries": int((~is_known).sum()),
         "ece": expected_calibration_error(confidence, y),
         "ece_if_calibrated": calibrated_ece(confidence),
-        "auroc_known_vs_unknown": auroc(in_catalog, is_known) if both else None,
-        "auroc_interval_90": list(auroc_interval(in_catalog, is_known, items)) if both else None,
+        **known_vs_unknown(in_catalog, is_known, items),
         "identified_precision": float(y[identified].mean()) if identified.any() else None,
         "identified_precision_lower_95": precision_lower_bound(identified_right, int(identified.sum())),
         "identified_coverage": float(identified.mean()),
