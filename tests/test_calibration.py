@@ -101,9 +101,8 @@ def test_cannot_teach_names_its_reason(coil_root, coil_protocol):
     hit_2d = top1_hits(evidence, items)
     assert hit_2d.tolist() == [ranking(e, items)[:1] == [e.truth] for e in evidence]
     hit_after = top1_hits(evidence, items, 4, Fusion(weight=0.5))
-    if hit_2d.mean() >= 0.5:
-        too_easy, reason = cannot_teach(hit_2d, hit_after, max_recall=0.5, min_changed=0)
-        assert too_easy and reason.startswith("2D Recall@1")
+    too_easy, reason = cannot_teach(hit_2d, hit_after, max_recall=float(hit_2d.mean()), min_changed=0)
+    assert too_easy and reason.startswith("2D Recall@1")
     too_easy, reason = cannot_teach(hit_2d, hit_after, max_recall=1.01, min_changed=7)
     assert not too_easy and "only" in reason and "of 6 queries" in reason
     assert cannot_teach(hit_2d, hit_after, max_recall=1.01, min_changed=0) == (False, "")
