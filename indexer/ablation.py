@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -37,7 +37,8 @@ from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, rank_items
-from roboeye.rerank import RerankBundle, scorer_takes_features
+from roboeye.rerank import RerankBundle, scorer_takes_features, score_stage_two
+from roboeye.text import CatalogText, TextMatch, Word
 
 POOL_SIZES = (4, 8, 16, 32, 64)
 GEO_ALL_MAX_REFERENCES = 128  # galleries up to this many references get geometric scores for all of them
@@ -68,10 +69,23 @@ class QueryEvidence:
     gate_seconds: float
     prepare_seconds: float  # geometric per-view preparation (once per query)
     pair_seconds: float  # mean geometric seconds per (query, reference) pair
+    words: list[Word] | None = None  # the words read on the views; None: not read
+    text: CatalogText | None = None  # the catalog's words they are scored against
+    read_seconds: float = 0.0  # reading the views' words (once per query)
+    _text_by_pool: dict[int, dict[str, TextMatch]] = field(default_factory=dict, repr=False)
 
     @property
     def truth(self) -> str:
         return self.query.item_id
+
+    def text_evidence(self, item_of_reference: np.ndarray, pool: int) -> dict[str, TextMatch] | None:
+        """The text evidence of the items of the 2D top ``pool`` references (None: words not read)."""
+        if self.words is None or self.text is None or pool <= 0:
+            return None
+        if pool not in self._text_by_pool:
+            items = list(dict.fromkeys(item_of_reference[r] for r in self.ref_ids[:pool].tolist()))
+            self._text_by_pool[pool] = self.text.score(self.words, items)
+        return self._text_by_pool[pool]
 
     @property
     def ref_ids(self) -> np.ndarray:
@@ -129,6 +143,7 @@ def collect_evidence(
     their views are then decoded only if the scorer cannot use the embedder's local features.
     """
     scorer = rerank.scorer
+    reads = rerank.reader is not None and rerank.text is not None
     total = catalog.index.index.ntotal
     search_depth = total if total <= geo_all_max else max(geo_depth, ranked_depth(catalog))
     evidence = []
@@ -143,28 +158,20 @@ def collect_evidence(
         stage = catalog.stage_one(embedding, search_depth, (galleries or {}).get(query.query_id, ()))
         search_seconds = time.perf_counter() - t
         t = time.perf_counter()
-        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO)
+        siblings = catalog.siblings_to_read(stage)
+        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO, siblings)
         gate_seconds = time.perf_counter() - t
         ids = stage.ref_ids
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
-        references = [rerank.store.reference(int(r)) for r in ids[:depth]]
-        from_features = scorer_takes_features(scorer, entry.features)
-        if not from_features and images is None:
+        if images is None and (reads or not scorer_takes_features(scorer, entry.features)):
             images = _decode(query)
-        t = time.perf_counter()
-        if from_features:
-            prepared = [scorer.prepare_features(f) for f in entry.features]  # as serving re-uses them
-        else:
-            prepared = [scorer.prepare_query(image) for image in images]
-        prepare_seconds = time.perf_counter() - t
-        t = time.perf_counter()
-        per_view = [scorer.score(p, references) for p in prepared]  # S x (G,)
-        pair_seconds = (time.perf_counter() - t) / max(depth, 1)
-        geo = np.mean(per_view, axis=0).astype(np.float32) if depth else np.zeros(0, np.float32)
+        views = images if images is not None else [None] * len(entry.features)
+        scores = score_stage_two(rerank, views, ids[:depth].tolist(), entry.features, read_text=reads)
         evidence.append(
             QueryEvidence(
-                query, stage, geo, fired if catalog.gate is not None else None, probability,
-                entry.embed_seconds, search_seconds, gate_seconds, prepare_seconds, pair_seconds,
+                query, stage, scores.geometric, fired if catalog.gate is not None else None, probability,
+                entry.embed_seconds, search_seconds, gate_seconds, scores.prepare_seconds,
+                scores.pair_seconds / max(depth, 1), scores.words, rerank.text, scores.read_seconds,
             )
         )  # fmt: skip
         if progress and (n % 50 == 0 or n == len(queries)):
@@ -181,7 +188,9 @@ def ranking(
     """
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
-    fused = rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion or GEOMETRIC_ORDER)
+    fusion = fusion or GEOMETRIC_ORDER
+    text = ev.text_evidence(item_of_reference, pool) if fusion.reads_text else None
+    fused = rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion, text)
     return [item.item_id for item in fused]
 
 

@@ -9,10 +9,11 @@ exact search (``index_vectors``), write and publish (or stage) the version (``wr
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +22,12 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
-from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, release
+from roboeye.backends.text_reader import TextReader
+from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, Text, release
 from roboeye.bundle import store as bundle_store
-from roboeye.catalog import write_reference_files
+from roboeye.catalog import CATALOG_TEXT_FILE, write_reference_files
+from roboeye.files import write_atomic
+from roboeye.text import CatalogText, Word, words_of
 from roboeye.images import ImageLimits, decode_image
 from roboeye.index_spec import (
     INDEX_FILES,
@@ -37,6 +41,9 @@ from roboeye.ranking import Fusion
 
 CATALOG_IMAGE_LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000, max_side=16384)
 EMBED_BATCH = 64
+# Entries of a reference's extracted features that are not the scorer's: the lines its words were read
+# from and what reading them cost. The build takes them out into the catalog's words.
+TEXT_LINES, TEXT_SECONDS = "text_lines", "text_seconds"
 
 
 @dataclass
@@ -49,6 +56,7 @@ class CatalogImages:
     paths: list[Path]
     blobs: list[bytes]
     images: list[np.ndarray]
+    texts: dict[str, list[str]] = field(default_factory=dict)  # item id -> its catalog text columns
 
 
 def read_catalog(catalog_csv: Path, decode: bool = True) -> CatalogImages:
@@ -66,6 +74,8 @@ def read_catalog(catalog_csv: Path, decode: bool = True) -> CatalogImages:
         out.names.append(os.path.relpath(row.image, catalog_csv.parent))
         out.paths.append(row.image)
         out.blobs.append(blob)
+        if row.text:
+            out.texts.setdefault(row.item_id, []).extend(row.text)
     return out
 
 
@@ -96,10 +106,55 @@ def load_training_photos(queries: Sequence[LabelledQuery]) -> list[tuple[np.ndar
 
 
 def embed_references(
-    images: Sequence[np.ndarray], embedder: GlobalEmbedder, scorer: GeometricScorer
+    images: Sequence[np.ndarray],
+    embedder: GlobalEmbedder,
+    scorer: GeometricScorer,
+    reader: TextReader | None = None,
 ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
-    """(R, D) embeddings and the scorer's per-reference arrays, in this process."""
-    return embed_images(images, embedder), [scorer.precompute_reference(image) for image in images]
+    """(R, D) embeddings and the scorer's per-reference arrays, in this process; with a ``reader``,
+    each reference's read lines too (TEXT_LINES, TEXT_SECONDS: see ``take_text_lines``)."""
+    features = [scorer.precompute_reference(image) for image in images]
+    if reader is not None:
+        for image, extracted in zip(images, features, strict=True):
+            start = time.perf_counter()
+            extracted[TEXT_LINES] = np.array(reader.read(image), dtype=np.str_)
+            extracted[TEXT_SECONDS] = np.array([time.perf_counter() - start])
+    return embed_images(images, embedder), features
+
+
+def take_text_lines(features: Sequence[dict[str, np.ndarray]]) -> tuple[list[list[str]], float]:
+    """Each reference's read lines ([] where none were read), taken out of its extracted features,
+    and what reading them cost in all."""
+    lines = [[str(line) for line in f.pop(TEXT_LINES, ())] for f in features]
+    return lines, float(sum(f.pop(TEXT_SECONDS, np.zeros(1))[0] for f in features))
+
+
+def catalog_words(
+    item_ids: Sequence[str], lines: Sequence[Sequence[str]], texts: dict[str, list[str]]
+) -> dict[str, list[Word]]:
+    """Every item's words: those read off its references and those of its catalog text."""
+    per_item: dict[str, list[str]] = {item: [] for item in item_ids}
+    for item, read in zip(item_ids, lines, strict=True):
+        per_item[item].extend(read)
+    for item, written in texts.items():
+        if item in per_item:
+            per_item[item].extend(written)
+    return {item: words_of(found) for item, found in per_item.items()}
+
+
+def text_block(
+    words: dict[str, list[Word]], reader: TextReader | None, sources: Sequence[str], read_seconds: float
+) -> tuple[CatalogText, Text] | None:
+    """The catalog's words and the manifest's record of them; None when no item has any."""
+    items_with_words = sum(1 for found in words.values() if found)
+    if not items_with_words:
+        return None
+    read_with = None if reader is None else Backend(reader.backend_id, reader.config())
+    return CatalogText(words), Text(read_with, tuple(sources), items_with_words, round(read_seconds, 3))
+
+
+def write_catalog_text(directory: Path, text: CatalogText) -> None:
+    write_atomic(directory / CATALOG_TEXT_FILE, json.dumps(text.as_json()).encode())
 
 
 def embed_images(images: Sequence[np.ndarray], embedder: GlobalEmbedder) -> np.ndarray:
@@ -108,14 +163,16 @@ def embed_images(images: Sequence[np.ndarray], embedder: GlobalEmbedder) -> np.n
     return np.concatenate(vectors) if vectors else np.zeros((0, embedder.dim), np.float32)
 
 
-# What embeds a decoded catalog: (catalog, fitted embedder, scorer) -> (vectors, features).
-EmbedStep = Callable[[CatalogImages, GlobalEmbedder, GeometricScorer], tuple[np.ndarray, list[dict]]]
+# What embeds a decoded catalog: (catalog, fitted embedder, scorer, reader) -> (vectors, features).
+EmbedStep = Callable[
+    [CatalogImages, GlobalEmbedder, GeometricScorer, TextReader | None], tuple[np.ndarray, list[dict]]
+]
 
 
 def embed_locally(
-    catalog: CatalogImages, embedder: GlobalEmbedder, scorer: GeometricScorer
+    catalog: CatalogImages, embedder: GlobalEmbedder, scorer: GeometricScorer, reader: TextReader | None
 ) -> tuple[np.ndarray, list[dict]]:
-    return embed_references(catalog.images, embedder, scorer)
+    return embed_references(catalog.images, embedder, scorer, reader)
 
 
 @dataclass(frozen=True)
@@ -229,6 +286,8 @@ def build_bundle(
     embed_step: EmbedStep = embed_locally,
     engine: str = "local",
     staged: bool = False,
+    reader: TextReader | None = None,
+    item_texts: dict[str, list[str]] | None = None,
 ) -> Manifest:
     """Fit and run the embedder, precompute re-ranking features, index, write a bundle version and
     publish it (``staged``: stage it, for gate training to calibrate before ``promote``).
@@ -236,6 +295,8 @@ def build_bundle(
     ``training_queries``: labelled photos the embedder may learn from (recorded in the manifest,
     so that gate training leaves them out). ``embed_step`` runs the embedding and feature
     extraction (``indexer.ray_build`` passes one that runs them on Ray; ``engine`` names it).
+    ``reader`` reads each reference's words in the same step; ``item_texts`` (item id -> texts) add
+    to the catalog CSV's own text columns. The items' words go into ``catalog_text.json``.
     """
     if training_queries and not embedder.learns_from_photos:
         raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
@@ -247,11 +308,20 @@ def build_bundle(
         progress(f"read {len(training)} photos of {len(training_queries)} training queries")
     embedder.fit(catalog.images, catalog.item_ids, training)
     progress(f"fitted the {embedder.backend_id} embedder ({time.perf_counter() - start:.1f} s)")
-    vectors, features = embed_step(catalog, embedder, scorer)
+    vectors, features = embed_step(catalog, embedder, scorer, reader)
+    lines, read_seconds = take_text_lines(features)
+    read = f", read {reader.backend_id} words ({read_seconds:.1f} s)" if reader is not None else ""
     progress(
         f"embedded {len(vectors)} references to {vectors.shape[1]}-d and precomputed "
-        f"{scorer.backend_id} features on {engine} ({time.perf_counter() - start:.1f} s)"
+        f"{scorer.backend_id} features{read} on {engine} ({time.perf_counter() - start:.1f} s)"
     )
+    texts = {**catalog.texts}
+    for item, written in (item_texts or {}).items():
+        texts[item] = texts.get(item, []) + written
+    sources = (["references"] if reader is not None else []) + (["catalog"] if texts else [])
+    text = text_block(catalog_words(catalog.item_ids, lines, texts), reader, sources, read_seconds)
+    if text is not None:
+        progress(f"{text[1].items_with_words} of {len(set(catalog.item_ids))} items have words")
     faiss_index, spec = index_vectors(vectors, index)
     recall = spec.extra["recall"]
     progress(f"indexed with {spec.kind} ({spec.factory}): recall@{recall['k']} {recall['value']:.4f}")
@@ -265,11 +335,14 @@ def build_bundle(
         fusion_weight,
         source=str(catalog_csv),
         built_with=engine,
+        text=None if text is None else text[1],
     )
 
     def write_files(staging: Path) -> None:
         embedder.save(staging)
         write_reference_files(staging, catalog.item_ids, catalog.names, catalog.blobs, features)
+        if text is not None:
+            write_catalog_text(staging, text[0])
 
     manifest = write_version(out_root, faiss_index, content, write_files, staged=staged)
     done = "staged" if staged else "published"

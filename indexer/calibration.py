@@ -6,7 +6,8 @@ them as ``queries_calib.csv``). From them, in this order:
 
 1. stage one's part weights (the VLAD embedder's colour weight) by 2D Recall@1;
 2. the pool size K and the fusion (linear weights, the geometric order, reciprocal
-   rank fusion, a learned re-scorer judged out of fold) by ALWAYS Recall@1, where
+   rank fusion, a learned re-scorer judged out of fold), each with and without the text
+   evidence at each of TEXT_WEIGHTS where the words were read, by ALWAYS Recall@1, where
    the evidence shows it: a stated default holds unless a candidate beats it by
    more than chance (``beats``: a paired sign test over the queries where the two
    differ), since a few hundred, often a few dozen, calibration queries rank the
@@ -109,6 +110,8 @@ def choose_part_weights(
 
 # ---------------------------------------------------------------- K and the fusion
 
+TEXT_WEIGHTS = (0.25, 0.5, 1.0)  # the text evidence's candidate weights, where the words were read
+
 
 @dataclass(frozen=True)
 class RerankChoice:
@@ -161,9 +164,15 @@ def fit_learned_fusion(
 
 
 def _out_of_fold_learned(
-    evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, pool: int, folds: int, seed: int
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    pool: int,
+    folds: int,
+    seed: int,
+    text_weight: float = 0.0,
 ) -> list[list[str]] | None:
-    """Rankings of each query by a learned re-scorer fitted on the other folds (None if one cannot fit)."""
+    """Rankings of each query by a learned re-scorer fitted on the other folds, its text evidence at
+    ``text_weight`` (None if one cannot fit)."""
     order = np.random.default_rng(seed).permutation(len(evidence))
     rankings: list[list[str] | None] = [None] * len(evidence)
     for held in np.array_split(order, folds):
@@ -173,6 +182,7 @@ def _out_of_fold_learned(
         )
         if fusion is None:
             return None
+        fusion = replace(fusion, text_weight=text_weight)
         for i in held.tolist():
             rankings[i] = ranking(evidence[i], item_of_reference, pool, fusion)
     return rankings  # type: ignore[return-value]
@@ -215,14 +225,18 @@ def choose_rerank_settings(
     def key(c: RerankChoice) -> tuple[float, float, int]:
         return round(c.recall_at_1, 9), round(c.mrr, 9), -c.pool_size
 
+    text_weights = (0.0,) + (TEXT_WEIGHTS if any(e.words is not None for e in evidence) else ())
     for k in sorted(set(pool_sizes)):
         for fusion in [Fusion("linear", weight=w) for w in sorted(set(fusion_weights))] + [Fusion("rrf")]:
-            add(k, fusion, [ranking(e, item_of_reference, k, fusion) for e in evidence])
+            for t in text_weights:
+                with_text = replace(fusion, text_weight=t)
+                add(k, with_text, [ranking(e, item_of_reference, k, with_text) for e in evidence])
         if learned_folds >= 2 and len(evidence) >= 5 * learned_folds:
-            ranked = _out_of_fold_learned(evidence, item_of_reference, k, learned_folds, seed)
             fitted = fit_learned_fusion(evidence, item_of_reference, k)
-            if ranked is not None and fitted is not None:
-                add(k, fitted, ranked)
+            for t in text_weights:
+                ranked = _out_of_fold_learned(evidence, item_of_reference, k, learned_folds, seed, t)
+                if ranked is not None and fitted is not None:
+                    add(k, replace(fitted, text_weight=t), ranked)
     if default not in [(c.pool_size, c.fusion) for c in grid]:  # a grid without the default's K or w
         add(*default, [ranking(e, item_of_reference, *default) for e in evidence])
     at_default = [(c.pool_size, c.fusion) for c in grid].index(default)

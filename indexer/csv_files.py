@@ -1,6 +1,8 @@
 """The CSV inputs of the offline jobs.
 
-Catalog: ``item_id,image`` (one row per reference image). Queries:
+Catalog: ``item_id,image`` (one row per reference image), optionally with the item's own
+words in ``title`` and ``text`` columns (any row of the item may carry them; they add up).
+Item text: ``item_id`` with ``title`` and/or ``text`` (``index build --item-text``). Queries:
 ``query_id,item_id,image`` (rows sharing a query_id are the views of one query,
 in order). Image paths are relative to the CSV's folder (absolute paths work too).
 """
@@ -14,10 +16,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
+TEXT_COLUMNS = ("title", "text")  # an item's own words, as a catalog holds them
+
+
 @dataclass
 class CatalogRow:
     item_id: str
     image: Path
+    text: list[str] = field(default_factory=list)  # the row's non-empty TEXT_COLUMNS
+
+
+def _texts(row: dict[str, str]) -> list[str]:
+    return [value.strip() for c in TEXT_COLUMNS if (value := row.get(c) or "").strip()]
 
 
 @dataclass
@@ -50,8 +60,20 @@ def _rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
 def read_catalog_csv(path: Path) -> list[CatalogRow]:
     base = path.parent
     return [
-        CatalogRow(r["item_id"].strip(), base / r["image"].strip()) for r in _rows(path, ("item_id", "image"))
+        CatalogRow(r["item_id"].strip(), base / r["image"].strip(), _texts(r))
+        for r in _rows(path, ("item_id", "image"))
     ]
+
+
+def read_item_text_csv(path: Path) -> dict[str, list[str]]:
+    """item id -> its texts, from a CSV with ``item_id`` and at least one of TEXT_COLUMNS."""
+    rows = _rows(path, ("item_id",))
+    if not set(TEXT_COLUMNS) & set(rows[0]):
+        raise ValueError(f"{path}: header has none of the text columns {', '.join(TEXT_COLUMNS)}")
+    texts: dict[str, list[str]] = {}
+    for row in rows:
+        texts.setdefault(row["item_id"].strip(), []).extend(_texts(row))
+    return texts
 
 
 def read_queries_csv(path: Path) -> list[LabelledQuery]:

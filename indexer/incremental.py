@@ -24,19 +24,33 @@ from typing import Any
 
 import numpy as np
 
-from indexer.build import IndexSettings, checked_recall, embed_references, read_catalog, write_version
+from indexer.build import (
+    IndexSettings,
+    catalog_words,
+    checked_recall,
+    embed_references,
+    read_catalog,
+    take_text_lines,
+    text_block,
+    write_catalog_text,
+    write_version,
+)
 from roboeye.backends import scorer_class
 from roboeye.bundle import Changes, Content, Manifest, new_version_name, publish_root_of, read_manifest
 from roboeye.catalog import (
+    CATALOG_TEXT_FILE,
     REFERENCES_FILE,
     CatalogIndex,
     ReferenceStore,
+    load_catalog_text,
     load_embedder,
     load_index,
     load_reference_store,
+    load_text_reader,
     write_reference_table,
     write_segment,
 )
+from roboeye.text import Word
 from roboeye.index_spec import INDEX_FILES, extend_index, refill_index
 
 
@@ -103,6 +117,19 @@ def _checked_recall(index: CatalogIndex, block: dict[str, Any]) -> dict[str, Any
     return {**block, "recall": {**recall, "value": round(value, 5), "sample": sample}}
 
 
+def _changed_words(old: Manifest, added: dict[str, list[Word]], removed: set[str]) -> dict[str, list[Word]]:
+    """The items' words after the change: the removed items' gone, the added references' joined to
+    their items' (new or known)."""
+    text = load_catalog_text(old)
+    words = {} if text is None else {item: list(text.words(item)) for item in text.items()}
+    for item in removed:
+        words.pop(item, None)
+    for item, found in added.items():
+        known = {w.key for w in words.get(item, [])}
+        words[item] = words.get(item, []) + [w for w in found if w.key not in known]
+    return words
+
+
 def _publish_change(
     old: _Published,
     store: ReferenceStore,
@@ -111,8 +138,15 @@ def _publish_change(
     update: dict[str, Any],
     added_items: int,
     policy: DriftPolicy,
+    words: dict[str, list[Word]],
+    read_seconds: float = 0.0,
+    new_sources: tuple[str, ...] = (),
 ) -> tuple[Manifest, list[str]]:
     content = old.manifest.content
+    before_text = content.text
+    reader = load_text_reader(old.manifest)
+    sources = tuple(dict.fromkeys((before_text.sources if before_text else ()) + new_sources))
+    text = text_block(words, reader, sources, read_seconds + (before_text.read_seconds if before_text else 0))
     before = content.changes_since_fit
     changes = Changes(
         before.added_references + update.get("added_references", 0),
@@ -126,16 +160,19 @@ def _publish_change(
         changes_since_fit=changes,
         index=_checked_recall(index, content.index),
         update={**update, "parent": old.manifest.version},
+        text=None if text is None else text[1],
     )
     live = {s.images_file for s in store.segments} | {s.features_file for s in store.segments}
     segment_files = {s.images_file for s in old.store.segments} | {
         s.features_file for s in old.store.segments
     }
-    replaced = INDEX_FILES | {REFERENCES_FILE} | (segment_files - live)
+    replaced = INDEX_FILES | {REFERENCES_FILE, CATALOG_TEXT_FILE} | (segment_files - live)
 
     def write_all(staging: Path) -> None:
         write_files(staging)
         write_reference_table(staging, store)
+        if text is not None:
+            write_catalog_text(staging, text[0])
 
     version = new_version_name()
     root = publish_root_of(old.manifest.directory)
@@ -157,7 +194,9 @@ def add_items(
     manifest = old.manifest
     embedder = load_embedder(manifest)
     scorer = scorer_class(manifest.content.scorer.backend).from_config(manifest.content.scorer.config)
-    vectors, features = embed_references(new.images, embedder, scorer)
+    vectors, features = embed_references(new.images, embedder, scorer, load_text_reader(manifest))
+    lines, read_seconds = take_text_lines(features)
+    words = _changed_words(manifest, catalog_words(new.item_ids, lines, new.texts), set())
     progress(f"embedded {len(vectors)} new references ({time.perf_counter() - start:.1f} s)")
     extend_index(old.index.index, old.index.spec, vectors)
     item_ids = list(old.store.item_ids) + new.item_ids
@@ -181,7 +220,10 @@ def add_items(
         "added_references": len(new.item_ids),
         "added_items": added_items,
     }
-    published, advice = _publish_change(old, store, index, write_files, update, added_items, policy)
+    new_sources = ("catalog",) if new.texts else ()
+    published, advice = _publish_change(
+        old, store, index, write_files, update, added_items, policy, words, read_seconds, new_sources
+    )
     seconds = time.perf_counter() - start
     progress(f"published {published.directory}: +{len(new.item_ids)} references ({seconds:.1f} s)")
     return CatalogChange(published, len(new.item_ids), 0, seconds, advice)
@@ -223,7 +265,8 @@ def remove_items(
     )
     removed_refs = len(old.store.item_ids) - len(keep)
     update = {"op": "remove", "removed_items": len(removed), "removed_references": removed_refs}
-    published, advice = _publish_change(old, store, index, lambda _: None, update, 0, policy)
+    words = _changed_words(old.manifest, {}, removed)
+    published, advice = _publish_change(old, store, index, lambda _: None, update, 0, policy, words)
     seconds = time.perf_counter() - start
     progress(f"published {published.directory}: -{removed_refs} references of {len(removed)} items")
     return CatalogChange(published, 0, removed_refs, seconds, advice)

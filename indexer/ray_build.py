@@ -22,6 +22,7 @@ import numpy as np
 
 from indexer.build import CatalogImages, EmbedStep, decode_catalog_image, embed_references
 from roboeye.backends import GeometricScorer, GlobalEmbedder, embedder_class, scorer_class
+from roboeye.backends.text_reader import TextReader, reader_class
 
 _REPO = Path(__file__).resolve().parents[1]  # put first on local workers' path: this checkout's code
 
@@ -63,9 +64,12 @@ def _unpack_features(blob: bytes) -> dict[str, np.ndarray]:
 
 
 class _EmbedActor:
-    """A map_batches actor holding the fitted embedder (rebuilt from its saved files) and the scorer."""
+    """A map_batches actor holding the fitted embedder (rebuilt from its saved files), the scorer and
+    the text reader, if any."""
 
-    def __init__(self, embedder_spec: dict[str, Any], scorer_spec: dict[str, Any]) -> None:
+    def __init__(
+        self, embedder_spec: dict[str, Any], scorer_spec: dict[str, Any], reader_spec: dict[str, Any] | None
+    ) -> None:
         import cv2
         import faiss
         import torch
@@ -80,13 +84,16 @@ class _EmbedActor:
             cls = embedder_class(embedder_spec["backend"])
             self.embedder = cls.load(Path(folder), embedder_spec["config"])
         self.scorer = scorer_class(scorer_spec["backend"]).from_config(scorer_spec["config"])
+        self.reader = None
+        if reader_spec is not None:
+            self.reader = reader_class(reader_spec["backend"]).from_config(reader_spec["config"])
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         images = [
             decode_catalog_image(Path(path).read_bytes(), f"catalog row {row} ({Path(path).name})")
             for row, path in zip(batch["row"].tolist(), batch["path"].tolist(), strict=True)
         ]
-        vectors, features = embed_references(images, self.embedder, self.scorer)
+        vectors, features = embed_references(images, self.embedder, self.scorer, self.reader)
         packed = np.empty(len(features), dtype=object)
         packed[:] = [_pack_features(f) for f in features]
         return {"row": batch["row"], "vector": vectors, "features": packed}
@@ -100,9 +107,14 @@ def _embedder_spec(embedder: GlobalEmbedder) -> dict[str, Any]:
 
 
 def embed_on_ray(
-    catalog: CatalogImages, embedder: GlobalEmbedder, scorer: GeometricScorer, settings: RaySettings
+    catalog: CatalogImages,
+    embedder: GlobalEmbedder,
+    scorer: GeometricScorer,
+    reader: TextReader | None,
+    settings: RaySettings,
 ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
-    """(R, D) vectors and per-reference features of the catalog rows, computed by Ray actors."""
+    """(R, D) vectors and per-reference features (read lines included) of the catalog rows, computed
+    by Ray actors."""
     ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
@@ -115,6 +127,7 @@ def embed_on_ray(
             fn_constructor_args=(
                 _embedder_spec(embedder),
                 {"backend": scorer.backend_id, "config": scorer.config()},
+                None if reader is None else {"backend": reader.backend_id, "config": reader.config()},
             ),
             batch_size=settings.batch_size,
             batch_format="numpy",
@@ -144,8 +157,8 @@ def ray_embed_step(settings: RaySettings) -> EmbedStep:
     _import_ray()  # fail before reading the catalog when Ray is missing
 
     def step(
-        catalog: CatalogImages, embedder: GlobalEmbedder, scorer: GeometricScorer
+        catalog: CatalogImages, embedder: GlobalEmbedder, scorer: GeometricScorer, reader: TextReader | None
     ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
-        return embed_on_ray(catalog, embedder, scorer, settings)
+        return embed_on_ray(catalog, embedder, scorer, reader, settings)
 
     return step

@@ -15,9 +15,11 @@ import faiss
 import numpy as np
 
 from roboeye.backends import GlobalEmbedder, ReferenceData, embedder_class
+from roboeye.backends.text_reader import TextReader, reader_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
 from roboeye.images import ImageLimits, decode_image
+from roboeye.text import CatalogText
 from roboeye.index_spec import (
     INDEX_FILE,
     IndexSpec,
@@ -32,6 +34,7 @@ from roboeye.index_spec import (
 REFERENCES_FILE = "references.json"
 IMAGES_FILE = "reference_images.bin"
 FEATURES_FILE = "reference_features.npz"
+CATALOG_TEXT_FILE = "catalog_text.json"  # ``CatalogText.as_json``: every item's words
 MAX_CANDIDATE_IDS = 10_000  # a container gallery; the whole catalog is searched with none
 MAX_ITEM_ID_CHARS = 256
 SIBLING_CHUNK_ITEMS = 4096  # items whose views are compared at once: bounds the copy of their vectors
@@ -325,3 +328,21 @@ def load_embedder(manifest: Manifest) -> GlobalEmbedder:
             f"the index holds {manifest.content.dimension}-d"
         )
     return embedder
+
+
+def load_catalog_text(manifest: Manifest) -> CatalogText | None:
+    """The items' words (``catalog_text.json``), or None when the bundle knows none."""
+    if manifest.content.text is None:
+        return None
+    path = manifest.file(CATALOG_TEXT_FILE)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise BundleError(f"bundle {manifest.version}: cannot read {CATALOG_TEXT_FILE}: {exc}") from None
+    return CatalogText.from_json(data)
+
+
+def load_text_reader(manifest: Manifest) -> TextReader | None:
+    """The reader that read the references' words (and reads the queries'); None if none did."""
+    read_with = manifest.content.text.reader if manifest.content.text else None
+    return None if read_with is None else reader_class(read_with.backend).from_config(read_with.config)

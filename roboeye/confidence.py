@@ -11,7 +11,9 @@ true item is among the first m, never for an unknown item) and chooses the
 operating point ``threshold`` for a target precision of IDENTIFIED answers.
 
 The verdict at a minimum confidence t (the request's, or the bundle's threshold):
-IDENTIFIED when head 1 (the answer's ``confidence``) reaches t; otherwise
+IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and, where the top item has
+siblings in contention (items of its words, ``roboeye.identify.siblings_in_contention``),
+the words read on the query favour it over them (``words_confirm``); otherwise
 AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
 t; otherwise NOT_IN_CATALOG: no item, nor a set of up to MAX_LISTED, can be
 vouched for at t (an item the catalog does not know, or a photo that does not
@@ -33,7 +35,9 @@ from roboeye.errors import BundleError
 from roboeye.identification import Verdict
 from roboeye.ranking import RankedItem
 
-ANSWER_FEATURES = ("score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d")
+ANSWER_FEATURES = (
+    "score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d", "text", "lead_text"
+)
 MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
 UNREACHABLE = math.nextafter(1.0, 2.0)  # a threshold no probability reaches: never IDENTIFIED
 
@@ -47,7 +51,8 @@ def answer_features(
     with the best of the others (2D over all searched items; geometric over the re-ranked
     pool). Without re-ranking the geometric features are 0. ``over_siblings_2d``: the best
     claimed 2D score minus its reference's ``sibling_similarity`` (``CatalogIndex``), so that
-    an item whose catalog views are far apart is not taken for one the catalog lacks.
+    an item whose catalog views are far apart is not taken for one the catalog lacks. ``text``:
+    the best text evidence of the claimed items, and its lead over the others' (0 where unread).
     """
     head, rest = items[:listed], items[listed:]
     best = max(head, key=lambda i: i.score_2d, default=None)
@@ -58,9 +63,25 @@ def answer_features(
     if reranked:
         geo_head = max((i.geometric_score for i in head if i.geometric_score is not None), default=0.0)
         geo_rest = max((i.geometric_score for i in rest if i.geometric_score is not None), default=0.0)
+    text_head = max((i.text.score for i in head if i.text is not None), default=0.0)
+    text_rest = max((i.text.score for i in rest if i.text is not None), default=0.0)
     return np.array(
-        [top_2d, top_2d - next_2d, geo_head, geo_head - geo_rest, float(reranked), over_siblings], np.float64
-    )
+        [
+            top_2d, top_2d - next_2d, geo_head, geo_head - geo_rest, float(reranked), over_siblings,
+            text_head, text_head - text_rest,
+        ],
+        np.float64,
+    )  # fmt: skip
+
+
+def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
+    """Whether the words read on the query favour the top item over each of its ``siblings``
+    (items that share words with it): never when they were not read."""
+    top = items[0].text if items else None
+    if top is None:
+        return False
+    rivals = [i.text.score if i.text is not None else 0.0 for i in items if i.item_id in siblings]
+    return top.score > max(rivals, default=0.0)
 
 
 @dataclass(frozen=True)
@@ -156,9 +177,11 @@ class Calibrator:
         reranked: bool,
         sibling_similarity: np.ndarray,
         min_confidence: float | None = None,
+        siblings: Sequence[str] = (),
     ) -> Assessment:
         """The verdict on ``items`` (the whole answer, final order; ``sibling_similarity`` of the
-        catalog's references) at ``min_confidence`` (None: the bundle's threshold)."""
+        catalog's references) at ``min_confidence`` (None: the bundle's threshold); ``siblings``:
+        the items in contention that share the top item's words."""
         t = self.threshold if min_confidence is None else min_confidence
         if not items:
             return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t)
@@ -167,8 +190,12 @@ class Calibrator:
             [answer_features(items, h.listed, reranked, sibling_similarity)[columns] for h in self.heads]
         )
         listed = tuple(float(h.probabilities(f)[0]) for h, f in zip(self.heads, features, strict=True))
-        if listed[0] >= t:
+        unsettled = bool(siblings) and not words_confirm(items, siblings)
+        if listed[0] >= t and not unsettled:
             return Assessment(Verdict.IDENTIFIED, listed[0], listed, t)
+        if listed[0] >= t:  # sure of the item's kind, not of which sibling: list those not ruled out
+            last = max(n for n, i in enumerate(items[:MAX_LISTED], start=1) if i.item_id in siblings)
+            return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, [i.item_id for i in items[:last]])
         for head, p in zip(self.heads[1:], listed[1:], strict=True):
             if p >= t and len(items) >= head.listed:
                 ids = [i.item_id for i in items[: head.listed]]

@@ -41,6 +41,9 @@ class Match:
     geometric_score: float | None
     rank_2d: int  # 1-based
     reference_id: str
+    text_score: float | None = None  # its text evidence in [-1, 1] where the words were read
+    matched_words: list[str] = field(default_factory=list)  # its own words the views showed
+    contradicting_words: list[str] = field(default_factory=list)  # a sibling's words it lacks, shown
 
 
 @dataclass

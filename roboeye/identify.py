@@ -19,14 +19,22 @@ import numpy as np
 
 from roboeye.backends import GlobalEmbedder
 from roboeye.bundle import Manifest, read_manifest
-from roboeye.catalog import CatalogIndex, ReferenceStore, load_embedder, load_index, load_reference_store
+from roboeye.catalog import (
+    CatalogIndex,
+    ReferenceStore,
+    load_catalog_text,
+    load_embedder,
+    load_index,
+    load_reference_store,
+)
 from roboeye.confidence import MAX_LISTED, Assessment, Calibrator
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
 from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
 from roboeye.images import ImageLimits, decode_views
 from roboeye.ranking import Fusion, RankedItem, rank_items
-from roboeye.rerank import QueryViews, Reranker
+from roboeye.rerank import QueryViews, Reranker, StageTwoScores
+from roboeye.text import CatalogText
 
 log = logging.getLogger(__name__)
 
@@ -58,8 +66,20 @@ class StageOne:
         return [item.score_2d for item in self.items]
 
 
-def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> tuple[bool, float | None]:
+def siblings_in_contention(text: CatalogText | None, items: Sequence[RankedItem]) -> list[str]:
+    """The items among the first MAX_LISTED after the top one that share words with it (the same
+    brand or kind: what only the printed words may tell apart); [] without catalog words."""
+    if text is None or not items:
+        return []
+    return text.siblings(items[0].item_id, [i.item_id for i in items[1:MAX_LISTED]])
+
+
+def gate_decision(
+    gate: Gate | None, stage: StageOne, policy: RerankPolicy, siblings: bool = False
+) -> tuple[bool, float | None]:
     """(re-rank?, gate probability): ALWAYS and NEVER override; AUTO without a gate never re-ranks.
+    With ``siblings`` (the bundle reads words and ``siblings_in_contention`` found some), AUTO
+    re-ranks whatever the gate says: only stage two reads the words that tell them apart.
 
     The probability is the learned gate's; the label-free margin rule gives none.
     """
@@ -72,6 +92,8 @@ def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> t
         fire = True
     elif policy is RerankPolicy.NEVER or gate is None:
         fire = False
+    elif siblings:
+        fire = True
     return fire, probability
 
 
@@ -94,6 +116,7 @@ class IdentifyBundle:
     gate: Gate | None
     fusion: Fusion
     calibrator: Calibrator | None = None  # the answer's confidence and verdict; None: UNSPECIFIED
+    text: CatalogText | None = None  # the items' words; None: the catalog knows none
 
     @property
     def version(self) -> str:
@@ -112,7 +135,13 @@ class IdentifyBundle:
         fusion = Fusion.from_dict(manifest.content.rerank.fusion)
         calibrator = Calibrator.from_manifest(manifest.content.confidence)
         index = load_index(manifest, store.item_ids)
-        return cls(manifest, embedder, index, store, gate, fusion, calibrator)
+        text = load_catalog_text(manifest)
+        return cls(manifest, embedder, index, store, gate, fusion, calibrator, text)
+
+    def siblings_to_read(self, stage: StageOne) -> bool:
+        """Whether the answer's top items include siblings that only the words tell apart, and the
+        bundle reads them (calibration gave text a weight)."""
+        return self.fusion.reads_text and bool(siblings_in_contention(self.text, stage.items))
 
     def stage_one(self, embedding: np.ndarray, depth: int, candidate_items: Sequence[str] = ()) -> StageOne:
         """Search the ``depth`` nearest references (of the candidate items only, if any)."""
@@ -120,11 +149,15 @@ class IdentifyBundle:
         items = rank_items(ref_scores, ref_ids, self.index.item_of_reference)
         return StageOne(embedding, ref_scores, ref_ids, items)
 
-    def finish(self, stage: StageOne, geometric: np.ndarray) -> list[RankedItem]:
-        """The answer order: stage one's items re-ordered by the bundle's fusion of the ``geometric``
-        (G,) scores of its first G references (empty: the 2D order)."""
+    def finish(self, stage: StageOne, scores: StageTwoScores | None) -> list[RankedItem]:
+        """The answer order: stage one's items re-ordered by the bundle's fusion of stage two's
+        ``scores`` of its first G references (None: the 2D order)."""
         item_of_reference = self.index.item_of_reference
-        return rank_items(stage.ref_scores, stage.ref_ids, item_of_reference, geometric, self.fusion)
+        if scores is None:
+            return rank_items(stage.ref_scores, stage.ref_ids, item_of_reference)
+        return rank_items(
+            stage.ref_scores, stage.ref_ids, item_of_reference, scores.geometric, self.fusion, scores.text
+        )
 
     def assess(
         self, items: Sequence[RankedItem], reranked: bool, min_confidence: float | None = None
@@ -132,7 +165,8 @@ class IdentifyBundle:
         """The verdict on ``finish``'s answer (UNSPECIFIED, no confidence, without a calibrator)."""
         if self.calibrator is None:
             return Assessment()
-        return self.calibrator.assess(items, reranked, self.index.sibling_similarity, min_confidence)
+        siblings = siblings_in_contention(self.text, items) if self.fusion.reads_text else []
+        return self.calibrator.assess(items, reranked, self.index.sibling_similarity, min_confidence, siblings)
 
 
 class IdentifyEngine:
@@ -201,29 +235,25 @@ class IdentifyEngine:
         timings.search_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy)
+        siblings = request.policy is RerankPolicy.AUTO and catalog.siblings_to_read(stage)
+        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy, siblings)
         timings.gate_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        geometric = np.zeros(0)
-        degraded_reason = ""
+        scores, degraded_reason = None, ""
         if cancelled is not None and cancelled.is_set():
             raise CancelledError("the call was cancelled")
         if fire and len(stage.ref_ids):
-            geometric, degraded_reason = self._rerank(views, stage.ref_ids[:pool], request.deadline)
+            scores, degraded_reason = self._rerank(views, stage.ref_ids[:pool], request.deadline)
         timings.rerank_seconds = time.perf_counter() - t
 
-        names = catalog.store.names
-        answer = catalog.finish(stage, geometric)
-        assessment = catalog.assess(answer, bool(len(geometric)), request.min_confidence)
-        matches = [
-            Match(i.item_id, i.score, i.score_2d, i.geometric_score, i.rank_2d, names[i.reference])
-            for i in answer[:top_k]
-        ]
+        answer = catalog.finish(stage, scores)
+        assessment = catalog.assess(answer, scores is not None, request.min_confidence)
+        matches = [_match(item, catalog.store.names) for item in answer[:top_k]]
         timings.total_seconds = time.perf_counter() - start
         return Identification(
             matches=matches,
-            reranked=bool(len(geometric)),
+            reranked=scores is not None,
             gate_probability=gate_probability,
             degraded=bool(degraded_reason),
             degraded_reason=degraded_reason,
@@ -242,24 +272,32 @@ class IdentifyEngine:
 
     def _rerank(
         self, views: QueryViews, pool_ids: np.ndarray, deadline: float | None
-    ) -> tuple[np.ndarray, str]:
-        """(K,) geometric scores of the pool, or (empty, reason) when the answer must fall back to 2D."""
-        none = np.zeros(0)
+    ) -> tuple[StageTwoScores | None, str]:
+        """Stage two's scores of the pool, or (None, reason) when the answer must fall back to 2D."""
         timeout = None
         if deadline is not None:
             timeout = deadline - time.monotonic()
             if timeout < self.settings.min_rerank_seconds:
-                return none, "deadline"
+                return None, "deadline"
         try:
             scores = self.reranker.rerank(self.catalog.version, views, pool_ids.tolist(), timeout)
         except RerankFailedError as exc:
             log.warning("re-ranking failed, answering with the 2D ranking: %s", exc)
-            return none, exc.reason
+            return None, exc.reason
         except CatalogMismatchError as exc:
             log.warning("re-ranker serves another catalog, answering with the 2D ranking: %s", exc)
-            return none, "catalog_mismatch"
-        scores = np.asarray(scores, np.float64)
-        if scores.shape != (len(pool_ids),):
-            log.warning("the re-ranker gave %s scores for %d references", scores.shape, len(pool_ids))
-            return none, "reranker_error"
+            return None, "catalog_mismatch"
+        if scores.geometric.shape != (len(pool_ids),):
+            log.warning("the re-ranker gave %s scores for %d references", scores.geometric.shape, len(pool_ids))
+            return None, "reranker_error"
         return scores, ""
+
+
+def _match(item: RankedItem, names: Sequence[str]) -> Match:
+    text = item.text
+    return Match(
+        item.item_id, item.score, item.score_2d, item.geometric_score, item.rank_2d, names[item.reference],
+        text_score=None if text is None else text.score,
+        matched_words=[] if text is None else list(text.matched),
+        contradicting_words=[] if text is None else list(text.contradicting),
+    )

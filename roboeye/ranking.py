@@ -12,19 +12,24 @@ s and the geometric score g of the 2D top K references (the pool):
   output is the probability that the item is the true one; items outside the pool
   follow in 2D order with score 0.
 
+Where the words on the pack were read (``roboeye.text``), every fusion adds
+``text_weight * t`` to each pool item's score, t in [-1, 1] its text evidence: the
+item's own words seen raise it, a pool sibling's words that the item lacks lower it.
+
 Ties keep the 2D order. Legend: R references searched (2D order), G references
 with a geometric score (the first G of them), I items.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from roboeye.errors import BundleError
+from roboeye.text import TextMatch
 
 FUSION_KINDS = ("linear", "rrf", "learned")
 ITEM_FEATURES = ("score_2d", "lead_of_2d_top", "log_rank_2d", "geometric", "lead_of_geometric_top")
@@ -36,8 +41,15 @@ class Fusion:
     weight: float = 0.5  # linear: w
     rrf_k: float = 10.0  # rrf: k
     coefficients: tuple[float, ...] = ()  # learned: one per ITEM_FEATURES, then the bias
+    text_weight: float = 0.0  # every kind: the weight of the pool items' text evidence (0: words unread)
+
+    @property
+    def reads_text(self) -> bool:
+        return self.text_weight > 0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.text_weight <= 10.0:
+            raise ValueError(f"the text weight must be in [0, 10], got {self.text_weight}")
         if self.kind not in FUSION_KINDS:
             raise ValueError(f"unknown fusion {self.kind!r}; known: {FUSION_KINDS}")
         if self.kind == "linear" and not 0.0 <= self.weight <= 1.0:
@@ -50,15 +62,20 @@ class Fusion:
 
     def describe(self) -> str:
         if self.kind == "linear":
-            return "geometric order" if self.weight == 1.0 else f"fused w={self.weight:g}"
-        return f"rrf k={self.rrf_k:g}" if self.kind == "rrf" else "learned re-scorer"
+            name = "geometric order" if self.weight == 1.0 else f"fused w={self.weight:g}"
+        else:
+            name = f"rrf k={self.rrf_k:g}" if self.kind == "rrf" else "learned re-scorer"
+        return f"{name} + text {self.text_weight:g}" if self.reads_text else name
 
     def as_dict(self) -> dict[str, Any]:
+        text = {"text_weight": self.text_weight} if self.reads_text else {}  # older readers: no key
         if self.kind == "linear":
-            return {"kind": "linear", "weight": self.weight}
+            return {"kind": "linear", "weight": self.weight, **text}
         if self.kind == "rrf":
-            return {"kind": "rrf", "rrf_k": self.rrf_k}
-        return {"kind": "learned", "features": list(ITEM_FEATURES), "coefficients": list(self.coefficients)}
+            return {"kind": "rrf", "rrf_k": self.rrf_k, **text}
+        return {
+            "kind": "learned", "features": list(ITEM_FEATURES), "coefficients": list(self.coefficients), **text
+        }
 
     @classmethod
     def from_dict(cls, spec: dict[str, Any]) -> Fusion:
@@ -71,6 +88,7 @@ class Fusion:
                 weight=float(spec.get("weight", 0.5)),
                 rrf_k=float(spec.get("rrf_k", 10.0)),
                 coefficients=tuple(float(c) for c in spec.get("coefficients", ())),
+                text_weight=float(spec.get("text_weight", 0.0)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"the bundle's fusion {spec!r} is not valid: {exc}") from None
@@ -84,6 +102,7 @@ class RankedItem:
     geometric_score: float | None  # best over the item's pool references; None outside the pool
     rank_2d: int  # 1-based
     reference: int  # the reference the score comes from
+    text: TextMatch | None = None  # the words read on the query against the item's; None: not read
 
 
 def _two_d_items(
@@ -131,16 +150,20 @@ def rank_items(
     item_of_reference: np.ndarray,
     geo: np.ndarray | None = None,
     fusion: Fusion | None = None,
+    text: Mapping[str, TextMatch] | None = None,
 ) -> list[RankedItem]:
     """All items of the R searched references, in answer order.
 
     ``ref_scores`` (R,) descending and ``ref_ids`` (R,) are stage one's references; ``geo``
-    (G,) the geometric scores of the first G of them (None or empty: the 2D order).
+    (G,) the geometric scores of the first G of them (None or empty: the 2D order); ``text``
+    the pool items' text evidence (None: the words were not read).
     """
     geo = np.zeros(0) if geo is None else np.asarray(geo, np.float64)
     if len(geo) > len(ref_ids):
         raise ValueError(f"{len(geo)} geometric scores for {len(ref_ids)} references")
     items = _two_d_items(ref_scores, ref_ids, item_of_reference, geo)
+    for item in items:
+        item.text = (text or {}).get(item.item_id) if item.geometric_score is not None else None
     if not len(geo) or fusion is None:
         return items
     if fusion.kind == "linear":
@@ -167,4 +190,8 @@ def rank_items(
         probabilities = iter(learned_probabilities(item_features(items), fusion.coefficients).tolist())
         for item in items:
             item.score = next(probabilities) if item.geometric_score is not None else 0.0
+    if fusion.reads_text:
+        for item in items:
+            if item.text is not None:
+                item.score += fusion.text_weight * item.text.score
     return sorted(items, key=lambda item: -item.score)  # stable: 2D order on ties

@@ -1,11 +1,15 @@
 """Stage two as a domain object: score a query's views against K catalog references.
 
-The geometric_rerank service wraps ``RerankEngine``; in-process evaluation and
-gate training use it directly through ``LocalReranker``.
+``score_stage_two`` is the one place a query's views meet K references: the geometric
+score of each pair (mean over the views) and, where asked, the words read on the views
+against the pool items' words (``roboeye.text``). The geometric_rerank service wraps
+``RerankEngine``; in-process evaluation and gate training use it through
+``LocalReranker``, and the ablation's evidence calls ``score_stage_two`` itself.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,10 +18,16 @@ from typing import Any, Protocol
 import numpy as np
 
 from roboeye.backends import GeometricScorer, scorer_class
+from roboeye.backends.text_reader import TextReader
 from roboeye.bundle import Manifest, read_manifest
-from roboeye.catalog import ReferenceStore, load_reference_store
+from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_store, load_text_reader
 from roboeye.errors import CatalogMismatchError, InvalidInputError
 from roboeye.images import ImageLimits, decode_views
+from roboeye.ranking import Fusion
+from roboeye.text import CatalogText, TextMatch, Word, words_of
+
+
+PAIRS_PER_CHECK = 4  # pairs scored between two checks of the call's deadline and cancellation
 
 
 @dataclass
@@ -35,13 +45,25 @@ def scorer_takes_features(scorer: GeometricScorer, features: Sequence[Any] | Non
     return bool(features) and all(scorer.accepts_features(f) for f in features)
 
 
+@dataclass
+class StageTwoScores:
+    """Stage two's evidence on one query and K references."""
+
+    geometric: np.ndarray  # (K,) float32 in [0, 1], one per reference, mean over the views
+    text: dict[str, TextMatch] | None = None  # per distinct item of the references; None: words not read
+    words: list[Word] | None = None  # what was read on the views (None: not read)
+    prepare_seconds: float = 0.0  # the views' geometric preparation
+    pair_seconds: float = 0.0  # all K pairs' geometric scores
+    read_seconds: float = 0.0  # reading the views' words
+
+
 class Reranker(Protocol):
     """What embed-gate needs from stage two, in process or over gRPC."""
 
     def rerank(
         self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
-    ) -> np.ndarray:
-        """(K,) float32 scores in [0, 1], one per reference id, in order."""
+    ) -> StageTwoScores:
+        """The references' scores, in order, and the text evidence where the bundle reads words."""
 
 
 @dataclass
@@ -49,22 +71,86 @@ class RerankBundle:
     manifest: Manifest
     store: ReferenceStore
     scorer: GeometricScorer
+    text: CatalogText | None = None  # the items' words; None: the catalog knows none
+    reader: TextReader | None = None  # reads the query's words; None: the bundle reads none
 
     @property
     def version(self) -> str:
         return self.manifest.version
+
+    @property
+    def reads_text(self) -> bool:
+        """Whether serving reads the query's words: calibration gave the text evidence a weight."""
+        fusion = Fusion.from_dict(self.manifest.content.rerank.fusion)
+        return fusion.reads_text and self.reader is not None and self.text is not None
 
     @classmethod
     def load(cls, path: Path | str) -> RerankBundle:
         manifest = read_manifest(path)
         spec = manifest.content.scorer
         scorer = scorer_class(spec.backend).from_config(spec.config)
-        return cls(manifest, load_reference_store(manifest, with_features=True), scorer)
+        store = load_reference_store(manifest, with_features=True)
+        return cls(manifest, store, scorer, load_catalog_text(manifest), load_text_reader(manifest))
+
+
+def read_words(reader: TextReader, images: Sequence[np.ndarray]) -> list[Word]:
+    """The words read on a query's views, each distinct word once."""
+    return words_of([line for image in images for line in reader.read(image)])
+
+
+def pool_items_of(store: ReferenceStore, reference_ids: Sequence[int]) -> list[str]:
+    """The distinct items of ``reference_ids``, in their order."""
+    return list(dict.fromkeys(store.item_ids[int(r)] for r in reference_ids))
+
+
+def score_stage_two(
+    bundle: RerankBundle,
+    images: Sequence[np.ndarray | None],
+    reference_ids: Sequence[int],
+    features: Sequence[Any] | None = None,
+    read_text: bool = False,
+    stop: Callable[[], None] = lambda: None,
+) -> StageTwoScores:
+    """Score one query's S views against K references: geometry always, words with ``read_text``
+    (which needs the views' pixels and a bundle with a reader and words).
+
+    With ``features`` the scorer takes, the views are prepared from them and ``images`` may be None
+    each (not decoded) unless the words are read. ``stop`` (which raises to end the call) runs
+    before each view and each PAIRS_PER_CHECK pairs."""
+    scorer = bundle.scorer
+    from_features = scorer_takes_features(scorer, features)
+    pixels_needed = read_text or not from_features
+    if pixels_needed and any(image is None for image in images):
+        raise InvalidInputError("the views were not decoded and their local features do not fit")
+    references = [bundle.store.reference(int(r)) for r in reference_ids]
+    prepare_seconds = pair_seconds = 0.0
+    per_view = []  # S x (K,)
+    for i, image in enumerate(images):
+        stop()
+        t = time.perf_counter()
+        query = scorer.prepare_features(features[i]) if from_features else scorer.prepare_query(image)
+        prepare_seconds += time.perf_counter() - t
+        parts = []
+        for start in range(0, len(references), PAIRS_PER_CHECK):
+            stop()
+            t = time.perf_counter()
+            parts.append(scorer.score(query, references[start : start + PAIRS_PER_CHECK]))
+            pair_seconds += time.perf_counter() - t
+        per_view.append(np.concatenate(parts) if parts else np.zeros(0, np.float32))
+    geometric = np.mean(per_view, axis=0).astype(np.float32) if per_view else np.zeros(0, np.float32)
+    scores = StageTwoScores(geometric, prepare_seconds=prepare_seconds, pair_seconds=pair_seconds)
+    if read_text and bundle.reader is not None and bundle.text is not None:
+        stop()
+        t = time.perf_counter()
+        scores.words = read_words(bundle.reader, images)
+        scores.text = bundle.text.score(scores.words, pool_items_of(bundle.store, reference_ids))
+        scores.read_seconds = time.perf_counter() - t
+    return scores
 
 
 class RerankEngine:
     """``validate`` and ``decode_views`` run before any pixel is decoded or scored; ``rerank`` calls
-    ``stop`` (which raises to end the call) before each view and each ``pairs_per_check`` pairs."""
+    ``stop`` (which raises to end the call) between views and pairs (``score_stage_two``)."""
 
     def __init__(
         self,
@@ -72,13 +158,11 @@ class RerankEngine:
         max_pairs: int = 64,
         max_views: int = 3,
         limits: ImageLimits | None = None,
-        pairs_per_check: int = 4,
     ) -> None:
         self.catalog = catalog
         self.max_pairs = max_pairs
         self.max_views = max_views
         self.limits = limits or ImageLimits()
-        self.pairs_per_check = pairs_per_check
 
     def validate(self, catalog_version: str, view_count: int, reference_ids: Sequence[int]) -> None:
         """Check a request's shape and catalog version; cheap, so it runs first."""
@@ -108,8 +192,9 @@ class RerankEngine:
         """Every header checked first, then each view decoded (within the process's decode budget)."""
         return decode_views(views, self.limits, deadline)
 
-    def takes_features(self, features: Sequence[Any] | None) -> bool:
-        return scorer_takes_features(self.catalog.scorer, features)
+    def needs_pixels(self, features: Sequence[Any] | None) -> bool:
+        """Whether a call with these local features must decode its views (or read their words)."""
+        return self.catalog.reads_text or not scorer_takes_features(self.catalog.scorer, features)
 
     def rerank(
         self,
@@ -118,28 +203,10 @@ class RerankEngine:
         reference_ids: Sequence[int],
         stop: Callable[[], None] = lambda: None,
         features: Sequence[Any] | None = None,
-    ) -> np.ndarray:
-        """Mean over the S views of each view's score against each of the K references: (K,).
-
-        With ``features`` the scorer ``takes_features``, the views are prepared from them and
-        ``images`` may be None each (not decoded)."""
+    ) -> StageTwoScores:
+        """``score_stage_two`` of a validated call; the words are read where the bundle reads them."""
         self.validate(catalog_version, len(images), reference_ids)
-        from_features = self.takes_features(features)
-        if not from_features and any(image is None for image in images):
-            raise InvalidInputError("the views were not decoded and their local features do not fit")
-        references = [self.catalog.store.reference(int(r)) for r in reference_ids]
-        scorer = self.catalog.scorer
-        step = self.pairs_per_check
-        per_view = []  # S x (K,)
-        for i, image in enumerate(images):
-            stop()
-            query = scorer.prepare_features(features[i]) if from_features else scorer.prepare_query(image)
-            parts = []
-            for start in range(0, len(references), step):
-                stop()
-                parts.append(scorer.score(query, references[start : start + step]))
-            per_view.append(np.concatenate(parts))
-        return np.mean(per_view, axis=0).astype(np.float32)
+        return score_stage_two(self.catalog, images, reference_ids, features, self.catalog.reads_text, stop)
 
 
 class LocalReranker:
@@ -150,5 +217,5 @@ class LocalReranker:
 
     def rerank(
         self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
-    ) -> np.ndarray:
+    ) -> StageTwoScores:
         return self.engine.rerank(catalog_version, views.images, reference_ids, features=views.features)

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER
+from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER, DEFAULT_TEXT_READER
 from roboeye_cli.options import parse_options as _options
 
 
@@ -21,13 +21,32 @@ def _index_settings(args: argparse.Namespace):  # -> indexer.build.IndexSettings
     )
 
 
+def _text_reader(args: argparse.Namespace):  # -> roboeye.backends.text_reader.TextReader | None
+    from roboeye.backends.text_reader import reader_class, reader_installed
+
+    if args.text_reader == "none":
+        return None
+    if args.text_reader == "auto":
+        if not reader_installed(DEFAULT_TEXT_READER):
+            print(
+                f"note: the {DEFAULT_TEXT_READER} text reader is not installed: the references' words are "
+                "not read (see README, Reading the label)",
+                file=sys.stderr,
+            )
+            return None
+        args.text_reader = DEFAULT_TEXT_READER
+    return reader_class(args.text_reader).from_options(_options(args.text_option))
+
+
 def _cmd_index_build(args: argparse.Namespace) -> int:
     from indexer.build import build_bundle
-    from indexer.csv_files import first_share_per_item, read_queries_csv
+    from indexer.csv_files import first_share_per_item, read_item_text_csv, read_queries_csv
     from roboeye.backends import embedder_class, scorer_class
 
     embedder = embedder_class(args.embedder).from_options(_options(args.embedder_option))
     scorer = scorer_class(args.scorer).from_options(_options(args.scorer_option))
+    reader = _text_reader(args)
+    item_texts = read_item_text_csv(args.item_text) if args.item_text else None
     training = []
     if args.train_queries:
         training = first_share_per_item(read_queries_csv(args.train_queries), args.train_share)
@@ -47,6 +66,8 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
         training_queries=training,
         index=_index_settings(args),
         staged=args.stage,
+        reader=reader,
+        item_texts=item_texts,
         **engine,
     )
     return 0
@@ -153,6 +174,21 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         metavar="ADDRESS",
         help="embed and extract features on Ray Data (pip install 'roboeye[ray]'); no ADDRESS: local Ray",
     )
+    build.add_argument(
+        "--text-reader",
+        default="auto",
+        help=f"read each reference's words with this reader (auto: {DEFAULT_TEXT_READER} where installed; "
+        "none: only the catalog's own text)",
+    )
+    build.add_argument(
+        "--text-option", action="append", default=[], metavar="KEY=VALUE", help="text reader setting"
+    )
+    build.add_argument(
+        "--item-text",
+        type=Path,
+        help="CSV item_id with title and/or text columns: the items' own words (the catalog CSV may carry "
+        "the same columns)",
+    )
     build.add_argument("--ray-actors", type=int, default=2, help="Ray actors holding the fitted backends")
     build.add_argument("--ray-batch-size", type=int, default=16, help="images per map_batches batch")
     build.set_defaults(func=_cmd_index_build)
@@ -160,7 +196,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     add = index.add_parser(
         "add", help="embed new references with the bundle's fitted embedder and publish a new version"
     )
-    add.add_argument("--catalog", type=Path, required=True, help="CSV item_id,image of the references to add")
+    add.add_argument(
+        "--catalog",
+        type=Path,
+        required=True,
+        help="CSV item_id,image (title, text optional) of the references to add",
+    )
     remove = index.add_parser("remove", help="drop every reference of some items and publish a new version")
     remove.add_argument("--items", nargs="+", required=True, metavar="ID", help="item ids to remove")
     for sub in (add, remove):

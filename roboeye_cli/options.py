@@ -13,6 +13,9 @@ if TYPE_CHECKING:
 # against teblid and xfeat at a fraction of xfeat's cost.
 DEFAULT_EMBEDDER = "cnn_vlad"
 DEFAULT_SCORER = "sift_ransac"
+# Reads the references' words at build where installed (README, Reading the label); calibration decides
+# whether serving reads the queries'.
+DEFAULT_TEXT_READER = "rapidocr"
 
 
 def default_backends() -> tuple[GlobalEmbedder, GeometricScorer]:

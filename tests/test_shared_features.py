@@ -33,11 +33,12 @@ def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, view
     np.testing.assert_array_equal(features[0].descriptors, again.descriptors)
     engine = RerankEngine(rerank)
     ids = list(range(8))
-    from_pixels = engine.rerank(rerank.version, views, ids)
-    from_features = engine.rerank(rerank.version, [None] * len(views), ids, features=features)
+    from_pixels = engine.rerank(rerank.version, views, ids).geometric
+    assert not engine.needs_pixels(features)
+    from_features = engine.rerank(rerank.version, [None] * len(views), ids, features=features).geometric
     np.testing.assert_allclose(from_features, from_pixels, atol=1e-6)
     other = [replace(f, settings=SiftSettings(long_side=320)) for f in features]
-    assert not engine.takes_features(other)  # other settings: the pixels are needed
+    assert engine.needs_pixels(other)  # other settings: the pixels are needed
     with pytest.raises(InvalidInputError, match="not decoded"):
         engine.rerank(rerank.version, [None] * len(views), ids, features=other)
 

@@ -92,6 +92,16 @@ class Changes:
 
 
 @dataclass(frozen=True)
+class Text:
+    """The words the catalog's items carry (``catalog_text.json``) and the reader that read them."""
+
+    reader: Backend | None  # read the references' words at build; stage two reads the queries' with it
+    sources: tuple[str, ...]  # "references" (read off the reference views), "catalog" (its text columns)
+    items_with_words: int
+    read_seconds: float = 0.0  # what reading the references cost the build
+
+
+@dataclass(frozen=True)
 class Content:
     """Everything a manifest says about the catalog; the store adds version, time and files."""
 
@@ -110,6 +120,7 @@ class Content:
     source: str = ""  # the catalog CSV it was built from
     built_with: str = "local"  # local | ray (ADDRESS)
     update: dict[str, Any] | None = None  # the last ``index add``/``remove``: op, parent, counts
+    text: Text | None = None  # None: no words known (no reader, no catalog text)
 
 
 @dataclass(frozen=True)

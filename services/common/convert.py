@@ -9,6 +9,8 @@ import numpy as np
 from roboeye.backends.sift_features import LocalFeatures, settings_of_extractor
 from roboeye.errors import InvalidInputError
 from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings, Verdict
+from roboeye.rerank import StageTwoScores
+from roboeye.text import TextMatch
 from roboeye.v1 import roboeye_pb2 as pb
 
 _POLICY_TO_PROTO = {
@@ -60,6 +62,9 @@ def to_proto_identification(result: Identification) -> pb.IdentifyResponse:
                 geometric_score=m.geometric_score,
                 rank_2d=m.rank_2d,
                 reference_id=m.reference_id,
+                text_score=m.text_score,
+                matched_words=m.matched_words,
+                contradicting_words=m.contradicting_words,
             )
             for m in result.matches
         ],
@@ -89,6 +94,9 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
                 geometric_score=m.geometric_score if m.HasField("geometric_score") else None,
                 rank_2d=m.rank_2d,
                 reference_id=m.reference_id,
+                text_score=m.text_score if m.HasField("text_score") else None,
+                matched_words=list(m.matched_words),
+                contradicting_words=list(m.contradicting_words),
             )
             for m in message.matches
         ],
@@ -146,3 +154,33 @@ def from_proto_view_features(messages: list[pb.ViewFeatures], views: int) -> lis
         descriptors = np.frombuffer(m.descriptors, np.uint8).reshape(count, 128)
         features.append(LocalFeatures(settings, points, descriptors))
     return features
+
+
+def to_proto_rerank_response(catalog_version: str, scores: StageTwoScores) -> pb.RerankResponse:
+    return pb.RerankResponse(
+        catalog_version=catalog_version,
+        scores=scores.geometric.tolist(),
+        text_read=scores.text is not None,
+        item_text=[
+            pb.ItemText(
+                item_id=item_id,
+                score=match.score,
+                matched_words=match.matched,
+                contradicting_words=match.contradicting,
+            )
+            for item_id, match in (scores.text or {}).items()
+        ],
+    )
+
+
+def from_proto_rerank_response(message: pb.RerankResponse, references: int) -> StageTwoScores:
+    """The re-ranker's scores; a count that does not match the references asked for is refused."""
+    if len(message.scores) != references:
+        raise InvalidInputError(f"got {len(message.scores)} scores for {references} references")
+    text = None
+    if message.text_read:
+        text = {
+            t.item_id: TextMatch(float(t.score), tuple(t.matched_words), tuple(t.contradicting_words))
+            for t in message.item_text
+        }
+    return StageTwoScores(np.asarray(message.scores, np.float32), text)

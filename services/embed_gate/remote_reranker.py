@@ -5,13 +5,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import grpc
-import numpy as np
 
-from roboeye.errors import CatalogMismatchError, RerankFailedError
-from roboeye.rerank import QueryViews
+from roboeye.errors import CatalogMismatchError, InvalidInputError, RerankFailedError
+from roboeye.rerank import QueryViews, StageTwoScores
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common.convert import to_proto_view_features
+from services.common.convert import from_proto_rerank_response, to_proto_view_features
 from services.common.server import client_options
 from services.common.tls import ChannelTls, secure_or_insecure_channel
 
@@ -33,7 +32,7 @@ class GrpcReranker:
 
     def rerank(
         self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
-    ) -> np.ndarray:
+    ) -> StageTwoScores:
         request = pb.RerankRequest(
             catalog_version=catalog_version,
             views=views.encoded,
@@ -52,12 +51,10 @@ class GrpcReranker:
                 _REASONS.get(code, "reranker_error"),
                 f"re-ranker at {self.target}: {code.name}: {exc.details()}",
             ) from None
-        if len(response.scores) != len(reference_ids):
-            raise RerankFailedError(
-                "reranker_error",
-                f"re-ranker returned {len(response.scores)} scores for {len(reference_ids)} pairs",
-            )
-        return np.asarray(response.scores, np.float32)
+        try:
+            return from_proto_rerank_response(response, len(reference_ids))
+        except InvalidInputError as exc:
+            raise RerankFailedError("reranker_error", f"re-ranker at {self.target}: {exc}") from None
 
     def close(self) -> None:
         self.channel.close()

@@ -20,14 +20,14 @@ import numpy as np
 
 from roboeye.backends.sift_features import LocalFeatures
 from roboeye.images import ImageLimits
-from roboeye.rerank import RerankBundle, RerankEngine
+from roboeye.rerank import RerankBundle, RerankEngine, StageTwoScores
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import BatchingConfig, MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
-from services.common.convert import from_proto_view_features
+from services.common.convert import from_proto_view_features, to_proto_rerank_response
 from services.common.server import RunningServer
 from services.common.tls import ServerTls
 
@@ -66,8 +66,8 @@ class RerankJob:
 ServedRerank = ServedEngine[RerankEngine]
 
 
-def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[np.ndarray | Exception]:
-    results: list[np.ndarray | Exception] = []
+def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[StageTwoScores | Exception]:
+    results: list[StageTwoScores | Exception] = []
     for job in jobs:
         try:
             stop = functools.partial(check_stop, job.deadline, job.cancelled, "re-ranking")
@@ -102,13 +102,13 @@ class RerankerServicer(pb_grpc.RerankerServicer):
         with self.holder.lease(version) as served:  # another version: CatalogMismatchError
             served.engine.validate(version, len(request.views), ids)  # before any decode
             features = from_proto_view_features(list(request.view_features), len(request.views))
-            if served.engine.takes_features(features):
-                images: list[np.ndarray | None] = [None] * len(request.views)
+            if served.engine.needs_pixels(features):
+                images: list[np.ndarray | None] = served.engine.decode_views(request.views, deadline)
             else:
-                images, features = served.engine.decode_views(request.views, deadline), None
+                images = [None] * len(request.views)
             job = RerankJob(version, images, ids, deadline, cancelled, features)
             scores = served.batcher.submit(job, deadline, cancelled)
-        return pb.RerankResponse(catalog_version=served.manifest.version, scores=scores.tolist())
+        return to_proto_rerank_response(served.manifest.version, scores)
 
 
 def create_server(config: RerankConfig) -> RunningServer:
