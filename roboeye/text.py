@@ -1,0 +1,206 @@
+"""Text evidence: the words printed on a pack, matched against each candidate item's own words.
+
+Two items of one brand often differ only in their words (Alpro Vanilla against Alpro Blueberry
+Soyghurt), so a word counts by its rarity over the catalog (idf), and a word the query shows that a
+sibling in the pool has and the candidate lacks counts against the candidate.
+
+The words come from two sources: what a ``TextReader`` read on the item's reference images, and the
+catalog's own text (title, maker, volume). Both go through ``words_of``. Nothing here runs OCR.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import unicodedata
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from rapidfuzz import fuzz, process
+
+from roboeye.errors import BundleError
+
+__all__ = ["CatalogText", "TextMatch", "Word", "words_of"]
+
+MIN_KEY_LENGTH = 3
+RATIO_MIN = 80.0  # fuzz.ratio: one wrong letter in five
+PARTIAL_MIN = 90.0  # fuzz.partial_ratio: a word inside a compound or a truncated read
+PARTIAL_MIN_LENGTH = 5  # shorter words would be found inside too many unrelated ones
+
+_TOKEN = re.compile(r"[^\W_]+")  # runs of letters and digits; everything else separates
+# Amounts are kept as keys: items of one flavour differ by size (500g against 1kg), and the unit
+# keeps them apart from the prices and dates that are digits only.
+_AMOUNT = re.compile(r"\d+(?:g|kg|ml|cl|dl|l)")
+# Digits OCR reads in place of look-alike letters.
+_LOOKALIKE = str.maketrans({"0": "o", "1": "l", "5": "s", "8": "b"})
+
+
+@dataclass(frozen=True)
+class Word:
+    display: str  # as read or written (case and accents kept, for the answer)
+    key: str  # normalised for matching
+
+
+def _key(token: str) -> str | None:
+    """The matching key of one token, or None for noise (too short, digits only)."""
+    folded = unicodedata.normalize("NFKD", token.casefold())
+    key = "".join(c for c in folded if not unicodedata.combining(c))
+    letters = sum(c.isalpha() for c in key)
+    if letters == 0:  # prices, dates, fat percentages
+        return None
+    if _AMOUNT.fullmatch(key):
+        return key
+    # A word: >= 2 letters and at most 1 digit ("V4NILLA", "M1LD"); its look-alike digits are letters.
+    if letters >= 2 and len(key) - letters <= 1:
+        key = key.translate(_LOOKALIKE)
+    return key if len(key) >= MIN_KEY_LENGTH else None
+
+
+def words_of(texts: Iterable[str]) -> list[Word]:
+    """Tokenise + normalise; drop noise; one Word per distinct key (first display form kept), in order."""
+    out: dict[str, Word] = {}
+    for text in texts:
+        for token in _TOKEN.findall(unicodedata.normalize("NFC", text)):
+            key = _key(token)
+            if key is not None and key not in out:
+                out[key] = Word(token, key)
+    return list(out.values())
+
+
+@dataclass(frozen=True)
+class TextMatch:
+    score: float  # in [-1, 1]; 0 = no evidence either way
+    matched: tuple[str, ...]  # display forms of the item's own words the query showed (best first)
+    contradicting: tuple[str, ...]  # display forms of other pool items' words, not this item's, shown
+
+
+NO_EVIDENCE = TextMatch(0.0, (), ())
+
+
+def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:
+    """(Q, W) float32: 0..100 where query key q matches catalog key w, else 0.
+
+    A match is ``fuzz.ratio >= RATIO_MIN`` or, both keys being >= PARTIAL_MIN_LENGTH long,
+    ``fuzz.partial_ratio >= PARTIAL_MIN``; the value is the larger of the two that pass.
+    """
+    ratio = process.cdist(query, catalog, scorer=fuzz.ratio, dtype=np.float32)  # (Q, W)
+    out = np.where(ratio >= RATIO_MIN, ratio, 0).astype(np.float32)
+    q_len = np.array([len(q) for q in query])[:, None]
+    w_len = np.array([len(w) for w in catalog])[None, :]
+    short = np.minimum(q_len, w_len)  # (Q, W)
+    # partial_ratio (the cost: ~20x ratio) only where it can pass. ratio = 200 * LCS / (|q| + |w|),
+    # and a window of the longer key matching the shorter at >= 90 needs LCS >= 0.818 * shorter.
+    candidates = (short >= PARTIAL_MIN_LENGTH) & (ratio * (q_len + w_len) >= 160 * short - 1e-3)
+    for i in np.flatnonzero(candidates.any(axis=1)):
+        cols = np.flatnonzero(candidates[i])
+        partial = process.cdist(
+            [query[i]], [catalog[j] for j in cols], scorer=fuzz.partial_ratio, score_cutoff=PARTIAL_MIN
+        )[0]
+        out[i, cols] = np.maximum(out[i, cols], partial)
+    return out
+
+
+class CatalogText:
+    """Every item's words (from the references' reads and the catalog's own text) and their rarity."""
+
+    def __init__(self, item_words: Mapping[str, Sequence[Word]]) -> None:
+        self._words: dict[str, tuple[Word, ...]] = {}
+        for item_id, words in item_words.items():
+            distinct: dict[str, Word] = {}
+            for word in words:
+                distinct.setdefault(word.key, word)
+            self._words[item_id] = tuple(distinct.values())
+        self._keys = {item_id: frozenset(w.key for w in words) for item_id, words in self._words.items()}
+        df: dict[str, int] = {}
+        for keys in self._keys.values():
+            for key in keys:
+                df[key] = df.get(key, 0) + 1
+        n = len(self._words)
+        self._idf = {key: math.log(1 + n / count) for key, count in df.items()}
+        self._unseen_idf = math.log(1 + max(n, 1))  # as rare as a word of one item
+
+    def items(self) -> tuple[str, ...]:
+        return tuple(self._words)
+
+    def words(self, item_id: str) -> tuple[Word, ...]:
+        """The item's distinct words; () for an item with none or one the catalog does not know."""
+        return self._words.get(item_id, ())
+
+    def idf(self, key: str) -> float:
+        """log(1 + N_items / df(key)), df counted over items; a key no item has counts as df = 1."""
+        return self._idf.get(key, self._unseen_idf)
+
+    def siblings(self, item_id: str, others: Sequence[str]) -> list[str]:
+        """Those of ``others`` that share at least one word key with ``item_id`` (same brand, same kind)."""
+        keys = self._keys.get(item_id, frozenset())
+        return [o for o in others if o != item_id and not keys.isdisjoint(self._keys.get(o, ()))]
+
+    def score(self, query: Sequence[Word], pool: Sequence[str]) -> dict[str, TextMatch]:
+        """Each pool item's text evidence from the query's words (pool = the distinct items re-ranked).
+
+        A pool word is seen when a query key matches it (``_similarity``) and weighs
+        ``idf * similarity / 100``; for item i, score = (seen weight of i's words - seen weight of
+        other pool items' words i lacks) / (all seen weight + 1), the +1 shrinking weak evidence to 0.
+        """
+        pool = list(dict.fromkeys(pool))
+        display: dict[str, str] = {}
+        for item_id in pool:
+            for word in self.words(item_id):
+                display.setdefault(word.key, word.display)
+        query_keys = list(dict.fromkeys(w.key for w in query))
+        if not display or not query_keys:
+            return {item_id: NO_EVIDENCE for item_id in pool}
+        pool_keys = list(display)
+        best = _similarity(query_keys, pool_keys).max(axis=0)  # (W,) best query key per pool word
+        weight = {
+            key: self.idf(key) * float(sim) / 100.0
+            for key, sim in zip(pool_keys, best, strict=True)
+            if sim > 0
+        }
+        seen = sorted(weight, key=lambda k: -weight[k])  # heaviest first
+        total = sum(weight.values())
+        out = {}
+        for item_id in pool:
+            own = self._keys.get(item_id, frozenset())
+            if not own:
+                out[item_id] = NO_EVIDENCE
+                continue
+            matched = [k for k in seen if k in own]
+            against = [k for k in seen if k not in own]
+            m, c = sum(weight[k] for k in matched), sum(weight[k] for k in against)
+            out[item_id] = TextMatch(
+                (m - c) / (total + 1.0),
+                tuple(display[k] for k in matched),
+                tuple(display[k] for k in against),
+            )
+        return out
+
+    # -- bundle -------------------------------------------------------------------------------
+    def as_json(self) -> dict[str, Any]:
+        """item id -> list of [display, key], for the bundle."""
+        return {item_id: [[w.display, w.key] for w in words] for item_id, words in self._words.items()}
+
+    @classmethod
+    def from_json(cls, data: Any) -> CatalogText:
+        """Inverse of ``as_json``; BundleError naming the first malformed entry."""
+        if not isinstance(data, dict):
+            raise BundleError(f"catalog text must map item ids to word lists, got {type(data).__name__}")
+        item_words: dict[str, list[Word]] = {}
+        for item_id, words in data.items():
+            if not isinstance(item_id, str) or not isinstance(words, list):
+                raise BundleError(f"catalog text of item {item_id!r}: expected a list of [display, key]")
+            item_words[item_id] = []
+            for entry in words:
+                if (
+                    not isinstance(entry, list | tuple)
+                    or len(entry) != 2
+                    or not all(isinstance(part, str) and part for part in entry)
+                ):
+                    raise BundleError(
+                        f"catalog text of item {item_id!r}: word {entry!r} is not [display, key] "
+                        "(two non-empty strings)"
+                    )
+                item_words[item_id].append(Word(entry[0], entry[1]))
+        return cls(item_words)
