@@ -36,8 +36,8 @@ from roboeye.gate import LABEL_RULES, topk_score
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
-from roboeye.ranking import Fusion, rank_items
-from roboeye.rerank import RerankBundle, scorer_takes_features, score_stage_two
+from roboeye.ranking import Fusion, RankedItem, rank_items
+from roboeye.rerank import RerankBundle, score_stage_two, scorer_takes_features
 from roboeye.text import CatalogText, TextMatch, Word
 
 POOL_SIZES = (4, 8, 16, 32, 64)
@@ -186,12 +186,18 @@ def ranking(
 
     ``pool`` = 0 is the 2D order; ``fusion`` defaults to the geometric order within the pool.
     """
+    return [item.item_id for item in answer_items(ev, item_of_reference, pool, fusion or GEOMETRIC_ORDER)]
+
+
+def answer_items(
+    ev: QueryEvidence, item_of_reference: np.ndarray, pool: int, fusion: Fusion
+) -> list[RankedItem]:
+    """The engine's answer to the query when the 2D top ``pool`` references are re-ranked by ``fusion``
+    (0: the 2D answer), with the pool items' text evidence where the fusion reads words."""
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
-    fusion = fusion or GEOMETRIC_ORDER
     text = ev.text_evidence(item_of_reference, pool) if fusion.reads_text else None
-    fused = rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion, text)
-    return [item.item_id for item in fused]
+    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion, text)
 
 
 def pool_items(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int) -> set[str]:

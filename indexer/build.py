@@ -19,15 +19,14 @@ from typing import Any
 
 import faiss
 import numpy as np
+from roboeye.backends.text_reader import TextReader
 
 from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
-from roboeye.backends.text_reader import TextReader
 from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, Text, release
 from roboeye.bundle import store as bundle_store
 from roboeye.catalog import CATALOG_TEXT_FILE, write_reference_files
 from roboeye.files import write_atomic
-from roboeye.text import CatalogText, Word, words_of
 from roboeye.images import ImageLimits, decode_image
 from roboeye.index_spec import (
     INDEX_FILES,
@@ -38,6 +37,7 @@ from roboeye.index_spec import (
     write_index,
 )
 from roboeye.ranking import Fusion
+from roboeye.text import CatalogText, Word, words_of
 
 CATALOG_IMAGE_LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000, max_side=16384)
 EMBED_BATCH = 64

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from indexer.ablation import QueryEvidence
+from indexer.ablation import QueryEvidence, answer_items
 from indexer.calibration import fit_logistic
 from indexer.evaluate import (
     expected_calibration_error,
@@ -36,7 +36,7 @@ from indexer.evaluate import (
 from roboeye.catalog import CatalogIndex
 from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
 from roboeye.identify import IdentifyBundle
-from roboeye.ranking import Fusion, RankedItem, rank_items
+from roboeye.ranking import Fusion
 
 METHODS = ("logistic", "isotonic")
 
@@ -52,11 +52,6 @@ class AnswerRows:
     known: np.ndarray  # (N,) bool: the query's item is in the catalog
 
 
-def _answer(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int, fusion: Fusion) -> list[RankedItem]:
-    """The query's answer re-ranked at ``pool`` (0: its 2D answer)."""
-    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion)
-
-
 def answer_rows(
     evidence: Sequence[QueryEvidence],
     index: CatalogIndex,
@@ -69,9 +64,9 @@ def answer_rows(
     catalog_items = set(item_of_reference.tolist())
     features, labels, query, auto, known = [], [], [], [], []
     for n, (ev, fire) in enumerate(zip(evidence, fired, strict=True)):
-        answers = [(_answer(ev, item_of_reference, 0, fusion), False)]
+        answers = [(answer_items(ev, item_of_reference, 0, fusion), False)]
         if pool and len(ev.geo):
-            answers.append((_answer(ev, item_of_reference, pool, fusion), True))
+            answers.append((answer_items(ev, item_of_reference, pool, fusion), True))
         for items, reranked in answers:
             ids = [i.item_id for i in items]
             features.append([answer_features(items, m, reranked, siblings) for m in range(1, MAX_LISTED + 1)])
@@ -213,7 +208,7 @@ def evidence_open_set_figures(
     assessments, correct = [], []
     for ev, fire in zip(evidence, fired, strict=True):
         reranked = bool(fire) and len(ev.geo) > 0
-        answer = _answer(ev, item_of_reference, catalog.pool_size if reranked else 0, catalog.fusion)
+        answer = answer_items(ev, item_of_reference, catalog.pool_size if reranked else 0, catalog.fusion)
         assessments.append(catalog.assess(answer, reranked))
         correct.append(answer[0].item_id == ev.truth if answer else False)
     return open_set_figures(

@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 TEXT_COLUMNS = ("title", "text")  # an item's own words, as a catalog holds them
 
 

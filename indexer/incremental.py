@@ -50,8 +50,8 @@ from roboeye.catalog import (
     write_reference_table,
     write_segment,
 )
-from roboeye.text import Word
 from roboeye.index_spec import INDEX_FILES, extend_index, refill_index
+from roboeye.text import Word
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,8 @@ production's, so never the embedder's own capture session) and ``val`` (reported
 - grocery: catalog = the 81 iconic images; train = query_train; query_val (another
   capture session) is split per item, seeded, into calib and val halves.
 - grocery_packages: the same restricted to the 31 packaged SKUs (catalog and queries).
+  Both give each catalog row its item's own words from ``item_text.csv``: ``title`` and, in
+  ``text``, the maker and volume (what a warehouse catalog holds; the descriptions are left out).
 - coil100: catalog = poses 0/90/180/270; val = the other multiples of 15 degrees;
   train = poses 5, 50, 95, ... (every 45 degrees from 5); calib = poses 10, 25, 40, ...
   (15k + 10), which neither the embedder nor the report sees.
@@ -33,7 +35,7 @@ import random
 from collections.abc import Callable
 from pathlib import Path
 
-from indexer.csv_files import write_csv
+from indexer.csv_files import TEXT_COLUMNS, write_csv
 
 ETH80_CATALOG_VIEWS = {"000-000", "090-000", "090-090", "090-180", "090-270"}
 QUERY_SPLITS = ("train", "calib", "val")
@@ -128,11 +130,17 @@ def _leave_out(
     return unknown
 
 
+def _item_text(folder: Path) -> dict[str, list[str]]:
+    """item id -> [title, maker and volume] from the data set's ``item_text.csv``."""
+    with open(folder / "item_text.csv", newline="") as handle:
+        return {r["object_id"]: [r["title"], r["manufacturer_volume"]] for r in csv.DictReader(handle)}
+
+
 def _write(out: Path, catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float,
-           seed: int) -> dict[str, int]:  # fmt: skip
+           seed: int, catalog_header: tuple[str, ...] = ("item_id", "image")) -> dict[str, int]:  # fmt: skip
     unknown = _leave_out(catalog, queries, share, seed) if share > 0 else {}
     out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "catalog.csv", ["item_id", "image"], catalog)
+    write_csv(out / "catalog.csv", list(catalog_header), catalog)
     for part, part_rows in queries.items():
         write_csv(out / f"queries_{part}.csv", ["query_id", "item_id", "image"], part_rows)
     counts = {"catalog": len(catalog), **{part: len({r[0] for r in rows}) for part, rows in queries.items()}}
@@ -212,6 +220,10 @@ def write_protocol(
             catalog.append([obj, image])
         elif part in queries:
             queries[part].append([f"{part}-{len(queries[part]):05d}", obj, image])
+    header = ("item_id", "image")
     if folders[name] == "grocery_store":
         queries["calib"], queries["val"] = split_per_item(queries["val"], CALIBRATION_SEED)
-    return _write(out, catalog, queries, unknown_share, unknown_seed)
+        texts = _item_text(folder)
+        catalog = [row + texts.get(row[0], ["", ""]) for row in catalog]
+        header += TEXT_COLUMNS
+    return _write(out, catalog, queries, unknown_share, unknown_seed, header)

@@ -19,7 +19,6 @@ from roboeye.backends.text_reader import TextReader, reader_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
 from roboeye.images import ImageLimits, decode_image
-from roboeye.text import CatalogText
 from roboeye.index_spec import (
     INDEX_FILE,
     IndexSpec,
@@ -30,6 +29,7 @@ from roboeye.index_spec import (
     read_index,
     search_among,
 )
+from roboeye.text import CatalogText
 
 REFERENCES_FILE = "references.json"
 IMAGES_FILE = "reference_images.bin"

@@ -166,7 +166,8 @@ class IdentifyBundle:
         if self.calibrator is None:
             return Assessment()
         siblings = siblings_in_contention(self.text, items) if self.fusion.reads_text else []
-        return self.calibrator.assess(items, reranked, self.index.sibling_similarity, min_confidence, siblings)
+        similarity = self.index.sibling_similarity
+        return self.calibrator.assess(items, reranked, similarity, min_confidence, siblings)
 
 
 class IdentifyEngine:
@@ -288,7 +289,8 @@ class IdentifyEngine:
             log.warning("re-ranker serves another catalog, answering with the 2D ranking: %s", exc)
             return None, "catalog_mismatch"
         if scores.geometric.shape != (len(pool_ids),):
-            log.warning("the re-ranker gave %s scores for %d references", scores.geometric.shape, len(pool_ids))
+            shape = scores.geometric.shape
+            log.warning("the re-ranker gave %s scores for %d references", shape, len(pool_ids))
             return None, "reranker_error"
         return scores, ""
 

@@ -73,9 +73,8 @@ class Fusion:
             return {"kind": "linear", "weight": self.weight, **text}
         if self.kind == "rrf":
             return {"kind": "rrf", "rrf_k": self.rrf_k, **text}
-        return {
-            "kind": "learned", "features": list(ITEM_FEATURES), "coefficients": list(self.coefficients), **text
-        }
+        coefficients = list(self.coefficients)
+        return {"kind": "learned", "features": list(ITEM_FEATURES), "coefficients": coefficients, **text}
 
     @classmethod
     def from_dict(cls, spec: dict[str, Any]) -> Fusion:

@@ -26,7 +26,6 @@ from roboeye.images import ImageLimits, decode_views
 from roboeye.ranking import Fusion
 from roboeye.text import CatalogText, TextMatch, Word, words_of
 
-
 PAIRS_PER_CHECK = 4  # pairs scored between two checks of the call's deadline and cancellation
 
 
