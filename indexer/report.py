@@ -21,6 +21,7 @@ import numpy as np
 
 from indexer.ablation import Ablation, QueryEvidence
 from indexer.evaluate import format_figure, recall_at_k
+from roboeye.identification import describe_words
 from roboeye.identify import IdentifyBundle
 from roboeye.images import ImageLimits, decode_image, resize_long_side
 from roboeye.rerank import RerankBundle
@@ -251,6 +252,17 @@ def write_report(
                 f"<p>{count} inliers, query (left) vs top item {html.escape(top_item)} (right):</p>"
                 f'<img src="{match_file}" alt="correspondences">'
             )
+        words_html = ""
+        text = ev.text_evidence(items, k)
+        if text is not None:
+            read = ", ".join(w.display for w in ev.words or []) or "none"
+            rows = "".join(
+                f"<li>{html.escape(item)}: {m.score:+.2f} "
+                f"{html.escape(describe_words(m.matched, m.contradicting))}</li>"
+                for item, m in text.items()
+                if m.matched or m.contradicting
+            )
+            words_html = f"<p>Words read on the query: {html.escape(read)}</p><ul>{rows}</ul>"
         fired = ablation.fired[i] if ablation.fired else False
         verdict = "correct" if top_item == ev.truth else "wrong"
         gate = "-" if ev.gate_fired is None else ("fired" if fired else "held")
@@ -262,7 +274,7 @@ def write_report(
             f"<p>Before re-ranking ({html.escape(before_name)}):</p>"
             f'<img src="{strips["before"]}" alt="before">'
             f'<p>After ({html.escape(after_name)}):</p><img src="{strips["after"]}" alt="after">'
-            f"{match_html}</section>"
+            f"{match_html}{words_html}</section>"
         )
 
     header = "".join(f"<th>{html.escape(str(h))}</th>" for h in ablation.rows[0].as_dict())

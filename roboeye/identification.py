@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +45,11 @@ class Match:
     text_score: float | None = None  # its text evidence in [-1, 1] where the words were read
     matched_words: list[str] = field(default_factory=list)  # its own words the views showed
     contradicting_words: list[str] = field(default_factory=list)  # a sibling's words it lacks, shown
+
+
+def describe_words(matched: Sequence[str], contradicting: Sequence[str]) -> str:
+    """The words read that speak for an item (``+``) and against it (``-``, a sibling's)."""
+    return " ".join([f"+{w}" for w in matched] + [f"-{w}" for w in contradicting])
 
 
 @dataclass

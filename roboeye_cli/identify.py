@@ -11,7 +11,7 @@ if TYPE_CHECKING:
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    from roboeye.identification import IdentifyRequest, RerankPolicy
+    from roboeye.identification import IdentifyRequest, RerankPolicy, describe_words
     from services.embed_gate.client import IdentifierClient
 
     request = IdentifyRequest(
@@ -29,10 +29,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         f"degraded={answer.degraded}{' (' + answer.degraded_reason + ')' if answer.degraded else ''}  "
         f"total {answer.timings.total_seconds * 1000:.1f} ms"
     )
-    print(f"{'rank':>4}  {'item':<28} {'score':>7} {'2D':>7} {'geo':>7} {'2D rank':>7}")
+    print(f"{'rank':>4}  {'item':<28} {'score':>7} {'2D':>7} {'geo':>7} {'text':>7} {'2D rank':>7}  words")
     for rank, m in enumerate(answer.matches, start=1):
         geo = "-" if m.geometric_score is None else f"{m.geometric_score:.3f}"
-        print(f"{rank:>4}  {m.item_id:<28} {m.score:>7.3f} {m.score_2d:>7.3f} {geo:>7} {m.rank_2d:>7}")
+        text = "-" if m.text_score is None else f"{m.text_score:.3f}"
+        print(
+            f"{rank:>4}  {m.item_id:<28} {m.score:>7.3f} {m.score_2d:>7.3f} {geo:>7} {text:>7} "
+            f"{m.rank_2d:>7}  {describe_words(m.matched_words, m.contradicting_words)}"
+        )
     return 0
 
 
