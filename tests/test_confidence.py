@@ -32,6 +32,7 @@ from roboeye.errors import BundleError
 from roboeye.identification import Verdict
 from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, RankedItem, rank_items
+from roboeye.text import TextMatch
 
 ITEMS = np.array([f"item-{i}" for i in range(12)])  # reference r shows item r
 INDEX = CatalogIndex(build_flat_index(np.eye(len(ITEMS), dtype=np.float32)), ITEMS.tolist())
@@ -148,9 +149,16 @@ def test_answer_features_compare_the_claimed_items_with_the_others():
         RankedItem("c", 0.1, 0.5, None, 3, 2),
     ]
     sib = np.array([0.5, 0.3, 0.9])  # of references 0, 1, 2
-    assert answer_features(items, 1, True, sib).tolist() == pytest.approx([0.8, -0.05, 0.7, 0.5, 1.0, 0.3])
-    assert answer_features(items, 2, True, sib).tolist() == pytest.approx([0.85, 0.35, 0.7, 0.7, 1.0, 0.55])
-    assert answer_features(items, 1, False, sib).tolist() == pytest.approx([0.8, -0.05, 0, 0, 0, 0.3])
+    no_text = [0.0, 0.0]  # the words were not read
+    first = answer_features(items, 1, True, sib).tolist()
+    assert first == pytest.approx([0.8, -0.05, 0.7, 0.5, 1.0, 0.3, *no_text])
+    assert answer_features(items, 2, True, sib).tolist() == pytest.approx(
+        [0.85, 0.35, 0.7, 0.7, 1.0, 0.55, *no_text]
+    )
+    unranked = answer_features(items, 1, False, sib).tolist()
+    assert unranked == pytest.approx([0.8, -0.05, 0, 0, 0, 0.3, *no_text])
+    items[0].text, items[1].text = TextMatch(0.6, ("vanilla",), ()), TextMatch(-0.2, (), ("vanilla",))
+    assert answer_features(items, 1, True, sib)[-2:].tolist() == pytest.approx([0.6, 0.8])
 
 
 def test_calibrator_round_trips_through_the_manifest_and_refuses_bad_sections(fitted):

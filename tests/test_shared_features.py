@@ -77,6 +77,7 @@ def test_the_reranker_scores_from_features_without_decoding_the_views(coil_root,
         )
         scores = stub.Rerank(request, timeout=10).scores
         expected = RerankEngine(RerankBundle.load(coil_root)).rerank(catalog.version, views[:1], [0, 1, 2])
+        expected = expected.geometric
         np.testing.assert_allclose(scores, expected, atol=1e-6)
         del request.view_features[:]
         with pytest.raises(grpc.RpcError) as refused:

@@ -1,0 +1,101 @@
+"""The catalog's words in a bundle: read off the references at build (the real reader, on real
+packs), joined with the catalog's text columns, served to stage two, kept by ``index add`` and
+``index remove``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from indexer.build import build_bundle
+from indexer.csv_files import write_csv
+from indexer.incremental import add_items, remove_items
+from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.bundle import read_manifest
+from roboeye.catalog import CATALOG_TEXT_FILE, load_catalog_text
+from roboeye.images import ImageLimits, decode_image
+from roboeye.rerank import RerankBundle, score_stage_two
+from tests.shared_data import DATASETS, require
+
+pytest.importorskip("rapidocr", reason="the rapidocr text reader is an optional install (see README)")
+
+ICONIC = "grocery_store/dataset/iconic-images-and-descriptions/Packages"
+PACKS = {
+    "Alpro-Blueberry-Soyghurt": "Soyghurt/Alpro-Blueberry-Soyghurt/Alpro-Blueberry-Soyghurt_Iconic.jpg",
+    "Alpro-Vanilla-Soyghurt": "Soyghurt/Alpro-Vanilla-Soyghurt/Alpro-Vanilla-Soyghurt_Iconic.jpg",
+    "Yoggi-Vanilla-Yoghurt": "Yoghurt/Yoggi-Vanilla-Yoghurt/Yoggi-Vanilla-Yoghurt_Iconic.jpg",
+}
+ADDED = ("Yoggi-Strawberry-Yoghurt", "Yoghurt/Yoggi-Strawberry-Yoghurt/Yoggi-Strawberry-Yoghurt_Iconic.jpg")
+
+
+def _image(relative: str) -> Path:
+    return require(DATASETS / ICONIC / relative)
+
+
+@pytest.fixture(scope="module")
+def reader():
+    from roboeye.backends.text_reader import RapidOcrReader
+
+    return RapidOcrReader()
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory, reader) -> Path:
+    out = tmp_path_factory.mktemp("text-bundle")
+    rows = [[item, str(_image(path)), "", ""] for item, path in PACKS.items()]
+    rows[0][2:] = ["Blueberry Yofu Soyghurt", "ALPRO , 750g"]  # the iconic packs are too small to show
+    rows[1][2:] = ["Mild & Creamy Vanilla Soyghurt", ""]  # the flavour legibly: the catalog says it
+    write_csv(out / "catalog.csv", ["item_id", "image", "title", "text"], rows)
+    embedder = RootSiftVladEmbedder.from_options({"codebook_size": 8})
+    build_bundle(out / "catalog.csv", out / "root", embedder, SiftRansacScorer(), pool_size=4,
+                 progress=lambda _: None, reader=reader)  # fmt: skip
+    return out / "root"
+
+
+def test_the_build_reads_each_reference_and_joins_the_catalog_text(root: Path) -> None:
+    manifest = read_manifest(root)
+    text = manifest.content.text
+    assert text is not None and text.reader.backend == "rapidocr"
+    assert text.sources == ("references", "catalog")
+    assert text.reader.config["det_model_sha256"] and text.read_seconds > 0
+    words = load_catalog_text(manifest)
+    keys = {item: {w.key for w in words.words(item)} for item in PACKS}
+    assert "alpro" in keys["Alpro-Vanilla-Soyghurt"]  # read off the pack
+    assert {"yofu", "750g"} <= keys["Alpro-Blueberry-Soyghurt"]  # from the catalog's own text
+    assert words.siblings("Alpro-Vanilla-Soyghurt", list(PACKS)) == ["Alpro-Blueberry-Soyghurt"]
+    assert json.loads(manifest.file(CATALOG_TEXT_FILE).read_text()).keys() == set(PACKS)
+
+
+def test_stage_two_reads_the_query_and_scores_the_pool_items(root: Path) -> None:
+    rerank = RerankBundle.load(root)
+    assert rerank.reader is not None and not rerank.reads_text  # uncalibrated: no text weight yet
+    photo = require(DATASETS / "grocery_store/dataset/val/Packages/Soyghurt/Alpro-Vanilla-Soyghurt"
+                    / "Alpro-Vanilla-Soyghurt_001.jpg")  # fmt: skip
+    query = decode_image(photo.read_bytes(), ImageLimits(), "query")  # a store photo: "alpro", "Vanilla"
+    ids = [0, 1, 2]
+    unread = score_stage_two(rerank, [query], ids)
+    assert unread.text is None and unread.words is None
+    scores = score_stage_two(rerank, [query], ids, read_text=True)
+    np.testing.assert_array_equal(scores.geometric, unread.geometric)
+    assert set(scores.text) == set(PACKS) and scores.read_seconds > 0
+    vanilla, blueberry = scores.text["Alpro-Vanilla-Soyghurt"], scores.text["Alpro-Blueberry-Soyghurt"]
+    assert vanilla.score > blueberry.score
+    assert "Vanilla" in vanilla.matched and "Vanilla" in blueberry.contradicting
+
+
+def test_add_reads_the_new_references_and_remove_drops_the_items_words(root: Path, tmp_path: Path) -> None:
+    item, path = ADDED
+    write_csv(tmp_path / "add.csv", ["item_id", "image", "title"], [[item, str(_image(path)), "Jordgubb"]])
+    added = add_items(root, tmp_path / "add.csv", progress=lambda _: None).manifest
+    words = load_catalog_text(added)
+    assert "jordgubb" in {w.key for w in words.words(item)} and "yoggi" in {w.key for w in words.words(item)}
+    assert added.content.text.items_with_words == 4
+    assert words.words("Alpro-Vanilla-Soyghurt") == load_catalog_text(read_manifest(root)).words(
+        "Alpro-Vanilla-Soyghurt"
+    )
+    removed = remove_items(added.directory, ["Alpro-Vanilla-Soyghurt"], progress=lambda _: None).manifest
+    assert "Alpro-Vanilla-Soyghurt" not in load_catalog_text(removed).items()
+    assert removed.content.text.items_with_words == 3

@@ -1,0 +1,123 @@
+"""The text verifier in the answer: the words read on the query re-order siblings, gate the verdict
+and cross the wire; the catalog's words are built into the bundle (``roboeye.text`` is tested in
+``test_text.py``, the reader in ``test_text_reader.py``)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
+from roboeye.gate import MarginRule
+from roboeye.identification import Identification, Match, RerankPolicy, StageTimings, Verdict
+from roboeye.identify import StageOne, gate_decision, siblings_in_contention
+from roboeye.ranking import Fusion, RankedItem, rank_items
+from roboeye.rerank import StageTwoScores
+from roboeye.text import CatalogText, TextMatch, words_of
+from services.common.convert import (
+    from_proto_identification,
+    from_proto_rerank_response,
+    to_proto_identification,
+    to_proto_rerank_response,
+)
+
+# references 0, 1 of the blueberry soyghurt, 2 of the vanilla one, 3 of a milk of another brand
+ITEMS = np.array(["alpro-blueberry", "alpro-blueberry", "alpro-vanilla", "arla-milk"], dtype=object)
+TEXT = CatalogText(
+    {
+        "alpro-blueberry": words_of(["alpro", "Blueberry Soyghurt"]),
+        "alpro-vanilla": words_of(["alpro", "Vanilla Soyghurt"]),
+        "arla-milk": words_of(["Arla", "Mellanmjölk"]),
+    }
+)
+
+
+def _stage() -> tuple[np.ndarray, np.ndarray]:
+    return np.array([0.90, 0.85, 0.86, 0.5], np.float32)[[0, 2, 1, 3]], np.array([0, 2, 1, 3])
+
+
+def test_the_words_put_the_right_flavour_first_where_text_has_a_weight():
+    scores, ids = _stage()
+    geo = np.array([0.8, 0.8, 0.8, 0.1])  # geometry cannot tell the two packs apart
+    text = TEXT.score(words_of(["alpro", "vanilla"]), ["alpro-blueberry", "alpro-vanilla", "arla-milk"])
+    assert text["alpro-vanilla"].score > 0 > text["alpro-blueberry"].score
+    unread = rank_items(scores, ids, ITEMS, geo, Fusion("linear", weight=0.5), text)
+    assert unread[0].item_id == "alpro-blueberry"  # text weight 0: the words do not count
+    read = rank_items(scores, ids, ITEMS, geo, Fusion("linear", weight=0.5, text_weight=0.5), text)
+    assert [i.item_id for i in read][:2] == ["alpro-vanilla", "alpro-blueberry"]
+    assert read[0].text.matched[0] == "Vanilla" and "Vanilla" in read[1].text.contradicting
+    for kind in ("rrf", "learned"):
+        coefficients = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0) if kind == "learned" else ()
+        fusion = Fusion(kind, coefficients=coefficients, text_weight=1.0)
+        assert rank_items(scores, ids, ITEMS, geo, fusion, text)[0].item_id == "alpro-vanilla"
+
+
+def test_the_text_weight_round_trips_and_older_fusions_read_as_without_text():
+    fusion = Fusion("linear", weight=0.25, text_weight=0.5)
+    assert Fusion.from_dict(fusion.as_dict()) == fusion and fusion.reads_text
+    assert "text_weight" not in Fusion("linear").as_dict()  # an older reader sees the fusion it knows
+    assert not Fusion.from_dict({"kind": "linear", "weight": 0.5}).reads_text
+    assert "text 0.5" in fusion.describe()
+    with pytest.raises(ValueError, match="text weight"):
+        Fusion("linear", text_weight=-1.0)
+
+
+def test_siblings_in_contention_are_the_top_items_sharing_words_with_the_first():
+    items = [RankedItem(i, 0.9, 0.9, None, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk",
+                                                                              "alpro-vanilla"])]  # fmt: skip
+    assert siblings_in_contention(TEXT, items) == ["alpro-vanilla"]
+    assert siblings_in_contention(TEXT, items[:2]) == []
+    assert siblings_in_contention(None, items) == []
+
+
+def test_siblings_make_auto_rerank_whatever_the_gate_says():
+    stage = StageOne(np.zeros(4, np.float32), *_stage(), [])
+    rule = MarginRule(max_margin=0.0, stats={})  # never fires on its own
+    assert gate_decision(rule, stage, RerankPolicy.AUTO) == (False, None)
+    assert gate_decision(rule, stage, RerankPolicy.AUTO, siblings=True)[0]
+    assert not gate_decision(rule, stage, RerankPolicy.NEVER, siblings=True)[0]
+
+
+def _confident(listed: int) -> Head:
+    f = len(ANSWER_FEATURES)
+    return Head(listed, (0.0,) * f, (1.0,) * f, (0.0,) * f + (math.log(0.999 / 0.001),))
+
+
+def test_identified_needs_the_words_to_favour_the_top_item_over_its_siblings():
+    calibrator = Calibrator((_confident(1), _confident(2), _confident(3)), 0.99)
+    similarity = np.zeros(4)
+    items = [RankedItem(i, 0.9, 0.9, 0.8, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk",
+                                                                             "alpro-vanilla"])]  # fmt: skip
+    assert calibrator.assess(items, True, similarity).verdict is Verdict.IDENTIFIED  # no sibling rule
+    unread = calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"])
+    assert unread.verdict is Verdict.AMBIGUOUS
+    assert unread.ambiguous_item_ids == ["alpro-blueberry", "arla-milk", "alpro-vanilla"]
+    items[0].text, items[2].text = TextMatch(0.5, ("Blueberry",), ()), TextMatch(-0.5, (), ("Blueberry",))
+    read = calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"])
+    assert read.verdict is Verdict.IDENTIFIED
+    items[0].text = TextMatch(-0.6, (), ("Vanilla",))  # the words speak for the sibling
+    assert calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"]).verdict is Verdict.AMBIGUOUS
+
+
+def test_text_evidence_crosses_the_wire_both_ways():
+    scores = StageTwoScores(
+        np.array([0.5, 0.25], np.float32),
+        {"a": TextMatch(0.5, ("Vanilj",), ()), "b": TextMatch(-0.5, (), ("Vanilj",))},
+    )
+    back = from_proto_rerank_response(to_proto_rerank_response("v1", scores), 2)
+    np.testing.assert_array_equal(back.geometric, scores.geometric)
+    assert list(back.text) == ["a", "b"]
+    assert back.text["b"].contradicting == ("Vanilj",) and back.text["a"].score == pytest.approx(0.5)
+    unread = from_proto_rerank_response(to_proto_rerank_response("v1", StageTwoScores(scores.geometric)), 2)
+    assert unread.text is None
+    with pytest.raises(Exception, match="2 scores for 3 references"):
+        from_proto_rerank_response(to_proto_rerank_response("v1", scores), 3)
+    answer = Identification(
+        [Match("a", 0.9, 0.8, 0.7, 1, "a.jpg", 0.5, ["Vanilj"], []), Match("b", 0.5, 0.9, 0.2, 2, "b.jpg")],
+        True, None, False, "", "v1", StageTimings(), np.zeros(0), ["b", "a"], [0.9, 0.8],
+    )  # fmt: skip
+    again = from_proto_identification(to_proto_identification(answer))
+    assert again.matches[0].text_score == pytest.approx(0.5) and again.matches[0].matched_words == ["Vanilj"]
+    assert again.matches[1].text_score is None and again.matches[1].matched_words == []
