@@ -17,9 +17,10 @@ Legend: R references searched for a query, G references with a geometric score.
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,6 +44,7 @@ from roboeye.text import CatalogText, TextMatch, Word
 POOL_SIZES = (4, 8, 16, 32, 64)
 GEO_ALL_MAX_REFERENCES = 128  # galleries up to this many references get geometric scores for all of them
 GEOMETRIC_ORDER = Fusion("linear", weight=1.0)
+DEFAULT_TEXT_WEIGHT = 0.5  # the ablation's text rows where the bundle gives the words no weight
 
 
 @dataclass
@@ -216,6 +218,7 @@ class AblationRow:
     gate_precision: float | None = None
     gate_recall: float | None = None
     vs_2d: tuple[int, int] | None = None  # (queries whose top answer it made right, made wrong) against 2D
+    same_brand_errors: int = 0  # wrong top answers of the true item's brand (``brand_of``)
 
     @property
     def vs_2d_verdict(self) -> str:
@@ -240,6 +243,7 @@ class AblationRow:
             "gate_recall": self.gate_recall,
             "fixed_vs_2d": None if self.vs_2d is None else self.vs_2d[0],
             "broken_vs_2d": None if self.vs_2d is None else self.vs_2d[1],
+            "same_brand_errors": self.same_brand_errors,
             "seconds_per_query": self.seconds_per_query,
         }
 
@@ -258,6 +262,11 @@ class Ablation:
     @property
     def always_name(self) -> str:
         return f"always re-rank top {self.bundle_pool}, {self.fusion.describe()}"
+
+
+def brand_of(item_id: str) -> str:
+    """An item's brand as the ablation counts it: the first word of its id (``Alpro-Vanilla-Soyghurt``)."""
+    return re.split(r"[-_ ]", item_id, maxsplit=1)[0].casefold()
 
 
 def _label(before: list[str], after: list[str], truth: str, rule: str) -> int:
@@ -290,6 +299,7 @@ def ablation_table(
     prep = np.array([e.prepare_seconds for e in evidence])
     pair = np.array([e.pair_seconds for e in evidence])
     gate_cost = np.array([e.gate_seconds for e in evidence])
+    read = np.array([e.read_seconds for e in evidence])
     rows: list[AblationRow] = []
     rankings: dict[str, list[list[str]]] = {}
 
@@ -302,6 +312,9 @@ def ablation_table(
         if pool is not None:
             ceiling = float(np.mean([e.truth in pool_items(e, item_of_reference, pool) for e in evidence]))
         hits = np.array([r[:1] == [t] for r, t in zip(ranked, truths, strict=True)])
+        same_brand = sum(
+            1 for r, t in zip(ranked, truths, strict=True) if r[:1] != [t] and brand_of(r[0]) == brand_of(t)
+        )
         vs_2d = None
         if rows:  # the first row is 2D's
             vs_2d = (int((hits & ~two_d_hits).sum()), int((~hits & two_d_hits).sum()))
@@ -309,16 +322,17 @@ def ablation_table(
             AblationRow(
                 name, pool, tuple(recall_at_k(ranked, truths, k) for k in (1, 2, 3)),
                 mean_reciprocal_rank(ranked, truths), ceiling, float(np.mean(fired)),
-                float(np.mean(seconds)), precision, recall, vs_2d,
+                float(np.mean(seconds)), precision, recall, vs_2d, same_brand,
             )
         )  # fmt: skip
 
-    def cost(k: int) -> np.ndarray:
-        return base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+    def cost(k: int, f: Fusion = fusion) -> np.ndarray:
+        geometric = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
+        return geometric + read if f.reads_text else geometric
 
     def always(k: int, f: Fusion, name: str | None = None) -> list[list[str]]:
         ranked = [ranking(e, item_of_reference, k, f) for e in evidence]
-        add(name or f"always re-rank top {k}, {f.describe()}", ranked, k, every, cost(k))
+        add(name or f"always re-rank top {k}, {f.describe()}", ranked, k, every, cost(k, f))
         return ranked
 
     none, every = np.zeros(len(evidence), bool), np.ones(len(evidence), bool)
@@ -335,7 +349,11 @@ def ablation_table(
     add(name, [ranking(e, item_of_reference, geo_pool) for e in evidence], geo_pool, every, cost(geo_pool))
 
     sizes = [k for k in pool_sizes if k <= geo_depth or all_geo]
-    for f in (GEOMETRIC_ORDER, fusion):
+    fusions = [GEOMETRIC_ORDER, fusion]
+    if any(e.words is not None for e in evidence):  # each with and without the words, per K
+        weight = fusion.text_weight if fusion.reads_text else DEFAULT_TEXT_WEIGHT
+        fusions = [replace(f, text_weight=t) for f in fusions for t in (0.0, weight)]
+    for f in dict.fromkeys(fusions):
         for k in sizes:
             always(k, f)
     k = bundle_pool
@@ -375,9 +393,9 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
         f"fusion {ablation.fusion.describe()}, gate labels: {ablation.label_rule}; seconds are "
         "per query on this machine, estimated from the measured per-stage costs.",
         "",
-        "| configuration | K | R@1 | vs 2D (R@1) | R@2 | R@3 | MRR | ceiling R@K | fire rate "
-        "| gate P | gate R | s/query |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| configuration | K | R@1 | vs 2D (R@1) | same-brand errors | R@2 | R@3 | MRR | ceiling R@K "
+        "| fire rate | gate P | gate R | s/query |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in ablation.rows:
         vs_2d = "-" if r.vs_2d is None else f"+{r.vs_2d[0]} -{r.vs_2d[1]}"
@@ -385,7 +403,7 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
             vs_2d += f", {r.vs_2d_verdict}"
         lines.append(
             f"| {r.name} | {r.pool if r.pool is not None else '-'} "
-            f"| {_fmt(r.recall[0])} | {vs_2d} | {_fmt(r.recall[1])} "
+            f"| {_fmt(r.recall[0])} | {vs_2d} | {r.same_brand_errors} | {_fmt(r.recall[1])} "
             f"| {_fmt(r.recall[2])} | {_fmt(r.mrr)} | {_fmt(r.ceiling)} | {_fmt(r.fire_rate, 2)} "
             f"| {_fmt(r.gate_precision, 2)} | {_fmt(r.gate_recall, 2)} | {_fmt(r.seconds_per_query, 3)} |"
         )

@@ -19,10 +19,10 @@ from typing import Any
 
 import faiss
 import numpy as np
-from roboeye.backends.text_reader import TextReader
 
 from indexer.csv_files import LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder
+from roboeye.backends.text_reader import TextReader
 from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, Text, release
 from roboeye.bundle import store as bundle_store
 from roboeye.catalog import CATALOG_TEXT_FILE, write_reference_files
@@ -288,6 +288,7 @@ def build_bundle(
     staged: bool = False,
     reader: TextReader | None = None,
     item_texts: dict[str, list[str]] | None = None,
+    read_references: bool = True,
 ) -> Manifest:
     """Fit and run the embedder, precompute re-ranking features, index, write a bundle version and
     publish it (``staged``: stage it, for gate training to calibrate before ``promote``).
@@ -295,8 +296,9 @@ def build_bundle(
     ``training_queries``: labelled photos the embedder may learn from (recorded in the manifest,
     so that gate training leaves them out). ``embed_step`` runs the embedding and feature
     extraction (``indexer.ray_build`` passes one that runs them on Ray; ``engine`` names it).
-    ``reader`` reads each reference's words in the same step; ``item_texts`` (item id -> texts) add
-    to the catalog CSV's own text columns. The items' words go into ``catalog_text.json``.
+    ``reader`` reads each reference's words in the same step (not with ``read_references`` False:
+    the catalog's text alone, the reader recorded for the queries); ``item_texts`` (item id ->
+    texts) add to the catalog CSV's own text columns. The items' words go into ``catalog_text.json``.
     """
     if training_queries and not embedder.learns_from_photos:
         raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
@@ -308,9 +310,10 @@ def build_bundle(
         progress(f"read {len(training)} photos of {len(training_queries)} training queries")
     embedder.fit(catalog.images, catalog.item_ids, training)
     progress(f"fitted the {embedder.backend_id} embedder ({time.perf_counter() - start:.1f} s)")
-    vectors, features = embed_step(catalog, embedder, scorer, reader)
+    vectors, features = embed_step(catalog, embedder, scorer, reader if read_references else None)
     lines, read_seconds = take_text_lines(features)
-    read = f", read {reader.backend_id} words ({read_seconds:.1f} s)" if reader is not None else ""
+    reading = reader is not None and read_references
+    read = f", read {reader.backend_id} words ({read_seconds:.1f} s)" if reading else ""
     progress(
         f"embedded {len(vectors)} references to {vectors.shape[1]}-d and precomputed "
         f"{scorer.backend_id} features{read} on {engine} ({time.perf_counter() - start:.1f} s)"
@@ -318,7 +321,7 @@ def build_bundle(
     texts = {**catalog.texts}
     for item, written in (item_texts or {}).items():
         texts[item] = texts.get(item, []) + written
-    sources = (["references"] if reader is not None else []) + (["catalog"] if texts else [])
+    sources = (["references"] if reading else []) + (["catalog"] if texts else [])
     text = text_block(catalog_words(catalog.item_ids, lines, texts), reader, sources, read_seconds)
     if text is not None:
         progress(f"{text[1].items_with_words} of {len(set(catalog.item_ids))} items have words")

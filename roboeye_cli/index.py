@@ -68,6 +68,7 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
         staged=args.stage,
         reader=reader,
         item_texts=item_texts,
+        read_references=not args.no_read_references,
         **engine,
     )
     return 0
@@ -182,6 +183,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     build.add_argument(
         "--text-option", action="append", default=[], metavar="KEY=VALUE", help="text reader setting"
+    )
+    build.add_argument(
+        "--no-read-references",
+        action="store_true",
+        help="keep the reader for the queries but take the items' words from the catalog's text alone "
+        "(reading costs about a second a reference on one CPU core)",
     )
     build.add_argument(
         "--item-text",

@@ -121,7 +121,7 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     catalog, train, test = coil_protocol
     root = tmp_path / "root"
     options = ["--embedder", "rootsift_vlad", "--embedder-option", "codebook_size=16",
-               "--embedder-option", "min_training_photos=8"]  # fmt: skip
+               "--embedder-option", "min_training_photos=8", "--text-reader", "none"]  # fmt: skip
     build = ["index", "build", "--catalog", str(catalog), "--out", str(root), *options]
     assert cli.main([*build, "--train-queries", str(train), "--train-share", "0.5"]) == 0
     fitted = read_manifest(root).content.embedder.fitted_on_queries
@@ -166,6 +166,7 @@ def test_a_reindex_stages_the_build_and_the_gate_and_publishes_once(tmp_path, co
     catalog, train, _ = coil_protocol
     root = tmp_path / "root"
     build = ["index", "build", "--catalog", str(catalog), "--out", str(root), "--stage"]
+    build += ["--text-reader", "none"]
     assert cli.main([*build, "--embedder", "rootsift_vlad", "--embedder-option", "codebook_size=16"]) == 0
     assert not (root / POINTER).exists()
     gate = ["gate", "train", "--bundle", str(root / STAGED), "--queries", str(train), "--stage"]

@@ -279,6 +279,7 @@ def test_index_build_and_eval_run_the_backend_on_the_demo_catalog(tmp_path, caps
     option = {"cnn": "img_size=128", "cnn_vlad": 'cnn={"img_size": 128}'}[backend]
     root = tmp_path / "bundle"
     build = ["index", "build", "--catalog", str(tmp_path / "demo" / "catalog.csv"), "--out", str(root)]
+    build += ["--text-reader", "none"]
     assert cli.main([*build, "--embedder", backend, "--embedder-option", option]) == 0
     manifest = read_manifest(root)
     assert manifest.content.embedder.backend == backend

@@ -35,7 +35,7 @@ def deep_root(tmp_path_factory, tiny_checkpoints, coil_protocol) -> Path:
     beit3, vggt = tiny_checkpoints
     root = tmp_path_factory.mktemp("deep_bundle")
     args = [
-        "index", "build", "--catalog", str(coil_protocol[0]), "--out", str(root),
+        "index", "build", "--catalog", str(coil_protocol[0]), "--out", str(root), "--text-reader", "none",
         "--embedder", "beit3", "--embedder-option", f"checkpoint={beit3}",
         "--embedder-option", "variant=beit3_tiny_patch16_32",
         "--scorer", "vggt", "--scorer-option", f"checkpoint={vggt}", "--scorer-option", "variant=vggt_tiny",

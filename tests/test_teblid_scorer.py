@@ -114,7 +114,7 @@ def test_config_round_trips() -> None:
 def test_a_teblid_bundle_reranks_through_the_engine(tmp_path: Path, coil_protocol) -> None:
     catalog, _, test_queries = coil_protocol
     args = ["index", "build", "--catalog", str(catalog), "--out", str(tmp_path), "--scorer", "teblid",
-            "--scorer-option", "max_keypoints=500", "--pool-size", "4"]  # fmt: skip
+            "--scorer-option", "max_keypoints=500", "--pool-size", "4", "--text-reader", "none"]  # fmt: skip
     assert cli.main(args) == 0
     engine = local_engine(tmp_path)
     assert engine.catalog.manifest.content.scorer.config["max_keypoints"] == 500

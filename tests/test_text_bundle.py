@@ -99,3 +99,31 @@ def test_add_reads_the_new_references_and_remove_drops_the_items_words(root: Pat
     removed = remove_items(added.directory, ["Alpro-Vanilla-Soyghurt"], progress=lambda _: None).manifest
     assert "Alpro-Vanilla-Soyghurt" not in load_catalog_text(removed).items()
     assert removed.content.text.items_with_words == 3
+
+
+def test_the_cli_takes_the_items_words_from_the_catalog_alone(tmp_path: Path) -> None:
+    from roboeye_cli import main as cli
+
+    rows = [[item, str(_image(path))] for item, path in PACKS.items()]
+    write_csv(tmp_path / "catalog.csv", ["item_id", "image"], rows)
+    write_csv(tmp_path / "text.csv", ["item_id", "title"], [["Yoggi-Vanilla-Yoghurt", "Yoggi Vanilj"]])
+    build = ["index", "build", "--catalog", str(tmp_path / "catalog.csv"), "--embedder", "rootsift_vlad",
+             "--embedder-option", "codebook_size=8", "--item-text", str(tmp_path / "text.csv")]  # fmt: skip
+    assert cli.main([*build, "--out", str(tmp_path / "a"), "--no-read-references"]) == 0
+    text = read_manifest(tmp_path / "a").content.text
+    assert text.reader.backend == "rapidocr" and text.sources == ("catalog",) and text.read_seconds == 0
+    assert text.items_with_words == 1  # the reader reads the queries only
+    assert cli.main([*build, "--out", str(tmp_path / "b"), "--text-reader", "none"]) == 0
+    assert read_manifest(tmp_path / "b").content.text.reader is None
+    write_csv(tmp_path / "bad.csv", ["item_id", "colour"], [["Yoggi-Vanilla-Yoghurt", "red"]])
+    bad = [*build[:-1], str(tmp_path / "bad.csv"), "--out", str(tmp_path / "c")]
+    assert cli.main(bad) == 2
+
+
+def test_the_grocery_protocols_give_the_catalog_its_items_words(tmp_path: Path) -> None:
+    from indexer.csv_files import read_catalog_csv
+    from indexer.protocols import write_protocol
+
+    write_protocol("grocery_packages", require(DATASETS), tmp_path)
+    rows = {row.item_id: row.text for row in read_catalog_csv(tmp_path / "catalog.csv")}
+    assert rows["Alpro-Vanilla-Soyghurt"] == ["Mild & Creamy Vanilla Soyghurt", "ALPRO , 750g"]
