@@ -82,8 +82,10 @@ NO_EVIDENCE = TextMatch(0.0, (), ())
 def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:
     """(Q, W) float32: 0..100 where query key q matches catalog key w, else 0.
 
-    A match is ``fuzz.ratio >= RATIO_MIN`` or, both keys being >= PARTIAL_MIN_LENGTH long,
-    ``fuzz.partial_ratio >= PARTIAL_MIN``; the value is the larger of the two that pass.
+    A match is ``fuzz.ratio >= RATIO_MIN`` (a spelling of w) or, for a q that is no spelling of any
+    of ``catalog`` and both keys >= PARTIAL_MIN_LENGTH long, ``fuzz.partial_ratio >= PARTIAL_MIN``
+    (a compound holding w, or a truncated read of it): "JUICE" is the pool's "juice", not also a
+    piece of a sibling's "apelsinjuice".
     """
     ratio = process.cdist(query, catalog, scorer=fuzz.ratio, dtype=np.float32)  # (Q, W)
     out = np.where(ratio >= RATIO_MIN, ratio, 0).astype(np.float32)
@@ -93,6 +95,7 @@ def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:
     # partial_ratio (the cost: ~20x ratio) only where it can pass. ratio = 200 * LCS / (|q| + |w|),
     # and a window of the longer key matching the shorter at >= 90 needs LCS >= 0.818 * shorter.
     candidates = (short >= PARTIAL_MIN_LENGTH) & (ratio * (q_len + w_len) >= 160 * short - 1e-3)
+    candidates &= ~(out > 0).any(axis=1, keepdims=True)
     for i in np.flatnonzero(candidates.any(axis=1)):
         cols = np.flatnonzero(candidates[i])
         partial = process.cdist(
@@ -112,7 +115,8 @@ class CatalogText:
             for word in words:
                 distinct.setdefault(word.key, word)
             self._words[item_id] = tuple(distinct.values())
-        self._keys = {item_id: frozenset(w.key for w in words) for item_id, words in self._words.items()}
+        # item id -> key -> display form
+        self._keys = {item_id: {w.key: w.display for w in words} for item_id, words in self._words.items()}
         df: dict[str, int] = {}
         for keys in self._keys.values():
             for key in keys:
@@ -134,15 +138,17 @@ class CatalogText:
 
     def siblings(self, item_id: str, others: Sequence[str]) -> list[str]:
         """Those of ``others`` that share at least one word key with ``item_id`` (same brand, same kind)."""
-        keys = self._keys.get(item_id, frozenset())
-        return [o for o in others if o != item_id and not keys.isdisjoint(self._keys.get(o, ()))]
+        keys = self._keys.get(item_id, {}).keys()
+        return [o for o in others if o != item_id and not keys.isdisjoint(self._keys.get(o, {}))]
 
     def score(self, query: Sequence[Word], pool: Sequence[str]) -> dict[str, TextMatch]:
         """Each pool item's text evidence from the query's words (pool = the distinct items re-ranked).
 
         A pool word is seen when a query key matches it (``_similarity``) and weighs
-        ``idf * similarity / 100``; for item i, score = (seen weight of i's words - seen weight of
-        other pool items' words i lacks) / (all seen weight + 1), the +1 shrinking weak evidence to 0.
+        ``idf * similarity / 100``. An item has a seen word when it has that key or another
+        spelling of it (``fuzz.ratio >= RATIO_MIN``: two reads of one printed word). For item i,
+        score = (seen weight i has - seen weight i lacks) / (all seen weight + 1), the +1 shrinking
+        weak evidence towards 0.
         """
         pool = list(dict.fromkeys(pool))
         display: dict[str, str] = {}
@@ -160,20 +166,35 @@ class CatalogText:
             if sim > 0
         }
         seen = sorted(weight, key=lambda k: -weight[k])  # heaviest first
-        total = sum(weight.values())
+        if not seen:
+            return {item_id: NO_EVIDENCE for item_id in pool}
+        column = {key: j for j, key in enumerate(pool_keys)}
+        # (S, W): the pool keys spelling each seen key (a key spells itself)
+        alike = process.cdist(seen, pool_keys, scorer=fuzz.ratio, score_cutoff=RATIO_MIN) > 0
+        spellings = [[pool_keys[j] for j in np.flatnonzero(row)] for row in alike]
+        members = np.zeros((len(pool), len(pool_keys)), np.float32)  # (I, W) 1 where item i has key w
+        for i, item_id in enumerate(pool):
+            members[i, [column[k] for k in self._keys.get(item_id, ())]] = 1
+        has = (
+            alike.astype(np.float32) @ members.T
+        ).T > 0  # (I, S) item i has seen word s or a spelling of it
+        weights = np.array([weight[k] for k in seen])  # (S,)
+        total = float(weights.sum())
         out = {}
-        for item_id in pool:
-            own = self._keys.get(item_id, frozenset())
+        for i, item_id in enumerate(pool):
+            own = self._keys.get(item_id, {})
             if not own:
                 out[item_id] = NO_EVIDENCE
                 continue
-            matched = [k for k in seen if k in own]
-            against = [k for k in seen if k not in own]
-            m, c = sum(weight[k] for k in matched), sum(weight[k] for k in against)
+            m = float(weights[has[i]].sum())
+            matched = (  # in the item's own spelling
+                own[seen[s]] if seen[s] in own else next(own[k] for k in spellings[s] if k in own)
+                for s in np.flatnonzero(has[i])
+            )
             out[item_id] = TextMatch(
-                (m - c) / (total + 1.0),
-                tuple(display[k] for k in matched),
-                tuple(display[k] for k in against),
+                (m - (total - m)) / (total + 1.0),
+                tuple(dict.fromkeys(matched)),
+                tuple(display[seen[s]] for s in np.flatnonzero(~has[i])),
             )
         return out
 

@@ -108,6 +108,40 @@ def test_a_word_inside_a_compound_matches_and_one_letter_off_matches() -> None:
     assert CatalogText({"a": words_of(["milk"])}).score(words_of(["mild"]), ["a"])["a"].matched == ()
 
 
+def test_a_key_that_is_a_pool_word_is_not_also_a_piece_of_a_longer_one() -> None:
+    bravo = CatalogText(
+        {
+            "apple": words_of(["Äpple Juice", "BRAVO"]),
+            "orange": words_of(["Apelsinjuice Drickfärdig Juice", "BRAVO"]),
+        }
+    )
+    scores = bravo.score(words_of(["ÄPPLE", "JUICE"]), ["apple", "orange"])
+    assert scores["apple"].score > 0 > scores["orange"].score
+    assert scores["orange"].matched == ("Juice",)  # not its "Apelsinjuice"
+    assert scores["apple"].contradicting == ()
+    yoggi = CatalogText(
+        {
+            "vanilla": words_of(["Madagaskar Vanilj Yoghurt"]),
+            "strawberry": words_of(["Vaniljyoghurt Jordgubb"]),
+        }
+    )
+    scores = yoggi.score(words_of(["vanilj"]), ["vanilla", "strawberry"])
+    assert scores["vanilla"].score > 0 > scores["strawberry"].score
+    assert scores["strawberry"].contradicting == ("Vanilj",)
+
+
+def test_two_reads_of_one_printed_word_are_one_word() -> None:
+    # the references of two milks were read with different OCR slips of one word
+    catalog = CatalogText(
+        {"eko": words_of(["MELLANMUOLK", "eko"]), "plain": words_of(["MELLAMIOK", "FÄRSK"])}
+    )
+    scores = catalog.score(words_of(["MELLANMJÖLK"]), ["eko", "plain"])
+    assert scores["eko"].score == pytest.approx(scores["plain"].score)
+    assert scores["eko"].score > 0
+    assert scores["eko"].contradicting == scores["plain"].contradicting == ()
+    assert scores["plain"].matched == ("MELLAMIOK",)  # in the item's own spelling
+
+
 def test_idf_weighs_a_word_many_items_share_less() -> None:
     catalog = CatalogText(
         {
