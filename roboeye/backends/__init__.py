@@ -1,7 +1,7 @@
 """Backend registry: the names a config or a bundle manifest uses for each stage implementation.
 
-The deep backends (torch) are imported only when asked for, so that clients and the
-weight-free default path start without loading torch.
+The deep backends (torch) and the OCR reader (rapidocr) are imported only when asked for, so that
+clients and the weight-free default path start without loading them.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from importlib import import_module
 from roboeye.backends.base import GeometricScorer, GlobalEmbedder, ReferenceData
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
 from roboeye.backends.sift_ransac import SiftRansacScorer
+from roboeye.backends.text_reader import TextReader
 
 __all__ = [
     "GeometricScorer",
@@ -18,7 +19,9 @@ __all__ = [
     "ReferenceData",
     "RootSiftVladEmbedder",
     "SiftRansacScorer",
+    "TextReader",
     "embedder_class",
+    "reader_class",
     "scorer_class",
 ]
 
@@ -33,6 +36,9 @@ _SCORERS = {
     "teblid": "roboeye.backends.teblid_scorer:TeblidScorer",
     "vggt": "roboeye.backends.vggt_scorer:VGGTScorer",
     "xfeat": "roboeye.backends.xfeat_scorer:XFeatScorer",
+}
+_READERS = {
+    "rapidocr": "roboeye.backends.text_reader:RapidOcrReader",
 }
 
 
@@ -52,3 +58,7 @@ def embedder_class(backend_id: str) -> type[GlobalEmbedder]:
 
 def scorer_class(backend_id: str) -> type[GeometricScorer]:
     return _load(_SCORERS, backend_id, "geometric")
+
+
+def reader_class(backend_id: str) -> type[TextReader]:
+    return _load(_READERS, backend_id, "text")
