@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from roboeye.backends.text_reader import TextReader, reader_class
 
 from indexer.build import CatalogImages, EmbedStep, decode_catalog_image, embed_references
 from roboeye.backends import GeometricScorer, GlobalEmbedder, embedder_class, scorer_class
+from roboeye.backends.text_reader import TextReader, reader_class
 
 _REPO = Path(__file__).resolve().parents[1]  # put first on local workers' path: this checkout's code
 

@@ -14,8 +14,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from roboeye.backends import GlobalEmbedder, ReferenceData, embedder_class
-from roboeye.backends.text_reader import TextReader, reader_class
+from roboeye.backends import GlobalEmbedder, ReferenceData, TextReader, embedder_class, reader_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
 from roboeye.images import ImageLimits, decode_image

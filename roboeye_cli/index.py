@@ -21,21 +21,20 @@ def _index_settings(args: argparse.Namespace):  # -> indexer.build.IndexSettings
     )
 
 
-def _text_reader(args: argparse.Namespace):  # -> roboeye.backends.text_reader.TextReader | None
-    from roboeye.backends.text_reader import reader_class, reader_installed
+def _text_reader(args: argparse.Namespace):  # -> roboeye.backends.TextReader | None
+    from roboeye.backends import reader_class
+    from roboeye.errors import CheckpointError
 
     if args.text_reader == "none":
         return None
-    if args.text_reader == "auto":
-        if not reader_installed(DEFAULT_TEXT_READER):
-            print(
-                f"note: the {DEFAULT_TEXT_READER} text reader is not installed: the references' words are "
-                "not read (see README, Reading the label)",
-                file=sys.stderr,
-            )
-            return None
-        args.text_reader = DEFAULT_TEXT_READER
-    return reader_class(args.text_reader).from_options(_options(args.text_option))
+    name = DEFAULT_TEXT_READER if args.text_reader == "auto" else args.text_reader
+    try:
+        return reader_class(name).from_options(_options(args.text_option))
+    except CheckpointError as exc:  # its package is an optional install
+        if args.text_reader != "auto":
+            raise
+        print(f"note: no words are read ({exc}); see README, Reading the label", file=sys.stderr)
+        return None
 
 
 def _cmd_index_build(args: argparse.Namespace) -> int:

@@ -34,7 +34,10 @@ COPY services/ services/
 COPY indexer/ indexer/
 # `pip install .` generates the gRPC stubs (setup.py's build hook runs grpcio-tools in pip's isolated
 # build environment); none come from the build context (the .dockerignore drops roboeye/v1).
-RUN pip install . \
+# The text reader: rapidocr with --no-deps (it declares opencv-python-headless, which must not sit beside
+# the contrib build), the packages it really imports from the `text` extra.
+RUN pip install '.[text]' \
+ && pip install --no-deps rapidocr==3.10.0 \
  && pip uninstall -y setuptools \
  && find /opt/venv /opt/python -name '__pycache__' -prune -exec rm -rf {} +
 
