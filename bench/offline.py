@@ -75,3 +75,43 @@ def stage_one_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
         for name, figures in results.items()
     ]
     return results, lines
+
+
+TEXT_DET_SIDES = (736, 480, 400)
+
+
+def text_read_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
+    """Seconds to read one grocery val photo's words at each detector size, and to score them against
+    an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one run."""
+    from roboeye.backends import reader_class
+    from roboeye.text import CatalogText, words_of
+
+    paths = small_protocol("grocery_packages", workdir / "text-cost", items=16, queries_per_item=1)
+    _, item_ids, _, images = load_catalog_images(paths["catalog"])
+    photos = [
+        decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])
+    ]
+    embedder = embedder_class("cnn_vlad").from_options({})
+    embedder.fit(images, item_ids)
+    readers = {side: reader_class("rapidocr").from_options({"det_side": side}) for side in TEXT_DET_SIDES}
+    pairs = zip(item_ids, images, strict=True)
+    text = CatalogText({item: words_of(readers[736].read(image)) for item, image in pairs})
+    pool = list(dict.fromkeys(item_ids))[:8]
+    query_words = [words_of(readers[736].read(photo)) for photo in photos]
+    variants = {"stage one (cnn_vlad)": lambda: [embedder.embed_views([photo]) for photo in photos]}
+    for side, reader in readers.items():
+        variants[f"read, det_side {side}"] = lambda reader=reader: [reader.read(photo) for photo in photos]
+    variants["score words, 8-item pool"] = lambda: [text.score(words, pool) for words in query_words]
+    t = interleaved(variants, repeats=repeats)
+    base = t["stage one (cnn_vlad)"].median
+    results = {
+        name: {"s_per_photo": t[name].median / len(photos), "over_stage_one": t[name].median / base}
+        for name in variants
+    }
+    lines = [f"{len(photos)} grocery Packages val photos a round, {repeats} rounds interleaved", "",
+             "| step | ms per photo | over stage one |", "|---|---|---|"]  # fmt: skip
+    lines += [
+        f"| {name} | {ms(figures['s_per_photo'])} | {figures['over_stage_one']:.2f} |"
+        for name, figures in results.items()
+    ]
+    return results, lines

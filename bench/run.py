@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short variant (about 3 minutes)")
     every = [
         *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching"),
-        *("search", "stage_one", "rerank", "catalogs"),
+        *("search", "stage_one", "rerank", "text_read", "catalogs"),
     ]
     parser.add_argument(
         "--only",
@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
             sections["stage_one"] = offline.stage_one_cost(workdir, repeats=2 if args.quick else 5)
         if "rerank" in wanted:
             sections["rerank"] = offline.rerank_cost(workdir, repeats=3 if args.quick else 10)
+        if "text_read" in wanted:  # the words read on a fired query, beside stage one
+            sections["text_read"] = offline.text_read_cost(workdir, repeats=1 if args.quick else 3)
         if "catalogs" in wanted:  # index kinds, incremental add, Ray build vs single process
             sections["catalogs"] = catalogs.run(args.quick, workdir)
         if "search" in wanted:

@@ -92,11 +92,6 @@ class RerankBundle:
         return cls(manifest, store, scorer, load_catalog_text(manifest), load_text_reader(manifest))
 
 
-def read_words(reader: TextReader, images: Sequence[np.ndarray]) -> list[Word]:
-    """The words read on a query's views, each distinct word once."""
-    return words_of([line for image in images for line in reader.read(image)])
-
-
 def pool_items_of(store: ReferenceStore, reference_ids: Sequence[int]) -> list[str]:
     """The distinct items of ``reference_ids``, in their order."""
     return list(dict.fromkeys(store.item_ids[int(r)] for r in reference_ids))
@@ -115,7 +110,7 @@ def score_stage_two(
 
     With ``features`` the scorer takes, the views are prepared from them and ``images`` may be None
     each (not decoded) unless the words are read. ``stop`` (which raises to end the call) runs
-    before each view and each PAIRS_PER_CHECK pairs."""
+    before each view, each PAIRS_PER_CHECK pairs and each view read."""
     scorer = bundle.scorer
     from_features = scorer_takes_features(scorer, features)
     pixels_needed = read_text or not from_features
@@ -139,9 +134,12 @@ def score_stage_two(
     geometric = np.mean(per_view, axis=0).astype(np.float32) if per_view else np.zeros(0, np.float32)
     scores = StageTwoScores(geometric, prepare_seconds=prepare_seconds, pair_seconds=pair_seconds)
     if read_text and bundle.reader is not None and bundle.text is not None:
-        stop()
         t = time.perf_counter()
-        scores.words = read_words(bundle.reader, images)
+        lines = []
+        for image in images:
+            stop()
+            lines += bundle.reader.read(image)
+        scores.words = words_of(lines)  # each distinct word of the views once
         scores.text = bundle.text.score(scores.words, pool_items_of(bundle.store, reference_ids))
         scores.read_seconds = time.perf_counter() - t
     return scores

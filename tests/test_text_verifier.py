@@ -121,3 +121,25 @@ def test_text_evidence_crosses_the_wire_both_ways():
     again = from_proto_identification(to_proto_identification(answer))
     assert again.matches[0].text_score == pytest.approx(0.5) and again.matches[0].matched_words == ["Vanilj"]
     assert again.matches[1].text_score is None and again.matches[1].matched_words == []
+
+
+def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_words():
+    from indexer.ablation import QueryEvidence, ablation_table, brand_of, markdown_table
+    from indexer.csv_files import LabelledQuery
+
+    scores, ids = _stage()
+    stage = StageOne(np.zeros(2, np.float32), scores, ids, rank_items(scores, ids, ITEMS))
+    geo = np.array([0.8, 0.8, 0.8, 0.1], np.float32)
+    evidence = QueryEvidence(
+        LabelledQuery("q", "alpro-vanilla", []), stage, geo, None, None, 0.1, 0.01, 0.001, 0.05, 0.02,
+        words_of(["alpro", "vanilla"]), TEXT, 0.5,
+    )  # fmt: skip
+    assert brand_of("Alpro-Vanilla-Soyghurt") == brand_of("alpro_blueberry") == "alpro"
+    table = ablation_table([evidence], ITEMS, Fusion("linear", weight=0.5), bundle_pool=4, pool_sizes=(4,))
+    rows = {r.name: r for r in table.rows}
+    assert rows["2D only"].same_brand_errors == 1  # the blueberry pack answered for the vanilla one
+    without, with_text = rows["always re-rank top 4, fused w=0.5"], rows["always re-rank top 4, fused w=0.5 + text 0.5"]
+    assert (without.recall[0], without.same_brand_errors) == (0.0, 1)
+    assert (with_text.recall[0], with_text.same_brand_errors) == (1.0, 0)
+    assert with_text.seconds_per_query == pytest.approx(without.seconds_per_query + 0.5)  # the read's cost
+    assert "| same-brand errors |" in markdown_table(table)
