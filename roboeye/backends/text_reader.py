@@ -72,8 +72,8 @@ class TextReader(ABC):
 @dataclass(frozen=True)
 class RapidOcrConfig:
     # detector input short side, up- or down-scaled (then rounded to multiples of 32). 736, rapidocr's
-    # default: on the Packages val photos 480 and 400 lost words (more photos without evidence, more
-    # siblings on top) for about 0.55x and 0.45x of the time
+    # default: on the Packages val photos 480 and 400 lost words (true item alone on top 37 and 30
+    # times of 95 against 40, a sibling on top 16 and 15 against 11) for 0.57x and 0.47x of the CPU
     det_side: int = 736
     min_score: float = 0.5  # lines recognised with a lower confidence are dropped (rapidocr's text_score)
     # the most confidently detected lines recognised (bounds cost on a busy photo): a val photo has
