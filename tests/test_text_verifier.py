@@ -138,7 +138,8 @@ def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_wor
     table = ablation_table([evidence], ITEMS, Fusion("linear", weight=0.5), bundle_pool=4, pool_sizes=(4,))
     rows = {r.name: r for r in table.rows}
     assert rows["2D only"].same_brand_errors == 1  # the blueberry pack answered for the vanilla one
-    without, with_text = rows["always re-rank top 4, fused w=0.5"], rows["always re-rank top 4, fused w=0.5 + text 0.5"]
+    without = rows["always re-rank top 4, fused w=0.5"]
+    with_text = rows["always re-rank top 4, fused w=0.5 + text 0.5"]
     assert (without.recall[0], without.same_brand_errors) == (0.0, 1)
     assert (with_text.recall[0], with_text.same_brand_errors) == (1.0, 0)
     assert with_text.seconds_per_query == pytest.approx(without.seconds_per_query + 0.5)  # the read's cost
