@@ -145,7 +145,6 @@ def collect_evidence(
     their views are then decoded only if the scorer cannot use the embedder's local features.
     """
     scorer = rerank.scorer
-    reads = rerank.reader is not None and rerank.text is not None
     total = catalog.index.index.ntotal
     search_depth = total if total <= geo_all_max else max(geo_depth, ranked_depth(catalog))
     evidence = []
@@ -160,15 +159,16 @@ def collect_evidence(
         stage = catalog.stage_one(embedding, search_depth, (galleries or {}).get(query.query_id, ()))
         search_seconds = time.perf_counter() - t
         t = time.perf_counter()
-        siblings = catalog.siblings_to_read(stage)
-        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO, siblings)
+        words_needed = catalog.words_needed(stage)
+        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO, words_needed)
         gate_seconds = time.perf_counter() - t
         ids = stage.ref_ids
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
-        if images is None and (reads or not scorer_takes_features(scorer, entry.features)):
+        read_text = words_needed and rerank.can_read  # as serving asks the re-ranker to
+        if images is None and (read_text or not scorer_takes_features(scorer, entry.features)):
             images = _decode(query)
         views = images if images is not None else [None] * len(entry.features)
-        scores = score_stage_two(rerank, views, ids[:depth].tolist(), entry.features, read_text=reads)
+        scores = score_stage_two(rerank, views, ids[:depth].tolist(), entry.features, read_text)
         evidence.append(
             QueryEvidence(
                 query, stage, scores.geometric, fired if catalog.gate is not None else None, probability,
@@ -198,7 +198,7 @@ def answer_items(
     (0: the 2D answer), with the pool items' text evidence where the fusion reads words."""
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
-    text = ev.text_evidence(item_of_reference, pool) if fusion.reads_text else None
+    text = ev.text_evidence(item_of_reference, pool)
     return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion, text)
 
 
@@ -328,7 +328,7 @@ def ablation_table(
 
     def cost(k: int, f: Fusion = fusion) -> np.ndarray:
         geometric = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
-        return geometric + read if f.reads_text else geometric
+        return geometric + read
 
     def always(k: int, f: Fusion, name: str | None = None) -> list[list[str]]:
         ranked = [ranking(e, item_of_reference, k, f) for e in evidence]
@@ -351,7 +351,7 @@ def ablation_table(
     sizes = [k for k in pool_sizes if k <= geo_depth or all_geo]
     fusions = [GEOMETRIC_ORDER, fusion]
     if any(e.words is not None for e in evidence):  # each with and without the words, per K
-        weight = fusion.text_weight if fusion.reads_text else DEFAULT_TEXT_WEIGHT
+        weight = fusion.text_weight if fusion.weighs_text else DEFAULT_TEXT_WEIGHT
         fusions = [replace(f, text_weight=t) for f in fusions for t in (0.0, weight)]
     for f in dict.fromkeys(fusions):
         for k in sizes:

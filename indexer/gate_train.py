@@ -57,7 +57,7 @@ from roboeye.gate import (
     train_gate,
 )
 from roboeye.identification import RerankPolicy
-from roboeye.identify import IdentifyBundle, gate_decision, siblings_in_contention
+from roboeye.identify import IdentifyBundle, gate_decision
 from roboeye.index_spec import INDEX_FILES, write_index
 from roboeye.ranking import Fusion
 from roboeye.rerank import RerankBundle
@@ -266,9 +266,6 @@ def train_and_publish(
             else "never re-rank"
         )
         progress(f"no learned gate: {reason}. Fallback: {rule}")
-    def reads_words(ev: QueryEvidence) -> bool:
-        return choice.fusion.reads_text and bool(siblings_in_contention(catalog.text, ev.stage.items))
-
     training = {
         "queries": len(evidence),
         "cross_fitted_queries": len(own_scored),
@@ -280,7 +277,8 @@ def train_and_publish(
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }
     fired = [  # as the published bundle will decide, words included
-        gate_decision(gate, e.stage, RerankPolicy.AUTO, reads_words(e))[0] for e in all_evidence
+        gate_decision(gate, e.stage, RerankPolicy.AUTO, catalog.words_needed(e.stage))[0]
+        for e in all_evidence
     ]
     calibrator, why = fit_calibrator(
         all_evidence, catalog.index, choice.pool_size, choice.fusion, fired, confidence

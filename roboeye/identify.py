@@ -78,8 +78,8 @@ def gate_decision(
     gate: Gate | None, stage: StageOne, policy: RerankPolicy, siblings: bool = False
 ) -> tuple[bool, float | None]:
     """(re-rank?, gate probability): ALWAYS and NEVER override; AUTO without a gate never re-ranks.
-    With ``siblings`` (the bundle reads words and ``siblings_in_contention`` found some), AUTO
-    re-ranks whatever the gate says: only stage two reads the words that tell them apart.
+    With ``siblings`` (``IdentifyBundle.words_needed``), AUTO re-ranks whatever the gate says: only
+    stage two reads the words that tell them apart, and the verdict asks for them.
 
     The probability is the learned gate's; the label-free margin rule gives none.
     """
@@ -138,10 +138,16 @@ class IdentifyBundle:
         text = load_catalog_text(manifest)
         return cls(manifest, embedder, index, store, gate, fusion, calibrator, text)
 
-    def siblings_to_read(self, stage: StageOne) -> bool:
-        """Whether the answer's top items include siblings that only the words tell apart, and the
-        bundle reads them (calibration gave text a weight)."""
-        return self.fusion.reads_text and bool(siblings_in_contention(self.text, stage.items))
+    @property
+    def reads_words(self) -> bool:
+        """Whether stage two can read a query's words against the items' (a reader and words)."""
+        text = self.manifest.content.text
+        return self.text is not None and text is not None and text.reader is not None
+
+    def words_needed(self, stage: StageOne) -> bool:
+        """Whether stage two should read the query's words: stage one's top items include siblings
+        that only the words may tell apart (``siblings_in_contention``) and the bundle reads words."""
+        return self.reads_words and bool(siblings_in_contention(self.text, stage.items))
 
     def stage_one(self, embedding: np.ndarray, depth: int, candidate_items: Sequence[str] = ()) -> StageOne:
         """Search the ``depth`` nearest references (of the candidate items only, if any)."""
@@ -165,7 +171,7 @@ class IdentifyBundle:
         """The verdict on ``finish``'s answer (UNSPECIFIED, no confidence, without a calibrator)."""
         if self.calibrator is None:
             return Assessment()
-        siblings = siblings_in_contention(self.text, items) if self.fusion.reads_text else []
+        siblings = siblings_in_contention(self.text, items) if self.reads_words else []
         similarity = self.index.sibling_similarity
         return self.calibrator.assess(items, reranked, similarity, min_confidence, siblings)
 
@@ -236,8 +242,8 @@ class IdentifyEngine:
         timings.search_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        siblings = request.policy is RerankPolicy.AUTO and catalog.siblings_to_read(stage)
-        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy, siblings)
+        words_needed = catalog.words_needed(stage)
+        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy, words_needed)
         timings.gate_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
@@ -245,7 +251,8 @@ class IdentifyEngine:
         if cancelled is not None and cancelled.is_set():
             raise CancelledError("the call was cancelled")
         if fire and len(stage.ref_ids):
-            scores, degraded_reason = self._rerank(views, stage.ref_ids[:pool], request.deadline)
+            pool_ids = stage.ref_ids[:pool]
+            scores, degraded_reason = self._rerank(views, pool_ids, request.deadline, words_needed)
         timings.rerank_seconds = time.perf_counter() - t
 
         answer = catalog.finish(stage, scores)
@@ -272,7 +279,7 @@ class IdentifyEngine:
         )
 
     def _rerank(
-        self, views: QueryViews, pool_ids: np.ndarray, deadline: float | None
+        self, views: QueryViews, pool_ids: np.ndarray, deadline: float | None, read_text: bool
     ) -> tuple[StageTwoScores | None, str]:
         """Stage two's scores of the pool, or (None, reason) when the answer must fall back to 2D."""
         timeout = None
@@ -281,7 +288,7 @@ class IdentifyEngine:
             if timeout < self.settings.min_rerank_seconds:
                 return None, "deadline"
         try:
-            scores = self.reranker.rerank(self.catalog.version, views, pool_ids.tolist(), timeout)
+            scores = self.reranker.rerank(self.catalog.version, views, pool_ids.tolist(), timeout, read_text)
         except RerankFailedError as exc:
             log.warning("re-ranking failed, answering with the 2D ranking: %s", exc)
             return None, exc.reason

@@ -15,6 +15,7 @@ s and the geometric score g of the 2D top K references (the pool):
 Where the words on the pack were read (``roboeye.text``), every fusion adds
 ``text_weight * t`` to each pool item's score, t in [-1, 1] its text evidence: the
 item's own words seen raise it, a pool sibling's words that the item lacks lower it.
+The items carry their text evidence whatever the weight: the verdict reads it.
 
 Ties keep the 2D order. Legend: R references searched (2D order), G references
 with a geometric score (the first G of them), I items.
@@ -44,7 +45,7 @@ class Fusion:
     text_weight: float = 0.0  # every kind: the weight of the pool items' text evidence (0: words unread)
 
     @property
-    def reads_text(self) -> bool:
+    def weighs_text(self) -> bool:
         return self.text_weight > 0
 
     def __post_init__(self) -> None:
@@ -65,10 +66,10 @@ class Fusion:
             name = "geometric order" if self.weight == 1.0 else f"fused w={self.weight:g}"
         else:
             name = f"rrf k={self.rrf_k:g}" if self.kind == "rrf" else "learned re-scorer"
-        return f"{name} + text {self.text_weight:g}" if self.reads_text else name
+        return f"{name} + text {self.text_weight:g}" if self.weighs_text else name
 
     def as_dict(self) -> dict[str, Any]:
-        text = {"text_weight": self.text_weight} if self.reads_text else {}  # older readers: no key
+        text = {"text_weight": self.text_weight} if self.weighs_text else {}  # older readers: no key
         if self.kind == "linear":
             return {"kind": "linear", "weight": self.weight, **text}
         if self.kind == "rrf":
@@ -189,7 +190,7 @@ def rank_items(
         probabilities = iter(learned_probabilities(item_features(items), fusion.coefficients).tolist())
         for item in items:
             item.score = next(probabilities) if item.geometric_score is not None else 0.0
-    if fusion.reads_text:
+    if fusion.weighs_text:
         for item in items:
             if item.text is not None:
                 item.score += fusion.text_weight * item.text.score

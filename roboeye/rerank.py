@@ -23,7 +23,6 @@ from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_store, load_text_reader
 from roboeye.errors import CatalogMismatchError, InvalidInputError
 from roboeye.images import ImageLimits, decode_views
-from roboeye.ranking import Fusion
 from roboeye.text import CatalogText, TextMatch, Word, words_of
 
 PAIRS_PER_CHECK = 4  # pairs scored between two checks of the call's deadline and cancellation
@@ -60,9 +59,15 @@ class Reranker(Protocol):
     """What embed-gate needs from stage two, in process or over gRPC."""
 
     def rerank(
-        self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
+        self,
+        catalog_version: str,
+        views: QueryViews,
+        reference_ids: Sequence[int],
+        timeout: float | None,
+        read_text: bool = False,
     ) -> StageTwoScores:
-        """The references' scores, in order, and the text evidence where the bundle reads words."""
+        """The references' scores, in order, and with ``read_text`` the words read on the views
+        against the items' (where the bundle has a reader and words)."""
 
 
 @dataclass
@@ -78,10 +83,9 @@ class RerankBundle:
         return self.manifest.version
 
     @property
-    def reads_text(self) -> bool:
-        """Whether serving reads the query's words: calibration gave the text evidence a weight."""
-        fusion = Fusion.from_dict(self.manifest.content.rerank.fusion)
-        return fusion.reads_text and self.reader is not None and self.text is not None
+    def can_read(self) -> bool:
+        """Whether it can read a query's words and score them against the items' words."""
+        return self.reader is not None and self.text is not None
 
     @classmethod
     def load(cls, path: Path | str) -> RerankBundle:
@@ -133,7 +137,7 @@ def score_stage_two(
         per_view.append(np.concatenate(parts) if parts else np.zeros(0, np.float32))
     geometric = np.mean(per_view, axis=0).astype(np.float32) if per_view else np.zeros(0, np.float32)
     scores = StageTwoScores(geometric, prepare_seconds=prepare_seconds, pair_seconds=pair_seconds)
-    if read_text and bundle.reader is not None and bundle.text is not None:
+    if read_text and bundle.can_read:
         t = time.perf_counter()
         lines = []
         for image in images:
@@ -189,9 +193,10 @@ class RerankEngine:
         """Every header checked first, then each view decoded (within the process's decode budget)."""
         return decode_views(views, self.limits, deadline)
 
-    def needs_pixels(self, features: Sequence[Any] | None) -> bool:
+    def needs_pixels(self, features: Sequence[Any] | None, read_text: bool = False) -> bool:
         """Whether a call with these local features must decode its views (or read their words)."""
-        return self.catalog.reads_text or not scorer_takes_features(self.catalog.scorer, features)
+        reads = read_text and self.catalog.can_read
+        return reads or not scorer_takes_features(self.catalog.scorer, features)
 
     def rerank(
         self,
@@ -200,10 +205,11 @@ class RerankEngine:
         reference_ids: Sequence[int],
         stop: Callable[[], None] = lambda: None,
         features: Sequence[Any] | None = None,
+        read_text: bool = False,
     ) -> StageTwoScores:
-        """``score_stage_two`` of a validated call; the words are read where the bundle reads them."""
+        """``score_stage_two`` of a validated call."""
         self.validate(catalog_version, len(images), reference_ids)
-        return score_stage_two(self.catalog, images, reference_ids, features, self.catalog.reads_text, stop)
+        return score_stage_two(self.catalog, images, reference_ids, features, read_text, stop)
 
 
 class LocalReranker:
@@ -213,6 +219,13 @@ class LocalReranker:
         self.engine = engine
 
     def rerank(
-        self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
+        self,
+        catalog_version: str,
+        views: QueryViews,
+        reference_ids: Sequence[int],
+        timeout: float | None,
+        read_text: bool = False,
     ) -> StageTwoScores:
-        return self.engine.rerank(catalog_version, views.images, reference_ids, features=views.features)
+        return self.engine.rerank(
+            catalog_version, views.images, reference_ids, features=views.features, read_text=read_text
+        )

@@ -146,9 +146,12 @@ class CatalogText:
 
         A pool word is seen when a query key matches it (``_similarity``) and weighs
         ``idf * similarity / 100``. An item has a seen word when it has that key or another
-        spelling of it (``fuzz.ratio >= RATIO_MIN``: two reads of one printed word). For item i,
-        score = (seen weight i has - seen weight i lacks) / (all seen weight + 1), the +1 shrinking
-        weak evidence towards 0.
+        spelling of it (``fuzz.ratio >= RATIO_MIN``: two reads of one printed word). The words
+        only tell an item from its siblings, the pool items that share a word with it: for item i,
+        score = (seen weight i has - seen weight its siblings have and i lacks) / (both + 1), the +1
+        shrinking weak evidence towards 0; 0 for an item with no sibling in the pool. A word of
+        another brand's pack beside it on the shelf, read in the same photo, therefore counts
+        neither for that brand nor against this one.
         """
         pool = list(dict.fromkeys(pool))
         display: dict[str, str] = {}
@@ -179,22 +182,27 @@ class CatalogText:
             alike.astype(np.float32) @ members.T
         ).T > 0  # (I, S) item i has seen word s or a spelling of it
         weights = np.array([weight[k] for k in seen])  # (S,)
-        total = float(weights.sum())
+        seen_by = has.astype(np.float32)
+        # (I, I): items sharing a word, or a spelling of a seen one; each item with itself
+        siblings = ((members @ members.T) > 0) | ((seen_by @ seen_by.T) > 0) | np.eye(len(pool), dtype=bool)
         out = {}
         for i, item_id in enumerate(pool):
             own = self._keys.get(item_id, {})
             if not own:
                 out[item_id] = NO_EVIDENCE
                 continue
-            m = float(weights[has[i]].sum())
+            group = has[siblings[i]].any(axis=0)  # (S,) seen words of the item or its siblings
+            against = group & ~has[i]
+            m, c = float(weights[has[i]].sum()), float(weights[against].sum())
+            lone = siblings[i].sum() == 1  # nothing in the pool for its words to tell it from
             matched = (  # in the item's own spelling
                 own[seen[s]] if seen[s] in own else next(own[k] for k in spellings[s] if k in own)
                 for s in np.flatnonzero(has[i])
             )
             out[item_id] = TextMatch(
-                (m - (total - m)) / (total + 1.0),
+                0.0 if lone else (m - c) / (m + c + 1.0),
                 tuple(dict.fromkeys(matched)),
-                tuple(display[seen[s]] for s in np.flatnonzero(~has[i])),
+                tuple(display[seen[s]] for s in np.flatnonzero(against)),
             )
         return out
 

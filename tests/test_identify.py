@@ -118,7 +118,7 @@ def test_bad_requests_are_invalid_input(engine, query, kwargs, message):
 class _FailingReranker:
     calls = 0
 
-    def rerank(self, catalog_version, views, reference_ids, timeout):
+    def rerank(self, catalog_version, views, reference_ids, timeout, read_text=False):
         self.calls += 1
         raise RerankFailedError("reranker_unavailable", "connection refused")
 

@@ -121,8 +121,8 @@ def test_a_key_that_is_a_pool_word_is_not_also_a_piece_of_a_longer_one() -> None
     assert scores["apple"].contradicting == ()
     yoggi = CatalogText(
         {
-            "vanilla": words_of(["Madagaskar Vanilj Yoghurt"]),
-            "strawberry": words_of(["Vaniljyoghurt Jordgubb"]),
+            "vanilla": words_of(["Yoggi Madagaskar Vanilj Yoghurt"]),
+            "strawberry": words_of(["Yoggi Vaniljyoghurt Jordgubb"]),
         }
     )
     scores = yoggi.score(words_of(["vanilj"]), ["vanilla", "strawberry"])

@@ -5,10 +5,12 @@ packs), joined with the catalog's text columns, served to stage two, kept by ``i
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import DATASETS, require
 
 from indexer.build import build_bundle
 from indexer.csv_files import write_csv
@@ -18,7 +20,6 @@ from roboeye.bundle import read_manifest
 from roboeye.catalog import CATALOG_TEXT_FILE, load_catalog_text
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankBundle, score_stage_two
-from tests.shared_data import DATASETS, require
 
 pytest.importorskip("rapidocr", reason="the rapidocr text reader is an optional install (see README)")
 
@@ -71,7 +72,7 @@ def test_the_build_reads_each_reference_and_joins_the_catalog_text(root: Path) -
 
 def test_stage_two_reads_the_query_and_scores_the_pool_items(root: Path) -> None:
     rerank = RerankBundle.load(root)
-    assert rerank.reader is not None and not rerank.reads_text  # uncalibrated: no text weight yet
+    assert rerank.can_read
     photo = require(DATASETS / "grocery_store/dataset/val/Packages/Soyghurt/Alpro-Vanilla-Soyghurt"
                     / "Alpro-Vanilla-Soyghurt_001.jpg")  # fmt: skip
     query = decode_image(photo.read_bytes(), ImageLimits(), "query")  # a store photo: "alpro", "Vanilla"
@@ -89,6 +90,7 @@ def test_stage_two_reads_the_query_and_scores_the_pool_items(root: Path) -> None
 def test_add_reads_the_new_references_and_remove_drops_the_items_words(root: Path, tmp_path: Path) -> None:
     item, path = ADDED
     write_csv(tmp_path / "add.csv", ["item_id", "image", "title"], [[item, str(_image(path)), "Jordgubb"]])
+    root = Path(shutil.copytree(root, tmp_path / "root"))  # the other tests keep the module's catalog
     added = add_items(root, tmp_path / "add.csv", progress=lambda _: None).manifest
     words = load_catalog_text(added)
     assert "jordgubb" in {w.key for w in words.words(item)} and "yoggi" in {w.key for w in words.words(item)}
@@ -127,3 +129,24 @@ def test_the_grocery_protocols_give_the_catalog_its_items_words(tmp_path: Path) 
     write_protocol("grocery_packages", require(DATASETS), tmp_path)
     rows = {row.item_id: row.text for row in read_catalog_csv(tmp_path / "catalog.csv")}
     assert rows["Alpro-Vanilla-Soyghurt"] == ["Mild & Creamy Vanilla Soyghurt", "ALPRO , 750g"]
+
+
+def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(root: Path) -> None:
+    from indexer.csv_files import LabelledQuery
+    from indexer.evaluate import local_engine, request_for
+    from roboeye.identification import RerankPolicy
+
+    photo = DATASETS / "grocery_store/dataset/val/Packages/Soyghurt/Alpro-Vanilla-Soyghurt"
+    query = LabelledQuery("q", "Alpro-Vanilla-Soyghurt", [photo / "Alpro-Vanilla-Soyghurt_001.jpg"])
+    engine = local_engine(root)
+    assert engine.catalog.reads_words
+    stage = engine.catalog.stage_one(engine.catalog.embedder.embed_views(
+        [decode_image(query.images[0].read_bytes(), ImageLimits(), "q")]), 3)  # fmt: skip
+    assert engine.catalog.words_needed(stage)  # the two Alpro soyghurts are among the three
+    answer = engine.identify(request_for(query, RerankPolicy.ALWAYS))
+    by_item = {m.item_id: m for m in answer.matches}
+    assert by_item["Alpro-Vanilla-Soyghurt"].matched_words and "Vanilla" in by_item[
+        "Alpro-Blueberry-Soyghurt"
+    ].contradicting_words
+    never = engine.identify(request_for(query, RerankPolicy.NEVER))
+    assert all(m.text_score is None for m in never.matches)  # no stage two, no words

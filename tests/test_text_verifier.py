@@ -56,9 +56,9 @@ def test_the_words_put_the_right_flavour_first_where_text_has_a_weight():
 
 def test_the_text_weight_round_trips_and_older_fusions_read_as_without_text():
     fusion = Fusion("linear", weight=0.25, text_weight=0.5)
-    assert Fusion.from_dict(fusion.as_dict()) == fusion and fusion.reads_text
+    assert Fusion.from_dict(fusion.as_dict()) == fusion and fusion.weighs_text
     assert "text_weight" not in Fusion("linear").as_dict()  # an older reader sees the fusion it knows
-    assert not Fusion.from_dict({"kind": "linear", "weight": 0.5}).reads_text
+    assert not Fusion.from_dict({"kind": "linear", "weight": 0.5}).weighs_text
     assert "text 0.5" in fusion.describe()
     with pytest.raises(ValueError, match="text weight"):
         Fusion("linear", text_weight=-1.0)
@@ -142,5 +142,15 @@ def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_wor
     with_text = rows["always re-rank top 4, fused w=0.5 + text 0.5"]
     assert (without.recall[0], without.same_brand_errors) == (0.0, 1)
     assert (with_text.recall[0], with_text.same_brand_errors) == (1.0, 0)
-    assert with_text.seconds_per_query == pytest.approx(without.seconds_per_query + 0.5)  # the read's cost
+    # 0.1 + 0.01 stage one, 0.05 + 4 x 0.02 geometry, 0.5 the read: paid for the verdict whatever the weight
+    assert with_text.seconds_per_query == without.seconds_per_query == pytest.approx(0.74)
     assert "| same-brand errors |" in markdown_table(table)
+
+
+def test_a_neighbouring_brands_words_count_neither_for_it_nor_against_the_siblings():
+    pool = ["alpro-blueberry", "alpro-vanilla", "arla-milk"]
+    shelf = TEXT.score(words_of(["alpro", "vanilla", "Arla"]), pool)  # an Arla pack beside it
+    alone = TEXT.score(words_of(["alpro", "vanilla"]), pool)
+    assert shelf["arla-milk"].score == 0 and shelf["arla-milk"].matched == ("Arla",)  # no sibling here
+    assert shelf["alpro-vanilla"] == alone["alpro-vanilla"]
+    assert "Arla" not in shelf["alpro-blueberry"].contradicting

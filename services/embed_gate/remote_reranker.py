@@ -31,13 +31,19 @@ class GrpcReranker:
         self.stub = pb_grpc.RerankerStub(self.channel)
 
     def rerank(
-        self, catalog_version: str, views: QueryViews, reference_ids: Sequence[int], timeout: float | None
+        self,
+        catalog_version: str,
+        views: QueryViews,
+        reference_ids: Sequence[int],
+        timeout: float | None,
+        read_text: bool = False,
     ) -> StageTwoScores:
         request = pb.RerankRequest(
             catalog_version=catalog_version,
             views=views.encoded,
             reference_ids=reference_ids,
             view_features=to_proto_view_features(views.features),
+            read_text=read_text,
         )
         try:
             response = self.stub.Rerank(

@@ -61,6 +61,7 @@ class RerankJob:
     deadline: float | None = None  # time.monotonic(); the job stops between views and pairs past it
     cancelled: threading.Event | None = None
     features: list[LocalFeatures] | None = None  # used instead of the views' pixels where they fit
+    read_text: bool = False  # read the views' words (embed-gate asks where siblings are in contention)
 
 
 ServedRerank = ServedEngine[RerankEngine]
@@ -72,7 +73,9 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[StageTwoScore
         try:
             stop = functools.partial(check_stop, job.deadline, job.cancelled, "re-ranking")
             results.append(
-                engine.rerank(job.catalog_version, job.images, job.reference_ids, stop, job.features)
+                engine.rerank(
+                    job.catalog_version, job.images, job.reference_ids, stop, job.features, job.read_text
+                )
             )
         except Exception as exc:  # one bad call must not fail its batch-mates
             results.append(exc)
@@ -102,11 +105,11 @@ class RerankerServicer(pb_grpc.RerankerServicer):
         with self.holder.lease(version) as served:  # another version: CatalogMismatchError
             served.engine.validate(version, len(request.views), ids)  # before any decode
             features = from_proto_view_features(list(request.view_features), len(request.views))
-            if served.engine.needs_pixels(features):
+            if served.engine.needs_pixels(features, request.read_text):
                 images: list[np.ndarray | None] = served.engine.decode_views(request.views, deadline)
             else:
                 images = [None] * len(request.views)
-            job = RerankJob(version, images, ids, deadline, cancelled, features)
+            job = RerankJob(version, images, ids, deadline, cancelled, features, request.read_text)
             scores = served.batcher.submit(job, deadline, cancelled)
         return to_proto_rerank_response(served.manifest.version, scores)
 
