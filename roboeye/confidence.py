@@ -75,13 +75,14 @@ def answer_features(
 
 
 def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
-    """Whether the words read on the query favour the top item over each of its ``siblings``
-    (items that share words with it): never when they were not read."""
+    """Whether the words read on the query tell the top item from each of its ``siblings`` (items
+    that share words with it): some of its own words were seen and none of a sibling's that it
+    lacks, and each sibling lacks a word that was seen. Never when the words were not read: a
+    higher text score alone is not enough, since a catalog's record of a pack's words is partial."""
     top = items[0].text if items else None
-    if top is None:
+    if top is None or not top.matched or top.contradicting:
         return False
-    rivals = [i.text.score if i.text is not None else 0.0 for i in items if i.item_id in siblings]
-    return top.score > max(rivals, default=0.0)
+    return all(i.text is not None and i.text.contradicting for i in items if i.item_id in siblings)
 
 
 @dataclass(frozen=True)

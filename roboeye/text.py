@@ -24,7 +24,10 @@ from roboeye.errors import BundleError
 
 __all__ = ["CatalogText", "TextMatch", "Word", "words_of"]
 
-MIN_KEY_LENGTH = 3
+# Shorter reads are mostly pieces of a stylised logo ("GOR", "GUN" of God Morgon) or of a price tag:
+# unique to the one reference they were read on, they would weigh as much as a flavour. The words
+# that tell variants apart (vanilj, jordgubb, mellanmjölk) are longer; amounts are kept whatever their length.
+MIN_KEY_LENGTH = 4
 RATIO_MIN = 80.0  # fuzz.ratio: one wrong letter in five
 PARTIAL_MIN = 90.0  # fuzz.partial_ratio: a word inside a compound or a truncated read
 PARTIAL_MIN_LENGTH = 5  # shorter words would be found inside too many unrelated ones
@@ -44,14 +47,14 @@ class Word:
 
 
 def _key(token: str) -> str | None:
-    """The matching key of one token, or None for noise (too short, digits only)."""
+    """The matching key of one token, or None for noise (too short, under two letters)."""
     folded = unicodedata.normalize("NFKD", token.casefold())
     key = "".join(c for c in folded if not unicodedata.combining(c))
     letters = sum(c.isalpha() for c in key)
-    if letters == 0:  # prices, dates, fat percentages
-        return None
     if _AMOUNT.fullmatch(key):
         return key
+    if letters < 2:  # prices, dates, fat percentages ("100s", "2.1%")
+        return None
     # A word: >= 2 letters and at most 1 digit ("V4NILLA", "M1LD"); its look-alike digits are letters.
     if letters >= 2 and len(key) - letters <= 1:
         key = key.translate(_LOOKALIKE)

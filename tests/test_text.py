@@ -45,7 +45,7 @@ def test_prices_dates_and_percentages_are_dropped_amounts_kept() -> None:
 
 
 def test_short_tokens_are_dropped_and_keys_are_distinct_first_display_kept() -> None:
-    assert words_of(["ab KO eko Arla ARLA arla"]) == [Word("eko", "eko"), Word("Arla", "arla")]
+    assert words_of(["ab KO eko Arla ARLA arla"]) == [Word("Arla", "arla")]  # "eko": under four letters
 
 
 # -- scoring ------------------------------------------------------------------------------------

@@ -99,6 +99,10 @@ def test_identified_needs_the_words_to_favour_the_top_item_over_its_siblings():
     assert read.verdict is Verdict.IDENTIFIED
     items[0].text = TextMatch(-0.6, (), ("Vanilla",))  # the words speak for the sibling
     assert calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"]).verdict is Verdict.AMBIGUOUS
+    # more of its words seen than of the sibling's, but one of the sibling's too: not settled
+    items[0].text = TextMatch(0.3, ("Yofu", "alpro"), ("Vanilla",))
+    items[2].text = TextMatch(0.2, ("Vanilla", "alpro"), ("Yofu",))
+    assert calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"]).verdict is Verdict.AMBIGUOUS
 
 
 def test_text_evidence_crosses_the_wire_both_ways():
