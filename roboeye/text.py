@@ -116,7 +116,8 @@ class CatalogText:
         for item_id, words in item_words.items():
             distinct: dict[str, Word] = {}
             for word in words:
-                distinct.setdefault(word.key, word)
+                if _key(word.key) is not None:  # a bundle's words kept under an older rule follow this one
+                    distinct.setdefault(word.key, word)
             self._words[item_id] = tuple(distinct.values())
         # item id -> key -> display form
         self._keys = {item_id: {w.key: w.display for w in words} for item_id, words in self._words.items()}
