@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bench.common import interleaved, ms, small_protocol
+from bench.common import Timing, interleaved, ms, small_protocol
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, SiftRansacScorer, embedder_class
@@ -62,19 +62,21 @@ def stage_one_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
                 embedder.embed_views([photo])
 
         variants[backend] = embed_each
-    t = interleaved(variants, repeats=repeats)
-    base = t["rootsift_vlad"].median
+    heading = f"{len(photos)} photos a round, {repeats} rounds interleaved"
+    return per_photo_table(interleaved(variants, repeats=repeats), len(photos), "rootsift_vlad", heading)
+
+
+def per_photo_table(
+    timings: dict[str, Timing], photos: int, base: str, heading: str
+) -> tuple[dict, list[str]]:
+    """Seconds per photo of each variant and its ratio to ``base``'s, measured in the same run."""
     results = {
-        name: {"s_per_photo": t[name].median / len(photos), "over_rootsift_vlad": t[name].median / base}
-        for name in STAGE_ONE_BACKENDS
+        name: {"s_per_photo": t.median / photos, "over_base": t.median / timings[base].median}
+        for name, t in timings.items()
     }
-    lines = [f"{len(photos)} photos a round, {repeats} rounds interleaved", "",
-             "| 2D backend | ms per photo | over rootsift_vlad |", "|---|---|---|"]  # fmt: skip
-    lines += [
-        f"| {name} | {ms(figures['s_per_photo'])} | {figures['over_rootsift_vlad']:.2f} |"
-        for name, figures in results.items()
-    ]
-    return results, lines
+    lines = [heading, "", f"| variant | ms per photo | over {base} |", "|---|---|---|"]
+    lines += [f"| {name} | {ms(f['s_per_photo'])} | {f['over_base']:.2f} |" for name, f in results.items()]
+    return {"base": base, **results}, lines
 
 
 TEXT_DET_SIDES = (736, 480, 400)
@@ -102,16 +104,6 @@ def text_read_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
     for side, reader in readers.items():
         variants[f"read, det_side {side}"] = lambda reader=reader: [reader.read(photo) for photo in photos]
     variants["score words, 8-item pool"] = lambda: [text.score(words, pool) for words in query_words]
-    t = interleaved(variants, repeats=repeats)
-    base = t["stage one (cnn_vlad)"].median
-    results = {
-        name: {"s_per_photo": t[name].median / len(photos), "over_stage_one": t[name].median / base}
-        for name in variants
-    }
-    lines = [f"{len(photos)} grocery Packages val photos a round, {repeats} rounds interleaved", "",
-             "| step | ms per photo | over stage one |", "|---|---|---|"]  # fmt: skip
-    lines += [
-        f"| {name} | {ms(figures['s_per_photo'])} | {figures['over_stage_one']:.2f} |"
-        for name, figures in results.items()
-    ]
-    return results, lines
+    heading = f"{len(photos)} grocery Packages val photos a round, {repeats} rounds interleaved"
+    timings = interleaved(variants, repeats=repeats)
+    return per_photo_table(timings, len(photos), "stage one (cnn_vlad)", heading)
