@@ -21,8 +21,7 @@ import faiss
 import numpy as np
 
 from indexer.csv_files import LabelledQuery, read_catalog_csv
-from roboeye.backends import GeometricScorer, GlobalEmbedder
-from roboeye.backends.text_reader import TextReader
+from roboeye.backends import GeometricScorer, GlobalEmbedder, TextReader
 from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, Text, release
 from roboeye.bundle import store as bundle_store
 from roboeye.catalog import CATALOG_TEXT_FILE, write_reference_files

@@ -21,8 +21,14 @@ from typing import Any
 import numpy as np
 
 from indexer.build import CatalogImages, EmbedStep, decode_catalog_image, embed_references
-from roboeye.backends import GeometricScorer, GlobalEmbedder, embedder_class, scorer_class
-from roboeye.backends.text_reader import TextReader, reader_class
+from roboeye.backends import (
+    GeometricScorer,
+    GlobalEmbedder,
+    TextReader,
+    embedder_class,
+    reader_class,
+    scorer_class,
+)
 
 _REPO = Path(__file__).resolve().parents[1]  # put first on local workers' path: this checkout's code
 

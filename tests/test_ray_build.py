@@ -1,5 +1,7 @@
 """The Ray Data build writes the same bundle as the single-process build (a local Ray on this machine)."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 
@@ -7,13 +9,15 @@ ray = pytest.importorskip("ray", reason="Ray is not installed: pip install 'robo
 
 from indexer.build import build_bundle  # noqa: E402
 from indexer.ray_build import RaySettings, ray_embed_step  # noqa: E402
-from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer  # noqa: E402
-from roboeye.catalog import load_index, load_reference_store  # noqa: E402
+from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer, reader_class  # noqa: E402
+from roboeye.catalog import CATALOG_TEXT_FILE, load_index, load_reference_store  # noqa: E402
 
 
 def test_ray_build_equals_the_single_process_build(coil_protocol, tmp_path):
     catalog = coil_protocol[0]
     quiet = {"progress": lambda _: None}
+    if importlib.util.find_spec("rapidocr") is not None:  # the words are read in the same step
+        quiet["reader"] = reader_class("rapidocr").from_options({})
     local = build_bundle(catalog, tmp_path / "local", RootSiftVladEmbedder(), SiftRansacScorer(), **quiet)
     on_ray = build_bundle(
         catalog,
@@ -35,6 +39,10 @@ def test_ray_build_equals_the_single_process_build(coil_protocol, tmp_path):
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), ref
     for name in ("reference_images.bin", "reference_features.npz", "references.json"):
         assert local.files[name].sha256 == on_ray.files[name].sha256, name
+    if "reader" in quiet:  # coil100's packs carry words: the actors read the same ones
+        texts = [m.content.text for m in (local, on_ray)]
+        assert texts[0] is not None and texts[0].items_with_words == texts[1].items_with_words > 0
+        assert local.files[CATALOG_TEXT_FILE].sha256 == on_ray.files[CATALOG_TEXT_FILE].sha256
 
 
 def test_bad_ray_settings_are_named():
