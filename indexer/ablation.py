@@ -159,8 +159,8 @@ def collect_evidence(
         stage = catalog.stage_one(embedding, search_depth, (galleries or {}).get(query.query_id, ()))
         search_seconds = time.perf_counter() - t
         t = time.perf_counter()
+        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO)
         words_needed = catalog.words_needed(stage)
-        fired, probability = gate_decision(catalog.gate, stage, RerankPolicy.AUTO, words_needed)
         gate_seconds = time.perf_counter() - t
         ids = stage.ref_ids
         depth = len(ids) if len(ids) <= geo_all_max else min(geo_depth, len(ids))
@@ -195,7 +195,7 @@ def answer_items(
     ev: QueryEvidence, item_of_reference: np.ndarray, pool: int, fusion: Fusion
 ) -> list[RankedItem]:
     """The engine's answer to the query when the 2D top ``pool`` references are re-ranked by ``fusion``
-    (0: the 2D answer), with the pool items' text evidence where the fusion reads words."""
+    (0: the 2D answer), with the pool items' text evidence where the words were read."""
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
     text = ev.text_evidence(item_of_reference, pool)

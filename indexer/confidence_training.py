@@ -35,7 +35,7 @@ from indexer.evaluate import (
 )
 from roboeye.catalog import CatalogIndex
 from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyBundle, words_only
 from roboeye.ranking import Fusion
 
 METHODS = ("logistic", "isotonic")
@@ -64,7 +64,9 @@ def answer_rows(
     catalog_items = set(item_of_reference.tolist())
     features, labels, query, auto, known = [], [], [], [], []
     for n, (ev, fire) in enumerate(zip(evidence, fired, strict=True)):
-        answers = [(answer_items(ev, item_of_reference, 0, fusion), False)]
+        # the answer AUTO gives when the gate holds: 2D, with the words where they were read
+        held = answer_items(ev, item_of_reference, pool, words_only(fusion)) if ev.words is not None else None
+        answers = [(held or answer_items(ev, item_of_reference, 0, fusion), False)]
         if pool and len(ev.geo):
             answers.append((answer_items(ev, item_of_reference, pool, fusion), True))
         for items, reranked in answers:

@@ -276,10 +276,7 @@ def train_and_publish(
         "learned_fusion": learned.as_dict() if learned else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }
-    fired = [  # as the published bundle will decide, words included
-        gate_decision(gate, e.stage, RerankPolicy.AUTO, catalog.words_needed(e.stage))[0]
-        for e in all_evidence
-    ]
+    fired = [gate_decision(gate, e.stage, RerankPolicy.AUTO)[0] for e in all_evidence]
     calibrator, why = fit_calibrator(
         all_evidence, catalog.index, choice.pool_size, choice.fusion, fired, confidence
     )

@@ -74,12 +74,14 @@ def siblings_in_contention(text: CatalogText | None, items: Sequence[RankedItem]
     return text.siblings(items[0].item_id, [i.item_id for i in items[1:MAX_LISTED]])
 
 
-def gate_decision(
-    gate: Gate | None, stage: StageOne, policy: RerankPolicy, siblings: bool = False
-) -> tuple[bool, float | None]:
+def words_only(fusion: Fusion) -> Fusion:
+    """The fusion of an answer whose stage two ran for the words alone: the 2D order, the text
+    evidence at ``fusion``'s weight."""
+    return Fusion("linear", weight=0.0, text_weight=fusion.text_weight)
+
+
+def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> tuple[bool, float | None]:
     """(re-rank?, gate probability): ALWAYS and NEVER override; AUTO without a gate never re-ranks.
-    With ``siblings`` (``IdentifyBundle.words_needed``), AUTO re-ranks whatever the gate says: only
-    stage two reads the words that tell them apart, and the verdict asks for them.
 
     The probability is the learned gate's; the label-free margin rule gives none.
     """
@@ -92,8 +94,6 @@ def gate_decision(
         fire = True
     elif policy is RerankPolicy.NEVER or gate is None:
         fire = False
-    elif siblings:
-        fire = True
     return fire, probability
 
 
@@ -155,14 +155,18 @@ class IdentifyBundle:
         items = rank_items(ref_scores, ref_ids, self.index.item_of_reference)
         return StageOne(embedding, ref_scores, ref_ids, items)
 
-    def finish(self, stage: StageOne, scores: StageTwoScores | None) -> list[RankedItem]:
+    def finish(
+        self, stage: StageOne, scores: StageTwoScores | None, reranked: bool = True
+    ) -> list[RankedItem]:
         """The answer order: stage one's items re-ordered by the bundle's fusion of stage two's
-        ``scores`` of its first G references (None: the 2D order)."""
+        ``scores`` of its first G references (None: the 2D order). ``reranked`` False: stage two ran
+        for the words alone (the gate held), so the geometry does not re-order (``words_only``)."""
         item_of_reference = self.index.item_of_reference
         if scores is None:
             return rank_items(stage.ref_scores, stage.ref_ids, item_of_reference)
+        fusion = self.fusion if reranked else words_only(self.fusion)
         return rank_items(
-            stage.ref_scores, stage.ref_ids, item_of_reference, scores.geometric, self.fusion, scores.text
+            stage.ref_scores, stage.ref_ids, item_of_reference, scores.geometric, fusion, scores.text
         )
 
     def assess(
@@ -242,26 +246,28 @@ class IdentifyEngine:
         timings.search_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        words_needed = catalog.words_needed(stage)
-        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy, words_needed)
+        fire, gate_probability = gate_decision(catalog.gate, stage, request.policy)
+        # stage two also runs, for the words alone, where siblings are in contention and the gate held
+        words_needed = request.policy is not RerankPolicy.NEVER and catalog.words_needed(stage)
         timings.gate_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
         scores, degraded_reason = None, ""
         if cancelled is not None and cancelled.is_set():
             raise CancelledError("the call was cancelled")
-        if fire and len(stage.ref_ids):
+        if (fire or words_needed) and len(stage.ref_ids):
             pool_ids = stage.ref_ids[:pool]
             scores, degraded_reason = self._rerank(views, pool_ids, request.deadline, words_needed)
         timings.rerank_seconds = time.perf_counter() - t
 
-        answer = catalog.finish(stage, scores)
-        assessment = catalog.assess(answer, scores is not None, request.min_confidence)
+        reranked = fire and scores is not None
+        answer = catalog.finish(stage, scores, reranked)
+        assessment = catalog.assess(answer, reranked, request.min_confidence)
         matches = [_match(item, catalog.store.names) for item in answer[:top_k]]
         timings.total_seconds = time.perf_counter() - start
         return Identification(
             matches=matches,
-            reranked=scores is not None,
+            reranked=reranked,
             gate_probability=gate_probability,
             degraded=bool(degraded_reason),
             degraded_reason=degraded_reason,

@@ -150,3 +150,8 @@ def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(
     ].contradicting_words
     never = engine.identify(request_for(query, RerankPolicy.NEVER))
     assert all(m.text_score is None for m in never.matches)  # no stage two, no words
+    auto = engine.identify(request_for(query, RerankPolicy.AUTO))  # no gate: AUTO would not re-rank
+    assert not auto.reranked and [m.item_id for m in auto.matches] == [m.item_id for m in never.matches]
+    assert {m.item_id: m.matched_words for m in auto.matches} == {
+        m.item_id: m.matched_words for m in answer.matches
+    }

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
-from roboeye.gate import MarginRule
-from roboeye.identification import Identification, Match, RerankPolicy, StageTimings, Verdict
-from roboeye.identify import StageOne, gate_decision, siblings_in_contention
+from roboeye.identification import Identification, Match, StageTimings, Verdict
+from roboeye.identify import StageOne, siblings_in_contention, words_only
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.rerank import StageTwoScores
 from roboeye.text import CatalogText, TextMatch, words_of
@@ -72,12 +71,16 @@ def test_siblings_in_contention_are_the_top_items_sharing_words_with_the_first()
     assert siblings_in_contention(None, items) == []
 
 
-def test_siblings_make_auto_rerank_whatever_the_gate_says():
-    stage = StageOne(np.zeros(4, np.float32), *_stage(), [])
-    rule = MarginRule(max_margin=0.0, stats={})  # never fires on its own
-    assert gate_decision(rule, stage, RerankPolicy.AUTO) == (False, None)
-    assert gate_decision(rule, stage, RerankPolicy.AUTO, siblings=True)[0]
-    assert not gate_decision(rule, stage, RerankPolicy.NEVER, siblings=True)[0]
+def test_words_read_where_the_gate_held_keep_the_2d_order_and_weigh_the_text():
+    scores, ids = _stage()
+    geo = np.array([0.1, 0.9, 0.1, 0.1])  # geometry would put the vanilla pack first
+    text = TEXT.score(words_of(["alpro", "blueberry"]), ["alpro-blueberry", "alpro-vanilla", "arla-milk"])
+    held = rank_items(scores, ids, ITEMS, geo, words_only(Fusion("linear", weight=0.5)), text)
+    assert [i.item_id for i in held] == ["alpro-blueberry", "alpro-vanilla", "arla-milk"]  # the 2D order
+    assert held[0].text.matched[0] == "Blueberry" and held[1].text.contradicting == ("Blueberry",)
+    vanilla = TEXT.score(words_of(["alpro", "vanilla"]), ["alpro-blueberry", "alpro-vanilla", "arla-milk"])
+    weighed = rank_items(scores, ids, ITEMS, geo, words_only(Fusion("rrf", text_weight=1.0)), vanilla)
+    assert weighed[0].item_id == "alpro-vanilla"  # the bundle's text weight still applies
 
 
 def _confident(listed: int) -> Head:
