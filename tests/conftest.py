@@ -5,11 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from numerics import THREADS_ENV, use_threads
 from shared_data import coil_subset
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--runslow", action="store_true", help="also run the long variants marked slow")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    import os
+
+    if os.environ.get(THREADS_ENV):
+        use_threads(1)  # the count comes from the environment; the default is not used
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

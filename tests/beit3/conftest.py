@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 from beit3_helpers import FIXTURE
+from numerics import use_threads
 
-torch.set_num_threads(2)
+use_threads(2)
 
 
 @pytest.fixture(scope="module")

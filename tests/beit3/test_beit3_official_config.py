@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 import torch
+from numerics import use_threads
 from shared_data import SHARED, require
 
 from roboeye.models.beit3 import Beit3Config, Beit3Retrieval, load_checkpoint_into, to_checkpoint_key
@@ -62,7 +63,7 @@ INTERP_SIZE = 64  # 4x4 patches
 
 @pytest.fixture(autouse=True)
 def _one_thread() -> None:
-    torch.set_num_threads(1)
+    use_threads(1)
 
 
 def _official_state_dict(model: Beit3Retrieval) -> dict[str, torch.Tensor]:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from numerics import use_threads
 from shared_data import SHARED
 
 from indexer.train_beit3 import (
@@ -21,7 +22,7 @@ from roboeye.models.beit3 import create_model
 from roboeye_cli.main import build_parser
 from roboeye_cli.main import main as roboeye_main
 
-torch.set_num_threads(2)
+use_threads(2)
 
 COIL = SHARED / "datasets" / "coil100"
 needs_coil = pytest.mark.skipif(not (COIL / "manifest.csv").exists(), reason=f"coil100 not found at {COIL}")
