@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from numerics import use_threads
 from shared_data import SHARED, require
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
@@ -38,7 +39,7 @@ def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def scorer(ckpt: Path) -> VGGTScorer:
-    torch.set_num_threads(2)
+    use_threads(2)
     return VGGTScorer(ckpt, variant="vggt_tiny", device="cpu")
 
 
@@ -74,6 +75,7 @@ def test_is_a_geometric_scorer(scorer: VGGTScorer) -> None:
     assert scorer.image_size == 70 and not scorer.model.training
 
 
+@pytest.mark.numerics
 def test_scores_shape_range_deterministic(scorer: VGGTScorer, refs: list[np.ndarray]) -> None:
     q = scorer.prepare_query(_img("obj5__45.jpg"))
     assert q.image.shape == (3, 70, 70) and 0 < len(q.points) <= 20
@@ -87,22 +89,42 @@ def test_scores_shape_range_deterministic(scorer: VGGTScorer, refs: list[np.ndar
     assert np.ptp(s1) > 0  # scores depend on the reference
 
 
+# Another batch size gives the matmuls other shapes, which the kernels block and round otherwise, and
+# the tracker amplifies that ~10x an iteration. Over 8 queries x 2 reference sets (16 score vectors in
+# [0, 1]) on torch's default and AVX2 kernels with 1 and 2 threads, batched, one-by-one and chunked
+# scores differed by at most 6.4e-5 (#27 saw 3.1e-5 fail an atol of 1e-5); BATCH_ATOL is ~4x that.
+BATCH_ATOL = 2.5e-4
+
+
+def _assert_same_scores(got: np.ndarray, expected: np.ndarray) -> None:
+    """What a re-ranker uses: the scores it fuses agree within BATCH_ATOL, and references further apart
+    than 2 * BATCH_ATOL (closer ones are a tie at this precision) keep their order."""
+    np.testing.assert_allclose(got, expected, rtol=0, atol=BATCH_ATOL)
+    apart = np.abs(expected[:, None] - expected[None, :]) > 2 * BATCH_ATOL
+    assert apart.any()  # an order to keep
+    order = np.sign(got[:, None] - got[None, :]) == np.sign(expected[:, None] - expected[None, :])
+    assert order[apart].all()
+
+
+@pytest.mark.numerics
 def test_batched_equals_one_by_one(scorer: VGGTScorer, refs: list[np.ndarray]) -> None:
     q = scorer.prepare_query(_img("obj12__30.jpg"))
     data = [ReferenceData(i, scorer.precompute_reference(r)) for i, r in enumerate(refs)]
     batched = scorer.score(q, data)
     single = np.concatenate([scorer.score(q, [d]) for d in data])
-    np.testing.assert_allclose(batched, single, atol=1e-5)
+    _assert_same_scores(batched, single)
     lazy = [ReferenceData(i, {}, load_image=lambda r=r: r) for i, r in enumerate(refs)]  # bundle-image path
-    np.testing.assert_allclose(scorer.score(q, lazy), batched, atol=1e-6)
+    # the same batch of the same pixels: the same kernels (measured 0 on every path)
+    np.testing.assert_allclose(scorer.score(q, lazy), batched, rtol=0, atol=1e-6)
 
 
+@pytest.mark.numerics
 def test_batch_size_chunks_match(ckpt: Path, scorer: VGGTScorer, refs: list[np.ndarray]) -> None:
     small = VGGTScorer(ckpt, variant="vggt_tiny", device="cpu", batch_size=2, store_reference_image=False)
     assert small.precompute_reference(refs[0]) == {}
     q = scorer.prepare_query(_img("obj40__200.jpg"))
     lazy = [ReferenceData(i, {}, load_image=lambda r=r: r) for i, r in enumerate(refs)]
-    np.testing.assert_allclose(small.score(q, lazy), scorer.score(q, lazy), atol=1e-5)
+    _assert_same_scores(small.score(q, lazy), scorer.score(q, lazy))
 
 
 def test_empty_inputs(scorer: VGGTScorer, refs: list[np.ndarray]) -> None:
@@ -129,4 +151,5 @@ def test_config_records_checksums(
     data = [ReferenceData(i, with_ad.precompute_reference(r)) for i, r in enumerate(refs[:2])]
     s = with_ad.score(q, data)
     assert np.array_equal(s, with_ad.score(q, data))
-    assert not np.allclose(s, scorer.score(q, data))  # adapters change the scores
+    # adapters change the scores far beyond float noise (by 0.04 to 0.16 over kernel paths and threads)
+    assert np.abs(s - scorer.score(q, data)).max() > 1e-2
