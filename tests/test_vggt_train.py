@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from numerics import use_threads
 from shared_data import SHARED, require
 
 from indexer.train_vggt import (
@@ -24,7 +25,16 @@ from roboeye_cli.main import main as roboeye_main
 
 VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 COIL100 = SHARED / "datasets" / "coil100"
-EPOCHS = 8
+# Learning run: one query (4 pairs), one step an epoch. The tracker is chaotic (it amplifies float
+# noise ~10x an iteration), so another CPU path is another trajectory. The old setting (2 queries,
+# lr 5e-3, 8 epochs) fell by 0.001 to 0.034 over seeds and kernel paths: no evidence of learning. This
+# one (mean of the first 4 epochs' losses minus the last 4's, from ln 4 = 1.386 at chance) fell by
+# 0.31 to 0.46 over torch's default and AVX2 kernels x 1 and 2 threads plus 8 runs whose initial
+# adapters were perturbed by 1e-6 (relative): MIN_FALL is a third of the least. At lr >= 1e-3 some runs
+# drove every score to the same saturated confidence (loss ln 4, no gradient left).
+EPOCHS = 32
+LR = 5e-4
+MIN_FALL = 0.1
 
 
 @pytest.fixture(scope="module")
@@ -45,19 +55,19 @@ def _model(tiny_sd: dict[str, torch.Tensor]):
     return build_matcher(cfg, tiny_sd)
 
 
-def _cfg() -> TrainConfig:
+def _cfg(epochs: int = EPOCHS) -> TrainConfig:
     return TrainConfig(
-        epochs=EPOCHS, batch_size=2, lr=5e-3, warmup_epochs=0, cache_features=True, max_keypoints=8
+        epochs=epochs, batch_size=1, lr=LR, warmup_epochs=0, cache_features=True, max_keypoints=8
     )
 
 
 @pytest.fixture(scope="module")
 def full_run(tiny_sd, samples, tmp_path_factory):
-    torch.set_num_threads(2)
+    use_threads(2)
     out = tmp_path_factory.mktemp("train_full")
     model = _model(tiny_sd)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    res = train_matcher(model, samples, _cfg(), out, resume=False)
+    res = train_matcher(model, samples[:1], _cfg(), out, resume=False)
     return model, res, out, before
 
 
@@ -76,11 +86,12 @@ def test_samples_are_labelled(samples: list[TrainSample]) -> None:
         assert any(c.correct for c in s.candidates) and sum(not c.correct for c in s.candidates) >= 3
 
 
+@pytest.mark.numerics
 def test_loss_falls_and_only_adapters_change(full_run) -> None:
     model, res, out, before = full_run
     assert res.step == EPOCHS and len(res.epoch_losses) == EPOCHS
-    first, last = np.mean(res.epoch_losses[:2]), np.mean(res.epoch_losses[-2:])
-    assert last < first - 0.02, res.epoch_losses
+    first, last = np.mean(res.epoch_losses[:4]), np.mean(res.epoch_losses[-4:])
+    assert first - last > MIN_FALL, res.epoch_losses
     after = model.state_dict()
     changed = {k for k in after if not torch.equal(after[k], before[k])}
     assert changed and all(".adapter." in k for k in changed)
@@ -91,14 +102,20 @@ def test_loss_falls_and_only_adapters_change(full_run) -> None:
         assert torch.equal(fresh.state_dict()[k], after[k])
 
 
-def test_interrupted_run_resumes_to_the_same_result(full_run, tiny_sd, samples, tmp_path: Path) -> None:
-    model_ref, res_ref, _, _ = full_run
+@pytest.mark.numerics
+def test_interrupted_run_resumes_to_the_same_result(tiny_sd, samples, tmp_path: Path) -> None:
+    # 2 queries, one a step: 2 epochs of 2 steps, interrupted mid-epoch
+    model_ref = _model(tiny_sd)
+    res_ref = train_matcher(model_ref, samples, _cfg(2), tmp_path / "straight", resume=False)
+    assert res_ref.step == 4
     model = _model(tiny_sd)
-    part = train_matcher(model, samples, _cfg(), tmp_path, resume=False, max_steps=2)
-    assert part.step == 2 and len(part.losses) == 2
+    part = train_matcher(model, samples, _cfg(2), tmp_path / "cut", resume=False, max_steps=3)
+    assert part.step == 3 and len(part.losses) == 3
     model2 = _model(tiny_sd)  # a new process: fresh model, state from disk
-    res = train_matcher(model2, samples, _cfg(), tmp_path, resume=True)
-    assert res.step == EPOCHS
+    res = train_matcher(model2, samples, _cfg(2), tmp_path / "cut", resume=True)
+    assert res.step == 4
+    # the same steps on the same kernels in one process: equal bit for bit (measured 0 on every path);
+    # the atol only spares a memory layout that MKL might round otherwise
     np.testing.assert_allclose(res.losses, res_ref.losses, rtol=0, atol=1e-5)
     for k, v in model_ref.adapter_parameters().items():
         torch.testing.assert_close(model2.state_dict()[k], v.detach(), rtol=0, atol=1e-5)
