@@ -13,6 +13,7 @@ from typing import Any
 
 import pytest
 import torch
+from numerics import thread_count, use_threads
 from shared_data import SHARED, require
 
 from roboeye.models import vggt_parity
@@ -92,7 +93,7 @@ B, S, N, H, W = 1, 3, 7, 42, 84  # 3 frames, 7 points, non-square 42x84 (pos emb
 
 @pytest.fixture(autouse=True)
 def _one_thread() -> None:
-    torch.set_num_threads(1)
+    use_threads(1)
 
 
 def _seeded_model(record: dict[str, Any]) -> VGGTMatcher:
@@ -151,6 +152,7 @@ def test_second_config_maps_every_recorded_value() -> None:
     assert (t.num_heads, t.num_virtual_tracks, t.features) == (4, 8, 16)
 
 
+@pytest.mark.numerics
 def test_second_config_strict_load_shapes_and_determinism() -> None:
     fx = _second_fixture()
     model = VGGTMatcher(config_from_official(fx["config"])).eval()
@@ -172,6 +174,7 @@ def test_second_config_strict_load_shapes_and_determinism() -> None:
     assert torch.equal(again["track_conf"], fx["track_conf"])
 
 
+@pytest.mark.numerics
 def test_parity_runner_accepts_second_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "vggt_second.pt"
     torch.save(_second_fixture(), path)
@@ -182,7 +185,9 @@ def test_parity_runner_accepts_second_config(tmp_path: Path, capsys: pytest.Capt
     assert rep.shapes["images"] == (B, S, 3, H, W) and rep.shapes["query_points"] == (B, N, 2)
     assert rep.shapes["track_coords"] == (3, B, S, N, 2)
     assert sum(c.name.startswith("aggregated_tokens") for c in rep.checks) == 3
-    assert roboeye_main(["parity", "vggt", "--fixture", str(path), "--threads", "1"]) == 0
+    # the fixture holds this process's own outputs, so the runner must reproduce them on the same thread
+    # count: this perturbed tracker moves 2e-3 px between 1 and 2 threads, twice the iter-2 tolerance
+    assert roboeye_main(["parity", "vggt", "--fixture", str(path), "--threads", str(thread_count(1))]) == 0
     out = capsys.readouterr().out
     assert "depth 3 heads 6" in out and "dino depth 1 heads 3" in out and "[0, 1, 1, 2]" in out
     assert "images [1, 3, 3, 42, 84]" in out and "PARITY OK" in out

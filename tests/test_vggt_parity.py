@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from numerics import thread_count, use_threads
 from shared_data import SHARED, require
 
 from roboeye.models import vggt_parity
@@ -16,10 +17,11 @@ VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 @pytest.fixture(scope="module")
 def reports() -> list[vggt_parity.CaseReport]:
     require(VGGT_FIXTURE)
-    torch.set_num_threads(2)
+    use_threads(2)
     return vggt_parity.run_fixture(VGGT_FIXTURE)
 
 
+@pytest.mark.numerics
 def test_every_case_is_run(reports: list[vggt_parity.CaseReport]) -> None:
     assert [(r.case, r.dtype) for r in reports] == [
         ("main", "float32"),
@@ -33,7 +35,11 @@ def test_every_case_is_run(reports: list[vggt_parity.CaseReport]) -> None:
         assert "track_conf" in names and "track_vis" in names
 
 
-@pytest.mark.parametrize("case", ["main/float32", "square_70x70/float32", "main/float64"])
+# The fixture README's float32 tolerances (section 2.5: tokens 2e-5, coords 1e-5..5e-3 px, vis/conf 1e-3).
+# Across kernel paths and 1/2 threads the largest share of them used is 0.42 (track_coords[iter 1],
+# ATEN_CPU_CAPABILITY=default on 2 threads: 4.2e-5 px).
+@pytest.mark.numerics
+@pytest.mark.parametrize("case", ["main/float32", "square_70x70/float32"])
 def test_case_within_readme_tolerances(reports: list[vggt_parity.CaseReport], case: str) -> None:
     name, dtype = case.split("/")
     rep = next(r for r in reports if r.case == name and r.dtype == dtype)
@@ -41,9 +47,30 @@ def test_case_within_readme_tolerances(reports: list[vggt_parity.CaseReport], ca
     assert not failing, f"{case}: {failing}"
 
 
+# float64 everywhere but the official code's float32 islands (the pos-embed's bicubic interpolation
+# among them), whose rounding depends on the kernel path: on the AVX2 kernels the fixture was made with
+# every output agrees to 1.2e-14; on torch's plain kernels the islands round otherwise and the tokens
+# move by up to 8.7e-8, vis/conf by 2.2e-7 and the tracker's iterations by 3.7e-9 / 2.3e-8 / 1.9e-7 /
+# 1.9e-6 px (it amplifies ~10x an iteration). The bounds are ~4x those; a float32 op anywhere else
+# would show at the float32 level (tokens 3e-6, coords 4e-5 to 6e-4 px, vis/conf 1e-4).
+FLOAT64_BOUNDS = {"aggregated_tokens": 4e-7, "track_vis": 1e-6, "track_conf": 1e-6}
+FLOAT64_COORD_BOUNDS = (2e-8, 1e-7, 1e-6, 1e-5)  # track_coords[iter k], px
+
+
+def _float64_bound(check: str) -> float:
+    if check.startswith("track_coords[iter "):
+        return FLOAT64_COORD_BOUNDS[int(check.removeprefix("track_coords[iter ").rstrip("]"))]
+    return FLOAT64_BOUNDS[check.partition("[")[0]]
+
+
+@pytest.mark.numerics
 def test_float64_is_strict(reports: list[vggt_parity.CaseReport]) -> None:
     rep = next(r for r in reports if r.dtype == "float64")
-    assert max(c.max_abs for c in rep.checks) < 1e-9
+    assert len(rep.checks) == 10
+    failing = [
+        (c.name, c.max_abs, _float64_bound(c.name)) for c in rep.checks if c.max_abs > _float64_bound(c.name)
+    ]
+    assert not failing, failing
 
 
 def test_negative_control_rope_base(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -63,17 +90,23 @@ def test_negative_control_rope_base(monkeypatch: pytest.MonkeyPatch) -> None:
     assert max(c.max_abs for c in rep.checks if c.name.startswith("aggregated")) > 0.1
 
 
+@pytest.mark.numerics
 def test_cli_exit_codes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     require(VGGT_FIXTURE)
-    assert roboeye_main(["parity", "vggt", "--fixture", str(VGGT_FIXTURE)]) == 0
+    fx = torch.load(VGGT_FIXTURE, weights_only=True)
+    # main case only, to keep the test short; and the runner's own float64 bound (1e-9) holds on the
+    # fixture's kernel path only (test_float64_is_strict checks float64 with a bound for every path)
+    fx.pop("extra_cases"), fx.pop("float64_reference")
+    main_case = tmp_path / "main.pt"
+    torch.save(fx, main_case)
+    threads = ["--threads", str(thread_count(2))]
+    assert roboeye_main(["parity", "vggt", "--fixture", str(main_case), *threads]) == 0
     out = capsys.readouterr().out
     assert "track_coords[iter 3]" in out and "PARITY OK" in out
     # a fixture whose expected conf is shifted must fail with a non-zero exit code
-    fx = torch.load(VGGT_FIXTURE, weights_only=True)
-    fx.pop("extra_cases"), fx.pop("float64_reference")  # main case only, to keep the test short
     fx["track_conf"] = fx["track_conf"] + 0.01
     bad = tmp_path / "bad.pt"
     torch.save(fx, bad)
-    assert roboeye_main(["parity", "vggt", "--fixture", str(bad)]) == 1
+    assert roboeye_main(["parity", "vggt", "--fixture", str(bad), *threads]) == 1
     assert "PARITY FAILED" in capsys.readouterr().out
     assert roboeye_main(["parity", "vggt", "--fixture", str(tmp_path / "missing.pt")]) == 2
