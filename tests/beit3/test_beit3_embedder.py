@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from beit3_helpers import needs_shared, tiny_model
+from beit3_helpers import needs_shared, pos_table_atol, tiny_model
 from PIL import Image
 
 from roboeye.backends.beit3_embedder import Beit3Embedder, file_sha256, preprocess
@@ -100,7 +100,8 @@ def test_embedder_pooling_interp_and_bad_checkpoint(fixture: dict, tmp_path: Pat
     torch.save({"module": sd}, path)
     emb48 = Beit3Embedder(path, variant="beit3_tiny_patch16_32", img_size=48)
     table = emb48.model.beit3.encoder.embed_positions.weight
-    assert torch.allclose(table, fixture["pos_interp"]["embed_positions_A_weight"], atol=1e-6)
+    expected = fixture["pos_interp"]["embed_positions_A_weight"]
+    torch.testing.assert_close(table, expected, rtol=0, atol=pos_table_atol(expected))
     # mean_patch needs fc_norm, which a BEiT-3 retrieval checkpoint does not have.
     with pytest.raises(CheckpointError, match=r"missing keys: fc_norm\.bias, fc_norm\.weight"):
         Beit3Embedder(path, variant="beit3_tiny_patch16_32", pooling="mean_patch")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from beit3_helpers import FIXTURE, KEYS_DIR, needs_shared, tiny_model
+from beit3_helpers import FIXTURE, KEYS_DIR, needs_shared, pos_table_atol, tiny_model
 from shared_data import SHARED
 
 from roboeye.models.beit3 import (
@@ -37,6 +37,9 @@ def _shape(text: str) -> tuple[int, ...]:
 # ---------------------------------------------------------------------------------------------------
 
 
+# The issue's tolerances (1e-5; cls_normalized 1e-6); the fixture README measured 1 vs 2 threads at
+# 8e-7 on encoder_out and 1.1e-7 on cls_normalized.
+@pytest.mark.numerics
 @needs_shared
 def test_parity_against_official_fixture(fixture: dict) -> None:
     rows = {r.name: r for r in compare_to_fixture(fixture)}
@@ -49,6 +52,7 @@ def test_parity_against_official_fixture(fixture: dict) -> None:
     assert rows["encoder_out"].atol == 1e-5
 
 
+@pytest.mark.numerics
 @needs_shared
 def test_position_offset_and_interpolation_matter(fixture: dict) -> None:
     """Negative controls: the checks above would catch a wrong fairseq offset or a wrong resize."""
@@ -63,7 +67,8 @@ def test_position_offset_and_interpolation_matter(fixture: dict) -> None:
 
     ours = resize_pos_table(table, 9)
     assert torch.equal(ours[:3], table[:3])
-    assert (ours - fixture["pos_interp"]["embed_positions_A_weight"]).abs().max() < 1e-6
+    expected = fixture["pos_interp"]["embed_positions_A_weight"]
+    torch.testing.assert_close(ours, expected, rtol=0, atol=pos_table_atol(expected))
     corners = torch.nn.functional.interpolate(
         table[3:].reshape(1, 2, 2, -1).permute(0, 3, 1, 2), size=(3, 3), mode="bicubic", align_corners=True
     )
