@@ -27,7 +27,7 @@ COPY indexer/ indexer/
 # build environment); none come from the build context (the .dockerignore drops roboeye/v1).
 # The text reader: rapidocr with --no-deps (it declares opencv-python-headless, which must not sit beside
 # the contrib build), the packages it really imports from the `text` extra.
-RUN pip install '.[text]' \
+RUN pip install .[text] \
  && pip install --no-deps rapidocr==3.10.0 \
  && pip uninstall -y setuptools \
  && find /opt/venv -name '__pycache__' -prune -exec rm -rf {} +

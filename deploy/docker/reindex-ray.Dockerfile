@@ -21,8 +21,9 @@ COPY --chown=1000:100 roboeye_cli/ roboeye_cli/
 COPY --chown=1000:100 services/ services/
 COPY --chown=1000:100 indexer/ indexer/
 # `pip install .` generates the gRPC stubs (setup.py's build hook); none come from the build context.
+RUN pip install --user .[ray]
 # The text reader as in the services' images: rapidocr with --no-deps, its imports from the `text` extra.
-RUN pip install --user '.[ray,text]' && pip install --user --no-deps rapidocr==3.10.0
+RUN pip install --user .[text] && pip install --user --no-deps rapidocr==3.10.0
 
 FROM ${RAY_IMAGE}
 COPY --from=build /home/ray/.local /home/ray/.local
