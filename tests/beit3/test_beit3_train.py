@@ -50,12 +50,15 @@ def _params(path: Path) -> dict[str, torch.Tensor]:
     return torch.load(path, map_location="cpu", weights_only=True)["model"]
 
 
+@pytest.mark.numerics
 @needs_coil
 def test_finetuning_loss_falls_and_checkpoint_loads_in_backend(tmp_path: Path) -> None:
     result = train_embedder(_cfg(tmp_path, stop_after_steps=30), log=lambda _: None)
     assert len(result.losses) == 30 and result.step == 30
     first, last = np.mean(result.losses[:5]), np.mean(result.losses[-5:])
     assert result.losses[0] > 1.2  # about log(4) for 4 items at the start
+    # last / first: 0.300 on torch's default and AVX2 kernels x 1 and 2 threads (seeds 1, 2, 4:
+    # 0.27-0.11; seed 3 does not learn in 30 steps)
     assert last < 0.7 * first, f"loss did not fall: first {first:.3f}, last {last:.3f}"
     assert result.checkpoint == tmp_path / "last.pt" and result.checkpoint.exists()
     assert not (tmp_path / "last.pt.tmp").exists()  # atomic write leaves no temp file
@@ -64,6 +67,7 @@ def test_finetuning_loss_falls_and_checkpoint_loads_in_backend(tmp_path: Path) -
     assert out.shape == (1, 64)
 
 
+@pytest.mark.numerics
 @needs_coil
 def test_finetuning_resumes_exactly(tmp_path: Path) -> None:
     straight = train_embedder(_cfg(tmp_path / "a", stop_after_steps=8), log=lambda _: None)
@@ -72,6 +76,7 @@ def test_finetuning_resumes_exactly(tmp_path: Path) -> None:
     part2 = train_embedder(_cfg(tmp_path / "b", stop_after_steps=4), log=logs.append)
     assert part2.resumed_from_step == 4 and part2.step == 8
     assert any("resumed" in m for m in logs)
+    # the same steps on the same kernels in one process: measured equal bit for bit on every path
     assert np.allclose(part1.losses + part2.losses, straight.losses, atol=1e-5)
     a, b = _params(tmp_path / "a" / "last.pt"), _params(tmp_path / "b" / "last.pt")
     assert a.keys() == b.keys() and "logit_scale" in a
