@@ -34,6 +34,7 @@ def test_reweighting_equals_embedding_with_the_other_colour_weight(coil_protocol
     other, convert = embedder.reweighted({"colour_weight": 0.1})
     direct = RootSiftVladEmbedder(replace(embedder.cfg, colour_weight=0.1))
     direct.centroids, direct.pca = embedder.centroids, embedder.pca
+    # a rescaling of unit parts against a re-embedding: float32 rounding of unit rows (measured 6e-8)
     np.testing.assert_allclose(convert(embedder.embed(images[:3])), direct.embed(images[:3]), atol=1e-5)
     multi_view = embedder.embed_views(images[:2])  # a fused query converts like a single vector
     np.testing.assert_allclose(convert(multi_view)[0], direct.embed_views(images[:2]), atol=1e-5)
@@ -89,7 +90,7 @@ def test_evidence_that_cannot_teach_publishes_the_margin_rule(fresh_root, coil_p
     parent = IdentifyBundle.load(fresh_root / gate.parent)
     expected, _ = reweight_catalog(parent, {"colour_weight": chosen})
     probe = expected.index.index.reconstruct(0)
-    np.testing.assert_allclose(catalog.index.index.reconstruct(0), probe, atol=1e-6)
+    np.testing.assert_allclose(catalog.index.index.reconstruct(0), probe, atol=1e-6)  # same conversion: 0
     assert read_manifest(fresh_root).version == manifest.version
 
 

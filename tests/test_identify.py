@@ -129,6 +129,7 @@ def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
     expected = engine.identify(_request(query, policy=RerankPolicy.NEVER))
     assert answer.degraded and answer.degraded_reason == "reranker_unavailable" and not answer.reranked
     assert [m.item_id for m in answer.matches] == [m.item_id for m in expected.matches]
+    # the same 2D search in one process (equal; allclose's default bounds spare the memory layout)
     assert np.allclose([m.score for m in answer.matches], [m.score for m in expected.matches])
 
 

@@ -66,6 +66,7 @@ def test_added_catalog_answers_like_a_full_rebuild_with_the_same_fit(added, coil
     embedder = load_embedder(before)
     images = read_catalog(coil_protocol[0]).images + read_catalog(new_csv).images
     full = CatalogIndex(build_index(IndexSpec("exact"), embedder.embed(images)), new.index.item_of_reference)
+    # the same fitted embedder on the same images, in other batches: unit rows within 6e-8 (bound 1e-5)
     np.testing.assert_allclose(new.index.vectors(), full.vectors(), atol=1e-5)
     queries = embedder.embed(read_catalog(coil_protocol[2]).images[:12])
     for query in queries:

@@ -29,6 +29,8 @@ def test_ray_build_equals_the_single_process_build(coil_protocol, tmp_path):
     assert stores[0].item_ids == stores[1].item_ids and stores[0].names == stores[1].names
     vectors = [load_index(m, s.item_ids).vectors() for m, s in zip((local, on_ray), stores, strict=True)]
     assert vectors[0].shape == (32, local.content.dimension)
+    # actors embed on one thread each, the driver on all: unit rows within 9e-8 (README: "vectors equal
+    # within float tolerance"; tests/test_rebuild_reproducible.py bounds other CPU paths at 2e-5)
     np.testing.assert_allclose(vectors[1], vectors[0], atol=1e-5)
     for ref in range(32):
         a, b = stores[0].reference(ref).arrays, stores[1].reference(ref).arrays

@@ -27,6 +27,7 @@ def views(coil_protocol):
 def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, views):
     catalog, rerank = IdentifyBundle.load(coil_root), RerankBundle.load(coil_root)
     embedding, features = catalog.embedder.embed_queries_and_features([views])[0]
+    # the same computation twice (measured equal): the atol only spares the memory layout
     np.testing.assert_allclose(embedding, catalog.embedder.embed_views(views), atol=1e-6)
     again = extract(views[0], rerank.scorer.cfg.sift)
     np.testing.assert_array_equal(features[0].points, again.points)

@@ -135,6 +135,7 @@ def test_embedder_mlp_fusion(fixture: dict, tmp_path: Path) -> None:
         cls = model(preprocess(views, 32)).encoder_out[:, 0]
         expect = torch.nn.functional.normalize(head(cls.unsqueeze(0))[0], dim=-1).numpy()
         ref_expect = torch.nn.functional.normalize(head.forward_reference(cls), dim=-1).numpy()
+    # the embedder against the same head written out: 64-d unit vectors, float32 rounding only
     assert np.abs(fused - expect).max() < 1e-5
     assert np.abs(emb.embed(views) - ref_expect).max() < 1e-5
     with pytest.raises(InvalidInputError, match="trained on 3 views, got 2"):
