@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STUBS := roboeye/v1/roboeye_pb2.py
 
-.PHONY: install proto run test test-deploy lint clean bench
+.PHONY: install proto run test test-numerics test-deploy lint clean bench
 
 install: $(STAMP) $(STUBS)
 
@@ -36,6 +36,20 @@ run: install
 
 test: install
 	$(PY) -m pytest -q
+
+# The tests marked numerics (results that depend on float rounding) under torch's plain and AVX2
+# kernels, on 1 and 2 threads: a bound that holds on one CPU path only fails here, not on a user's
+# machine (`make test` covers the native path). ROBOEYE_TEST_THREADS: see tests/numerics.py.
+# OMP_WAIT_POLICY=PASSIVE changes no result: on a busy machine spinning OpenMP threads made the
+# 2-thread run 5x slower.
+NUMERICS_KERNELS := default avx2
+NUMERICS_THREADS := 1 2
+test-numerics: install
+	@for kernels in $(NUMERICS_KERNELS); do for threads in $(NUMERICS_THREADS); do \
+	  echo "test-numerics: ATEN_CPU_CAPABILITY=$$kernels, $$threads thread(s)"; \
+	  ATEN_CPU_CAPABILITY=$$kernels OMP_NUM_THREADS=$$threads ROBOEYE_TEST_THREADS=$$threads \
+	    OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -m numerics || exit 1; \
+	done; done
 
 # Deploy checks with the real tools: promtool/prometheus (Debian's prometheus package), kustomize
 # (kubectl's built-in), kubernetes-validate. Installs what is missing; fails loudly if it cannot.
