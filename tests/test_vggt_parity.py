@@ -21,7 +21,6 @@ def reports() -> list[vggt_parity.CaseReport]:
     return vggt_parity.run_fixture(VGGT_FIXTURE)
 
 
-@pytest.mark.numerics
 def test_every_case_is_run(reports: list[vggt_parity.CaseReport]) -> None:
     assert [(r.case, r.dtype) for r in reports] == [
         ("main", "float32"),
