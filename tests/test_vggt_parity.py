@@ -46,30 +46,14 @@ def test_case_within_readme_tolerances(reports: list[vggt_parity.CaseReport], ca
     assert not failing, f"{case}: {failing}"
 
 
-# float64 everywhere but the official code's float32 islands (the pos-embed's bicubic interpolation
-# among them), whose rounding depends on the kernel path: on the AVX2 kernels the fixture was made with
-# every output agrees to 1.2e-14; on torch's plain kernels the islands round otherwise and the tokens
-# move by up to 8.7e-8, vis/conf by 2.2e-7 and the tracker's iterations by 3.7e-9 / 2.3e-8 / 1.9e-7 /
-# 1.9e-6 px (it amplifies ~10x an iteration). The bounds are ~4x those; a float32 op anywhere else
-# would show at the float32 level (tokens 3e-6, coords 4e-5 to 6e-4 px, vis/conf 1e-4).
-FLOAT64_BOUNDS = {"aggregated_tokens": 4e-7, "track_vis": 1e-6, "track_conf": 1e-6}
-FLOAT64_COORD_BOUNDS = (2e-8, 1e-7, 1e-6, 1e-5)  # track_coords[iter k], px
-
-
-def _float64_bound(check: str) -> float:
-    if check.startswith("track_coords[iter "):
-        return FLOAT64_COORD_BOUNDS[int(check.removeprefix("track_coords[iter ").rstrip("]"))]
-    return FLOAT64_BOUNDS[check.partition("[")[0]]
-
-
 @pytest.mark.numerics
 def test_float64_is_strict(reports: list[vggt_parity.CaseReport]) -> None:
+    """float64 within the runner's per-output bounds (their reasons: vggt_parity.FLOAT64_*)."""
     rep = next(r for r in reports if r.dtype == "float64")
     assert len(rep.checks) == 10
-    failing = [
-        (c.name, c.max_abs, _float64_bound(c.name)) for c in rep.checks if c.max_abs > _float64_bound(c.name)
-    ]
+    failing = [(c.name, c.max_abs, c.tol) for c in rep.checks if not c.ok]
     assert not failing, failing
+    assert max(c.tol for c in rep.checks) <= vggt_parity.FLOAT64_COORDS_ATOL[-1]
 
 
 def test_negative_control_rope_base(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -93,9 +77,7 @@ def test_negative_control_rope_base(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_cli_exit_codes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     require(VGGT_FIXTURE)
     fx = torch.load(VGGT_FIXTURE, weights_only=True)
-    # main case only, to keep the test short; and the runner's own float64 bound (1e-9) holds on the
-    # fixture's kernel path only (test_float64_is_strict checks float64 with a bound for every path)
-    fx.pop("extra_cases"), fx.pop("float64_reference")
+    fx.pop("extra_cases"), fx.pop("float64_reference")  # main case only, to keep the test short
     main_case = tmp_path / "main.pt"
     torch.save(fx, main_case)
     threads = ["--threads", str(thread_count(2))]
