@@ -15,10 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import cv2
 import numpy as np
 
 from roboeye.backends import GeometricScorer, scorer_class
-from roboeye.backends.text_reader import TextReader
+from roboeye.backends.text_reader import TextLine, TextReader
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_store, load_text_reader
 from roboeye.errors import CatalogMismatchError, InvalidInputError
@@ -26,6 +27,10 @@ from roboeye.images import ImageLimits, decode_views
 from roboeye.text import CatalogText, TextMatch, Word, words_of
 
 PAIRS_PER_CHECK = 4  # pairs scored between two checks of the call's deadline and cancellation
+# A line whose centre lies this far (share of the view's long side) outside the matched item's
+# outline is still its own: the outline is the hull of its reference's keypoints, and a pack's
+# edge, where a flavour is often printed, has few of them.
+OUTLINE_MARGIN = 0.05
 
 
 @dataclass
@@ -50,6 +55,7 @@ class StageTwoScores:
     geometric: np.ndarray  # (K,) float32 in [0, 1], one per reference, mean over the views
     text: dict[str, TextMatch] | None = None  # per distinct item of the references; None: words not read
     words: list[Word] | None = None  # what was read on the views (None: not read)
+    lines_off_item: int = 0  # lines read outside the best-matched item's outline, left out of ``words``
     prepare_seconds: float = 0.0  # the views' geometric preparation
     pair_seconds: float = 0.0  # all K pairs' geometric scores
     read_seconds: float = 0.0  # reading the views' words
@@ -123,10 +129,12 @@ def score_stage_two(
     references = [bundle.store.reference(int(r)) for r in reference_ids]
     prepare_seconds = pair_seconds = 0.0
     per_view = []  # S x (K,)
+    prepared = []
     for i, image in enumerate(images):
         stop()
         t = time.perf_counter()
         query = scorer.prepare_features(features[i]) if from_features else scorer.prepare_query(image)
+        prepared.append(query)
         prepare_seconds += time.perf_counter() - t
         parts = []
         for start in range(0, len(references), PAIRS_PER_CHECK):
@@ -139,14 +147,31 @@ def score_stage_two(
     scores = StageTwoScores(geometric, prepare_seconds=prepare_seconds, pair_seconds=pair_seconds)
     if read_text and bundle.can_read:
         t = time.perf_counter()
+        # the words on the item geometry matched best, not on its neighbours in the view
+        best = references[int(np.argmax(geometric))] if len(references) else None
         lines = []
-        for image in images:
+        for query, image in zip(prepared, images, strict=True):
             stop()
-            lines += bundle.reader.read(image)
+            read = bundle.reader.read_lines(image)
+            outline = None if best is None else scorer.item_outline(query, best, image.shape[:2])
+            margin_px = OUTLINE_MARGIN * max(image.shape[:2])
+            kept = read if outline is None else lines_inside(read, outline, margin_px)
+            scores.lines_off_item += len(read) - len(kept)
+            lines += [line.text for line in kept]
         scores.words = words_of(lines)  # each distinct word of the views once
         scores.text = bundle.text.score(scores.words, pool_items_of(bundle.store, reference_ids))
         scores.read_seconds = time.perf_counter() - t
     return scores
+
+
+def lines_inside(lines: Sequence[TextLine], outline: np.ndarray, margin_px: float) -> list[TextLine]:
+    """The lines whose box centre lies inside the (N, 2) ``outline`` or within ``margin_px`` of it."""
+    polygon = np.ascontiguousarray(outline, np.float32).reshape(-1, 1, 2)
+    return [
+        line
+        for line in lines
+        if cv2.pointPolygonTest(polygon, tuple(float(v) for v in line.box.mean(axis=0)), True) >= -margin_px
+    ]
 
 
 class RerankEngine:

@@ -4,6 +4,7 @@ packs), joined with the catalog's text columns, served to stage two, kept by ``i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -16,6 +17,7 @@ from indexer.build import build_bundle
 from indexer.csv_files import write_csv
 from indexer.incremental import add_items, remove_items
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.backends.text_reader import TextLine, TextReader
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CATALOG_TEXT_FILE, load_catalog_text
 from roboeye.images import ImageLimits, decode_image
@@ -155,3 +157,40 @@ def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(
     assert {m.item_id: m.matched_words for m in auto.matches} == {
         m.item_id: m.matched_words for m in answer.matches
     }
+
+
+class _TwoLines(TextReader):
+    """Reads "Vanilla" on the left half of any view and "Blueberry" on its right half."""
+
+    backend_id = "two-lines"
+
+    def read_lines(self, image: np.ndarray) -> list[TextLine]:
+        h, w = image.shape[:2]
+        box = np.array([[-20, -8], [20, -8], [20, 8], [-20, 8]], np.float32)
+        return [TextLine("Vanilla", box + (w / 4, h / 2)), TextLine("Blueberry", box + (3 * w / 4, h / 2))]
+
+    @classmethod
+    def option_names(cls) -> frozenset[str]:
+        return frozenset()
+
+    def config(self) -> dict[str, object]:
+        return {}
+
+    @classmethod
+    def from_config(cls, config: dict[str, object]) -> _TwoLines:
+        return cls()
+
+
+def test_stage_two_counts_the_words_on_the_matched_pack_not_its_neighbours(root: Path) -> None:
+    rerank = dataclasses.replace(RerankBundle.load(root), reader=_TwoLines())
+    pack = decode_image(_image(PACKS["Alpro-Vanilla-Soyghurt"]).read_bytes(), ImageLimits(), "pack")
+    h, w = pack.shape[:2]
+    view = np.full((h, 2 * w, 3), 255, np.uint8)
+    view[:, :w] = pack  # the pack on the left; whatever is read on the right is not on it
+    vanilla = rerank.store.item_ids.index("Alpro-Vanilla-Soyghurt")
+    others = [r for r in range(len(rerank.store.item_ids)) if r != vanilla]
+    scores = score_stage_two(rerank, [view], [vanilla, *others], read_text=True)
+    assert [word.display for word in scores.words] == ["Vanilla"] and scores.lines_off_item == 1
+    blank = np.full_like(view, 255)  # nothing matched: no outline, every line counts
+    scores = score_stage_two(rerank, [blank], [vanilla], read_text=True)
+    assert [word.display for word in scores.words] == ["Vanilla", "Blueberry"] and scores.lines_off_item == 0

@@ -161,3 +161,16 @@ def test_a_neighbouring_brands_words_count_neither_for_it_nor_against_the_siblin
     assert shelf["arla-milk"].score == 0 and shelf["arla-milk"].matched == ("Arla",)  # no sibling here
     assert shelf["alpro-vanilla"] == alone["alpro-vanilla"]
     assert "Arla" not in shelf["alpro-blueberry"].contradicting
+
+
+def test_only_the_lines_on_the_matched_item_count():
+    from roboeye.backends.text_reader import TextLine
+    from roboeye.rerank import lines_inside
+
+    def line(text: str, x: float, y: float) -> TextLine:  # a 20 x 10 px box centred on (x, y)
+        return TextLine(text, np.array([[x - 10, y - 5], [x + 10, y - 5], [x + 10, y + 5], [x - 10, y + 5]]))
+
+    outline = np.array([[100, 100], [200, 100], [200, 300], [100, 300]], np.float32)
+    lines = [line("Vanilla", 150, 200), line("edge", 205, 200), line("apple", 260, 200)]
+    assert [x.text for x in lines_inside(lines, outline, margin_px=10)] == ["Vanilla", "edge"]
+    assert [x.text for x in lines_inside(lines, outline, margin_px=0)] == ["Vanilla"]

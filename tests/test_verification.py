@@ -54,3 +54,23 @@ def test_coverage_power_defaults_and_old_bundles_keep_the_count_alone():
     assert SiftRansacScorer.from_config(recorded).cfg.coverage_power == 0.0
     with pytest.raises(OptionError, match="coverage_power must be >= 0"):
         SiftRansacScorer.from_options({"coverage_power": -1.0})
+
+
+def test_the_item_outline_is_where_the_reference_lies_in_the_view_in_its_pixels():
+    root = require_datasets() / "opencv_samples" / "images"
+    box = decode_image((root / "box.png").read_bytes(), ImageLimits())
+    h, w = box.shape[:2]
+    view = np.full((2 * h, 3 * w, 3), 255, np.uint8)  # the box on the right of a wide blank view
+    view[h // 2 : h // 2 + h, 2 * w :] = box
+    scorer = SiftRansacScorer()
+    reference = ReferenceData(0, scorer.precompute_reference(box))
+    outline = scorer.item_outline(scorer.prepare_query(view), reference, view.shape[:2])
+    assert outline is not None
+    x0, y0 = outline.min(axis=0)
+    x1, y1 = outline.max(axis=0)
+    # the reference's keypoint hull sits inside its image, so the outline lies within the pasted box
+    # (a few px of keypoint scale and homography fit to spare) and covers most of it
+    assert x0 >= 2 * w - 4 and x1 <= 3 * w + 4 and y0 >= h // 2 - 4 and y1 <= h // 2 + h + 4
+    assert hull_area(outline) > 0.6 * h * w
+    blank = np.full_like(view, 255)
+    assert scorer.item_outline(scorer.prepare_query(blank), reference, blank.shape[:2]) is None

@@ -201,6 +201,14 @@ class GeometricScorer(ABC):
     def score(self, query: Any, references: Sequence[ReferenceData]) -> np.ndarray:
         """Score one prepared query view against K references: (K,) float32 in [0, 1]."""
 
+    def item_outline(
+        self, query: Any, reference: ReferenceData, view_size: tuple[int, int]
+    ) -> np.ndarray | None:
+        """Where the reference's item lies in the query view of ``view_size`` (H, W): an (N, 2)
+        polygon in that view's px, or None where the pair is no confident match or the scorer
+        cannot say (the default)."""
+        return None
+
     @classmethod
     @abstractmethod
     def from_config(cls, config: dict[str, Any]) -> GeometricScorer:

@@ -78,6 +78,10 @@ class SiftRansacScorer(InlierVerifier):
     def prepare_features(self, features: LocalFeatures) -> PreparedQuery:
         return PreparedQuery(features.points, root_sift(features.descriptors))
 
+    @property
+    def frame_long_side(self) -> int:
+        return self.cfg.sift.long_side
+
     def inliers(self, query: PreparedQuery, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """Homography inliers between a query and one reference; also returns the (M, 4) inlier pairs."""
         ref_points = reference.arrays["points"]

@@ -139,6 +139,10 @@ class TeblidScorer(InlierVerifier):
     def reference_points(self, reference: ReferenceData) -> np.ndarray:
         return self._reference(reference).points
 
+    @property
+    def frame_long_side(self) -> int:
+        return self.cfg.long_side
+
     def inliers(self, query: PreparedQuery, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """Homography inliers between a query and one reference; also returns the (M, 4) inlier pairs."""
         ref = self._reference(reference)

@@ -38,6 +38,12 @@ MAX_SIDE = 2000  # the detector's long side at most (rapidocr's Global.max_side_
 LINE_DY_PX = 10  # boxes whose tops differ by less (detector frame) are one line (rapidocr's rule)
 
 
+@dataclass(frozen=True)
+class TextLine:
+    text: str
+    box: np.ndarray  # (4, 2) float32 corners, (x, y) px of the image read
+
+
 class TextReader(ABC):
     """Reads the text lines in an image. Images are RGB ``uint8`` arrays of shape (H, W, 3)."""
 
@@ -54,9 +60,13 @@ class TextReader(ABC):
         return cls.from_config(check_options(cls.backend_id, cls.option_names(), options))
 
     @abstractmethod
+    def read_lines(self, image: np.ndarray) -> list[TextLine]:
+        """The text lines read in one (H, W, 3) RGB uint8 image with where they are, in reading order
+        (top to bottom, left to right)."""
+
     def read(self, image: np.ndarray) -> list[str]:
-        """The text lines read in one (H, W, 3) RGB uint8 image, in reading order (top to bottom,
-        left to right)."""
+        """The text of ``read_lines``."""
+        return [line.text for line in self.read_lines(image)]
 
     @abstractmethod
     def config(self) -> dict[str, Any]:
@@ -197,7 +207,7 @@ class RapidOcrReader(TextReader):
         resized = cv2.resize(bgr, size).astype(np.float32)
         return ((resized / 127.5 - 1.0).transpose(2, 0, 1))[None]  # (1, 3, H', W')
 
-    def read(self, image: np.ndarray) -> list[str]:
+    def read_lines(self, image: np.ndarray) -> list[TextLine]:
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InvalidInputError(f"expected an RGB uint8 (H, W, 3) image, got {image.dtype} {image.shape}")
         bgr = np.ascontiguousarray(image[..., ::-1])  # rapidocr's models take OpenCV's BGR
@@ -212,8 +222,8 @@ class RapidOcrReader(TextReader):
             crops = [engine.crop(bgr, box.astype(np.float32)) for box in boxes]
             result = engine.recognizer(engine.rec_input(img=crops))
         return [
-            text.strip()
-            for text, score in zip(result.txts, result.scores, strict=True)
+            TextLine(text.strip(), box.astype(np.float32))
+            for text, score, box in zip(result.txts, result.scores, boxes, strict=True)
             if text.strip() and score >= self.cfg.min_score
         ]
 

@@ -54,6 +54,26 @@ class InlierVerifier(GeometricScorer):
     def inliers(self, query: Any, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """Homography inliers of one pair: the count and the (M, 4) inlier point pairs."""
 
+    @property
+    @abstractmethod
+    def frame_long_side(self) -> int:
+        """The long side, px, that views are resized to before their keypoints are found."""
+
+    def item_outline(
+        self, query: Any, reference: ReferenceData, view_size: tuple[int, int]
+    ) -> np.ndarray | None:
+        """The hull of the reference's keypoints carried into the view by the homography of the
+        pair's inliers, once there are enough of them for a match at even odds (``inlier_midpoint``)."""
+        count, pairs = self.inliers(query, reference)
+        if count < max(4, self.cfg.inlier_midpoint):
+            return None
+        homography, _ = cv2.findHomography(pairs[:, 2:], pairs[:, :2], 0)  # reference -> query frame
+        if homography is None:
+            return None
+        hull = cv2.convexHull(np.ascontiguousarray(self.reference_points(reference), np.float32))
+        outline = cv2.perspectiveTransform(hull.reshape(-1, 1, 2).astype(np.float32), homography)
+        return outline.reshape(-1, 2) * (max(view_size) / self.frame_long_side)
+
     def probability(self, inliers: float) -> float:
         return inlier_probability(inliers, self.cfg.inlier_midpoint, self.cfg.inlier_scale)
 

@@ -196,6 +196,10 @@ class XFeatScorer(InlierVerifier):
         pairs = out["matches"][0].cpu().numpy()  # (M, 2)
         return pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
 
+    @property
+    def frame_long_side(self) -> int:
+        return self.cfg.long_side
+
     def inliers(self, query: PreparedQuery, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """MAGSAC++ homography inliers of one pair; also the (M, 4) inlier point pairs."""
         ref = self._reference(reference)
