@@ -10,10 +10,13 @@ in order). Image paths are relative to the CSV's folder (absolute paths work too
 from __future__ import annotations
 
 import csv
+import io
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from roboeye.files import write_atomic
 
 TEXT_COLUMNS = ("title", "text")  # an item's own words, as a catalog holds them
 
@@ -114,8 +117,10 @@ def first_share_per_item(queries: Sequence[LabelledQuery], share: float) -> list
     return [q for q in queries if q.query_id in keep]
 
 
-def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
-    with open(path, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(header)
-        writer.writerows(rows)
+def write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[object]]) -> None:
+    """Write a CSV atomically (``write_atomic``): a reader sees the old file or the whole new one."""
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(header)
+    writer.writerows(rows)
+    write_atomic(path, text.getvalue().encode())

@@ -361,6 +361,36 @@ def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:
     return recall_at_k([o.ranked_items for o in outcomes], [o.query.item_id for o in outcomes], k)
 
 
+ANSWER_COLUMNS = (
+    "query_id", "true_item", "known", "verdict", "confidence", "in_catalog_confidence", "right",
+    "item_1", "score_1", "item_2", "score_2", "item_3", "score_3", "fired", "degraded", "views",
+)  # fmt: skip
+
+
+def answer_rows(
+    outcomes: Sequence[QueryOutcome], catalog_items: Collection[str] | None = None
+) -> list[list[object]]:
+    """One row per query (``ANSWER_COLUMNS``) for ``roboeye eval --answers``: what came back and
+    whether it was right. ``known`` is blank where the catalog's items are not known (a server
+    run), as are the confidences an answer does not carry."""
+
+    def figure(value: float | None) -> str:
+        return "" if value is None else f"{value:.4f}"
+
+    rows = []
+    for o in outcomes:
+        top = [[m.item_id, figure(m.score)] for m in o.answer.matches[:3]]
+        top += [["", ""]] * (3 - len(top))
+        known = "" if catalog_items is None else int(o.query.item_id in catalog_items)
+        rows.append([
+            o.query.query_id, o.query.item_id, known, o.answer.verdict.name,
+            figure(o.answer.confidence), figure(o.answer.in_catalog_confidence),
+            int(o.ranked_items[:1] == [o.query.item_id]), *(v for pair in top for v in pair),
+            int(o.answer.reranked), int(o.answer.degraded), len(o.query.images),
+        ])  # fmt: skip
+    return rows
+
+
 def summarise(
     all_outcomes: Sequence[QueryOutcome], catalog_items: Collection[str] | None = None
 ) -> dict[str, Any]:

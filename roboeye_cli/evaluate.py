@@ -44,6 +44,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError("--ablation and --report run in process: give --bundle, not --server")
         if args.min_confidence is not None:
             raise ValueError("--min-confidence applies to a policy run; the ablation uses the bundle's")
+        if args.answers:
+            raise ValueError("--answers files a policy run's answers: leave out --ablation and --report")
         return _eval_ablation(args, queries, galleries, gallery)
     catalog_items = None  # through a server every query counts as one of a catalog item
     if args.server:
@@ -60,6 +62,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     )
     summary = summarise(outcomes, catalog_items)
     summary = {"policy": args.policy, "gallery": gallery, **summary}
+    if args.answers:
+        from indexer.csv_files import write_csv
+        from indexer.evaluate import ANSWER_COLUMNS, answer_rows
+
+        write_csv(args.answers, ANSWER_COLUMNS, answer_rows(outcomes, catalog_items))
     if not args.json:
         from indexer.evaluate import open_set_markdown
 
@@ -161,6 +168,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--fusion-weights", type=float, nargs="*", default=[], help="extra fusion weights w to tabulate at K"
     )
     evaluate.add_argument("--report", type=Path, help="also write an HTML report (with images) to DIR")
+    evaluate.add_argument(
+        "--answers",
+        type=Path,
+        help="also write every query's answer to this CSV (verdict, confidence, top 3, fired, views)",
+    )
     evaluate.add_argument(
         "--min-confidence",
         type=float,

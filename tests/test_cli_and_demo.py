@@ -1,3 +1,4 @@
+import csv
 import hashlib
 import json
 
@@ -93,26 +94,27 @@ def test_multi_view_rows_group_in_order(tmp_path):
     assert [p.name for p in queries[0].images] == ["1.jpg", "2.jpg"]
 
 
-def test_eval_json_on_the_coil_bundle(coil_root, coil_protocol, capsys):
-    assert (
-        cli.main(
-            [
-                "eval",
-                "--bundle",
-                str(coil_root),
-                "--queries",
-                str(coil_protocol[2]),
-                "--policy",
-                "never",
-                "--json",
-            ]
-        )
-        == 0
-    )
+def test_eval_json_on_the_coil_bundle_and_every_answer_on_file(coil_root, coil_protocol, capsys, tmp_path):
+    answers = tmp_path / "answers.csv"
+    run = ["eval", "--bundle", str(coil_root), "--queries", str(coil_protocol[2]), "--policy", "never"]
+    assert cli.main([*run, "--json", "--answers", str(answers)]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["queries"] == 24 and summary["fire_rate"] == 0.0
     assert 0.7 <= summary["recall@1"] <= summary["recall@2"] <= summary["recall@3"] <= 1.0
     assert summary["recall@1"] <= summary["ceiling_recall@K"] <= 1.0
+    with open(answers, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    queries = read_queries_csv(coil_protocol[2])
+    assert [r["query_id"] for r in rows] == [q.query_id for q in queries]
+    assert [r["true_item"] for r in rows] == [q.item_id for q in queries]
+    assert all(r["known"] == "1" and r["fired"] == "0" and r["views"] == "1" for r in rows)
+    assert [r["right"] == "1" for r in rows] == [r["item_1"] == r["true_item"] for r in rows]
+    assert sum(r["right"] == "1" for r in rows) / len(rows) == pytest.approx(summary["recall@1"])
+    top2 = [r["true_item"] in (r["item_1"], r["item_2"]) for r in rows]
+    assert sum(top2) / len(rows) == pytest.approx(summary["recall@2"])
+    assert all(float(r["score_1"]) >= float(r["score_2"]) >= float(r["score_3"]) for r in rows)
+    assert cli.main([*run, "--ablation", "--answers", str(answers)]) == 2
+    assert "--answers files a policy run's answers" in capsys.readouterr().err
 
 
 def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_rest(
