@@ -13,7 +13,10 @@ The one with the lower out-of-fold Brier score (folds by query, so a query's two
 answers fall in the same fold) is refitted on all queries and published. The
 operating point is the lowest threshold at which the IDENTIFIED answers reach the
 target precision, on the out-of-fold confidences of the answers AUTO gives with
-the published gate.
+the published gate. NOT_IN_CATALOG's operating point (``absence_point``) is the highest
+``in_catalog`` at or below which those answers are of items the catalog lacks at
+``absent_precision``, weighed to the expected unknown share; calibration without such items
+gives none.
 Legend: N answers (about 2 per query), F = len(ANSWER_FEATURES).
 """
 
@@ -146,6 +149,58 @@ def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[
     return float(p_sorted[best]), stats
 
 
+def absence_point(
+    in_catalog: np.ndarray,
+    known: np.ndarray,
+    target: float,
+    expected_unknown_share: float | None = None,
+) -> tuple[float | None, dict[str, Any]]:
+    """The highest threshold whose answers (in_catalog <= threshold) are of unknown items at
+    ``target`` precision, and its figures; None (never NOT_IN_CATALOG) when no threshold is.
+
+    The precision is weighed to ``expected_unknown_share`` (None: the calibration answers' own):
+    each unknown answer counts share / calibration's share, each known one (1 - share) / (1 -
+    calibration's share), so a calibration set richer in unknown items than production does not
+    buy NOT_IN_CATALOG answers that production would find wrong.
+    """
+    unknown = ~known
+    calibration_share = float(unknown.mean()) if len(known) else 0.0
+    share = calibration_share if expected_unknown_share is None else expected_unknown_share
+    stats: dict[str, Any] = {
+        "target_precision": target,
+        "calibration_unknown_share": calibration_share,
+        "expected_unknown_share": share,
+        "precision": None,
+        "precision_lower_95": None,
+        "not_in_catalog": 0,
+        "unknown_answered": 0.0,
+        "known_answered": 0.0,
+    }
+    if not unknown.any() or share <= 0.0:
+        return None, stats | {"why": "no calibration answer of an item left out of the catalog"}
+    weight_unknown = share / calibration_share
+    weight_known = (1.0 - share) / (1.0 - calibration_share) if calibration_share < 1.0 else 0.0
+    order = np.argsort(in_catalog, kind="stable")
+    p_sorted = in_catalog[order]
+    unknown_below = np.cumsum(unknown[order])
+    known_below = np.cumsum(known[order])
+    last = np.r_[np.nonzero(np.diff(p_sorted))[0], len(p_sorted) - 1]  # the last answer of each distinct p
+    weighted_unknown = weight_unknown * unknown_below[last]
+    precision = weighted_unknown / (weighted_unknown + weight_known * known_below[last])
+    meets = np.nonzero(precision >= target)[0]
+    if not len(meets):
+        return None, stats | {"why": f"no threshold reaches precision {target}"}
+    best = int(last[meets[-1]])
+    hits, answers = int(unknown_below[best]), best + 1
+    return float(p_sorted[best]), stats | {
+        "precision": float(precision[meets[-1]]),
+        "precision_lower_95": precision_lower_bound(hits, answers),
+        "not_in_catalog": answers,
+        "unknown_answered": hits / int(unknown.sum()),
+        "known_answered": (answers - hits) / max(int(known.sum()), 1),
+    }
+
+
 def fit_calibrator(
     evidence: Sequence[QueryEvidence],
     index: CatalogIndex,
@@ -158,6 +213,11 @@ def fit_calibrator(
     config = config or ConfidenceConfig()
     if not 0.0 < config.target_precision <= 1.0:
         raise ValueError(f"the target precision must be in (0, 1], got {config.target_precision}")
+    if not 0.0 < config.absent_precision <= 1.0:
+        raise ValueError(f"the NOT_IN_CATALOG precision must be in (0, 1], got {config.absent_precision}")
+    share = config.expected_unknown_share
+    if share is not None and not 0.0 <= share < 1.0:
+        raise ValueError(f"the expected unknown share must be in [0, 1), got {share}")
     if len(evidence) < max(config.min_queries, config.folds):
         return None, f"{len(evidence)} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
@@ -186,16 +246,18 @@ def fit_calibrator(
     threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
     in_catalog = np.max([p[auto] for p in oof], axis=0)
     known = rows.known[auto]
+    absent_threshold, absent = absence_point(in_catalog, known, config.absent_precision, share)
     stats = {
         "queries": len(evidence),
         "unknown_queries": int((~known).sum()),
         "target_precision": config.target_precision,
         "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
+        "absence_point": absent,
         "ece_auto": expected_calibration_error(oof[0][auto], correct),
         **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[auto]]),
         "heads": head_stats,
     }
-    return Calibrator(tuple(heads), threshold, stats), ""
+    return Calibrator(tuple(heads), threshold, stats, absent_threshold=absent_threshold), ""
 
 
 def evidence_open_set_figures(

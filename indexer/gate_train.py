@@ -292,6 +292,17 @@ def train_and_publish(
             f"AUROC known vs unknown {format_figure(stats['auroc_known_vs_unknown'])} "
             f"(90% interval over items {format_figure(stats['auroc_interval_90'])})"
         )
+        absent = stats["absence_point"]
+        if calibrator.absent_threshold is None:
+            progress(f"NOT_IN_CATALOG: never ({absent['why']}); answers not vouched for are AMBIGUOUS")
+        else:
+            progress(
+                f"NOT_IN_CATALOG at in-catalog confidence <= {calibrator.absent_threshold:.4f} for precision "
+                f"{absent['target_precision']} at an unknown share of {absent['expected_unknown_share']:.2f} "
+                f"(out of fold: precision {format_figure(absent['precision'])} on {absent['not_in_catalog']} "
+                f"answers, 95% lower bound {format_figure(absent['precision_lower_95'])}; unknown items' "
+                f"answers {absent['unknown_answered']:.2f}, known items' {absent['known_answered']:.2f})"
+            )
         target, lower = stats["target_precision"], point["precision_lower_95"]
         if lower is None or lower < target:
             needed = answers_to_show(target)

@@ -15,10 +15,13 @@ IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and, where the to
 siblings in contention (items of its words, ``roboeye.identify.siblings_in_contention``),
 the words read on the query favour it over them (``words_confirm``); otherwise
 AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
-t; otherwise NOT_IN_CATALOG: no item, nor a set of up to MAX_LISTED, can be
-vouched for at t (an item the catalog does not know, or a photo that does not
-show a known one recognisably). A bundle without a calibrator answers with
-verdict UNSPECIFIED and no confidence.
+t; otherwise NOT_IN_CATALOG only on evidence of absence: the answer's ``in_catalog``
+(the best head) is at most ``absent_threshold``, the operating point at which calibration's
+answers of items left out of the catalog reached the target precision of NOT_IN_CATALOG;
+otherwise AMBIGUOUS, listing the first MAX_LISTED items: not sure is not "not ours". A
+calibrator that saw no unknown item has no ``absent_threshold`` and never answers
+NOT_IN_CATALOG (but for an answer with no item at all). A bundle without a calibrator answers
+with verdict UNSPECIFIED and no confidence.
 Legend: I answered items, F = len(ANSWER_FEATURES).
 """
 
@@ -90,6 +93,10 @@ class ConfidenceConfig:
     """How gate training fits the calibrator (``indexer/confidence_training.py``)."""
 
     target_precision: float = 0.99  # of IDENTIFIED answers, at the published operating point
+    absent_precision: float = 0.95  # of NOT_IN_CATALOG answers: the share of them truly not in the catalog
+    # the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's precision is
+    # weighed to (None: the calibration queries' own share)
+    expected_unknown_share: float | None = None
     folds: int = 5  # out-of-fold evidence for the method choice and the operating point
     min_queries: int = 20  # fewer calibration queries: no calibrator is published
     seed: int = 0
@@ -171,6 +178,7 @@ class Calibrator:
     threshold: float  # the bundle's operating point: IDENTIFIED when confidence >= threshold
     stats: dict[str, Any] = field(default_factory=dict)
     features: tuple[str, ...] = ANSWER_FEATURES  # those its heads read, in order (older bundles: fewer)
+    absent_threshold: float | None = None  # NOT_IN_CATALOG when in_catalog <= this; None: never
 
     def assess(
         self,
@@ -201,13 +209,17 @@ class Calibrator:
             if p >= t and len(items) >= head.listed:
                 ids = [i.item_id for i in items[: head.listed]]
                 return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, ids)
-        return Assessment(Verdict.NOT_IN_CATALOG, listed[0], listed, t)
+        if self.absent_threshold is not None and max(listed) <= self.absent_threshold:
+            return Assessment(Verdict.NOT_IN_CATALOG, listed[0], listed, t)
+        unsure = [i.item_id for i in items[:MAX_LISTED]]
+        return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, unsure)
 
     def as_dict(self) -> dict[str, Any]:
         """The manifest's ``confidence`` section."""
         return {
             "features": list(self.features),
             "threshold": self.threshold,
+            "absent_threshold": self.absent_threshold,
             "heads": [h.as_dict() for h in self.heads],
             "stats": self.stats,
         }
@@ -225,6 +237,13 @@ class Calibrator:
             heads = tuple(Head.from_dict(h, len(features)) for h in section["heads"])
             if [h.listed for h in heads] != list(range(1, len(heads) + 1)):
                 raise ValueError(f"its heads claim {[h.listed for h in heads]} items, not 1, 2, ...")
-            return cls(heads, float(section["threshold"]), dict(section.get("stats", {})), features)
+            absent = section.get("absent_threshold")  # older bundles: none, so never NOT_IN_CATALOG
+            return cls(
+                heads,
+                float(section["threshold"]),
+                dict(section.get("stats", {})),
+                features,
+                None if absent is None else float(absent),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"the bundle's confidence section is not valid: {exc}") from None

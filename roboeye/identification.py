@@ -20,8 +20,8 @@ class Verdict(enum.Enum):
 
     UNSPECIFIED = "unspecified"  # the bundle has no calibrator: only the ranking
     IDENTIFIED = "identified"  # the top item, with at least the minimum confidence
-    AMBIGUOUS = "ambiguous"  # one of the listed items (2 or more), too close to call
-    NOT_IN_CATALOG = "not_in_catalog"  # no item nor small set of items reaches the minimum confidence
+    AMBIGUOUS = "ambiguous"  # most likely one of the listed items (2 or more); not sure which
+    NOT_IN_CATALOG = "not_in_catalog"  # on evidence of absence (``roboeye.confidence``)
 
 
 @dataclass

@@ -23,7 +23,12 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         fusion_weights=tuple(args.fusion_weights),
         cross_fit_folds=args.cross_fit_folds,
     )
-    confidence = ConfidenceConfig(target_precision=args.target_precision, seed=args.seed)
+    confidence = ConfidenceConfig(
+        target_precision=args.target_precision,
+        absent_precision=args.absent_precision,
+        expected_unknown_share=args.expected_unknown_share,
+        seed=args.seed,
+    )
     queries = read_queries_csv(args.queries)
     train_and_publish(
         args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence, staged=args.stage
@@ -111,5 +116,18 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=ConfidenceConfig.target_precision,
         help="the answers' default operating point: the lowest confidence at which IDENTIFIED answers "
         "reach this precision on the calibration queries",
+    )
+    train.add_argument(
+        "--absent-precision",
+        type=float,
+        default=ConfidenceConfig.absent_precision,
+        help="NOT_IN_CATALOG only where calibration's answers of items left out of the catalog reach "
+        "this precision (needs such queries: roboeye protocol --unknown-share)",
+    )
+    train.add_argument(
+        "--expected-unknown-share",
+        type=float,
+        help="the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's "
+        "precision is weighed to (default: the calibration queries' own share)",
     )
     train.set_defaults(func=_cmd_gate_train)

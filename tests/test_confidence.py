@@ -1,12 +1,13 @@
 """The answer's calibrator and verdict (roboeye/confidence.py), its fitting, and the open-set figures."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from indexer.ablation import QueryEvidence
-from indexer.confidence_training import fit_calibrator, isotonic_knots, operating_point
+from indexer.confidence_training import absence_point, fit_calibrator, isotonic_knots, operating_point
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import (
     answers_to_show,
@@ -108,6 +109,11 @@ def test_fitted_calibrator_identifies_known_and_refuses_unknown_items(fitted):
     assert len(identified) > 20 and np.mean(correct) >= 0.95
     unknown = [a for ev, (_, a) in zip(fresh, results, strict=True) if ev.truth.startswith("new-")]
     assert np.mean([a.verdict is Verdict.NOT_IN_CATALOG for a in unknown]) > 0.9
+    known = [a for ev, (_, a) in zip(fresh, results, strict=True) if not ev.truth.startswith("new-")]
+    assert np.mean([a.verdict is Verdict.NOT_IN_CATALOG for a in known]) <= 0.05
+    absent = fitted.stats["absence_point"]
+    assert fitted.absent_threshold is not None and absent["precision"] >= 0.95
+    assert Calibrator.from_manifest(fitted.as_dict()).absent_threshold == fitted.absent_threshold
 
 
 def test_min_confidence_moves_the_operating_point(fitted):
@@ -136,10 +142,49 @@ def test_verdict_rule_ambiguous_lists_the_smallest_confident_set():
     assert lower.verdict is Verdict.AMBIGUOUS and lower.ambiguous_item_ids == ["a", "b"]
     identified = calibrator.assess(_items("a", "b", "c"), False, SIBLINGS, min_confidence=0.5)
     assert identified.verdict is Verdict.IDENTIFIED
-    refused = Calibrator((_constant_head(1, 0.2), _constant_head(2, 0.3), _constant_head(3, 0.4)), 0.99)
-    answer = refused.assess(_items("a", "b", "c", "d"), False, SIBLINGS)
+    unsure = (_constant_head(1, 0.2), _constant_head(2, 0.3), _constant_head(3, 0.4))
+    # nothing vouched for, and no evidence of absence: not sure, which is not "not ours"
+    answer = Calibrator(unsure, 0.99).assess(_items("a", "b", "c", "d"), False, SIBLINGS)
+    assert answer.verdict is Verdict.AMBIGUOUS and answer.ambiguous_item_ids == ["a", "b", "c"]
+    looks_known = Calibrator(unsure, 0.99, absent_threshold=0.35).assess(_items("a", "b"), False, SIBLINGS)
+    assert looks_known.verdict is Verdict.AMBIGUOUS and looks_known.ambiguous_item_ids == ["a", "b"]
+    absent = Calibrator(unsure, 0.99, absent_threshold=0.4)
+    answer = absent.assess(_items("a", "b", "c", "d"), False, SIBLINGS)
     assert answer.verdict is Verdict.NOT_IN_CATALOG and answer.ambiguous_item_ids == []
-    assert refused.assess([], False, SIBLINGS).verdict is Verdict.NOT_IN_CATALOG
+    assert Calibrator(unsure, 0.99).assess([], False, SIBLINGS).verdict is Verdict.NOT_IN_CATALOG
+
+
+def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_precision():
+    in_catalog = np.array([0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 0.8, 0.9, 0.95])
+    known = np.array([0, 0, 0, 1, 0, 1, 1, 1, 1, 1], bool)
+    threshold, stats = absence_point(in_catalog, known, 0.95)
+    assert threshold == 0.15 and stats["not_in_catalog"] == 3  # one more would take a known item
+    assert stats["unknown_answered"] == 0.75 and stats["known_answered"] == 0.0
+    assert stats["precision"] == 1.0 and stats["precision_lower_95"] < 0.95
+    threshold, stats = absence_point(in_catalog, known, 0.75)
+    assert threshold == 0.3 and stats["precision"] == pytest.approx(0.8)
+    # weighed to fewer unknown items than calibration's 0.4, the known one among them weighs more
+    threshold, stats = absence_point(in_catalog, known, 0.75, expected_unknown_share=0.1)
+    assert threshold == 0.15 and stats["expected_unknown_share"] == 0.1
+    threshold, stats = absence_point(in_catalog, np.ones(10, bool), 0.95)
+    assert threshold is None and "no calibration answer of an item left out" in stats["why"]
+    threshold, stats = absence_point(in_catalog[::-1].copy(), known, 0.95)  # unknowns look the most known
+    assert threshold is None and "no threshold reaches precision 0.95" in stats["why"]
+
+
+def test_a_calibrator_without_unknown_items_never_answers_not_in_catalog():
+    # the flat, unsupported scores of the unknown items' photos, as photos of known items that do not
+    # show them recognisably: not sure, and no evidence of absence
+    evidence = [
+        replace(ev, query=LabelledQuery(ev.query.query_id, str(ITEMS[n % len(ITEMS)])))
+        if ev.truth.startswith("new-") else ev
+        for n, ev in enumerate(synthetic_evidence())
+    ]  # fmt: skip
+    fusion = Fusion("linear", weight=0.5)
+    calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence))
+    assert why == "" and calibrator is not None and calibrator.absent_threshold is None
+    results = _assessments(calibrator, synthetic_evidence(seed=1))
+    assert {a.verdict for _, a in results} <= {Verdict.IDENTIFIED, Verdict.AMBIGUOUS}
 
 
 def test_answer_features_compare_the_claimed_items_with_the_others():

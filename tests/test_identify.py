@@ -165,8 +165,13 @@ def test_the_engine_gives_the_calibrators_verdict(engine, query):
     assert stricter.verdict is Verdict.AMBIGUOUS and stricter.confidence_threshold == 0.95
     assert stricter.ambiguous_item_ids[:1] == [stricter.matches[0].item_id]
     assert len(stricter.ambiguous_item_ids) == 2  # listed although top_k is 1
-    refused = calibrated.identify(_request(query, min_confidence=0.995))
-    assert refused.verdict is Verdict.NOT_IN_CATALOG
+    unsure = calibrated.identify(_request(query, min_confidence=0.995))  # no evidence of absence
+    assert unsure.verdict is Verdict.AMBIGUOUS and len(unsure.ambiguous_item_ids) == 3
+    absent = Calibrator(heads, 0.8, absent_threshold=0.99)  # answers like this were of unknown items
+    refused = IdentifyEngine(replace(engine.catalog, calibrator=absent), engine.reranker).identify(
+        _request(query, min_confidence=0.995)
+    )
+    assert refused.verdict is Verdict.NOT_IN_CATALOG and refused.ambiguous_item_ids == []
     with pytest.raises(InvalidInputError, match="min_confidence is 1.5"):
         calibrated.identify(_request(query, min_confidence=1.5))
 
