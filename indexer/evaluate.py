@@ -316,7 +316,8 @@ def random_galleries(
 class QueryOutcome:
     query: LabelledQuery
     answer: Identification
-    seconds: float  # wall time seen by the caller
+    seconds: float  # wall time seen by the caller (all its calls, with views on demand)
+    views_used: int = 1  # the views the last call sent
 
     @property
     def ranked_items(self) -> list[str]:
@@ -329,9 +330,11 @@ def request_for(
     top_k: int = EVAL_TOP_K,
     candidates: Sequence[str] = (),
     min_confidence: float | None = None,
+    views: int | None = None,
 ) -> IdentifyRequest:
+    """The request for ``query``'s first ``views`` views (None: all)."""
     return IdentifyRequest(
-        views=[p.read_bytes() for p in query.images],
+        views=[p.read_bytes() for p in query.images[:views]],
         candidate_item_ids=list(candidates),
         top_k=top_k,
         policy=policy,
@@ -346,14 +349,20 @@ def run_queries(
     top_k: int = EVAL_TOP_K,
     galleries: Galleries | None = None,
     min_confidence: float | None = None,
+    views_on_demand: bool = False,
 ) -> list[QueryOutcome]:
+    """Each query's answer. ``views_on_demand``: its first view, and the next one again and again
+    (with those before) while the answer says another view may settle it, as a robot would."""
     outcomes = []
     for query in queries:
         candidates = (galleries or {}).get(query.query_id, ())
-        request = request_for(query, policy, top_k, candidates, min_confidence)
+        views = 1 if views_on_demand else len(query.images)
         start = time.perf_counter()
-        answer = identify(request)
-        outcomes.append(QueryOutcome(query, answer, time.perf_counter() - start))
+        answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views))
+        while views_on_demand and answer.another_view_may_settle and views < len(query.images):
+            views += 1
+            answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views))
+        outcomes.append(QueryOutcome(query, answer, time.perf_counter() - start, views))
     return outcomes
 
 
@@ -386,7 +395,7 @@ def answer_rows(
             o.query.query_id, o.query.item_id, known, o.answer.verdict.name,
             figure(o.answer.confidence), figure(o.answer.in_catalog_confidence),
             int(o.ranked_items[:1] == [o.query.item_id]), *(v for pair in top for v in pair),
-            int(o.answer.reranked), int(o.answer.degraded), len(o.query.images),
+            int(o.answer.reranked), int(o.answer.degraded), o.views_used,
         ])  # fmt: skip
     return rows
 
@@ -427,6 +436,7 @@ def summarise(
         )
     summary.update(
         {
+            "mean_views_used": float(np.mean([o.views_used for o in outcomes])),
             "fire_rate": float(np.mean(fired)),
             "degraded_rate": float(np.mean([o.answer.degraded for o in outcomes])),
             "seconds_per_query": float(seconds.mean()),

@@ -30,7 +30,14 @@ from roboeye.catalog import (
 from roboeye.confidence import MAX_LISTED, Assessment, Calibrator
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
-from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings
+from roboeye.identification import (
+    Identification,
+    IdentifyRequest,
+    Match,
+    RerankPolicy,
+    StageTimings,
+    Verdict,
+)
 from roboeye.images import ImageLimits, decode_views
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.rerank import QueryViews, Reranker, StageTwoScores
@@ -282,6 +289,9 @@ class IdentifyEngine:
             confidence_threshold=assessment.threshold,
             ambiguous_item_ids=assessment.ambiguous_item_ids,
             in_catalog_confidence=assessment.in_catalog,
+            another_view_may_settle=(
+                assessment.verdict is Verdict.AMBIGUOUS and len(request.views) < self.settings.max_views
+            ),
         )
 
     def _rerank(

@@ -44,8 +44,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError("--ablation and --report run in process: give --bundle, not --server")
         if args.min_confidence is not None:
             raise ValueError("--min-confidence applies to a policy run; the ablation uses the bundle's")
-        if args.answers:
-            raise ValueError("--answers files a policy run's answers: leave out --ablation and --report")
+        if args.answers or args.views_on_demand:
+            raise ValueError(
+                "--answers and --views-on-demand are for a policy run: leave out --ablation and --report"
+            )
         return _eval_ablation(args, queries, galleries, gallery)
     catalog_items = None  # through a server every query counts as one of a catalog item
     if args.server:
@@ -58,7 +60,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         engine = local_engine(args.bundle)
         identify, catalog_items = engine.identify, set(engine.catalog.index.item_of_reference.tolist())
     outcomes = run_queries(
-        identify, queries, RerankPolicy(args.policy), galleries=galleries, min_confidence=args.min_confidence
+        identify,
+        queries,
+        RerankPolicy(args.policy),
+        galleries=galleries,
+        min_confidence=args.min_confidence,
+        views_on_demand=args.views_on_demand,
     )
     summary = summarise(outcomes, catalog_items)
     summary = {"policy": args.policy, "gallery": gallery, **summary}
@@ -168,6 +175,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--fusion-weights", type=float, nargs="*", default=[], help="extra fusion weights w to tabulate at K"
     )
     evaluate.add_argument("--report", type=Path, help="also write an HTML report (with images) to DIR")
+    evaluate.add_argument(
+        "--views-on-demand",
+        action="store_true",
+        help="send each query's first view, and the next (with those before) while the answer says "
+        "another view may settle it; reports mean_views_used",
+    )
     evaluate.add_argument(
         "--answers",
         type=Path,

@@ -371,3 +371,37 @@ def test_coil_multiview_protocol_has_three_views_30_degrees_apart(tmp_path):
             poses = [int(p.stem.split("__")[1]) for p in q.images]
             assert len(poses) == 3 and [(p - poses[0]) % 360 for p in poses] == [0, 30, 60]
             assert all(p % 90 for p in poses)  # never a catalog pose
+
+
+def test_views_on_demand_sends_the_next_view_while_the_answer_says_it_may_settle(tmp_path):
+    from indexer.evaluate import answer_rows
+    from roboeye.identification import Identification, Match, StageTimings
+
+    views = []
+    for n in range(3):
+        (tmp_path / f"v{n}.jpg").write_bytes(bytes([n]))
+        views.append(tmp_path / f"v{n}.jpg")
+    settled_at = {"a": 2, "b": 9}  # b's item is never settled
+
+    def identify(request):
+        item = request.candidate_item_ids[0]
+        sent.append(len(request.views))
+        sure = len(request.views) >= settled_at[item]
+        return Identification(
+            [Match(item, 0.9, 0.9, None, 1, "r")], False, None, False, "", "v", StageTimings(),
+            np.zeros(0, np.float32), [item], [0.9],
+            verdict=Verdict.IDENTIFIED if sure else Verdict.AMBIGUOUS,
+            another_view_may_settle=not sure and len(request.views) < 3,
+        )  # fmt: skip
+
+    queries = [LabelledQuery("qa", "a", views), LabelledQuery("qb", "b", views)]
+    galleries = {"qa": ["a"], "qb": ["b"]}
+    sent: list[int] = []
+    outcomes = run_queries(identify, queries, RerankPolicy.AUTO, galleries=galleries, views_on_demand=True)
+    assert sent == [1, 2, 1, 2, 3] and [o.views_used for o in outcomes] == [2, 3]
+    assert [o.answer.verdict for o in outcomes] == [Verdict.IDENTIFIED, Verdict.AMBIGUOUS]
+    assert summarise(outcomes)["mean_views_used"] == 2.5
+    assert [row[-1] for row in answer_rows(outcomes)] == [2, 3]
+    sent.clear()
+    fixed = run_queries(identify, queries, RerankPolicy.AUTO, galleries=galleries)
+    assert sent == [3, 3] and [o.views_used for o in fixed] == [3, 3]

@@ -21,6 +21,7 @@ from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import GateTrainingConfig, MarginRule
 from roboeye.identification import IdentifyRequest, RerankPolicy, Verdict
 from roboeye.identify import IdentifyBundle, IdentifyEngine
+from services.common.convert import from_proto_identification, to_proto_identification
 from services.embed_gate import server as embed_gate_server
 
 
@@ -161,8 +162,15 @@ def test_the_engine_gives_the_calibrators_verdict(engine, query):
     answer = calibrated.identify(_request(query, top_k=2, policy=RerankPolicy.NEVER))
     assert answer.verdict is Verdict.IDENTIFIED and answer.confidence == pytest.approx(0.9)
     assert answer.confidence_threshold == 0.8 and answer.in_catalog_confidence == pytest.approx(0.99)
+    assert not answer.another_view_may_settle  # IDENTIFIED: nothing to settle
     stricter = calibrated.identify(_request(query, top_k=1, min_confidence=0.95))
     assert stricter.verdict is Verdict.AMBIGUOUS and stricter.confidence_threshold == 0.95
+    assert stricter.another_view_may_settle and len(query.images) < 3
+    wire = from_proto_identification(to_proto_identification(stricter))
+    assert wire.another_view_may_settle and wire.verdict is Verdict.AMBIGUOUS
+    three = IdentifyRequest(views=[query.images[0].read_bytes()] * 3, top_k=1, min_confidence=0.95)
+    all_views = calibrated.identify(three)
+    assert all_views.verdict is Verdict.AMBIGUOUS and not all_views.another_view_may_settle
     assert stricter.ambiguous_item_ids[:1] == [stricter.matches[0].item_id]
     assert len(stricter.ambiguous_item_ids) == 2  # listed although top_k is 1
     unsure = calibrated.identify(_request(query, min_confidence=0.995))  # no evidence of absence

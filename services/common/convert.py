@@ -77,6 +77,7 @@ def to_proto_identification(result: Identification) -> pb.IdentifyResponse:
         verdict=_VERDICT_TO_PROTO[result.verdict],
         ambiguous_item_ids=result.ambiguous_item_ids,
         confidence_threshold=result.confidence_threshold,
+        another_view_may_settle=result.another_view_may_settle,
     )
     if result.gate_probability is not None:
         message.gate_probability = result.gate_probability
@@ -115,6 +116,7 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
             message.confidence_threshold if message.HasField("confidence_threshold") else None
         ),
         ambiguous_item_ids=list(message.ambiguous_item_ids),
+        another_view_may_settle=message.another_view_may_settle,
     )
 
 
