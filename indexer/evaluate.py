@@ -350,16 +350,21 @@ def run_queries(
     galleries: Galleries | None = None,
     min_confidence: float | None = None,
     views_on_demand: bool = False,
+    max_views: int | None = None,
 ) -> list[QueryOutcome]:
-    """Each query's answer. ``views_on_demand``: its first view, and the next one again and again
-    (with those before) while the answer says another view may settle it, as a robot would."""
+    """Each query's answer on its first ``max_views`` views (None: all). ``views_on_demand``: its
+    first view, and the next one again and again (with those before) while the answer says another
+    view may settle it, as a robot would."""
+    if max_views is not None and max_views < 1:
+        raise ValueError(f"max_views must be at least 1, got {max_views}")
     outcomes = []
     for query in queries:
         candidates = (galleries or {}).get(query.query_id, ())
-        views = 1 if views_on_demand else len(query.images)
+        available = len(query.images) if max_views is None else min(max_views, len(query.images))
+        views = 1 if views_on_demand else available
         start = time.perf_counter()
         answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views))
-        while views_on_demand and answer.another_view_may_settle and views < len(query.images):
+        while views_on_demand and answer.another_view_may_settle and views < available:
             views += 1
             answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views))
         outcomes.append(QueryOutcome(query, answer, time.perf_counter() - start, views))

@@ -44,9 +44,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError("--ablation and --report run in process: give --bundle, not --server")
         if args.min_confidence is not None:
             raise ValueError("--min-confidence applies to a policy run; the ablation uses the bundle's")
-        if args.answers or args.views_on_demand:
+        if args.answers or args.views_on_demand or args.max_views:
             raise ValueError(
-                "--answers and --views-on-demand are for a policy run: leave out --ablation and --report"
+                "--answers, --views-on-demand and --max-views are for a policy run: leave out "
+                "--ablation and --report"
             )
         return _eval_ablation(args, queries, galleries, gallery)
     catalog_items = None  # through a server every query counts as one of a catalog item
@@ -66,6 +67,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         galleries=galleries,
         min_confidence=args.min_confidence,
         views_on_demand=args.views_on_demand,
+        max_views=args.max_views,
     )
     summary = summarise(outcomes, catalog_items)
     summary = {"policy": args.policy, "gallery": gallery, **summary}
@@ -180,6 +182,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         action="store_true",
         help="send each query's first view, and the next (with those before) while the answer says "
         "another view may settle it; reports mean_views_used",
+    )
+    evaluate.add_argument(
+        "--max-views", type=int, help="send at most the first N views of each query (also on demand)"
     )
     evaluate.add_argument(
         "--answers",

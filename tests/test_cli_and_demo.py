@@ -114,7 +114,7 @@ def test_eval_json_on_the_coil_bundle_and_every_answer_on_file(coil_root, coil_p
     assert sum(top2) / len(rows) == pytest.approx(summary["recall@2"])
     assert all(float(r["score_1"]) >= float(r["score_2"]) >= float(r["score_3"]) for r in rows)
     assert cli.main([*run, "--ablation", "--answers", str(answers)]) == 2
-    assert "--answers and --views-on-demand are for a policy run" in capsys.readouterr().err
+    assert "--answers, --views-on-demand and --max-views are for a policy run" in capsys.readouterr().err
 
 
 def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_rest(

@@ -405,3 +405,11 @@ def test_views_on_demand_sends_the_next_view_while_the_answer_says_it_may_settle
     sent.clear()
     fixed = run_queries(identify, queries, RerankPolicy.AUTO, galleries=galleries)
     assert sent == [3, 3] and [o.views_used for o in fixed] == [3, 3]
+    sent.clear()
+    run_queries(identify, queries, RerankPolicy.AUTO, galleries=galleries, max_views=1)
+    assert sent == [1, 1]
+    sent.clear()
+    run_queries(identify, queries, RerankPolicy.AUTO, galleries=galleries, views_on_demand=True, max_views=2)
+    assert sent == [1, 2, 1, 2]
+    with pytest.raises(ValueError, match="max_views must be at least 1"):
+        run_queries(identify, queries, RerankPolicy.AUTO, max_views=0)
