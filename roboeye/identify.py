@@ -52,7 +52,6 @@ class IdentifySettings:
     max_views: int = 3
     default_top_k: int = 5
     max_top_k: int = 100
-    pool_size: int | None = None  # K; None = the bundle's
     min_rerank_seconds: float = 0.05  # skip re-ranking (degraded) when less time than this is left
 
 
@@ -195,10 +194,6 @@ class IdentifyEngine:
         self.reranker = reranker
         self.settings = settings or IdentifySettings()
 
-    @property
-    def pool_size(self) -> int:
-        return self.settings.pool_size or self.catalog.pool_size
-
     def validate(self, request: IdentifyRequest) -> int:
         """Check the request's shape; returns the effective top_k."""
         s = self.settings
@@ -246,7 +241,7 @@ class IdentifyEngine:
         timings.embed_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        pool = self.pool_size
+        pool = catalog.pool_size
         # enough references for the answer's top_k items and for the calibrator's leads over the others
         depth = max(pool, max(top_k, MAX_LISTED + 1) * catalog.index.max_references_per_item)
         stage = catalog.stage_one(embedding, depth, request.candidate_item_ids)

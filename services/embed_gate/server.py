@@ -114,7 +114,7 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
             scorer_backend=manifest.content.scorer.backend,
             dimension=manifest.content.dimension,
             gate_loaded=engine.catalog.gate is not None,
-            rerank_pool_size=engine.pool_size,
+            rerank_pool_size=engine.catalog.pool_size,
         )
 
 
