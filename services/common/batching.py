@@ -7,9 +7,9 @@ whose deadline passed or that were cancelled while queued are dropped before
 the batch runs.
 
 At ``max_batch`` 1 there is nothing to group, so a call runs on its caller's
-thread (no hand-off to a worker and back, measured in ``bench/grpc_overhead.py``),
-``workers`` at a time, with the same bounded wait, refusals and drops; a call
-that has started runs to its end, as a worker's batch does.
+thread (no hand-off to the worker and back, measured in ``bench/grpc_overhead.py``),
+one at a time, with the same bounded wait, refusals and drops; a call that has
+started runs to its end, as the worker's batch does.
 """
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ class BatchingConfig:
     max_batch: int | None = None  # None: by the backend (batched_max), 1 = no batching
     max_delay_seconds: float = 0.002
     max_queue: int = 64
-    workers: int = 1
 
 
 BATCHED_MAX = 8  # the micro-batch limit for backends that gain from batching
@@ -66,7 +65,8 @@ class _Pending(Generic[T, R]):
 
 
 class MicroBatcher(Generic[T, R]):
-    """``run(items) -> results`` is called on worker threads with 1..max_batch items, in arrival order.
+    """``run(items) -> results`` is called on the worker thread (at ``max_batch`` 1, the caller's) with
+    1..max_batch items, in arrival order.
 
     A result that is an exception instance fails only its own call.
     """
@@ -74,7 +74,7 @@ class MicroBatcher(Generic[T, R]):
     def __init__(
         self, service: str, name: str, run: Callable[[list[T]], list[R]], config: BatchingConfig
     ) -> None:
-        if config.max_batch is None or config.max_batch < 1 or config.max_queue < 1 or config.workers < 1:
+        if config.max_batch is None or config.max_batch < 1 or config.max_queue < 1:
             raise ValueError(f"batching sizes must be at least 1, got {config}")
         self.service, self.name, self.run, self.config = service, name, run, config
         self._depth = QUEUE_DEPTH.labels(service, name)  # label lookups once, not per call
@@ -83,15 +83,13 @@ class MicroBatcher(Generic[T, R]):
         self._queue: queue.Queue[_Pending[T, R] | None] = queue.Queue(maxsize=config.max_queue)
         self._closed = False
         self._inline = config.max_batch == 1
-        self._slots = threading.BoundedSemaphore(config.workers)  # inline: calls running at once
-        self._waiting = 0  # inline: calls waiting for a slot
+        self._slot = threading.BoundedSemaphore(1)  # inline: the one call running
+        self._waiting = 0  # inline: calls waiting for the slot
         self._waiting_lock = threading.Lock()
-        self._workers = [
-            threading.Thread(target=self._work, name=f"{name}-batcher-{i}", daemon=True)
-            for i in range(0 if self._inline else config.workers)
-        ]
-        for worker in self._workers:
-            worker.start()
+        self._worker: threading.Thread | None = None
+        if not self._inline:
+            self._worker = threading.Thread(target=self._work, name=f"{name}-batcher", daemon=True)
+            self._worker.start()
 
     @property
     def queue_depth(self) -> int:
@@ -129,7 +127,7 @@ class MicroBatcher(Generic[T, R]):
             self._depth.set(self._waiting)
         try:
             timeout = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-            acquired = self._slots.acquire(timeout=timeout)
+            acquired = self._slot.acquire(timeout=timeout)
         finally:
             with self._waiting_lock:
                 self._waiting -= 1
@@ -142,7 +140,7 @@ class MicroBatcher(Generic[T, R]):
             self._sizes.observe(1)
             (result,) = self.run([item])
         finally:
-            self._slots.release()
+            self._slot.release()
         if isinstance(result, Exception):
             raise result
         return result
@@ -159,7 +157,7 @@ class MicroBatcher(Generic[T, R]):
             except queue.Empty:
                 break
             if nxt is None:
-                self._queue.put(None)  # let the other workers see the stop too
+                self._queue.put(None)  # the next _collect sees the stop, after this batch
                 break
             batch.append(nxt)
         self._depth.set(self._queue.qsize())
@@ -192,8 +190,8 @@ class MicroBatcher(Generic[T, R]):
                     pending.future.set_result(result)
 
     def close(self) -> None:
-        """Refuse new calls; stop the workers after the calls already queued."""
+        """Refuse new calls; stop the worker after the calls already queued."""
         self._closed = True
         self._queue.put(None)
-        for worker in self._workers:
-            worker.join(timeout=30)
+        if self._worker is not None:
+            self._worker.join(timeout=30)
