@@ -15,6 +15,7 @@ from services.common.server import client_options
 from services.common.tls import ChannelTls, secure_or_insecure_channel
 
 RERANKER_SERVICE = pb.DESCRIPTOR.services_by_name["Reranker"].full_name
+TIMEOUT_WITHOUT_DEADLINE = 5.0  # seconds a call gets when its caller set no deadline (``timeout`` None)
 
 _REASONS = {
     grpc.StatusCode.UNAVAILABLE: "reranker_unavailable",
@@ -24,9 +25,8 @@ _REASONS = {
 
 
 class GrpcReranker:
-    def __init__(self, target: str, default_timeout: float = 5.0, tls: ChannelTls | None = None) -> None:
+    def __init__(self, target: str, tls: ChannelTls | None = None) -> None:
         self.target = target
-        self.default_timeout = default_timeout
         self.channel = secure_or_insecure_channel(target, tls, client_options(RERANKER_SERVICE))
         self.stub = pb_grpc.RerankerStub(self.channel)
 
@@ -47,7 +47,7 @@ class GrpcReranker:
         )
         try:
             response = self.stub.Rerank(
-                request, timeout=timeout if timeout is not None else self.default_timeout
+                request, timeout=timeout if timeout is not None else TIMEOUT_WITHOUT_DEADLINE
             )
         except grpc.RpcError as exc:
             code = exc.code()
