@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import grpc
-
 from roboeye.identification import Identification, IdentifyRequest
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -19,9 +17,6 @@ class IdentifierClient:
             target, tls, client_options(pb.DESCRIPTOR.services_by_name["Identifier"].full_name)
         )
         self.stub = pb_grpc.IdentifierStub(self.channel)
-
-    def wait_ready(self, timeout: float = 30.0) -> None:
-        grpc.channel_ready_future(self.channel).result(timeout=timeout)
 
     def identify(self, request: IdentifyRequest) -> Identification:
         response = self.stub.Identify(convert.to_proto_identify_request(request), timeout=self.timeout)
