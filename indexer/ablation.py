@@ -33,7 +33,7 @@ from indexer.evaluate import (
     precision_recall,
     recall_at_k,
 )
-from roboeye.gate import LABEL_RULES, topk_score
+from roboeye.gate import LABEL_RULES
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
@@ -408,8 +408,3 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
             f"| {_fmt(r.gate_precision, 2)} | {_fmt(r.gate_recall, 2)} | {_fmt(r.seconds_per_query, 3)} |"
         )
     return "\n".join(lines) + "\n"
-
-
-def topk_scores(rankings: Sequence[list[str]], truths: Sequence[str]) -> np.ndarray:
-    """Per-query published-code scores (for reports)."""
-    return np.array([topk_score(r, t) for r, t in zip(rankings, truths, strict=True)])
