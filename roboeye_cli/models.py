@@ -7,11 +7,10 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, TypeVar
 
-import torch
-
 from indexer import train_beit3, train_vggt
 from indexer.training import AMP_MODES
 from roboeye.models import beit3_parity, vggt_parity
+from roboeye.models.devices import resolve_device
 from roboeye.models.vggt.builder import build_matcher, config_for
 
 Config = TypeVar("Config")
@@ -116,7 +115,7 @@ def _add_train_matcher_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _train_matcher(args: argparse.Namespace) -> int:
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    device = resolve_device(args.device)
     model = build_matcher(config_for(args.variant, adapters=True), args.checkpoint, device=device)
     samples = train_vggt.coil100_samples(args.coil100, args.objects, args.query_poses)
     cfg = _config(train_vggt.TrainConfig, args)

@@ -42,6 +42,7 @@ from roboeye.models.beit3 import (
     load_checkpoint_into,
 )
 from roboeye.models.checkpoint_files import read_checkpoint_file
+from roboeye.models.devices import resolve_device
 
 __all__ = ["Beit3Embedder", "preprocess", "file_sha256"]
 
@@ -124,7 +125,7 @@ class Beit3Embedder(GlobalEmbedder):
         self.fusion: Fusion = fusion
         self.batch_size = batch_size
         self.compile = compile
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
 
         overrides: dict[str, Any] = {"pooling": pooling}
         if img_size is not None:
@@ -288,7 +289,7 @@ class Beit3Embedder(GlobalEmbedder):
                 )
         if "checkpoint_sha256" not in stored or "checkpoint_path" not in stored:
             raise BundleError(f"{path} does not record the checkpoint path and sha256")
-        device = config.get("device") or ("cuda" if torch.cuda.is_available() else "cpu")
+        device = config.get("device") or "auto"
         embedder = cls(
             checkpoint=config.get("checkpoint_path", stored["checkpoint_path"]),
             variant=stored["variant"],

@@ -36,6 +36,7 @@ from roboeye.backends.base import GlobalEmbedder, dataclass_option_names
 from roboeye.backends.whitening import learned_whitening, training_pairs, unit_rows
 from roboeye.bundle import sha256_file
 from roboeye.errors import BundleError, CheckpointError, OptionError
+from roboeye.models.devices import resolve_device
 from roboeye.models.efficientnet_lite import (
     INPUT_MEAN,
     INPUT_STD,
@@ -186,10 +187,7 @@ class CnnEmbedder(GlobalEmbedder):
         self.cfg = config or CnnConfig()
         self.weights_path = Path(self.cfg.weights or package_weights()).resolve()
         self.weights_sha256 = _weights_sha256(self.weights_path, expected_sha256)
-        device = self.cfg.device
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
+        self.device = resolve_device(self.cfg.device)
         self.model = load_efficientnet_lite(self.weights_path, efficientnet_lite0()).to(self.device)
         self.whitening: faiss.LinearTransform | None = None  # learned from training photos
 

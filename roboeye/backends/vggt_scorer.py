@@ -23,6 +23,7 @@ import torch
 from roboeye.backends.base import GeometricScorer, ReferenceData
 from roboeye.bundle import sha256_file
 from roboeye.errors import CheckpointError, InvalidInputError
+from roboeye.models.devices import resolve_device
 from roboeye.models.vggt.builder import build_matcher, config_for
 from roboeye.models.vggt.preprocess import PadGeometry, preprocess_pad, sift_keypoints
 
@@ -36,12 +37,6 @@ class PreparedQuery:
     image: np.ndarray
     points: np.ndarray
     geometry: PadGeometry
-
-
-def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 class VGGTScorer(GeometricScorer):
@@ -78,7 +73,7 @@ class VGGTScorer(GeometricScorer):
         self.checkpoint = Path(checkpoint)
         self.adapters = Path(adapters) if adapters is not None else None
         self.variant = variant
-        self.device = _resolve_device(device)
+        self.device = resolve_device(device)
         self.cfg = config_for(variant, adapters=self.adapters is not None)
         self.image_size = image_size or self.cfg.aggregator.img_size
         if self.image_size % self.cfg.aggregator.patch_size:

@@ -25,6 +25,7 @@ from roboeye.backends.verification import InlierVerifier, homography_inliers
 from roboeye.bundle import sha256_file
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
 from roboeye.images import resize_long_side
+from roboeye.models.devices import resolve_device
 from roboeye.models.xfeat import (
     LIGHTERGLUE_WEIGHTS,
     XFEAT_WEIGHTS,
@@ -105,18 +106,12 @@ class PreparedQuery:
 _RECORD_ONLY = ("backend_id", "xfeat_weights_sha256", "lighterglue_weights_sha256", "package")
 
 
-def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 class XFeatScorer(InlierVerifier):
     backend_id = "xfeat"
 
     def __init__(self, config: XFeatConfig | None = None) -> None:
         self.cfg = config or XFeatConfig()
-        self.device = _resolve_device(self.cfg.device)
+        self.device = resolve_device(self.cfg.device)
         self.xfeat_path = Path(self.cfg.xfeat_weights or package_weights(XFEAT_WEIGHTS))
         self.lighterglue_path = Path(self.cfg.lighterglue_weights or package_weights(LIGHTERGLUE_WEIGHTS))
         self._sha = {"xfeat": sha256_file(self.xfeat_path), "lighterglue": None}
