@@ -30,7 +30,7 @@ from indexer.ablation import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
 from indexer.evaluate import ONE_SIDED_5_PERCENT, Galleries, beats, mean_reciprocal_rank, recall_at_k
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyBundle
-from roboeye.ranking import Fusion, item_features, rank_items
+from roboeye.ranking import Fusion, item_features, rank_items, sigmoid
 
 # ---------------------------------------------------------------- stage one's part weights
 
@@ -136,7 +136,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int 
     penalty = np.full(design.shape[1], l2)
     penalty[-1] = 0.0  # the bias is not shrunk
     for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-np.clip(design @ w, -50, 50)))
+        p = sigmoid(design @ w)
         gradient = design.T @ (p - y) + penalty * w
         hessian = design.T @ (design * (p * (1 - p))[:, None]) + np.diag(penalty + 1e-9)
         step = np.linalg.solve(hessian, gradient)

@@ -36,7 +36,7 @@ import numpy as np
 
 from roboeye.errors import BundleError
 from roboeye.identification import Verdict
-from roboeye.ranking import RankedItem
+from roboeye.ranking import RankedItem, sigmoid
 
 ANSWER_FEATURES = (
     "score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d", "text", "lead_text"
@@ -102,10 +102,6 @@ class ConfidenceConfig:
     seed: int = 0
 
 
-def _sigmoid(x: np.ndarray | float) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-np.clip(x, -50, 50)))
-
-
 @dataclass(frozen=True)
 class Head:
     """P(the true item is among the first ``listed`` answered items)."""
@@ -125,7 +121,7 @@ class Head:
         """(B,) calibrated probabilities of (B, F) features."""
         z = self.logits(np.atleast_2d(features))
         if self.isotonic is None:
-            return _sigmoid(z)
+            return sigmoid(z)
         return np.interp(z, np.asarray(self.isotonic[0]), np.asarray(self.isotonic[1]))
 
     def as_dict(self) -> dict[str, Any]:

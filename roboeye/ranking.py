@@ -134,14 +134,15 @@ def item_features(items: Sequence[RankedItem]) -> np.ndarray:
     return np.array(rows, np.float64)
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
+def sigmoid(x: np.ndarray | float) -> np.ndarray:
+    """The logistic function, clipped so that no logit overflows ``np.exp``."""
     return 1.0 / (1.0 + np.exp(-np.clip(x, -50, 50)))
 
 
 def learned_probabilities(features: np.ndarray, coefficients: Sequence[float]) -> np.ndarray:
     """(P,) probabilities that each pool item is the true one, from (P, F) ``item_features``."""
     c = np.asarray(coefficients, np.float64)
-    return _sigmoid(features @ c[:-1] + c[-1])
+    return sigmoid(features @ c[:-1] + c[-1])
 
 
 def rank_items(
