@@ -1,4 +1,5 @@
-"""What both services share around their catalog: the Admin service (Reload), start-up and the serve loop.
+"""What both services share around their catalog: their common settings, the Admin service (Reload),
+start-up and the serve loop.
 
 Admin never shares the service's port: it gets a listener of its own, on loopback unless it is
 served with mutual TLS and an allow-list of client identities.
@@ -8,8 +9,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import KW_ONLY, dataclass
+from pathlib import Path
 
 import grpc
 
@@ -17,6 +18,7 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import metrics
 from services.common.auth import AccessPolicy, AuthorizationInterceptor, describe_caller, is_loopback
+from services.common.batching import BatchingConfig
 from services.common.bundle_holder import BundleHolder
 from services.common.server import RunningServer, start_server
 from services.common.tls import ServerTls
@@ -43,6 +45,24 @@ class AdminConfig:
                 f"Admin on {self.address} is not loopback: serve it with mutual TLS and an allow-list "
                 "of client identities, or bind it to 127.0.0.1"
             )
+
+
+@dataclass(frozen=True)
+class CatalogServiceConfig:
+    """The settings both services take; each service's config adds its own. All but ``bundle`` are
+    keyword-only, so a service's own required settings may follow it positionally."""
+
+    bundle: Path  # bundle directory or publish root
+    _: KW_ONLY
+    address: str = "127.0.0.1:0"
+    batching: BatchingConfig = BatchingConfig()  # max_batch None: by the backend (batching.for_backend)
+    max_concurrent_rpcs: int = 64
+    watch_seconds: float | None = None  # poll the publish pointer this often; None = only Admin.Reload
+    tls: ServerTls | None = None
+    allow_clients: tuple[str, ...] = ()  # with mTLS: certificate names that may call the service's methods
+    admin: AdminConfig | None = None  # the Admin listener; None = no Admin (follow the pointer instead)
+    drain_seconds: float = 0.0  # keep serving this long after SIGTERM
+    grace_seconds: float = 5.0  # then give in-flight calls this long to finish
 
 
 def service_policy(
@@ -86,32 +106,27 @@ def start_admin(holder: BundleHolder, config: AdminConfig) -> RunningServer:
 
 def start_catalog_service(
     holder: BundleHolder,
-    address: str,
+    config: CatalogServiceConfig,
     add_servicer: Callable[[grpc.Server], None],
     service_names: list[str],
-    *,
-    max_concurrent_rpcs: int,
-    tls: ServerTls | None,
-    watch_seconds: float | None,
-    allow_clients: Sequence[str] = (),
-    admin: AdminConfig | None = None,
 ) -> RunningServer:
     """Serve a loaded catalog: the service's own servicer (``allow_clients`` may call it, when given),
     Admin on its own listener if configured (``running.admin_port``), then follow the pointer if asked."""
-    if allow_clients and (tls is None or tls.client_ca is None):
+    tls = config.tls
+    if config.allow_clients and (tls is None or tls.client_ca is None):
         raise ValueError("a client allow-list needs mutual TLS (--tls-client-ca)")
     running = start_server(
-        address,
+        config.address,
         add_servicer,
         service_names,
-        max_concurrent_rpcs=max_concurrent_rpcs,
+        max_concurrent_rpcs=config.max_concurrent_rpcs,
         tls=tls,
-        interceptors=service_policy(service_names, allow_clients),
+        interceptors=service_policy(service_names, config.allow_clients),
     )
-    admin_server = start_admin(holder, admin) if admin is not None else None
+    admin_server = start_admin(holder, config.admin) if config.admin is not None else None
     running.admin_port = admin_server.port if admin_server else None
-    if watch_seconds:
-        holder.watch(watch_seconds)
+    if config.watch_seconds:
+        holder.watch(config.watch_seconds)
 
     def stop() -> None:
         if admin_server is not None:
@@ -123,11 +138,10 @@ def start_catalog_service(
     return running
 
 
-def serve_until_signalled(label: str, running: RunningServer, config: Any, metrics_port: int | None) -> None:
-    """``roboeye serve ...``: optional /metrics, the line scripts wait for, then run until SIGTERM.
-
-    ``config`` is either service's config (bundle, address, grace_seconds, drain_seconds).
-    """
+def serve_until_signalled(
+    label: str, running: RunningServer, config: CatalogServiceConfig, metrics_port: int | None
+) -> None:
+    """``roboeye serve ...``: optional /metrics, the line scripts wait for, then run until SIGTERM."""
     host = config.address.rpartition(":")[0]
     if metrics_port is not None:
         print(f"{label}: metrics on port {metrics.serve_metrics(metrics_port, host)}", flush=True)

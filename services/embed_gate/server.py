@@ -16,11 +16,11 @@ from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert, metrics
-from services.common.batching import BatchingConfig, MicroBatcher, for_backend
+from services.common.batching import MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
-from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
+from services.common.catalog_service import CatalogServiceConfig, serve_until_signalled, start_catalog_service
 from services.common.server import RunningServer
-from services.common.tls import ChannelTls, ServerTls
+from services.common.tls import ChannelTls
 from services.embed_gate.remote_reranker import GrpcReranker
 
 log = logging.getLogger(__name__)
@@ -30,22 +30,14 @@ STAGES = ("decode", "embed", "search", "gate", "rerank", "total")
 
 
 @dataclass(frozen=True)
-class EmbedGateConfig:
-    bundle: Path  # bundle directory or publish root
+class EmbedGateConfig(CatalogServiceConfig):
+    """``roboeye serve embed-gate``: the settings both services take, and the re-ranker to call."""
+
     reranker: str  # HOST:PORT of the re-ranking service
-    address: str = "127.0.0.1:0"
     default_deadline_seconds: float = 2.0  # for calls that bring none
     rerank_margin_seconds: float = 0.05  # kept back from the time left when calling the re-ranker
     settings: IdentifySettings = IdentifySettings()
-    batching: BatchingConfig = BatchingConfig()  # max_batch None: by the embedder
-    max_concurrent_rpcs: int = 64
-    watch_seconds: float | None = None  # poll the publish pointer this often; None = only Admin.Reload
-    tls: ServerTls | None = None
-    allow_clients: tuple[str, ...] = ()  # with mTLS: certificate names that may call the service's methods
-    admin: AdminConfig | None = None  # the Admin listener; None = no Admin (follow the pointer instead)
     reranker_tls: ChannelTls | None = None
-    drain_seconds: float = 0.0
-    grace_seconds: float = 5.0
 
 
 ServedIdentify = ServedEngine[IdentifyEngine]
@@ -129,14 +121,9 @@ def create_server(config: EmbedGateConfig) -> RunningServer:
     )
     running = start_catalog_service(
         holder,
-        config.address,
+        config,
         lambda server: pb_grpc.add_IdentifierServicer_to_server(IdentifierServicer(holder, config), server),
         SERVICE_NAMES,
-        max_concurrent_rpcs=config.max_concurrent_rpcs,
-        tls=config.tls,
-        watch_seconds=config.watch_seconds,
-        allow_clients=config.allow_clients,
-        admin=config.admin,
     )
 
     stop_catalog_service = running.on_stop

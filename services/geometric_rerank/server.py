@@ -24,12 +24,11 @@ from roboeye.rerank import RerankBundle, RerankEngine, StageTwoScores
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common.batching import BatchingConfig, MicroBatcher, for_backend
+from services.common.batching import MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
-from services.common.catalog_service import AdminConfig, serve_until_signalled, start_catalog_service
+from services.common.catalog_service import CatalogServiceConfig, serve_until_signalled, start_catalog_service
 from services.common.convert import from_proto_view_features, to_proto_rerank_response
 from services.common.server import RunningServer
-from services.common.tls import ServerTls
 
 log = logging.getLogger(__name__)
 SERVICE = "geometric_rerank"
@@ -37,20 +36,12 @@ SERVICE_NAMES = [pb.DESCRIPTOR.services_by_name["Reranker"].full_name]
 
 
 @dataclass(frozen=True)
-class RerankConfig:
-    bundle: Path  # bundle directory or publish root
-    address: str = "127.0.0.1:0"
+class RerankConfig(CatalogServiceConfig):
+    """``roboeye serve rerank``: the settings both services take, and the limits of one call."""
+
     limits: ImageLimits = ImageLimits()
     max_pairs: int = 64  # reference ids per call
     max_views: int = 3
-    batching: BatchingConfig = BatchingConfig()  # max_batch None: 1, calls are scored one after another
-    max_concurrent_rpcs: int = 64
-    watch_seconds: float | None = None
-    tls: ServerTls | None = None
-    allow_clients: tuple[str, ...] = ()  # with mTLS: certificate names that may call the service's methods
-    admin: AdminConfig | None = None  # the Admin listener; None = no Admin (follow the pointer instead)
-    drain_seconds: float = 0.0
-    grace_seconds: float = 5.0
 
 
 @dataclass
@@ -125,14 +116,9 @@ def create_server(config: RerankConfig) -> RunningServer:
     )
     return start_catalog_service(
         holder,
-        config.address,
+        config,
         lambda server: pb_grpc.add_RerankerServicer_to_server(RerankerServicer(holder, config), server),
         SERVICE_NAMES,
-        max_concurrent_rpcs=config.max_concurrent_rpcs,
-        tls=config.tls,
-        watch_seconds=config.watch_seconds,
-        allow_clients=config.allow_clients,
-        admin=config.admin,
     )
 
 
