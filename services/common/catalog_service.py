@@ -13,6 +13,7 @@ from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
 
 import grpc
+import numpy as np
 
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -63,6 +64,12 @@ class CatalogServiceConfig:
     admin: AdminConfig | None = None  # the Admin listener; None = no Admin (follow the pointer instead)
     drain_seconds: float = 0.0  # keep serving this long after SIGTERM
     grace_seconds: float = 5.0  # then give in-flight calls this long to finish
+
+
+def warm_up_image() -> np.ndarray:
+    """The view a service scores once on loading a catalog, so the first call pays no first-use costs:
+    (96, 96, 3) uint8 noise, the same each time."""
+    return np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
 
 
 def service_policy(

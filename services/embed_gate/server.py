@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
-import numpy as np
 
 from roboeye.identification import Identification, IdentifyRequest, RerankPolicy
 from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
@@ -18,7 +17,12 @@ from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert, metrics
 from services.common.batching import MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
-from services.common.catalog_service import CatalogServiceConfig, serve_until_signalled, start_catalog_service
+from services.common.catalog_service import (
+    CatalogServiceConfig,
+    serve_until_signalled,
+    start_catalog_service,
+    warm_up_image,
+)
 from services.common.server import RunningServer
 from services.common.tls import ChannelTls
 from services.embed_gate.remote_reranker import GrpcReranker
@@ -49,8 +53,7 @@ def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> Serv
     batching = for_backend(config.batching, embedder.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, batching)
     served = ServedIdentify(engine, batcher)
-    warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
-    engine.identify(IdentifyRequest(views=[encode_image(warm)], policy=RerankPolicy.NEVER))  # warm-up
+    engine.identify(IdentifyRequest(views=[encode_image(warm_up_image())], policy=RerankPolicy.NEVER))
     return served
 
 

@@ -26,7 +26,12 @@ from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.batching import MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
-from services.common.catalog_service import CatalogServiceConfig, serve_until_signalled, start_catalog_service
+from services.common.catalog_service import (
+    CatalogServiceConfig,
+    serve_until_signalled,
+    start_catalog_service,
+    warm_up_image,
+)
 from services.common.convert import from_proto_view_features, to_proto_rerank_response
 from services.common.server import RunningServer
 
@@ -77,8 +82,7 @@ def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
     engine = RerankEngine(RerankBundle.load(bundle), config.max_pairs, config.max_views, config.limits)
     batching = for_backend(config.batching, engine.catalog.scorer.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), batching)
-    warm = np.random.default_rng(0).integers(0, 255, (96, 96, 3), dtype=np.uint8)
-    engine.rerank(engine.catalog.version, [warm], [0])  # warm-up
+    engine.rerank(engine.catalog.version, [warm_up_image()], [0])
     return ServedRerank(engine, batcher)
 
 
