@@ -1,6 +1,6 @@
 """Imports run downward only: the domain (``roboeye/``) knows no service, offline job, command or
-benchmark, and the services know no offline job or command. Read from the source (ast), so an import
-inside a function counts too."""
+benchmark, the services know no offline job or command, and the offline jobs (``indexer/``) know no
+service or command. Read from the source (ast), so an import inside a function counts too."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FORBIDDEN = {  # package -> the top-level packages none of its modules may import
     "roboeye": {"services", "indexer", "roboeye_cli", "bench"},
     "services": {"indexer", "roboeye_cli", "bench"},
+    "indexer": {"services", "roboeye_cli", "bench"},
 }
 
 
