@@ -4,7 +4,8 @@ Every kind keeps an exact inner-product copy of the vectors beside its search
 structure, so container galleries (a few items, by id selector) and exact
 re-scoring never depend on the approximation:
 
-- ``exact``: ``IDMap2,Flat``, a linear scan (the only kind before issue 15).
+- ``exact``: ``IDMap2,Flat``, a linear scan (the only kind of the first bundles, whose manifest
+  ``index`` block names no kind).
 - ``ivfpq``: ``IVF{nlist},PQ{m}x{nbits},RFlat``: an inverted file of PQ codes picks
   ``k * k_factor`` candidates, re-scored exactly from the flat copy. The bundle stores the
   two apart: ``INDEX_FILE`` holds the IVF-PQ part, ``VECTORS_FILE`` the exact copy as raw
@@ -37,7 +38,7 @@ log = logging.getLogger(__name__)
 IndexKind = Literal["exact", "ivfpq", "hnsw"]
 INDEX_KINDS: tuple[str, ...] = ("exact", "ivfpq", "hnsw")
 AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan answers in ~10 ms on 2 cores
-LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the manifest "index.type" of bundles before issue 15
+LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the "index.type" of bundles whose index names no kind
 INDEX_FILE = "index.faiss"
 VECTORS_FILE = "index_vectors.f32"  # ivfpq: the exact copy, (R, D) little-endian float32 rows
 # Every file an index may occupy: a version whose index is rewritten shares none of them from its parent.
@@ -94,7 +95,7 @@ class IndexSpec:
 
     @classmethod
     def from_manifest(cls, block: dict[str, Any] | None) -> IndexSpec:
-        """Read a manifest ``index`` block; a bundle from before issue 15 is exact."""
+        """Read a manifest ``index`` block; one that names no kind (the first bundles') is exact."""
         block = block or {}
         if "kind" not in block:
             if block.get("type", LEGACY_EXACT_TYPE) != LEGACY_EXACT_TYPE:

@@ -92,7 +92,7 @@ def test_scores_shape_range_deterministic(scorer: VGGTScorer, refs: list[np.ndar
 # Another batch size gives the matmuls other shapes, which the kernels block and round otherwise, and
 # the tracker amplifies that ~10x an iteration. Over 8 queries x 2 reference sets (16 score vectors in
 # [0, 1]) on torch's default and AVX2 kernels with 1 and 2 threads, batched, one-by-one and chunked
-# scores differed by at most 6.4e-5 (#27 saw 3.1e-5 fail an atol of 1e-5); BATCH_ATOL is ~4x that.
+# scores differed by at most 6.4e-5 (an atol of 1e-5 once failed at 3.1e-5); BATCH_ATOL is ~4x that.
 BATCH_ATOL = 2.5e-4
 
 

@@ -16,7 +16,8 @@ import torch
 from roboeye.errors import CheckpointError
 from roboeye.models.beit3 import Beit3Config, Beit3Retrieval, load_checkpoint_into
 
-# Tolerances from the issue: float32 CPU, thread count and SDPA kernel differences stay far below them.
+# The tolerances parity must meet (set, not measured): float32 CPU, thread count and SDPA kernel
+# differences stay far below them.
 ATOL_DEFAULT = 1e-5  # encoder_out, cls, intermediates, position table
 ATOL_NORMALIZED = 1e-6  # cls_normalized
 

@@ -1,5 +1,5 @@
-"""Hostile inputs against the serving plane (issue 14): each ends in a clear status within a bounded time
-and memory, and the services stay healthy after.
+"""Hostile inputs against the serving plane: each ends in a clear status within a bounded time and
+memory, and the services stay healthy after.
 
 Real servers on loopback over the coil subset bundle, one stack per test module. Each test prints its
 worst case as ``[hostile] NAME: X s, +Y MiB`` (run with -s to see them).
