@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short variant (about 3 minutes)")
     every = [
-        *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching"),
+        *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching", "torch_threads"),
         *("search", "stage_one", "rerank", "text_read", "catalogs"),
     ]
     parser.add_argument(

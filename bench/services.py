@@ -1,4 +1,5 @@
-"""Pipeline cost per policy, shared SIFT features, gRPC overhead and micro-batching, on real photos.
+"""Pipeline cost per policy, shared SIFT features, gRPC overhead, micro-batching and torch threads per
+call, on real photos.
 
 Catalogs are built and calibrated by the README's recipe (catalog-only whitening, ``gate train`` on
 the calibration photos) and queried with their val photos; see PIPELINES. Packages serves every
@@ -46,6 +47,7 @@ PIPELINES = {
     "pipeline_eth80": ("eth80", 80, 20, 300),
 }
 STAGES = ("decode", "embed", "search", "gate", "rerank")
+TORCH_THREAD_COUNTS = (1, 2)  # what ``roboeye serve --torch-threads`` chooses between on 2 cores
 
 
 class Stack:
@@ -308,6 +310,41 @@ def _batching_round(
     return out
 
 
+def torch_threads(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
+    """The embed stage inside embed-gate (NEVER, two calls side by side) with torch on each of
+    TORCH_THREAD_COUNTS intra-op threads per call. The counts alternate over rounds, so that drift in
+    the machine's load falls on each; each row is the median over rounds of the rounds' medians."""
+    rounds, calls = (1, 8) if quick else (3, 20)
+    request = IdentifyRequest(views=[queries[0].images[0].read_bytes()], policy=RerankPolicy.NEVER)
+    medians: dict[int, list[float]] = {threads: [] for threads in TORCH_THREAD_COUNTS}
+    for _ in range(rounds):
+        for threads in TORCH_THREAD_COUNTS:
+            torch.set_num_threads(threads)  # before the stack: its worker threads follow the main thread
+            stack = Stack(root)
+            client = IdentifierClient(stack.target)
+            try:
+                client.identify(request)  # warm-up
+                with ThreadPoolExecutor(2) as pool:
+                    answers = list(pool.map(client.identify, [request] * calls))
+            finally:
+                client.close()
+                stack.close()
+            medians[threads].append(float(np.median([a.timings.embed_seconds for a in answers])))
+    results = {
+        f"threads_{threads}": {"embed_median_s": float(np.median(runs)), "embed_median_s_rounds": runs}
+        for threads, runs in medians.items()
+    }
+    lines = [
+        f"| torch threads per call | embed ms (median of {rounds}) | range |",
+        "|---|---|---|",
+        *(
+            f"| {threads} | {ms(float(np.median(runs)))} | {ms(min(runs))}-{ms(max(runs))} |"
+            for threads, runs in medians.items()
+        ),
+    ]
+    return results, lines
+
+
 def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, list[str]]]]) -> dict:
     stack = Stack(root)
     try:
@@ -317,8 +354,9 @@ def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, lis
 
 
 def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
-    """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead and batching, with torch
-    on ``roboeye serve``'s threads per call (the services run in this process; in-process rows alike)."""
+    """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead, batching and torch_threads,
+    with torch on ``roboeye serve``'s threads per call (the services run in this process; in-process rows
+    alike) but in torch_threads, which sets its own."""
     threads = torch.get_num_threads()
     torch.set_num_threads(SERVE_TORCH_THREADS)
     try:
@@ -334,7 +372,7 @@ def _run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, 
         root, paths = built_bundle(workdir, protocol, items, per_item, max_queries)
         queries = seeded_sample(read_queries_csv(paths["val"]), 12 if quick else max_queries, seed=0)
         out |= _stacked(root, {name: lambda stack, r=root, q=queries: pipeline(r, q, stack)})
-    others = {"pipeline", "shared_features", "grpc", "grpc_overhead", "batching"}
+    others = {"pipeline", "shared_features", "grpc", "grpc_overhead", "batching", "torch_threads"}
     if not wanted & others:
         return out
     root, paths = built_bundle(workdir, *PIPELINES["pipeline"])
@@ -350,4 +388,6 @@ def _run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, 
     out |= _stacked(root, {name: bench for name, bench in benchmarks.items() if name in wanted})
     if "batching" in wanted:
         out["batching"] = batching(root, queries, quick)
+    if "torch_threads" in wanted:
+        out["torch_threads"] = torch_threads(root, queries, quick)
     return out

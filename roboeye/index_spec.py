@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 IndexKind = Literal["exact", "ivfpq", "hnsw"]
 INDEX_KINDS: tuple[str, ...] = ("exact", "ivfpq", "hnsw")
-AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan answers in ~10 ms on 2 cores
+AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan is fast enough (bench/catalogs.py at 10^5)
 LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the "index.type" of bundles whose index names no kind
 INDEX_FILE = "index.faiss"
 VECTORS_FILE = "index_vectors.f32"  # ivfpq: the exact copy, (R, D) little-endian float32 rows

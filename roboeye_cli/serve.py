@@ -52,10 +52,9 @@ TORCH_THREADS = 1  # torch intra-op threads per call, by default (see _limit_tor
 
 
 def _limit_torch_threads(count: int) -> None:
-    """Calls run on worker threads, where torch's own intra-op threads only contend with the rest:
-    inside the embed-gate service on 2 cores, cnn_vlad embedded a grocery photo in 98-152 ms with one,
-    157-209 ms with two (medians of 20 calls, 3 runs each). Worker threads follow what the main thread
-    sets."""
+    """Calls run on worker threads, where torch's own intra-op threads only contend with the rest: inside
+    the embed-gate service on 2 cores one per call embedded faster than two (``python -m bench.run
+    --only torch_threads``, ``bench/services.py``). Worker threads follow what the main thread sets."""
     if count < 1:
         raise ValueError(f"--torch-threads must be at least 1, got {count}")
     import torch

@@ -100,8 +100,8 @@ class RootSiftVladEmbedder(GlobalEmbedder):
 
     backend_id = "rootsift_vlad"
     learns_from_photos = True
-    # Measured (bench --only batching, two quiet runs): micro-batched embed-gate serves 1.2-1.4x the
-    # calls/s of unbatched at 16+ concurrent calls, the same at 1-4.
+    # micro-batched embed-gate serves more calls/s than unbatched at 16+ concurrent calls
+    # (``python -m bench.run --only batching``, ``bench/services.py``)
     gains_from_batches = True
 
     def __init__(self, config: VladConfig | None = None) -> None:

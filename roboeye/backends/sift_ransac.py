@@ -55,7 +55,7 @@ class PreparedQuery:
 
 class SiftRansacScorer(InlierVerifier):
     backend_id = "sift_ransac"
-    gains_from_batches = True  # measured like rootsift_vlad's: 1.2-1.3x calls/s at 16+ concurrent calls
+    gains_from_batches = True  # as rootsift_vlad's, from ``python -m bench.run --only batching``
 
     def __init__(self, config: SiftRansacConfig | None = None) -> None:
         self.cfg = config or SiftRansacConfig()
