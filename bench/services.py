@@ -38,7 +38,7 @@ from services.geometric_rerank.server import create_server as create_reranker
 POLICIES = (RerankPolicy.NEVER, RerankPolicy.ALWAYS, RerankPolicy.AUTO)
 
 # benchmark -> protocol, items, queries per item and split, calibration and val queries at most.
-# grocery Packages is the issue's gated benchmark, but its 43 calibration photos teach no gate (the
+# grocery Packages is the README's gated benchmark, but its 43 calibration photos teach no gate (the
 # margin rule stands in) and at 57 val queries 0.01 of Recall@1 is less than one query. eth80's
 # calibration photos teach a learned gate (>= 20 queries whose top answer re-ranking changes), and
 # 300 val queries make 0.01 three queries; both were chosen on the calibration photos alone.
