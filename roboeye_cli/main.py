@@ -59,6 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     except (RoboEyeError, ValueError) as exc:
         print(f"roboeye: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file named on the command line or in a CSV it names: missing, unreadable
+        if exc.filename is None:  # not about a file: a fault, not the user's input
+            raise
+        print(f"roboeye: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
     except grpc.RpcError as exc:  # a service's answer: its status code and message, on one line
         print(f"roboeye: {exc.code().name}: {exc.details()}", file=sys.stderr)
         return 1

@@ -87,9 +87,6 @@ def run_parity(fixture: Path, threads: int = 2) -> int:
             f"encoder_out {list(loaded['encoder_out'].shape)}"
         )
         rows = compare_to_fixture(loaded)
-    except FileNotFoundError:
-        print(f"fixture not found: {fixture}")
-        return 2
     except (CheckpointError, KeyError, ValueError) as exc:
         print(f"cannot run parity on {fixture}: {type(exc).__name__}: {exc}")
         return 2

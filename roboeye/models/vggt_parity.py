@@ -174,10 +174,7 @@ def format_reports(reports: list[CaseReport]) -> str:
 
 def run_parity(fixture: Path, threads: int = 2) -> int:
     """Print max differences per output and tracker iteration; 0 if all within tolerance, 1 if not,
-    2 if the fixture is missing or unusable."""
-    if not fixture.is_file():
-        print(f"fixture not found: {fixture}", file=sys.stderr)
-        return 2
+    2 if the fixture is unusable (a missing one raises FileNotFoundError, as any missing input)."""
     torch.set_num_threads(threads)
     try:
         fx = torch.load(fixture, map_location="cpu", weights_only=True)
