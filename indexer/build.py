@@ -29,6 +29,7 @@ from roboeye.files import write_atomic
 from roboeye.images import ImageLimits, decode_image
 from roboeye.index_spec import (
     INDEX_FILES,
+    IndexChoice,
     IndexSpec,
     build_index,
     choose_spec,
@@ -178,7 +179,7 @@ def embed_locally(
 class IndexSettings:
     """Which index to build and how good it must be."""
 
-    kind: str = "auto"  # exact | ivfpq | hnsw | auto (exact below 10^5 references, else ivfpq)
+    kind: IndexChoice = "auto"  # auto: exact below AUTO_EXACT_BELOW references, else ivfpq
     min_recall: float = 0.95  # refuse an index whose recall@recall_k against exact search is lower
     recall_k: int = 16
     recall_sample: int = 500  # references used as queries for the recall measurement

@@ -26,7 +26,7 @@ import os
 import weakref
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import faiss
 import numpy as np
@@ -36,7 +36,8 @@ from roboeye.errors import BundleError
 log = logging.getLogger(__name__)
 
 IndexKind = Literal["exact", "ivfpq", "hnsw"]
-INDEX_KINDS: tuple[str, ...] = ("exact", "ivfpq", "hnsw")
+INDEX_KINDS: tuple[IndexKind, ...] = get_args(IndexKind)
+IndexChoice = IndexKind | Literal["auto"]  # what a build asks for: "auto" picks by reference count
 AUTO_EXACT_BELOW = 100_000  # references; below this a linear scan is fast enough (bench/catalogs.py at 10^5)
 LEGACY_EXACT_TYPE = "IndexIDMap2(IndexFlatIP)"  # the "index.type" of bundles whose index names no kind
 INDEX_FILE = "index.faiss"
@@ -49,7 +50,7 @@ INDEX_FILES = frozenset({INDEX_FILE, VECTORS_FILE})
 class IndexSpec:
     """An index kind and its parameters, as recorded in the manifest's ``index`` block."""
 
-    kind: str = "exact"
+    kind: IndexKind = "exact"
     # ivfpq
     nlist: int = 0  # inverted lists (about sqrt(R))
     m: int = 0  # PQ sub-vectors (about D/4, a divisor of D)
@@ -108,13 +109,16 @@ class IndexSpec:
         unknown = sorted(set(params) - known)
         if unknown:
             raise BundleError(f"manifest index params {unknown} are unknown; known: {sorted(known)}")
-        return cls(block["kind"], **params)
+        try:
+            return cls(block["kind"], **params)
+        except ValueError as exc:  # a kind this build does not know
+            raise BundleError(f"manifest index: {exc}") from None
 
     def with_figures(self, **figures: Any) -> IndexSpec:
         return IndexSpec(**{**asdict(self), "extra": {**self.extra, **figures}})
 
 
-def choose_spec(kind: str, references: int, dim: int, **overrides: int) -> IndexSpec:
+def choose_spec(kind: IndexChoice, references: int, dim: int, **overrides: int) -> IndexSpec:
     """The spec for ``kind`` ("auto" picks by reference count) with parameters sized for R and D."""
     if kind == "auto":
         kind = "exact" if references < AUTO_EXACT_BELOW else "ivfpq"
@@ -258,7 +262,7 @@ def exact_part(index: faiss.Index | RescoredIndex) -> faiss.Index | StoredRows:
     return concrete
 
 
-def kind_of(index: faiss.Index | RescoredIndex) -> str:
+def kind_of(index: faiss.Index | RescoredIndex) -> IndexKind:
     if isinstance(index, RescoredIndex):
         return "ivfpq"
     concrete = faiss.downcast_index(index)

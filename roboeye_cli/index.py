@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from roboeye.index_spec import AUTO_EXACT_BELOW, INDEX_KINDS
 from roboeye_cli.options import DEFAULT_EMBEDDER, DEFAULT_SCORER, DEFAULT_TEXT_READER
 from roboeye_cli.options import parse_options as _options
 
@@ -150,9 +151,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     build.add_argument(
         "--index",
-        choices=["auto", "exact", "ivfpq", "hnsw"],
+        choices=["auto", *INDEX_KINDS],
         default="auto",
-        help="auto: exact below 100,000 references, ivfpq (IVF-PQ codes, exact re-scoring) above",
+        help=f"auto: exact below {AUTO_EXACT_BELOW:,} references, ivfpq (IVF-PQ codes, exact re-scoring) "
+        "above",
     )
     build.add_argument(
         "--index-option",

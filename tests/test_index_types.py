@@ -165,4 +165,6 @@ def test_bad_index_choices_are_named():
         choose_spec("ivfpq", 500, DIM)
     with pytest.raises(BundleError, match=r"params \['nprobes'\] are unknown"):
         IndexSpec.from_manifest({"kind": "ivfpq", "params": {"nprobes": 3}})
+    with pytest.raises(BundleError, match="manifest index: unknown index kind 'annoy'; known: exact, ivfpq"):
+        IndexSpec.from_manifest({"kind": "annoy", "params": {}})
     assert IndexSpec.from_manifest({"type": "IndexIDMap2(IndexFlatIP)", "params": {}}).kind == "exact"
