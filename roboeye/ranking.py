@@ -25,20 +25,21 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from roboeye.errors import BundleError
 from roboeye.text import TextMatch
 
-FUSION_KINDS = ("linear", "rrf", "learned")
+FusionKind = Literal["linear", "rrf", "learned"]
+FUSION_KINDS: tuple[FusionKind, ...] = get_args(FusionKind)
 ITEM_FEATURES = ("score_2d", "lead_of_2d_top", "log_rank_2d", "geometric", "lead_of_geometric_top")
 
 
 @dataclass(frozen=True)
 class Fusion:
-    kind: str = "linear"
+    kind: FusionKind = "linear"
     weight: float = 0.5  # linear: w
     rrf_k: float = 10.0  # rrf: k
     coefficients: tuple[float, ...] = ()  # learned: one per ITEM_FEATURES, then the bias
@@ -52,7 +53,7 @@ class Fusion:
         if not 0.0 <= self.text_weight <= 10.0:
             raise ValueError(f"the text weight must be in [0, 10], got {self.text_weight}")
         if self.kind not in FUSION_KINDS:
-            raise ValueError(f"unknown fusion {self.kind!r}; known: {FUSION_KINDS}")
+            raise ValueError(f"unknown fusion kind {self.kind!r}; known: {', '.join(FUSION_KINDS)}")
         if self.kind == "linear" and not 0.0 <= self.weight <= 1.0:
             raise ValueError(f"the linear fusion weight must be in [0, 1], got {self.weight}")
         if self.kind == "learned" and len(self.coefficients) != len(ITEM_FEATURES) + 1:

@@ -24,6 +24,7 @@ from indexer.evaluate import (
 )
 from indexer.gate_train import label_evidence
 from roboeye.bundle import read_manifest
+from roboeye.errors import BundleError
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
 from roboeye.identification import RerankPolicy, Verdict
 from roboeye.identify import StageOne
@@ -206,6 +207,8 @@ def test_learned_fusion_scores_pool_items_by_their_features():
     assert fused[0].score == pytest.approx(1 / (1 + np.exp(-4.0))) and fused[2].score == 0.0
     with pytest.raises(ValueError, match="needs 6 coefficients"):
         Fusion("learned", coefficients=(1.0,))
+    with pytest.raises(BundleError, match="unknown fusion kind 'max'; known: linear, rrf, learned"):
+        Fusion.from_dict({"kind": "max"})
 
 
 def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool():
