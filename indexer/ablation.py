@@ -33,7 +33,7 @@ from indexer.evaluate import (
     precision_recall,
     recall_at_k,
 )
-from roboeye.gate import LABEL_RULES
+from roboeye.gate import LABEL_RULES, LabelRule
 from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
@@ -255,7 +255,7 @@ class Ablation:
     gallery: str
     fusion: Fusion
     bundle_pool: int
-    label_rule: str
+    label_rule: LabelRule
     rankings: dict[str, list[list[str]]]  # row name -> per-query item rankings (for reports)
     fired: list[bool]  # the gate's decision per query (all False without a gate)
 
@@ -269,7 +269,7 @@ def brand_of(item_id: str) -> str:
     return re.split(r"[-_ ]", item_id, maxsplit=1)[0].casefold()
 
 
-def _label(before: list[str], after: list[str], truth: str, rule: str) -> int:
+def _label(before: list[str], after: list[str], truth: str, rule: LabelRule) -> int:
     return LABEL_RULES[rule](before, after, truth)
 
 
@@ -279,7 +279,7 @@ def ablation_table(
     fusion: Fusion,
     bundle_pool: int,
     pool_sizes: Sequence[int] = POOL_SIZES,
-    label_rule: str = "mrr",
+    label_rule: LabelRule = "mrr",
     gallery: str = "global",
     fusion_weights: Sequence[float] = (),
     other_fusions: Mapping[str, Fusion] | None = None,

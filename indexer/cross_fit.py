@@ -22,10 +22,11 @@ from indexer.build import decode_catalog_image, embed_images, load_training_phot
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries
 from roboeye.catalog import CatalogIndex, build_flat_index
+from roboeye.gate import GateInput
 from roboeye.identify import IdentifyBundle
 from roboeye.rerank import RerankBundle
 
-GATE_INPUT = "profile"
+GATE_INPUT: GateInput = "profile"
 
 
 def fold_of(queries: Sequence[LabelledQuery], folds: int) -> dict[str, int]:

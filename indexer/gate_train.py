@@ -49,7 +49,9 @@ from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
     GATE_FILE,
     LABEL_RULES,
+    GateInput,
     GateTrainingConfig,
+    LabelRule,
     MarginRule,
     TrainedGate,
     gate_input,
@@ -67,8 +69,8 @@ def label_evidence(
     evidence: Sequence[QueryEvidence],
     item_of_reference: np.ndarray,
     choice: RerankChoice,
-    rule: str = "mrr",
-    input_kind: str = "embedding",
+    rule: LabelRule = "mrr",
+    input_kind: GateInput = "embedding",
 ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """Gate features, labels and hits for queries re-ranked with ``choice``.
 
@@ -76,8 +78,6 @@ def label_evidence(
     re-ranking helps by ``rule`` ("mrr" or "topk"); and (hit@1 2D, hit@1 re-ranked), each (B,)
     0/1, for choosing the threshold.
     """
-    if rule not in LABEL_RULES:
-        raise ValueError(f"unknown label rule {rule!r}; known: {sorted(LABEL_RULES)}")
     features, labels, hit_2d, hit_reranked = [], [], [], []
     for ev in evidence:
         before = ranking(ev, item_of_reference)

@@ -13,11 +13,11 @@ Legend: B queries, D embedding dim.
 from __future__ import annotations
 
 import io
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -68,7 +68,11 @@ def topk_label(ranked_2d: list[str], ranked_reranked: list[str], true_item: str,
     return int(topk_score(ranked_reranked, true_item) - topk_score(ranked_2d, true_item) > margin)
 
 
-LABEL_RULES = {"mrr": mrr_label, "topk": topk_label}
+LabelRule = Literal["mrr", "topk"]  # the paper's rule, the published code's
+LABEL_RULES: dict[LabelRule, Callable[[list[str], list[str], str], int]] = {
+    "mrr": mrr_label,
+    "topk": topk_label,
+}
 
 
 def choose_threshold(
@@ -99,11 +103,12 @@ def choose_threshold(
     }
 
 
-GATE_INPUTS = ("embedding", "embedding+margin", "embedding+profile", "profile")
+GateInput = Literal["embedding", "embedding+margin", "embedding+profile", "profile"]
+GATE_INPUTS: tuple[GateInput, ...] = get_args(GateInput)
 PROFILE_DEPTH = 8  # items of the 2D score profile the "embedding+profile" gate sees
 
 
-def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]) -> np.ndarray:
+def gate_input(kind: GateInput, embedding: np.ndarray, item_scores_2d: Sequence[float]) -> np.ndarray:
     """What the gate sees for one query.
 
     "embedding" is the paper's input, the fused query embedding (D,).
@@ -117,8 +122,6 @@ def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]
     """
     if kind == "embedding":
         return np.asarray(embedding, np.float32)
-    if kind not in GATE_INPUTS:
-        raise ValueError(f"unknown gate input {kind!r}; known: {GATE_INPUTS}")
     depth = 2 if kind == "embedding+margin" else PROFILE_DEPTH
     top = np.zeros(depth)  # a gallery of fewer items: the missing ones score 0 (nothing to confuse)
     scores = np.asarray(item_scores_2d[:depth], np.float64)
@@ -129,7 +132,7 @@ def gate_input(kind: str, embedding: np.ndarray, item_scores_2d: Sequence[float]
     return np.concatenate([embedding, 10 * profile]).astype(np.float32)
 
 
-def gate_input_dim(kind: str, embedding_dim: int) -> int:
+def gate_input_dim(kind: GateInput, embedding_dim: int) -> int:
     if kind == "profile":
         return PROFILE_DEPTH
     return embedding_dim + {"embedding": 0, "embedding+margin": 2, "embedding+profile": PROFILE_DEPTH}[kind]
@@ -170,8 +173,8 @@ class GateTrainingConfig:
     batch_size: int = 32
     learning_rate: float = 1e-3
     weight_decay: float = 0.05
-    label_rule: str = "mrr"  # "mrr" (the paper) or "topk" (the published code)
-    input_kind: str = "embedding+profile"  # or "embedding", the paper's input alone (see gate_input)
+    label_rule: LabelRule = "mrr"  # "mrr" (the paper) or "topk" (the published code)
+    input_kind: GateInput = "embedding+profile"  # or "embedding", the paper's input alone (see gate_input)
     # the re-ranking settings gate training chooses first, by ALWAYS Recall@1 on the same queries
     pool_sizes: tuple[int, ...] = (4, 8, 16, 32)
     fusion_weights: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
@@ -190,13 +193,19 @@ class GateTrainingConfig:
     cross_fit_folds: int = 4
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.label_rule not in LABEL_RULES:
+            raise ValueError(f"unknown label rule {self.label_rule!r}; known: {', '.join(LABEL_RULES)}")
+        if self.input_kind not in GATE_INPUTS:
+            raise ValueError(f"unknown gate input {self.input_kind!r}; known: {', '.join(GATE_INPUTS)}")
+
 
 @dataclass
 class TrainedGate:
     model: Gate
     threshold: float  # fire when P(re-rank) >= threshold
     stats: dict[str, Any]
-    input_kind: str = "embedding"
+    input_kind: GateInput = "embedding"
 
     def fires(self, features: np.ndarray) -> tuple[bool, float]:
         """(fire, P(re-rank helps)) for one query's ``gate_input`` features."""
@@ -232,8 +241,10 @@ class TrainedGate:
             model.load_state_dict(blob["state_dict"])
         except (OSError, RuntimeError, KeyError) as exc:
             raise BundleError(f"cannot load the gate from {path}: {exc}") from None
-        kind = str(blob.get("input_kind", "embedding"))
-        if kind not in GATE_INPUTS or int(blob["dim"]) != gate_input_dim(kind, embedding_dim):
+        kind = blob.get("input_kind", "embedding")
+        if kind not in GATE_INPUTS:
+            raise BundleError(f"the gate in {path} takes {kind!r} input; known: {', '.join(GATE_INPUTS)}")
+        if int(blob["dim"]) != gate_input_dim(kind, embedding_dim):
             raise BundleError(
                 f"the gate in {path} takes {blob['dim']}-d {kind!r} input, "
                 f"the catalog embeds {embedding_dim}-d"

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from roboeye.gate import LABEL_RULES
+
 
 def _galleries(args: argparse.Namespace, queries: list) -> tuple[dict | None, str]:
     """Per-query candidate items for ``--containers`` or ``--container-size``; (None, "global") otherwise."""
@@ -171,7 +173,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         "--pool-sizes", type=int, nargs="+", default=[4, 8, 16, 32, 64], help="K values of the sweep"
     )
     evaluate.add_argument(
-        "--label-rule", choices=["mrr", "topk"], default="mrr", help="gate labels for precision/recall"
+        "--label-rule", choices=list(LABEL_RULES), default="mrr", help="gate labels for precision/recall"
     )
     evaluate.add_argument(
         "--fusion-weights", type=float, nargs="*", default=[], help="extra fusion weights w to tabulate at K"

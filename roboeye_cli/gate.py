@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from roboeye.confidence import ConfidenceConfig
-from roboeye.gate import GATE_INPUTS, GateTrainingConfig
+from roboeye.gate import GATE_INPUTS, LABEL_RULES, GateTrainingConfig
 
 
 def _cmd_gate_train(args: argparse.Namespace) -> int:
@@ -67,7 +67,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     train.add_argument("--max-queries", type=int, help="use a seeded random sample of this many queries")
     train.add_argument("--seed", type=int, default=0, help="seed for sampling and training")
     train.add_argument(
-        "--label-rule", choices=["mrr", "topk"], default="mrr", help="mrr: the paper; topk: published code"
+        "--label-rule",
+        choices=list(LABEL_RULES),
+        default=GateTrainingConfig.label_rule,
+        help="mrr: the paper; topk: published code",
     )
     train.add_argument(
         "--max-fire-rate",

@@ -91,8 +91,14 @@ def test_gate_input_kinds():
     profile = gate_input("embedding+profile", embedding, [0.9, 0.8, 0.5]).tolist()
     assert profile == pytest.approx([0.6, 0.8, 9.0, 1.0, 4.0, 9.0, 9.0, 9.0, 9.0, 9.0])
     assert gate_input_dim("embedding+profile", 2) == len(profile)
-    with pytest.raises(ValueError, match="unknown gate input"):
-        gate_input("pixels", embedding, [])
+
+
+def test_gate_settings_name_their_allowed_values():
+    known = "embedding, embedding[+]margin, embedding[+]profile, profile"
+    with pytest.raises(ValueError, match=f"unknown gate input 'pixels'; known: {known}"):
+        GateTrainingConfig(input_kind="pixels")
+    with pytest.raises(ValueError, match="unknown label rule 'top1'; known: mrr, topk"):
+        GateTrainingConfig(label_rule="top1")
 
 
 def test_margin_rule_fires_on_a_small_lead():
