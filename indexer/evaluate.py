@@ -230,9 +230,12 @@ def open_set_figures(
 
 
 def format_figure(value: object) -> str:
-    """A figure as reports print it: floats to 3 decimals, an interval as "low-high", None as "-"."""
+    """A figure as reports print it: floats to 3 decimals, an interval as "low-high", counts by name
+    as "identified 16, ambiguous 3", None as "-"."""
     if isinstance(value, list | tuple):
         return "-".join(format_figure(v) for v in value)
+    if isinstance(value, Mapping):
+        return ", ".join(f"{name} {format_figure(count)}" for name, count in value.items())
     return "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
 
 
@@ -244,11 +247,10 @@ def open_set_markdown(figures: dict[str, Any]) -> str:
         "auroc_interval_90", "identified_precision", "identified_precision_lower_95", "identified_coverage",
         "identified_coverage_of_known", "unknown_not_in_catalog_rate",
     ]  # fmt: skip
-    verdicts = ", ".join(f"{name} {count}" for name, count in figures["verdicts"].items())
     return "\n".join(
         ["| open set | |", "| --- | ---: |"]
         + [f"| {key} | {format_figure(figures[key])} |" for key in keys]
-        + [f"| verdicts | {verdicts} |", ""]
+        + [f"| verdicts | {format_figure(figures['verdicts'])} |", ""]
     )
 
 

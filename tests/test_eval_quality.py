@@ -14,6 +14,7 @@ from indexer.evaluate import (
     local_engine,
     mean_reciprocal_rank,
     open_set_figures,
+    open_set_markdown,
     precision_recall,
     random_galleries,
     read_containers_csv,
@@ -336,6 +337,14 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
     engine, _, evidence = coil_evidence
     catalog = engine.catalog
     table = ablation_table(evidence, catalog.index.item_of_reference, catalog.fusion, catalog.pool_size)
+    open_set = open_set_figures(
+        [Verdict.IDENTIFIED, Verdict.NOT_IN_CATALOG, Verdict.NOT_IN_CATALOG],
+        [0.99, 0.4, 0.1],
+        [0.99, 0.5, 0.2],
+        [True, True, False],
+        [True, True, False],
+        ["a", "b", "x"],
+    )  # fmt: skip
     page = write_report(
         tmp_path / "report",
         catalog,
@@ -344,17 +353,13 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
         table,
         "t",
         samples=2,
-        open_set=open_set_figures(
-            [Verdict.IDENTIFIED, Verdict.NOT_IN_CATALOG, Verdict.NOT_IN_CATALOG],
-            [0.99, 0.4, 0.1],
-            [0.99, 0.5, 0.2],
-            [True, True, False],
-            [True, True, False],
-            ["a", "b", "x"],
-        ),  # fmt: skip
+        open_set=open_set,
     )
     text = page.read_text()
     assert "<td>auroc_interval_90</td><td>1.000-1.000</td>" in text  # an interval, printed as one
+    verdicts = "unspecified 0, identified 1, ambiguous 0, not_in_catalog 2"  # as roboeye eval prints them
+    assert f"<td>verdicts</td><td>{verdicts}</td>" in text
+    assert f"| verdicts | {verdicts} |" in open_set_markdown(open_set)
     images = re.findall(r'src="([^"]+)"', text)
     assert "recall_at_k.png" in images and len(images) == 2 + 2 * 3  # with the risk-coverage plot
     for name in images:
