@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from shared_data import SHARED, require
+from shared_data import require
+from vggt_helpers import KEYS_DIR, VGGT_FIXTURE
 
 from roboeye.errors import CheckpointError
 from roboeye.models.vggt.builder import build_matcher
@@ -18,9 +19,6 @@ from roboeye.models.vggt.checkpoint import (
 )
 from roboeye.models.vggt.config import vggt_1b, vggt_tiny
 from roboeye.models.vggt.model import VGGTMatcher
-
-VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
-KEYS_DIR = SHARED / "fixtures" / "keys"
 
 
 def _tsv(name: str) -> dict[str, str]:

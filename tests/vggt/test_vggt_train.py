@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 from numerics import use_threads
-from shared_data import SHARED, require
+from shared_data import require
+from vggt_helpers import COIL100, VGGT_FIXTURE
 
 from indexer.train_vggt import (
     Candidate,
@@ -23,8 +24,6 @@ from roboeye.models.vggt.checkpoint import load_adapters
 from roboeye.models.vggt.config import vggt_tiny
 from roboeye_cli.main import main as roboeye_main
 
-VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
-COIL100 = SHARED / "datasets" / "coil100"
 # Learning run: one query (4 pairs), one step an epoch. The tracker is chaotic (it amplifies float
 # noise ~10x an iteration), so another CPU path is another trajectory. The old setting (2 queries,
 # lr 5e-3, 8 epochs) fell by 0.001 to 0.034 over seeds and kernel paths: no evidence of learning. This

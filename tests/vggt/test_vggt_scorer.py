@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 from numerics import use_threads
-from shared_data import SHARED, require
+from shared_data import require
+from vggt_helpers import COIL100, VGGT_FIXTURE
 
 from roboeye.backends.base import GeometricScorer, ReferenceData
 from roboeye.backends.vggt_scorer import REFERENCE_ARRAY, VGGTScorer
@@ -19,12 +20,9 @@ from roboeye.models.vggt.checkpoint import save_adapters
 from roboeye.models.vggt.config import vggt_tiny
 from roboeye.models.vggt.preprocess import preprocess_pad, sift_keypoints
 
-VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
-COIL100 = SHARED / "datasets" / "coil100" / "images"
-
 
 def _img(name: str) -> np.ndarray:
-    bgr = cv2.imread(str(require(COIL100) / name))
+    bgr = cv2.imread(str(require(COIL100 / "images") / name))
     assert bgr is not None, name
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 

@@ -14,14 +14,13 @@ from typing import Any
 import pytest
 import torch
 from numerics import thread_count, use_threads
-from shared_data import SHARED, require
+from shared_data import require
+from vggt_helpers import VGGT_FIXTURE
 
 from roboeye.models import vggt_parity
 from roboeye.models.vggt import VGGTMatcher, vggt_tiny
 from roboeye.models.vggt.official_config import config_from_official
 from roboeye_cli.main import main as roboeye_main
-
-VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 
 # A second config in the recorded format: other depths and head counts, DINO heads differing from the
 # aggregator's, a repeated DPT layer, 2 registers, 3 tracker iterations, other correlation levels/radius.

@@ -5,13 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 from numerics import thread_count, use_threads
-from shared_data import SHARED, require
+from shared_data import require
+from vggt_helpers import VGGT_FIXTURE
 
 from roboeye.models import vggt_parity
 from roboeye.models.vggt.layers import rope
 from roboeye_cli.main import main as roboeye_main
-
-VGGT_FIXTURE = SHARED / "fixtures" / "vggt_tiny.pt"
 
 
 @pytest.fixture(scope="module")
