@@ -37,7 +37,18 @@ from indexer.evaluate import (
     precision_lower_bound,
 )
 from roboeye.catalog import CatalogIndex
-from roboeye.confidence import MAX_LISTED, UNREACHABLE, Calibrator, ConfidenceConfig, Head, answer_features
+from roboeye.confidence import (
+    ANSWER_FEATURES,
+    CONFIDENCE_BUCKETS,
+    MAX_LISTED,
+    TOP_SCORE_2D_BUCKETS,
+    UNREACHABLE,
+    Calibrator,
+    ConfidenceConfig,
+    Head,
+    answer_features,
+    cumulative_counts,
+)
 from roboeye.identify import IdentifyBundle, words_only
 from roboeye.ranking import Fusion
 
@@ -201,6 +212,27 @@ def absence_point(
     }
 
 
+def calibration_answers(
+    features: np.ndarray, confidence: np.ndarray, identified_share: float
+) -> dict[str, Any]:
+    """What calibration's AUTO answers looked like, for the drift alert and its dashboard: their
+    IDENTIFIED share and the cumulative counts of their top 2D score and (out-of-fold) confidence
+    in the embed-gate histograms' buckets. ``features``: (N, F) head 1's."""
+    top_2d = features[:, ANSWER_FEATURES.index("score_2d")]
+    return {
+        "count": len(confidence),
+        "identified_share": identified_share,
+        "top_score_2d": {
+            "le": list(TOP_SCORE_2D_BUCKETS),
+            "cumulative": cumulative_counts(top_2d, TOP_SCORE_2D_BUCKETS),
+        },
+        "confidence": {
+            "le": list(CONFIDENCE_BUCKETS),
+            "cumulative": cumulative_counts(confidence, CONFIDENCE_BUCKETS),
+        },
+    }
+
+
 def fit_calibrator(
     evidence: Sequence[QueryEvidence],
     index: CatalogIndex,
@@ -253,6 +285,7 @@ def fit_calibrator(
         "target_precision": config.target_precision,
         "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
         "absence_point": absent,
+        "answers": calibration_answers(rows.features[0][auto], oof[0][auto], point["coverage"]),
         "ece_auto": expected_calibration_error(oof[0][auto], correct),
         **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[auto]]),
         "heads": head_stats,

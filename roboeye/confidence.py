@@ -42,6 +42,11 @@ ANSWER_FEATURES = (
     "score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d", "text", "lead_text"
 )
 MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
+# The bucket bounds (Prometheus ``le``) of the answers' top 2D score and confidence, both in the
+# embed-gate's histograms and in the calibration's record of them, so live answers can be
+# compared with calibration's (a new camera moves the 2D scores first).
+TOP_SCORE_2D_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+CONFIDENCE_BUCKETS = (0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.999, 1.0)
 UNREACHABLE = math.nextafter(1.0, 2.0)  # a threshold no probability reaches: never IDENTIFIED
 
 
@@ -86,6 +91,12 @@ def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
     if top is None or not top.matched or top.contradicting:
         return False
     return all(i.text is not None and i.text.contradicting for i in items if i.item_id in siblings)
+
+
+def cumulative_counts(values: Sequence[float], bounds: Sequence[float]) -> list[int]:
+    """How many ``values`` are at most each bound (a Prometheus histogram's ``le`` buckets)."""
+    ordered = np.sort(np.asarray(values, np.float64))
+    return [int(n) for n in np.searchsorted(ordered, np.asarray(bounds, np.float64), side="right")]
 
 
 @dataclass(frozen=True)

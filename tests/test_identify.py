@@ -188,9 +188,21 @@ def test_verdicts_are_counted(engine, query):
     def count(verdict: str) -> float:
         return REGISTRY.get_sample_value("roboeye_verdicts_total", {"verdict": verdict}) or 0.0
 
+    def observed(histogram: str, le: str = "+Inf") -> float:
+        return REGISTRY.get_sample_value(f"{histogram}_bucket", {"le": le}) or 0.0
+
     before = count("unspecified")
-    embed_gate_server._observe(engine.identify(_request(query)), RerankPolicy.AUTO)
+    scores, confidences = observed("roboeye_answer_top_score_2d"), observed("roboeye_answer_confidence")
+    answer = engine.identify(_request(query))
+    embed_gate_server._observe(answer, RerankPolicy.AUTO)
     assert count("unspecified") == before + 1
+    assert observed("roboeye_answer_top_score_2d") == scores + 1
+    assert observed("roboeye_answer_confidence") == confidences  # no calibrator, no confidence
+    calibrated = replace(answer, confidence=0.97)
+    low, high = observed("roboeye_answer_confidence", "0.95"), observed("roboeye_answer_confidence", "0.99")
+    embed_gate_server._observe(calibrated, RerankPolicy.AUTO)
+    assert observed("roboeye_answer_confidence", "0.95") == low  # 0.97 is above the 0.95 bucket
+    assert observed("roboeye_answer_confidence", "0.99") == high + 1
 
 
 def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_path, coil_protocol):
@@ -216,6 +228,13 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     low, high = section["stats"]["auroc_interval_90"]
     assert any(f"(90% interval over items {low:.3f}-{high:.3f})" in m for m in said)
     assert section["stats"]["target_precision"] == 0.99 and 0.0 < section["threshold"] <= 1.0
+    answers = section["stats"]["answers"]  # what the drift alert and its dashboard compare with
+    assert answers["identified_share"] == point["coverage"] and answers["count"] == 40
+    for name in ("top_score_2d", "confidence"):
+        cumulative = answers[name]["cumulative"]
+        assert cumulative == sorted(cumulative) and cumulative[-1] == answers["count"]  # all at most 1
+    published = [m for m in said if m.startswith("NOT_IN_CATALOG")]
+    assert len(published) == 1 and ("never" in published[0]) == (section["absent_threshold"] is None)
     assert manifest.content.gate.training["queries"] == 30  # the gate learns from known items only
     engine = local_engine(root)
     outcomes = run_queries(engine.identify, queries, RerankPolicy.AUTO, top_k=5)
@@ -223,3 +242,25 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     assert figures["unknown_queries"] == 10 and figures["auroc_known_vs_unknown"] > 0.8
     if figures["identified_precision"] is not None:  # on its own calibration queries
         assert figures["identified_precision"] >= 0.9
+
+
+def test_the_served_catalogs_calibration_share_is_published_for_the_drift_alert():
+    from types import SimpleNamespace
+
+    from services.common.bundle_holder import publish_catalog_metrics
+
+    def served(confidence: dict | None) -> SimpleNamespace:
+        content = SimpleNamespace(
+            embedder=SimpleNamespace(backend="e"), scorer=SimpleNamespace(backend="s"), item_count=3,
+            confidence=confidence,
+        )  # fmt: skip
+        return SimpleNamespace(manifest=SimpleNamespace(version="v1", created_at="2026-12-18T00:00:00+00:00",
+                                                        content=content))  # fmt: skip
+
+    def share() -> float | None:
+        return REGISTRY.get_sample_value("roboeye_calibration_identified_share", {"service": "drift_test"})
+
+    publish_catalog_metrics("drift_test", served({"stats": {"answers": {"identified_share": 0.4}}}))
+    assert share() == 0.4
+    publish_catalog_metrics("drift_test", served(None))  # a catalog without a calibrator: NaN, never alerts
+    assert math.isnan(share())

@@ -19,6 +19,10 @@ groups:
         expr: >
           sum(rate(roboeye_verdicts_total{verdict="not_in_catalog"}[30m]))
           / clamp_min(sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[30m])), 1e-9)
+      - record: roboeye:identified:ratio_rate1h
+        expr: >
+          sum(rate(roboeye_verdicts_total{verdict="identified"}[1h]))
+          / clamp_min(sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[1h])), 1e-9)
 
   - name: roboeye.alerts
     rules:
@@ -151,6 +155,24 @@ groups:
           summary: "{{ $value | humanizePercentage }} of Identify answers are NOT_IN_CATALOG (more than twice the last day's share)"
           description: >
             For 30 minutes more than 10% of the calibrated answers, and more than twice their share over the
-            last day, found no catalog item they could vouch for. Most likely the catalog fell behind the
-            warehouse (new SKUs not indexed yet: run the re-index job), or the cell's cameras, lighting or
-            totes changed (re-calibrate with gate train). Until then such items go to a person.
+            last day, looked like calibration's answers of items the catalog lacks. Most likely the catalog
+            fell behind the warehouse (new SKUs not indexed yet: run the re-index job), or the cell's cameras,
+            lighting or totes changed (re-calibrate with gate train). Until then such items go to a person.
+
+      - alert: RoboEyeIdentifiedShareDrop
+        expr: >
+          roboeye:identified:ratio_rate1h
+          < 0.5 * max(roboeye_calibration_identified_share{service="embed_gate"})
+          and
+          sum(increase(roboeye_verdicts_total{verdict!="unspecified"}[1h])) > 100
+        for: 15m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of Identify answers were IDENTIFIED over the last hour, under half of calibration's share"
+          description: >
+            The live answers have drifted from the calibration the served catalog was published with: fewer
+            than half as many are IDENTIFIED as on its calibration photos (roboeye_calibration_identified_share;
+            the manifest's confidence stats hold calibration's top 2D score and confidence distributions, the
+            dashboard shows the live ones). A camera, its focus or exposure, the lighting or the totes changed.
+            Re-calibrate: gate train on fresh photos from the cell as it is now, then bundle promote.

@@ -269,9 +269,9 @@ tests:
               summary: "30% of Identify answers are NOT_IN_CATALOG (more than twice the last day's share)"
               description: >
                 For 30 minutes more than 10% of the calibrated answers, and more than twice their share over the
-                last day, found no catalog item they could vouch for. Most likely the catalog fell behind the
-                warehouse (new SKUs not indexed yet: run the re-index job), or the cell's cameras, lighting or
-                totes changed (re-calibrate with gate train). Until then such items go to a person.
+                last day, looked like calibration's answers of items the catalog lacks. Most likely the catalog
+                fell behind the warehouse (new SKUs not indexed yet: run the re-index job), or the cell's cameras,
+                lighting or totes changed (re-calibrate with gate train). Until then such items go to a person.
     promql_expr_test:
       - expr: roboeye:not_in_catalog:ratio_rate30m
         eval_time: 1400m
@@ -293,4 +293,55 @@ tests:
     alert_rule_test:
       - eval_time: 1505m
         alertname: RoboEyeNotInCatalogRateJump
+        exp_alerts: []
+
+  # Drift: calibration IDENTIFIED 40% of its answers. Live answers at 40% for 2 hours, then a camera
+  # change: 10%. The alert waits for the hour's share to fall under 20% and then 15 minutes.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_calibration_identified_share{job="roboeye-embed-gate", service="embed_gate"}'
+        values: '0.4x240'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="identified"}'
+        values: '0+40x120 4800+10x120'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="ambiguous"}'
+        values: '0+60x120 7200+90x120'
+    alert_rule_test:
+      - eval_time: 119m
+        alertname: RoboEyeIdentifiedShareDrop
+        exp_alerts: []
+      - eval_time: 165m
+        alertname: RoboEyeIdentifiedShareDrop
+        exp_alerts: []   # pending: under half since about 160m
+      - eval_time: 190m
+        alertname: RoboEyeIdentifiedShareDrop
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "10% of Identify answers were IDENTIFIED over the last hour, under half of calibration's share"
+              description: >
+                The live answers have drifted from the calibration the served catalog was published with: fewer
+                than half as many are IDENTIFIED as on its calibration photos (roboeye_calibration_identified_share;
+                the manifest's confidence stats hold calibration's top 2D score and confidence distributions, the
+                dashboard shows the live ones). A camera, its focus or exposure, the lighting or the totes changed.
+                Re-calibrate: gate train on fresh photos from the cell as it is now, then bundle promote.
+    promql_expr_test:
+      - expr: roboeye:identified:ratio_rate1h
+        eval_time: 119m
+        exp_samples:
+          - labels: 'roboeye:identified:ratio_rate1h'
+            value: 0.4
+
+  # The same calibration, and live answers that keep its share: silent.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_calibration_identified_share{job="roboeye-embed-gate", service="embed_gate"}'
+        values: '0.4x240'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="identified"}'
+        values: '0+38x240'
+      - series: 'roboeye_verdicts_total{job="roboeye-embed-gate", verdict="ambiguous"}'
+        values: '0+62x240'
+    alert_rule_test:
+      - eval_time: 230m
+        alertname: RoboEyeIdentifiedShareDrop
         exp_alerts: []

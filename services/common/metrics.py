@@ -6,12 +6,15 @@ registry; the ``service`` label tells them apart.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any
 
 import grpc
 from prometheus_client import Counter, Gauge, Histogram, start_http_server
+
+from roboeye.confidence import CONFIDENCE_BUCKETS, TOP_SCORE_2D_BUCKETS
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 
@@ -40,6 +43,21 @@ VERDICTS = Counter(
     "roboeye_verdicts_total",
     "Identify answers by verdict (identified, ambiguous, not_in_catalog; unspecified: no calibrator).",
     ["verdict"],
+)
+TOP_SCORE_2D = Histogram(
+    "roboeye_answer_top_score_2d",
+    "The Identify answers' top 2D score (stage one's best item); calibration's is in the manifest.",
+    buckets=TOP_SCORE_2D_BUCKETS,
+)
+CONFIDENCE = Histogram(
+    "roboeye_answer_confidence",
+    "The calibrated answers' confidence (P(the top item is the true one)).",
+    buckets=CONFIDENCE_BUCKETS,
+)
+CALIBRATION_IDENTIFIED_SHARE = Gauge(
+    "roboeye_calibration_identified_share",
+    "The share of the calibration answers that were IDENTIFIED (out of fold), of the served catalog.",
+    ["service"],
 )
 BATCH_SIZE = Histogram(
     "roboeye_batch_size",
@@ -74,6 +92,13 @@ def set_catalog(service: str, version: str, embedder: str, scorer: str, items: i
     CATALOG_INFO.labels(*_catalog_labels[service]).set(1)
     CATALOG_ITEMS.labels(service).set(items)
     CATALOG_CREATED.labels(service).set(created)
+
+
+def set_calibration(service: str, identified_share: float | None) -> None:
+    """Publish the served catalog's calibration IDENTIFIED share; NaN without a calibrator (no
+    comparison with NaN holds, so the drift alert stays silent)."""
+    share = math.nan if identified_share is None else identified_share
+    CALIBRATION_IDENTIFIED_SHARE.labels(service).set(share)
 
 
 def serve_metrics(port: int, host: str = "127.0.0.1") -> int:

@@ -75,6 +75,10 @@ def _observe(answer: Identification, policy: RerankPolicy) -> None:
     if answer.degraded_reason:
         metrics.DEGRADED.labels(answer.degraded_reason).inc()
     metrics.VERDICTS.labels(answer.verdict.value).inc()
+    if answer.scores_2d:
+        metrics.TOP_SCORE_2D.observe(answer.scores_2d[0])
+    if answer.confidence is not None:
+        metrics.CONFIDENCE.observe(answer.confidence)
 
 
 class IdentifierServicer(pb_grpc.IdentifierServicer):
