@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from indexer.csv_files import LabelledQuery
+from indexer.shifts import shift_view
 from roboeye.gate import reciprocal_rank
 from roboeye.identification import Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
@@ -35,6 +36,7 @@ CURVE_POINTS = 50  # at most this many points of the risk-coverage curve
 ONE_SIDED_5_PERCENT = 1.645  # standard deviations: what counts as beyond chance
 SAMPLING_DRAWS = 1000  # seeded draws behind the figures of what sampling alone gives
 Galleries = Mapping[str, list[str]]  # query_id -> candidate item ids (absent = global gallery)
+Shift = tuple[str, int]  # a camera shift's name (indexer.shifts.SHIFTS) and seed
 
 
 # ---------------------------------------------------------------- metrics on ranked item lists
@@ -331,10 +333,16 @@ def request_for(
     candidates: Sequence[str] = (),
     min_confidence: float | None = None,
     views: int | None = None,
+    shift: Shift | None = None,
 ) -> IdentifyRequest:
-    """The request for ``query``'s first ``views`` views (None: all)."""
+    """The request for ``query``'s first ``views`` views (None: all), under ``shift`` (name, seed)
+    if given (``indexer.shifts``)."""
+    encoded = [p.read_bytes() for p in query.images[:views]]
+    if shift is not None:
+        name, seed = shift
+        encoded = [shift_view(data, name, seed, f"{query.query_id}/{n}") for n, data in enumerate(encoded)]
     return IdentifyRequest(
-        views=[p.read_bytes() for p in query.images[:views]],
+        views=encoded,
         candidate_item_ids=list(candidates),
         top_k=top_k,
         policy=policy,
@@ -351,10 +359,11 @@ def run_queries(
     min_confidence: float | None = None,
     views_on_demand: bool = False,
     max_views: int | None = None,
+    shift: Shift | None = None,
 ) -> list[QueryOutcome]:
-    """Each query's answer on its first ``max_views`` views (None: all). ``views_on_demand``: its
-    first view, and the next one again and again (with those before) while the answer says another
-    view may settle it, as a robot would."""
+    """Each query's answer on its first ``max_views`` views (None: all), under ``shift``.
+    ``views_on_demand``: its first view, and the next one again and again (with those before)
+    while the answer says another view may settle it, as a robot would."""
     if max_views is not None and max_views < 1:
         raise ValueError(f"max_views must be at least 1, got {max_views}")
     outcomes = []
@@ -363,10 +372,10 @@ def run_queries(
         available = len(query.images) if max_views is None else min(max_views, len(query.images))
         views = 1 if views_on_demand else available
         start = time.perf_counter()
-        answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views))
+        answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views, shift))
         while views_on_demand and answer.another_view_may_settle and views < available:
             views += 1
-            answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views))
+            answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views, shift))
         outcomes.append(QueryOutcome(query, answer, time.perf_counter() - start, views))
     return outcomes
 

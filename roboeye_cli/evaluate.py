@@ -37,6 +37,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from indexer.evaluate import run_queries, summarise
     from roboeye.identification import RerankPolicy
 
+    if args.shift:
+        from indexer.shifts import check_shift
+
+        check_shift(args.shift)
     queries = seeded_sample(read_queries_csv(args.queries), args.max_queries, args.seed)
     galleries, gallery = _galleries(args, queries)
     if args.ablation or args.report:
@@ -44,9 +48,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError("--ablation and --report run in process: give --bundle, not --server")
         if args.min_confidence is not None:
             raise ValueError("--min-confidence applies to a policy run; the ablation uses the bundle's")
-        if args.answers or args.views_on_demand or args.max_views:
+        if args.answers or args.views_on_demand or args.max_views or args.shift:
             raise ValueError(
-                "--answers, --views-on-demand and --max-views are for a policy run: leave out "
+                "--answers, --views-on-demand, --max-views and --shift are for a policy run: leave out "
                 "--ablation and --report"
             )
         return _eval_ablation(args, queries, galleries, gallery)
@@ -68,9 +72,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         min_confidence=args.min_confidence,
         views_on_demand=args.views_on_demand,
         max_views=args.max_views,
+        shift=(args.shift, args.seed) if args.shift else None,
     )
     summary = summarise(outcomes, catalog_items)
-    summary = {"policy": args.policy, "gallery": gallery, **summary}
+    summary = {"policy": args.policy, "gallery": gallery, "shift": args.shift or "none", **summary}
     if args.answers:
         from indexer.csv_files import write_csv
         from indexer.evaluate import ANSWER_COLUMNS, answer_rows
@@ -185,6 +190,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument(
         "--max-views", type=int, help="send at most the first N views of each query (also on demand)"
+    )
+    evaluate.add_argument(
+        "--shift",
+        help="send every view as another camera would take it, seeded by --seed: jpeg30, half_resolution, "
+        "blur1.5, colour_cast or rotate15 (indexer/shifts.py)",
     )
     evaluate.add_argument(
         "--answers",

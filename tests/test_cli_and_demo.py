@@ -113,8 +113,16 @@ def test_eval_json_on_the_coil_bundle_and_every_answer_on_file(coil_root, coil_p
     top2 = [r["true_item"] in (r["item_1"], r["item_2"]) for r in rows]
     assert sum(top2) / len(rows) == pytest.approx(summary["recall@2"])
     assert all(float(r["score_1"]) >= float(r["score_2"]) >= float(r["score_3"]) for r in rows)
+    assert cli.main([*run, "--json", "--shift", "blur1.5", "--answers", str(tmp_path / "blurred.csv")]) == 0
+    blurred = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert blurred["shift"] == "blur1.5" and summary["shift"] == "none" and blurred["queries"] == 24
+    with open(tmp_path / "blurred.csv", newline="") as handle:
+        blurred_rows = list(csv.DictReader(handle))
+    assert [r["score_1"] for r in blurred_rows] != [r["score_1"] for r in rows]  # the views were blurred
+    assert cli.main([*run, "--shift", "fog"]) == 2
+    assert "unknown shift 'fog'" in capsys.readouterr().err
     assert cli.main([*run, "--ablation", "--answers", str(answers)]) == 2
-    assert "--answers, --views-on-demand and --max-views are for a policy run" in capsys.readouterr().err
+    assert "--views-on-demand, --max-views and --shift are for a policy run" in capsys.readouterr().err
 
 
 def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_rest(
