@@ -14,16 +14,18 @@ answers fall in the same fold) is refitted on all queries and published. The
 operating point is the lowest threshold at which the IDENTIFIED answers reach the
 target precision, on the out-of-fold confidences of the answers AUTO gives with
 the published gate. NOT_IN_CATALOG's operating point (``absence_point``) is the highest
-``in_catalog`` at or below which those answers are of items the catalog lacks at
-``absent_precision``, weighed to the expected unknown share; calibration without such items
-gives none.
+``in_catalog`` at or below which the answers are of items the catalog lacks at
+``absent_precision``, weighed to the expected unknown share. Its evidence of absence: the
+queries of items left out of the catalog, and every known item's query answered as if its
+item had been left out (``leave_item_out``), all out of fold; the heads learn from neither of
+the latter.
 Legend: N answers (about 2 per query), F = len(ANSWER_FEATURES).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -49,10 +51,11 @@ from roboeye.confidence import (
     answer_features,
     cumulative_counts,
 )
-from roboeye.identify import IdentifyBundle, words_only
+from roboeye.identify import IdentifyBundle, StageOne, words_only
 from roboeye.ranking import Fusion
 
 METHODS = ("logistic", "isotonic")
+LEFT_OUT_SUFFIX = " (left out)"  # the truth of a known item's query answered with its item left out
 
 
 @dataclass
@@ -90,6 +93,11 @@ def answer_rows(
             query.append(n)
             auto.append(reranked == (bool(fire) and len(answers) > 1))
             known.append(ev.truth in catalog_items)
+    if not features:
+        return AnswerRows(
+            np.zeros((MAX_LISTED, 0, len(ANSWER_FEATURES))), np.zeros((MAX_LISTED, 0)),
+            np.zeros(0, int), np.zeros(0, bool), np.zeros(0, bool),
+        )  # fmt: skip
     return AnswerRows(
         np.transpose(np.array(features, np.float64), (1, 0, 2)),
         np.array(labels, np.float64).T,
@@ -123,15 +131,62 @@ def fit_head(x: np.ndarray, y: np.ndarray, listed: int, method: str) -> Head:
 
 
 def out_of_fold(
-    x: np.ndarray, y: np.ndarray, query: np.ndarray, listed: int, method: str, folds: int, seed: int
-) -> np.ndarray:
-    """(N,) probabilities of each answer from a head fitted on the other folds' queries."""
+    x: np.ndarray,
+    y: np.ndarray,
+    query: np.ndarray,
+    listed: int,
+    method: str,
+    folds: int,
+    seed: int,
+    extra: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) probabilities of each answer from a head fitted on the other folds' queries, and those
+    of the ``extra`` answers (features, query index: each predicted by the head its query's fold
+    held out), which the heads do not learn from."""
     queries = np.random.default_rng(seed).permutation(int(query.max()) + 1)
-    probabilities = np.zeros(len(y))
+    extra_x, extra_query = extra if extra is not None else (np.zeros((0, x.shape[1])), np.zeros(0, int))
+    probabilities, extra_probabilities = np.zeros(len(y)), np.zeros(len(extra_query))
     for held in np.array_split(queries, folds):
-        test = np.isin(query, held)
-        probabilities[test] = fit_head(x[~test], y[~test], listed, method).probabilities(x[test])
-    return probabilities
+        test, extra_test = np.isin(query, held), np.isin(extra_query, held)
+        head = fit_head(x[~test], y[~test], listed, method)
+        probabilities[test] = head.probabilities(x[test])
+        if extra_test.any():
+            extra_probabilities[extra_test] = head.probabilities(extra_x[extra_test])
+    return probabilities, extra_probabilities
+
+
+def leave_item_out(ev: QueryEvidence, item_of_reference: np.ndarray) -> QueryEvidence:
+    """``ev`` as if its item were not in the catalog: that item's references gone from the 2D
+    ranking with their geometric scores, the rest as it was. Its truth is then an unknown item (one
+    the catalog lacks, with its siblings still in it: the new flavour of a known brand)."""
+    keep = item_of_reference[ev.ref_ids] != ev.truth
+    stage = StageOne(
+        ev.stage.embedding,
+        ev.ref_scores[keep],
+        ev.ref_ids[keep],
+        [i for i in ev.stage.items if i.item_id != ev.truth],
+    )
+    query = replace(ev.query, item_id=f"{ev.truth}{LEFT_OUT_SUFFIX}")
+    return replace(ev, query=query, stage=stage, geo=ev.geo[keep[: len(ev.geo)]], _text_by_pool={})
+
+
+def left_out_rows(
+    evidence: Sequence[QueryEvidence],
+    index: CatalogIndex,
+    pool: int,
+    fusion: Fusion,
+    fired: Sequence[bool],
+) -> tuple[AnswerRows, np.ndarray]:
+    """The answers of every known item's query with its item left out (``leave_item_out``), and
+    the index in ``evidence`` of each answer's query. The pool is cut to the geometric scores
+    left where the item's references took some of them."""
+    item_of_reference = index.item_of_reference
+    catalog_items = set(item_of_reference.tolist())
+    known = [n for n, ev in enumerate(evidence) if ev.truth in catalog_items]
+    left_out = [leave_item_out(evidence[n], item_of_reference) for n in known]
+    depth = min((len(ev.geo) for ev in left_out if len(ev.geo)), default=pool)
+    rows = answer_rows(left_out, index, min(pool, depth), fusion, [fired[n] for n in known])
+    return rows, np.asarray(known, int)[rows.query]
 
 
 def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[float, dict[str, Any]]:
@@ -161,22 +216,19 @@ def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[
 
 
 def absence_point(
-    in_catalog: np.ndarray,
-    known: np.ndarray,
-    target: float,
-    expected_unknown_share: float | None = None,
+    in_catalog: np.ndarray, known: np.ndarray, target: float, expected_unknown_share: float
 ) -> tuple[float | None, dict[str, Any]]:
     """The highest threshold whose answers (in_catalog <= threshold) are of unknown items at
     ``target`` precision, and its figures; None (never NOT_IN_CATALOG) when no threshold is.
 
-    The precision is weighed to ``expected_unknown_share`` (None: the calibration answers' own):
-    each unknown answer counts share / calibration's share, each known one (1 - share) / (1 -
-    calibration's share), so a calibration set richer in unknown items than production does not
-    buy NOT_IN_CATALOG answers that production would find wrong.
+    The precision is weighed to ``expected_unknown_share``: each unknown answer counts share /
+    calibration's share, each known one (1 - share) / (1 - calibration's share), so a calibration
+    set richer in unknown items than production does not buy NOT_IN_CATALOG answers that
+    production would find wrong.
     """
     unknown = ~known
     calibration_share = float(unknown.mean()) if len(known) else 0.0
-    share = calibration_share if expected_unknown_share is None else expected_unknown_share
+    share = expected_unknown_share
     stats: dict[str, Any] = {
         "target_precision": target,
         "calibration_unknown_share": calibration_share,
@@ -187,7 +239,7 @@ def absence_point(
         "unknown_answered": 0.0,
         "known_answered": 0.0,
     }
-    if not unknown.any() or share <= 0.0:
+    if not unknown.any():
         return None, stats | {"why": "no calibration answer of an item left out of the catalog"}
     weight_unknown = share / calibration_share
     weight_known = (1.0 - share) / (1.0 - calibration_share) if calibration_share < 1.0 else 0.0
@@ -248,12 +300,13 @@ def fit_calibrator(
     if not 0.0 < config.absent_precision <= 1.0:
         raise ValueError(f"the NOT_IN_CATALOG precision must be in (0, 1], got {config.absent_precision}")
     share = config.expected_unknown_share
-    if share is not None and not 0.0 <= share < 1.0:
-        raise ValueError(f"the expected unknown share must be in [0, 1), got {share}")
+    if not 0.0 < share < 1.0:
+        raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
     if len(evidence) < max(config.min_queries, config.folds):
         return None, f"{len(evidence)} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
-    heads, head_stats, oof = [], [], []
+    left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
+    heads, head_stats, oof, oof_left = [], [], [], []
     for m in range(MAX_LISTED):
         x, y = rows.features[m], rows.labels[m]
         if y.min() == y.max():
@@ -263,11 +316,14 @@ def fit_calibrator(
             )
         scores = {}
         for method in METHODS:
-            p = out_of_fold(x, y, rows.query, m + 1, method, config.folds, config.seed)
-            scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y))
+            p, p_left = out_of_fold(
+                x, y, rows.query, m + 1, method, config.folds, config.seed, (left.features[m], left_query)
+            )
+            scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y), p_left)
         method = min(METHODS, key=lambda name: scores[name][1])
         heads.append(fit_head(x, y, m + 1, method))
         oof.append(scores[method][0])
+        oof_left.append(scores[method][3])
         head_stats.append(
             {"listed": m + 1, "method": method}
             | {f"{name}_brier": s[1] for name, s in scores.items()}
@@ -278,7 +334,15 @@ def fit_calibrator(
     threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
     in_catalog = np.max([p[auto] for p in oof], axis=0)
     known = rows.known[auto]
-    absent_threshold, absent = absence_point(in_catalog, known, config.absent_precision, share)
+    # NOT_IN_CATALOG's evidence: the unknown items' answers and every known item's left out
+    left_in_catalog = np.max([p[left.auto] for p in oof_left], axis=0) if len(left.query) else np.zeros(0)
+    absent_threshold, absent = absence_point(
+        np.r_[in_catalog, left_in_catalog],
+        np.r_[known, np.zeros(len(left_in_catalog), bool)],
+        config.absent_precision,
+        share,
+    )
+    absent["left_out_answers"] = len(left_in_catalog)
     stats = {
         "queries": len(evidence),
         "unknown_queries": int((~known).sum()),

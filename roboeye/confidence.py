@@ -105,9 +105,10 @@ class ConfidenceConfig:
 
     target_precision: float = 0.99  # of IDENTIFIED answers, at the published operating point
     absent_precision: float = 0.95  # of NOT_IN_CATALOG answers: the share of them truly not in the catalog
-    # the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's precision is
-    # weighed to (None: the calibration queries' own share)
-    expected_unknown_share: float | None = None
+    # the share of production's queries whose item the catalog lacks (new SKUs not yet indexed, a wrong
+    # tote), that NOT_IN_CATALOG's precision is weighed to: calibration's own mix is the protocol's
+    # choice, and its left-out answers make half of it
+    expected_unknown_share: float = 0.1
     folds: int = 5  # out-of-fold evidence for the method choice and the operating point
     min_queries: int = 20  # fewer calibration queries: no calibrator is published
     seed: int = 0

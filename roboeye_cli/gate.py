@@ -127,7 +127,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--expected-unknown-share",
         type=float,
+        default=ConfidenceConfig.expected_unknown_share,
         help="the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's "
-        "precision is weighed to (default: the calibration queries' own share)",
+        "precision is weighed to",
     )
     train.set_defaults(func=_cmd_gate_train)

@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from indexer.ablation import QueryEvidence
-from indexer.confidence_training import absence_point, fit_calibrator, isotonic_knots, operating_point
+from indexer.confidence_training import (
+    LEFT_OUT_SUFFIX,
+    absence_point,
+    fit_calibrator,
+    isotonic_knots,
+    leave_item_out,
+    operating_point,
+)
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import (
     answers_to_show,
@@ -157,34 +164,61 @@ def test_verdict_rule_ambiguous_lists_the_smallest_confident_set():
 def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_precision():
     in_catalog = np.array([0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 0.8, 0.9, 0.95])
     known = np.array([0, 0, 0, 1, 0, 1, 1, 1, 1, 1], bool)
-    threshold, stats = absence_point(in_catalog, known, 0.95)
+    threshold, stats = absence_point(in_catalog, known, 0.95, 0.4)  # calibration's own share: weights 1
     assert threshold == 0.15 and stats["not_in_catalog"] == 3  # one more would take a known item
     assert stats["unknown_answered"] == 0.75 and stats["known_answered"] == 0.0
     assert stats["precision"] == 1.0 and stats["precision_lower_95"] < 0.95
-    threshold, stats = absence_point(in_catalog, known, 0.75)
+    threshold, stats = absence_point(in_catalog, known, 0.75, 0.4)
     assert threshold == 0.3 and stats["precision"] == pytest.approx(0.8)
     # weighed to fewer unknown items than calibration's 0.4, the known one among them weighs more
-    threshold, stats = absence_point(in_catalog, known, 0.75, expected_unknown_share=0.1)
+    threshold, stats = absence_point(in_catalog, known, 0.75, 0.1)
     assert threshold == 0.15 and stats["expected_unknown_share"] == 0.1
-    threshold, stats = absence_point(in_catalog, np.ones(10, bool), 0.95)
+    threshold, stats = absence_point(in_catalog, np.ones(10, bool), 0.95, 0.1)
     assert threshold is None and "no calibration answer of an item left out" in stats["why"]
-    threshold, stats = absence_point(in_catalog[::-1].copy(), known, 0.95)  # unknowns look the most known
+    threshold, stats = absence_point(in_catalog[::-1].copy(), known, 0.95, 0.4)  # unknowns look known
     assert threshold is None and "no threshold reaches precision 0.95" in stats["why"]
 
 
-def test_a_calibrator_without_unknown_items_never_answers_not_in_catalog():
-    # the flat, unsupported scores of the unknown items' photos, as photos of known items that do not
-    # show them recognisably: not sure, and no evidence of absence
-    evidence = [
-        replace(ev, query=LabelledQuery(ev.query.query_id, str(ITEMS[n % len(ITEMS)])))
-        if ev.truth.startswith("new-") else ev
-        for n, ev in enumerate(synthetic_evidence())
-    ]  # fmt: skip
-    fusion = Fusion("linear", weight=0.5)
-    calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence))
-    assert why == "" and calibrator is not None and calibrator.absent_threshold is None
-    results = _assessments(calibrator, synthetic_evidence(seed=1))
-    assert {a.verdict for _, a in results} <= {Verdict.IDENTIFIED, Verdict.AMBIGUOUS}
+def test_known_items_left_out_one_at_a_time_are_evidence_of_absence():
+    def fitted_without_unknowns(unrecognisable: int) -> Calibrator:
+        # no query of an unknown item: ``unrecognisable`` photos of known items with the flat,
+        # unsupported scores of an unknown item's photo (the heads need some wrong answers)
+        evidence = [
+            replace(ev, query=LabelledQuery(ev.query.query_id, str(ITEMS[n % len(ITEMS)])))
+            if ev.truth.startswith("new-") else ev
+            for n, ev in enumerate(synthetic_evidence(unknown=unrecognisable))
+        ]  # fmt: skip
+        fusion = Fusion("linear", weight=0.5)
+        calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence))
+        assert why == "" and calibrator is not None and calibrator.stats["unknown_queries"] == 0
+        absent = calibrator.stats["absence_point"]
+        assert absent["left_out_answers"] == len(evidence) and absent["expected_unknown_share"] == 0.1
+        return calibrator
+
+    def not_in_catalog_rates(calibrator: Calibrator) -> tuple[float, float]:
+        fresh = synthetic_evidence(seed=1)
+        results = _assessments(calibrator, fresh)
+        new = [ev.truth.startswith("new-") for ev in fresh]
+        refused = [a.verdict is Verdict.NOT_IN_CATALOG for _, a in results]
+        return float(np.mean(np.array(refused)[new])), float(np.mean(np.array(refused)[~np.array(new)]))
+
+    few = fitted_without_unknowns(3)
+    assert few.absent_threshold is not None and few.stats["absence_point"]["precision"] >= 0.95
+    unknown, known = not_in_catalog_rates(few)
+    assert unknown > 0.3 and known <= 0.05
+    # known items that look like unknown ones lower the bar: the answers below it must be absences
+    many = fitted_without_unknowns(30)
+    assert many.absent_threshold is None or many.absent_threshold < few.absent_threshold
+    assert not_in_catalog_rates(many)[0] < unknown
+
+def test_leaving_an_item_out_drops_its_references_and_their_geometric_scores():
+    ev = synthetic_evidence(known=1, unknown=0)[0]
+    left = leave_item_out(ev, ITEMS)
+    assert left.truth == f"{ev.truth}{LEFT_OUT_SUFFIX}" and ev.truth not in ITEMS[left.ref_ids].tolist()
+    assert len(left.ref_ids) == len(ev.ref_ids) - 1 and len(left.geo) == len(ev.geo) - 1
+    kept = ITEMS[ev.ref_ids] != ev.truth
+    np.testing.assert_array_equal(left.geo, ev.geo[kept[: len(ev.geo)]])
+    np.testing.assert_array_equal(left.ref_scores, ev.ref_scores[kept])
 
 
 def test_answer_features_compare_the_claimed_items_with_the_others():
