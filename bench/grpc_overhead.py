@@ -264,7 +264,7 @@ def _pieces(
         "answer: parse (client)": lambda: pb.IdentifyResponse.FromString(answer_wire),
         "metrics interceptor: wrap per call": lambda: interceptor.intercept_service(lookup, details),
         "metrics interceptor: count and time": lambda: wrapped.unary_unary(message, context),
-        "stage metrics (_observe)": lambda: _observe(answer.timings, RerankPolicy.NEVER, False, ""),
+        "stage metrics (_observe)": lambda: _observe(answer, RerankPolicy.NEVER),
         "convert: request from proto": lambda: convert.from_proto_identify_request(message, 2.0),
         "convert: answer to proto": lambda: convert.to_proto_identification(answer),
         "convert: request to proto (client)": lambda: convert.to_proto_identify_request(request),
