@@ -300,8 +300,9 @@ def train_and_publish(
                 f"NOT_IN_CATALOG at in-catalog confidence <= {calibrator.absent_threshold:.4f} for precision "
                 f"{absent['target_precision']} at an unknown share of {absent['expected_unknown_share']:.2f} "
                 f"(out of fold: precision {format_figure(absent['precision'])} on {absent['not_in_catalog']} "
-                f"answers, 95% lower bound {format_figure(absent['precision_lower_95'])}; unknown items' "
-                f"answers {absent['unknown_answered']:.2f}, known items' {absent['known_answered']:.2f})"
+                f"answers, 95% lower bound {format_figure(absent['precision_lower_95'])}; of the unknown and "
+                f"left-out items' answers {absent['unknown_answered']:.2f}, of the known items' "
+                f"{absent['known_answered']:.2f})"
             )
         target, lower = stats["target_precision"], point["precision_lower_95"]
         if lower is None or lower < target:
