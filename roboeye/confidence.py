@@ -42,6 +42,11 @@ ANSWER_FEATURES = (
     "score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d", "text", "lead_text"
 )
 MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
+# The bucket bounds (Prometheus ``le``) of the answers' top 2D score and confidence, both in the
+# embed-gate's histograms and in the calibration's record of them, so live answers can be
+# compared with calibration's (a new camera moves the 2D scores first).
+TOP_SCORE_2D_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+CONFIDENCE_BUCKETS = (0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.999, 1.0)
 UNREACHABLE = math.nextafter(1.0, 2.0)  # a threshold no probability reaches: never IDENTIFIED
 
 
@@ -88,15 +93,22 @@ def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
     return all(i.text is not None and i.text.contradicting for i in items if i.item_id in siblings)
 
 
+def cumulative_counts(values: Sequence[float], bounds: Sequence[float]) -> list[int]:
+    """How many ``values`` are at most each bound (a Prometheus histogram's ``le`` buckets)."""
+    ordered = np.sort(np.asarray(values, np.float64))
+    return [int(n) for n in np.searchsorted(ordered, np.asarray(bounds, np.float64), side="right")]
+
+
 @dataclass(frozen=True)
 class ConfidenceConfig:
     """How gate training fits the calibrator (``indexer/confidence_training.py``)."""
 
     target_precision: float = 0.99  # of IDENTIFIED answers, at the published operating point
     absent_precision: float = 0.95  # of NOT_IN_CATALOG answers: the share of them truly not in the catalog
-    # the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's precision is
-    # weighed to (None: the calibration queries' own share)
-    expected_unknown_share: float | None = None
+    # the share of production's queries whose item the catalog lacks (new SKUs not yet indexed, a wrong
+    # tote), that NOT_IN_CATALOG's precision is weighed to: calibration's own mix is the protocol's
+    # choice, and its left-out answers make half of it
+    expected_unknown_share: float = 0.1
     folds: int = 5  # out-of-fold evidence for the method choice and the operating point
     min_queries: int = 20  # fewer calibration queries: no calibrator is published
     seed: int = 0
