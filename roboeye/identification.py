@@ -1,4 +1,5 @@
-"""What Identify takes and answers, as the domain sees it (no model code: clients import this alone)."""
+"""What Identify takes and answers, and stage two's scores, as the domain sees it (no model code:
+clients import this alone)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from roboeye.text import TextMatch, Word
 
 
 class RerankPolicy(enum.Enum):
@@ -82,3 +85,16 @@ class Identification:
     in_catalog_confidence: float | None = None  # P(the true item is among the first few); not sent
     # AMBIGUOUS on fewer views than the service takes: send this call's views again with another
     another_view_may_settle: bool = False
+
+
+@dataclass
+class StageTwoScores:
+    """Stage two's evidence on one query and K references."""
+
+    geometric: np.ndarray  # (K,) float32 in [0, 1], one per reference, mean over the views
+    text: dict[str, TextMatch] | None = None  # per distinct item of the references; None: words not read
+    words: list[Word] | None = None  # what was read on the views (None: not read)
+    lines_off_item: int = 0  # lines read outside the best-matched item's outline, left out of ``words``
+    prepare_seconds: float = 0.0  # the views' geometric preparation
+    pair_seconds: float = 0.0  # all K pairs' geometric scores
+    read_seconds: float = 0.0  # reading the views' words

@@ -36,11 +36,12 @@ from roboeye.identification import (
     Match,
     RerankPolicy,
     StageTimings,
+    StageTwoScores,
     Verdict,
 )
 from roboeye.images import ImageLimits, decode_views
 from roboeye.ranking import Fusion, RankedItem, rank_items
-from roboeye.rerank import QueryViews, Reranker, StageTwoScores
+from roboeye.rerank import QueryViews, Reranker
 from roboeye.text import CatalogText
 
 log = logging.getLogger(__name__)

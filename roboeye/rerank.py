@@ -23,8 +23,9 @@ from roboeye.backends.text_reader import TextLine, TextReader
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_store, load_text_reader
 from roboeye.errors import CatalogMismatchError, InvalidInputError
+from roboeye.identification import StageTwoScores
 from roboeye.images import ImageLimits, decode_views
-from roboeye.text import CatalogText, TextMatch, Word, words_of
+from roboeye.text import CatalogText, words_of
 
 PAIRS_PER_CHECK = 4  # pairs scored between two checks of the call's deadline and cancellation
 # A line whose centre lies this far (share of the view's long side) outside the matched item's
@@ -46,19 +47,6 @@ class QueryViews:
 def scorer_takes_features(scorer: GeometricScorer, features: Sequence[Any] | None) -> bool:
     """Whether ``scorer`` can use these per-view local features instead of the views' pixels."""
     return bool(features) and all(scorer.accepts_features(f) for f in features)
-
-
-@dataclass
-class StageTwoScores:
-    """Stage two's evidence on one query and K references."""
-
-    geometric: np.ndarray  # (K,) float32 in [0, 1], one per reference, mean over the views
-    text: dict[str, TextMatch] | None = None  # per distinct item of the references; None: words not read
-    words: list[Word] | None = None  # what was read on the views (None: not read)
-    lines_off_item: int = 0  # lines read outside the best-matched item's outline, left out of ``words``
-    prepare_seconds: float = 0.0  # the views' geometric preparation
-    pair_seconds: float = 0.0  # all K pairs' geometric scores
-    read_seconds: float = 0.0  # reading the views' words
 
 
 class Reranker(Protocol):

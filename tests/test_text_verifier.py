@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
-from roboeye.identification import Identification, Match, StageTimings, Verdict
+from roboeye.identification import Identification, Match, StageTimings, StageTwoScores, Verdict
 from roboeye.identify import StageOne, siblings_in_contention, words_only
 from roboeye.ranking import Fusion, RankedItem, rank_items
-from roboeye.rerank import StageTwoScores
 from roboeye.text import CatalogText, TextMatch, words_of
 from services.common.convert import (
     from_proto_identification,

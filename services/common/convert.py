@@ -8,8 +8,15 @@ import numpy as np
 
 from roboeye.backends.sift_features import LocalFeatures, settings_of_extractor
 from roboeye.errors import InvalidInputError
-from roboeye.identification import Identification, IdentifyRequest, Match, RerankPolicy, StageTimings, Verdict
-from roboeye.rerank import StageTwoScores
+from roboeye.identification import (
+    Identification,
+    IdentifyRequest,
+    Match,
+    RerankPolicy,
+    StageTimings,
+    StageTwoScores,
+    Verdict,
+)
 from roboeye.text import TextMatch
 from roboeye.v1 import roboeye_pb2 as pb
 

@@ -7,7 +7,8 @@ from collections.abc import Sequence
 import grpc
 
 from roboeye.errors import CatalogMismatchError, InvalidInputError, RerankFailedError
-from roboeye.rerank import QueryViews, StageTwoScores
+from roboeye.identification import StageTwoScores
+from roboeye.rerank import QueryViews
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.convert import from_proto_rerank_response, to_proto_view_features

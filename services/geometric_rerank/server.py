@@ -19,8 +19,9 @@ import grpc
 import numpy as np
 
 from roboeye.backends.sift_features import LocalFeatures
+from roboeye.identification import StageTwoScores
 from roboeye.images import ImageLimits
-from roboeye.rerank import RerankBundle, RerankEngine, StageTwoScores
+from roboeye.rerank import RerankBundle, RerankEngine
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
