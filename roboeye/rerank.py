@@ -25,6 +25,7 @@ from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_st
 from roboeye.errors import CatalogMismatchError, InvalidInputError
 from roboeye.identification import StageTwoScores
 from roboeye.images import ImageLimits, decode_views
+from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.text import CatalogText, words_of
 
 PAIRS_PER_CHECK = 4  # pairs scored between two checks of the call's deadline and cancellation
@@ -41,7 +42,7 @@ class QueryViews:
 
     encoded: list[bytes]
     images: list[np.ndarray]
-    features: list[Any] | None = None
+    features: list[LocalFeatures] | None = None
 
 
 def scorer_takes_features(scorer: GeometricScorer, features: Sequence[Any] | None) -> bool:
@@ -205,6 +206,11 @@ class RerankEngine:
     def decode_views(self, views: Sequence[bytes], deadline: float | None = None) -> list[np.ndarray]:
         """Every header checked first, then each view decoded (within the process's decode budget)."""
         return decode_views(views, self.limits, deadline)
+
+    @property
+    def feature_layout(self) -> FeatureLayout | None:
+        """The local features the bundle's scorer takes instead of a view's pixels (None: none)."""
+        return self.catalog.scorer.feature_layout
 
     def needs_pixels(self, features: Sequence[Any] | None, read_text: bool = False) -> bool:
         """Whether a call with these local features must decode its views (or read their words)."""

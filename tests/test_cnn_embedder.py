@@ -21,9 +21,10 @@ from roboeye.backends.cnn_embedder import (
 )
 from roboeye.backends.cnn_vlad import CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
-from roboeye.backends.sift_features import LocalFeatures, SiftSettings
+from roboeye.backends.sift_features import SiftSettings
 from roboeye.bundle import read_manifest, sha256_file
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
+from roboeye.local_features import LocalFeatures
 from roboeye.models.efficientnet_lite import (
     SamePadConv2d,
     efficientnet_lite0,

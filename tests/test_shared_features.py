@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from indexer.csv_files import read_queries_csv
-from roboeye.backends.sift_features import SiftSettings, extract, extractor_id, settings_of_extractor
+from roboeye.backends.sift_features import SiftSettings, extract, sift_layout
 from roboeye.errors import InvalidInputError
 from roboeye.identify import IdentifyBundle
 from roboeye.images import ImageLimits, decode_image
+from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.rerank import RerankBundle, RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -38,7 +39,7 @@ def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, view
     assert not engine.needs_pixels(features)
     from_features = engine.rerank(rerank.version, [None] * len(views), ids, features=features).geometric
     np.testing.assert_allclose(from_features, from_pixels, atol=1e-6)
-    other = [replace(f, settings=SiftSettings(long_side=320)) for f in features]
+    other = [replace(f, layout=sift_layout(SiftSettings(long_side=320))) for f in features]
     assert engine.needs_pixels(other)  # other settings: the pixels are needed
     with pytest.raises(InvalidInputError, match="not decoded"):
         engine.rerank(rerank.version, [None] * len(views), ids, features=other)
@@ -46,22 +47,38 @@ def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, view
 
 def test_features_round_trip_the_wire_and_bad_sizes_are_refused(views):
     features = [extract(views[0], SiftSettings())]
-    back = from_proto_view_features(to_proto_view_features(features), 1)
+    layout = sift_layout(SiftSettings())
+    back = from_proto_view_features(to_proto_view_features(features), 1, layout)
     np.testing.assert_array_equal(back[0].points, features[0].points)
     np.testing.assert_array_equal(back[0].descriptors, features[0].descriptors)
-    assert back[0].settings == SiftSettings() and settings_of_extractor(extractor_id(SiftSettings()))
+    assert back[0].layout == layout and back[0].descriptors.dtype == np.uint8
     message = to_proto_view_features(features)[0]
-    assert from_proto_view_features([pb.ViewFeatures(extractor="orb:{}")], 1) is None  # not ours: ignored
+    assert from_proto_view_features([pb.ViewFeatures(extractor="orb:{}")], 1, layout) is None  # not ours
+    assert from_proto_view_features([message], 1, None) is None  # the scorer takes no features
     with pytest.raises(InvalidInputError, match="features for 1 views, the request has 2"):
-        from_proto_view_features([message], 2)
+        from_proto_view_features([message], 2, layout)
     short = pb.ViewFeatures(extractor=message.extractor, points=message.points, descriptors=b"\0" * 5)
-    with pytest.raises(InvalidInputError, match="view 1: local features of"):
-        from_proto_view_features([short], 1)
+    with pytest.raises(InvalidInputError, match="view 1: local features of .* N x 128 u1, N <= 1000"):
+        from_proto_view_features([short], 1, layout)
     nan = pb.ViewFeatures(
         extractor=message.extractor, points=np.full(2, np.nan, "<f4").tobytes(), descriptors=bytes(128)
     )
     with pytest.raises(InvalidInputError, match="not finite"):
-        from_proto_view_features([nan], 1)
+        from_proto_view_features([nan], 1, layout)
+
+
+def test_the_wire_carries_any_layout_it_is_given():
+    """The converter knows no backend: a float descriptor of another width travels as its layout says."""
+    layout = FeatureLayout("other:{}", descriptor_width=3, descriptor_dtype="f4", max_keypoints=4)
+    descriptors = np.arange(6, dtype=np.float32).reshape(2, 3)  # (N, D) = (2, 3)
+    features = [LocalFeatures(layout, np.ones((2, 2), np.float32), descriptors)]
+    back = from_proto_view_features(to_proto_view_features(features), 1, layout)
+    np.testing.assert_array_equal(back[0].descriptors, features[0].descriptors)
+    assert back[0].descriptors.dtype == np.float32 and back[0].layout == layout
+    five = np.ones((5, 2), np.float32), np.ones((5, 3), np.float32)  # N = 5 > 4
+    too_many = [LocalFeatures(layout, *five)]
+    with pytest.raises(InvalidInputError, match="N x 3 f4, N <= 4"):
+        from_proto_view_features(to_proto_view_features(too_many), 1, layout)
 
 
 def test_the_reranker_scores_from_features_without_decoding_the_views(coil_root, views):

@@ -15,6 +15,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from roboeye.errors import OptionError
+from roboeye.local_features import FeatureLayout, LocalFeatures
 
 
 def check_options(backend: str, known: frozenset[str], options: dict[str, Any]) -> dict[str, Any]:
@@ -90,7 +91,7 @@ class GlobalEmbedder(ABC):
 
     def embed_with_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[Any] | None]:
         """``embed`` and the N images' local features where the backend extracts some a verifier can
-        re-use (``sift_features.LocalFeatures``); None when it has none (the default)."""
+        re-use (``roboeye.local_features.LocalFeatures``); None when it has none (the default)."""
         return self.embed(images), None
 
     def embed_views(self, views: Sequence[np.ndarray]) -> np.ndarray:
@@ -188,12 +189,18 @@ class GeometricScorer(ABC):
     def prepare_query(self, image: np.ndarray) -> Any:
         """Work done once per query view (keypoints, preprocessing), reused for all K pairs."""
 
+    @property
+    def feature_layout(self) -> FeatureLayout | None:
+        """The local features ``prepare_features`` takes; None (the default): the scorer takes none."""
+        return None
+
     def accepts_features(self, features: Any) -> bool:
         """Whether ``prepare_features`` can stand in for ``prepare_query`` on these local features
-        (an embedder's ``embed_with_features``); the default scorer takes none."""
-        return False
+        (an embedder's ``embed_with_features``): they have the scorer's ``feature_layout``."""
+        layout = self.feature_layout
+        return layout is not None and isinstance(features, LocalFeatures) and features.layout == layout
 
-    def prepare_features(self, features: Any) -> Any:
+    def prepare_features(self, features: LocalFeatures) -> Any:
         """``prepare_query``'s result from accepted local features, without the view's pixels."""
         raise NotImplementedError(f"the {self.backend_id} scorer takes no local features")
 

@@ -23,8 +23,8 @@ import numpy as np
 from roboeye.backends.base import GlobalEmbedder, check_options, two_part_rescaling
 from roboeye.backends.cnn_embedder import CnnEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
-from roboeye.backends.sift_features import LocalFeatures
 from roboeye.errors import BundleError, OptionError
+from roboeye.local_features import LocalFeatures
 
 DEFAULT_CANDIDATES = (0.25, 0.5, 0.75, 0.9)
 

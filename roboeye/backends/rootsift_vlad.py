@@ -24,7 +24,6 @@ import numpy as np
 
 from roboeye.backends.base import GlobalEmbedder, dataclass_option_names, two_part_rescaling
 from roboeye.backends.sift_features import (
-    LocalFeatures,
     SiftSettings,
     detect_sift,
     extract,
@@ -34,6 +33,7 @@ from roboeye.backends.sift_features import (
 from roboeye.backends.whitening import learned_whitening, training_pairs, unit_rows
 from roboeye.errors import BundleError
 from roboeye.images import resize_long_side
+from roboeye.local_features import LocalFeatures
 
 CODEBOOK_FILE = "vlad_codebook.npy"
 PCA_FILE = "vlad_pca.faiss"

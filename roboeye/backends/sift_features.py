@@ -11,6 +11,7 @@ import numpy as np
 
 from roboeye.errors import OptionError
 from roboeye.images import resize_long_side
+from roboeye.local_features import FeatureLayout, LocalFeatures
 
 
 @dataclass(frozen=True)
@@ -54,21 +55,9 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     return np.sqrt(d)
 
 
-@dataclass(frozen=True)
-class LocalFeatures:
-    """One view's keypoints and raw SIFT descriptors, as ``detect_sift`` gave them with ``settings``.
-
-    The VLAD embedder extracts them anyway; a SIFT verifier with the same settings re-uses them
-    instead of decoding and detecting the view again.
-    """
-
-    settings: SiftSettings
-    points: np.ndarray  # (N, 2) float32, (x, y) in the resized frame
-    descriptors: np.ndarray  # (N, 128) uint8
-
-    @property
-    def extractor(self) -> str:
-        return extractor_id(self.settings)
+def sift_layout(settings: SiftSettings) -> FeatureLayout:
+    """How features ``detect_sift`` gives with ``settings`` travel: raw SIFT descriptors, 128 uint8 each."""
+    return FeatureLayout(extractor_id(settings), 128, "u1", settings.max_keypoints)
 
 
 def extractor_id(settings: SiftSettings) -> str:
@@ -76,16 +65,5 @@ def extractor_id(settings: SiftSettings) -> str:
     return "sift:" + json.dumps(asdict(settings), sort_keys=True)
 
 
-def settings_of_extractor(extractor: str) -> SiftSettings | None:
-    """The settings an ``extractor_id`` names; None for another extractor or a malformed name."""
-    prefix, _, spec = extractor.partition(":")
-    if prefix != "sift":
-        return None
-    try:
-        return SiftSettings(**json.loads(spec))
-    except (ValueError, TypeError):
-        return None
-
-
 def extract(rgb: np.ndarray, settings: SiftSettings) -> LocalFeatures:
-    return LocalFeatures(settings, *detect_sift(rgb, settings))
+    return LocalFeatures(sift_layout(settings), *detect_sift(rgb, settings))

@@ -15,14 +15,15 @@ import numpy as np
 
 from roboeye.backends.base import ReferenceData, check_options, dataclass_option_names
 from roboeye.backends.sift_features import (
-    LocalFeatures,
     SiftSettings,
     detect_sift,
     root_sift,
+    sift_layout,
     with_sift_settings,
 )
 from roboeye.backends.verification import InlierVerifier, homography_inliers
 from roboeye.errors import OptionError
+from roboeye.local_features import FeatureLayout, LocalFeatures
 
 
 @dataclass(frozen=True)
@@ -72,8 +73,9 @@ class SiftRansacScorer(InlierVerifier):
     def option_names(cls) -> frozenset[str]:
         return dataclass_option_names(SiftRansacConfig)
 
-    def accepts_features(self, features: object) -> bool:
-        return isinstance(features, LocalFeatures) and features.settings == self.cfg.sift
+    @property
+    def feature_layout(self) -> FeatureLayout:
+        return sift_layout(self.cfg.sift)
 
     def prepare_features(self, features: LocalFeatures) -> PreparedQuery:
         return PreparedQuery(features.points, root_sift(features.descriptors))

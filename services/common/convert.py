@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 
-from roboeye.backends.sift_features import LocalFeatures, settings_of_extractor
 from roboeye.errors import InvalidInputError
 from roboeye.identification import (
     Identification,
@@ -17,6 +16,7 @@ from roboeye.identification import (
     StageTwoScores,
     Verdict,
 )
+from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.text import TextMatch
 from roboeye.v1 import roboeye_pb2 as pb
 
@@ -130,39 +130,49 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
 def to_proto_view_features(features: list[LocalFeatures] | None) -> list[pb.ViewFeatures]:
     return [
         pb.ViewFeatures(
-            extractor=f.extractor,
+            extractor=f.layout.extractor,
             points=np.ascontiguousarray(f.points, "<f4").tobytes(),
-            descriptors=np.ascontiguousarray(f.descriptors, np.uint8).tobytes(),
+            descriptors=np.ascontiguousarray(f.descriptors, _wire_dtype(f.layout)).tobytes(),
         )
         for f in features or []
     ]
 
 
-def from_proto_view_features(messages: list[pb.ViewFeatures], views: int) -> list[LocalFeatures] | None:
-    """The views' local features, or None when none were sent or their extractor is not one we know;
-    sizes that do not add up are INVALID_ARGUMENT."""
+def from_proto_view_features(
+    messages: list[pb.ViewFeatures], views: int, layout: FeatureLayout | None
+) -> list[LocalFeatures] | None:
+    """The views' local features in ``layout`` (the receiving scorer's), or None when none were sent,
+    the scorer takes none or another extractor made them; sizes that do not add up are INVALID_ARGUMENT."""
     if not messages:
         return None
     if len(messages) != views:
         raise InvalidInputError(f"got local features for {len(messages)} views, the request has {views}")
+    if layout is None or any(m.extractor != layout.extractor for m in messages):
+        return None
+    dtype, width = _wire_dtype(layout), layout.descriptor_width
     features = []
     for i, m in enumerate(messages, start=1):
-        settings = settings_of_extractor(m.extractor)
-        if settings is None:
-            return None
         count = len(m.points) // 8
-        if len(m.points) % 8 or len(m.descriptors) != 128 * count or count > settings.max_keypoints:
+        if len(m.points) % 8 or len(m.descriptors) != dtype.itemsize * width * count or (
+            count > layout.max_keypoints
+        ):
             raise InvalidInputError(
                 f"view {i}: local features of {len(m.points)} point bytes and {len(m.descriptors)} "
-                f"descriptor bytes are not N (x, y) float32 pairs and N x 128 bytes, N <= "
-                f"{settings.max_keypoints}"
+                f"descriptor bytes are not N (x, y) float32 pairs and N x {width} {layout.descriptor_dtype}, "
+                f"N <= {layout.max_keypoints}"
             )
         points = np.frombuffer(m.points, "<f4").reshape(count, 2).astype(np.float32)
         if not np.isfinite(points).all():
             raise InvalidInputError(f"view {i}: local feature points are not finite")
-        descriptors = np.frombuffer(m.descriptors, np.uint8).reshape(count, 128)
-        features.append(LocalFeatures(settings, points, descriptors))
+        descriptors = np.frombuffer(m.descriptors, dtype).reshape(count, width)
+        descriptors = descriptors.astype(layout.descriptor_dtype, copy=False)  # native byte order
+        features.append(LocalFeatures(layout, points, descriptors))
     return features
+
+
+def _wire_dtype(layout: FeatureLayout) -> np.dtype:
+    """The descriptors' dtype on the wire: the layout's, little-endian."""
+    return np.dtype(layout.descriptor_dtype).newbyteorder("<")
 
 
 def to_proto_rerank_response(catalog_version: str, scores: StageTwoScores) -> pb.RerankResponse:

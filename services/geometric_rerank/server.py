@@ -18,9 +18,9 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from roboeye.backends.sift_features import LocalFeatures
 from roboeye.identification import StageTwoScores
 from roboeye.images import ImageLimits
+from roboeye.local_features import LocalFeatures
 from roboeye.rerank import RerankBundle, RerankEngine
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
@@ -100,7 +100,9 @@ class RerankerServicer(pb_grpc.RerankerServicer):
         version, ids = request.catalog_version, list(request.reference_ids)
         with self.holder.lease(version) as served:  # another version: CatalogMismatchError
             served.engine.validate(version, len(request.views), ids)  # before any decode
-            features = from_proto_view_features(list(request.view_features), len(request.views))
+            features = from_proto_view_features(
+                list(request.view_features), len(request.views), served.engine.feature_layout
+            )
             if served.engine.needs_pixels(features, request.read_text):
                 images: list[np.ndarray | None] = served.engine.decode_views(request.views, deadline)
             else:
