@@ -44,7 +44,7 @@ from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, answers_to_show, beats, format_figure
-from roboeye.bundle import Gate, Manifest, Rerank, publish_root_of, release, write_version
+from roboeye.bundle import GateRecord, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
     GATE_FILE,
@@ -126,7 +126,7 @@ def publish_with_gate(
     new version has none), published or, with ``staged``, staged; the old version stays as it was."""
     content = bundle.content
     learned = isinstance(gate, TrainedGate)
-    record = Gate(
+    record = GateRecord(
         kind="learned" if learned else "margin_rule",
         parent=bundle.version,
         stats=gate.stats,

@@ -28,7 +28,7 @@ from roboeye.errors import BundleError
 GATE_FILE = "gate.pt"
 
 
-class Gate(nn.Module):
+class GateNet(nn.Module):
     """LayerNorm(D) -> Linear(D, 64) -> GELU -> Linear(64, 2); class 1 = "re-rank"."""
 
     def __init__(self, dim: int, hidden: int = 64) -> None:
@@ -202,7 +202,7 @@ class GateTrainingConfig:
 
 @dataclass
 class TrainedGate:
-    model: Gate
+    model: GateNet
     threshold: float  # fire when P(re-rank) >= threshold
     stats: dict[str, Any]
     input_kind: GateInput = "embedding"
@@ -237,7 +237,7 @@ class TrainedGate:
     def load(cls, path: Path, embedding_dim: int) -> TrainedGate:
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)
-            model = Gate(int(blob["dim"]), int(blob["hidden"]))
+            model = GateNet(int(blob["dim"]), int(blob["hidden"]))
             model.load_state_dict(blob["state_dict"])
         except (OSError, RuntimeError, KeyError) as exc:
             raise BundleError(f"cannot load the gate from {path}: {exc}") from None
@@ -275,7 +275,7 @@ def _split(count: int, config: GateTrainingConfig) -> tuple[np.ndarray, np.ndarr
 
 @dataclass
 class _Fit:
-    model: Gate
+    model: GateNet
     losses: list[float]
     best_epoch: int  # 0-based; the last epoch without a held-out part
     best_loss: float | None
@@ -287,7 +287,7 @@ def _fit(
 ) -> _Fit:  # fmt: skip
     """AdamW for up to ``epochs``; with a held-out part, early stopping keeps its best epoch's weights."""
     torch.manual_seed(config.seed)
-    model = Gate(x.shape[1], config.hidden)
+    model = GateNet(x.shape[1], config.hidden)
     loss_fn = nn.CrossEntropyLoss(weight=torch.tensor([1.0, config.positive_weight]))
     optimiser = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
@@ -322,7 +322,7 @@ def _fit(
     return _Fit(model, losses, best_epoch, best_loss if len(held_x) else None)
 
 
-def _probabilities(model: Gate, x: torch.Tensor) -> np.ndarray:
+def _probabilities(model: GateNet, x: torch.Tensor) -> np.ndarray:
     with torch.inference_mode():
         return torch.softmax(model(x), dim=-1)[:, 1].numpy()
 

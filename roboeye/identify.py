@@ -56,8 +56,6 @@ class IdentifySettings:
     min_rerank_seconds: float = 0.05  # skip re-ranking (degraded) when less time than this is left
 
 
-Gate = TrainedGate | MarginRule
-
 
 @dataclass
 class StageOne:
@@ -87,7 +85,9 @@ def words_only(fusion: Fusion) -> Fusion:
     return Fusion("linear", weight=0.0, text_weight=fusion.text_weight)
 
 
-def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> tuple[bool, float | None]:
+def gate_decision(
+    gate: TrainedGate | MarginRule | None, stage: StageOne, policy: RerankPolicy
+) -> tuple[bool, float | None]:
     """(re-rank?, gate probability): ALWAYS and NEVER override; AUTO without a gate never re-ranks.
 
     The probability is the learned gate's; the label-free margin rule gives none.
@@ -104,7 +104,7 @@ def gate_decision(gate: Gate | None, stage: StageOne, policy: RerankPolicy) -> t
     return fire, probability
 
 
-def load_gate(manifest: Manifest, embedding_dim: int) -> Gate | None:
+def load_gate(manifest: Manifest, embedding_dim: int) -> TrainedGate | MarginRule | None:
     """The learned gate (``gate.pt``), the margin rule recorded in the manifest, or None."""
     gate = manifest.content.gate
     if gate is None:
@@ -120,7 +120,7 @@ class IdentifyBundle:
     embedder: GlobalEmbedder
     index: CatalogIndex
     store: ReferenceStore
-    gate: Gate | None
+    gate: TrainedGate | MarginRule | None
     fusion: Fusion
     calibrator: Calibrator | None = None  # the answer's confidence and verdict; None: UNSPECIFIED
     text: CatalogText | None = None  # the items' words; None: the catalog knows none

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Any
 
-from roboeye.bundle import Backend, Content, Embedder, Fit, Gate, Rerank
+from roboeye.bundle import Backend, Content, Embedder, Fit, GateRecord, Rerank
 
 
 def tiny_content(**changes: Any) -> Content:
@@ -23,4 +23,4 @@ def tiny_content(**changes: Any) -> Content:
     return replace(content, **changes)
 
 
-GATE = Gate(kind="margin_rule", parent="v0", stats={}, training={}, max_margin=0.01)
+GATE = GateRecord(kind="margin_rule", parent="v0", stats={}, training={}, max_margin=0.01)

@@ -4,7 +4,7 @@ import torch
 
 from roboeye.errors import BundleError
 from roboeye.gate import (
-    Gate,
+    GateNet,
     GateTrainingConfig,
     MarginRule,
     TrainedGate,
@@ -18,7 +18,7 @@ from roboeye.gate import (
 
 
 def test_gate_architecture_matches_the_paper():
-    gate = Gate(768)
+    gate = GateNet(768)
     shapes = {k: tuple(v.shape) for k, v in gate.state_dict().items()}
     assert shapes == {
         "norm.weight": (768,),

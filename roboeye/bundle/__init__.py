@@ -10,7 +10,7 @@ from roboeye.bundle.manifest import (
     Embedder,
     FileEntry,
     Fit,
-    Gate,
+    GateRecord,
     Manifest,
     Rerank,
     Text,
@@ -39,7 +39,7 @@ from roboeye.files import sha256_file, write_atomic
 
 __all__ = [
     "FORMAT_VERSION", "MANIFEST", "POINTER", "STAGED", "Backend", "Changes", "Content", "Embedder",
-    "FileEntry", "Fit", "Gate", "Manifest", "Pointer", "Rerank", "Text", "check_file_name",
+    "FileEntry", "Fit", "GateRecord", "Manifest", "Pointer", "Rerank", "Text", "check_file_name",
     "check_version_name", "clean", "is_publish_root", "migrate_v1", "new_version_name", "parse_manifest",
     "promote", "prune", "publish", "publish_root_of", "read_manifest", "read_pointer", "release",
     "resolve_bundle", "sha256_file", "share_file", "stage", "staged_version", "staged_version_of", "versions",

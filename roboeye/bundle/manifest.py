@@ -57,7 +57,7 @@ class Rerank:
 
 
 @dataclass(frozen=True)
-class Gate:
+class GateRecord:
     """What gate training published: a learned gate (``gate.pt``) or the label-free margin rule."""
 
     kind: Literal["learned", "margin_rule"]
@@ -114,7 +114,7 @@ class Content:
     rerank: Rerank
     fit: Fit
     changes_since_fit: Changes = Changes()
-    gate: Gate | None = None  # None: built, not yet calibrated (AUTO never re-ranks)
+    gate: GateRecord | None = None  # None: built, not yet calibrated (AUTO never re-ranks)
     confidence: dict[str, Any] | None = None  # ``Calibrator.as_dict()``; None: answers carry none
     metric: str = "inner_product"
     source: str = ""  # the catalog CSV it was built from
