@@ -24,13 +24,14 @@ The new version's manifest carries every choice and the figures it was made by.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from indexer.ablation import QueryEvidence, collect_evidence, embed_queries, ranking
+from indexer.ablation import EmbeddedQuery, QueryEvidence, collect_evidence, embed_queries, ranking
 from indexer.calibration import (
+    PartWeightChoice,
     RerankChoice,
     budgeted_share,
     cannot_teach,
@@ -155,39 +156,71 @@ def publish_with_gate(
     return manifest
 
 
-def train_and_publish(
-    bundle_path: Path,
+@dataclass
+class RerankSettings:
+    """The K and fusion gate training chose, and the figures the gate-or-fallback decision needs."""
+
+    choice: RerankChoice  # the K and fusion published (the default where the evidence cannot teach)
+    grid: list[RerankChoice]  # every candidate, as the manifest records them
+    default_held: bool  # config's fallback K and w held: no grid point beat them beyond chance
+    learned_fusion: Fusion | None  # the learned fusion at the chosen K, for the ablation's row
+    hit_2d: np.ndarray  # (Q,) bool: the 2D top item is right
+    hit_choice: np.ndarray  # (Q,) bool: the re-ranked top item is right with ``choice``
+    too_easy: bool  # the evidence cannot teach a gate, and the choice fell back to the default
+    reason: str  # why no gate can be taught ("": one can)
+
+
+def sample_calibration_queries(
+    bundle: Manifest,
     queries: Sequence[LabelledQuery],
     config: GateTrainingConfig,
-    progress: Callable[[str], None] = print,
-    galleries: Galleries | None = None,
-    max_queries: int | None = None,
-    confidence: ConfidenceConfig | None = None,
-    staged: bool = False,
-) -> Manifest:
-    """Calibrate on the queries (a ``config.seed`` sample of ``max_queries``; those the embedder
-    was fitted on get cross-fitted evidence, or are left out), train the gate, fit the answer's
-    calibrator, publish (``staged``: stage for ``roboeye bundle promote``)."""
-    catalog = IdentifyBundle.load(bundle_path)
-    bundle = catalog.manifest
-    rerank = RerankBundle.load(bundle.directory)
+    max_queries: int | None,
+    progress: Callable[[str], None],
+) -> tuple[list[LabelledQuery], list[LabelledQuery], list[LabelledQuery]]:
+    """(the embedder's training queries among ``queries``, those of them sampled, the sampled others):
+    the training queries are left out unless ``config`` cross-fits them; the sample is seeded."""
     fitted_ids = set(bundle.content.embedder.fitted_on_queries)
-    own = [q for q in queries if q.query_id in fitted_ids]  # the embedder's training queries
+    own = [q for q in queries if q.query_id in fitted_ids]
     if own and not config.cross_fit_folds:
         queries = unseen_queries(bundle, queries)
         progress(f"left out {len(own)} queries the embedder was fitted on")
     queries = seeded_sample(queries, max_queries, config.seed)
     own_scored = [q for q in queries if q.query_id in fitted_ids]
     fresh = [q for q in queries if q.query_id not in fitted_ids]
-    embedded = embed_queries(catalog, fresh, progress)
-    fitted = catalog
+    return own, own_scored, fresh
+
+
+def choose_stage_one(
+    catalog: IdentifyBundle,
+    embedded: list[EmbeddedQuery],
+    galleries: Galleries | None,
+    progress: Callable[[str], None],
+) -> tuple[IdentifyBundle, list[EmbeddedQuery], PartWeightChoice | None, list[PartWeightChoice]]:
+    """Stage one's part weights by 2D Recall@1: the (re-weighted) catalog, the queries embedded by it,
+    the chosen weights (None: the embedder has no parts) and every candidate's figures."""
     parts, part_grid = None, []
     if embedded:
         parts, part_grid, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
     if parts is not None:
         table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in part_grid)
         progress(f"stage one: {parts.weights} (2D Recall@1 per candidate: {table})")
-    all_evidence = collect_evidence(
+    return catalog, embedded, parts, part_grid
+
+
+def calibration_evidence(
+    catalog: IdentifyBundle,
+    rerank: RerankBundle,
+    embedded: list[EmbeddedQuery],
+    own: list[LabelledQuery],
+    own_scored: list[LabelledQuery],
+    config: GateTrainingConfig,
+    galleries: Galleries | None,
+    progress: Callable[[str], None],
+) -> tuple[list[QueryEvidence], GateTrainingConfig]:
+    """Every sampled query's evidence, and the config the gate is trained with: where some queries
+    were the embedder's training photos, their evidence is cross-fitted and the gate sees the 2D
+    score profile only."""
+    evidence = collect_evidence(
         catalog, rerank, embedded, max(config.pool_sizes), galleries, geo_all_max=0, progress=progress
     )
     if own_scored:
@@ -195,18 +228,36 @@ def train_and_publish(
             f"{len(own_scored)} calibration queries were the embedder's training photos: their evidence "
             f"is cross-fitted in {config.cross_fit_folds} folds, and the gate sees the 2D score profile only"
         )
-        all_evidence += cross_fitted_evidence(
+        evidence += cross_fitted_evidence(
             catalog, rerank, own, own_scored, config.cross_fit_folds, max(config.pool_sizes), galleries,
             progress,
         )  # fmt: skip
         config = replace(config, input_kind=CROSS_FIT_GATE_INPUT)
-    item_of_reference = catalog.index.item_of_reference
+    return evidence, config
+
+
+def in_catalog_evidence(
+    all_evidence: list[QueryEvidence], item_of_reference: np.ndarray, progress: Callable[[str], None]
+) -> list[QueryEvidence]:
+    """The evidence of queries whose item is in the catalog: only they teach K, fusion and the gate
+    (the others teach the calibrator only)."""
     catalog_items = set(item_of_reference.tolist())
-    evidence = [e for e in all_evidence if e.truth in catalog_items]  # unknown items teach only step 4
+    evidence = [e for e in all_evidence if e.truth in catalog_items]
     if not evidence:
         raise ValueError("none of the calibration queries' items is in the catalog")
     if len(evidence) < len(all_evidence):
         progress(f"{len(all_evidence) - len(evidence)} queries of items not in the catalog: calibrator only")
+    return evidence
+
+
+def choose_k_and_fusion(
+    evidence: list[QueryEvidence],
+    item_of_reference: np.ndarray,
+    config: GateTrainingConfig,
+    progress: Callable[[str], None],
+) -> RerankSettings:
+    """K and the fusion by the ALWAYS policy's Recall@1, or config's fallback K and w where the
+    evidence cannot teach a gate (``cannot_teach``)."""
     default = (config.fallback_pool_size, Fusion("linear", weight=config.fallback_fusion_weight))
     choice, grid, default_held = choose_rerank_settings(
         evidence, item_of_reference, config.pool_sizes, config.fusion_weights, default, seed=config.seed
@@ -229,10 +280,23 @@ def train_and_publish(
         f"the grid ranged {min(c.recall_at_1 for c in grid):.3f}-{max(c.recall_at_1 for c in grid):.3f})"
         + (" [fallback]" if too_easy else " [the default: none beat it beyond chance]" * default_held)
     )
-    gate: TrainedGate | MarginRule
+    return RerankSettings(choice, grid, default_held, learned, hit_2d, hit_choice, too_easy, reason)
+
+
+def train_or_fall_back(
+    evidence: list[QueryEvidence],
+    item_of_reference: np.ndarray,
+    settings: RerankSettings,
+    config: GateTrainingConfig,
+    progress: Callable[[str], None],
+) -> TrainedGate | MarginRule:
+    """The gate trained on the evidence's labels, or, where none can be taught or the trained one
+    finds no threshold that pays, the margin rule within the fallback budget (never re-rank where
+    re-ranking them all loses beyond chance)."""
+    reason = settings.reason
     if not reason:
         features, labels, hits = label_evidence(
-            evidence, item_of_reference, choice, config.label_rule, config.input_kind
+            evidence, item_of_reference, settings.choice, config.label_rule, config.input_kind
         )
         progress(
             f"labelled {len(labels)} queries ({config.label_rule} rule): "
@@ -248,34 +312,38 @@ def train_and_publish(
         )
         if selection["fire_rate"] == 0.0 and hits[1].mean() > hits[0].mean():
             reason = "the trained gate found no threshold that pays, though re-ranking every query does"
-    if reason:
-        # only a loss beyond chance is evidence against re-ranking: otherwise the budget still goes
-        # to the least certain answers (too easy: the choice is the default, and it always pays)
-        pays = too_easy or not beats(hit_2d, hit_choice)
-        if not pays:
-            reason += (
-                f"; and re-ranking them all lowers Recall@1 beyond chance ({hit_2d.mean():.3f} in 2D, "
-                f"{choice.recall_at_1:.3f} with these settings), so AUTO does not re-rank"
-            )
-        budget = config.max_fire_rate if config.fallback_fire_rate is None else config.fallback_fire_rate
-        gate = margin_rule(evidence, budgeted_share(budget, len(evidence)) if pays else 0.0, reason)
-        rule = (
-            f"re-rank when the 2D top item leads by at most {gate.max_margin:.4f} "
-            f"({gate.stats['fire_rate']:.2f} of these queries)"
-            if pays
-            else "never re-rank"
+        else:
+            return gate
+    # only a loss beyond chance is evidence against re-ranking: otherwise the budget still goes
+    # to the least certain answers (too easy: the choice is the default, and it always pays)
+    pays = settings.too_easy or not beats(settings.hit_2d, settings.hit_choice)
+    if not pays:
+        reason += (
+            f"; and re-ranking them all lowers Recall@1 beyond chance ({settings.hit_2d.mean():.3f} in 2D, "
+            f"{settings.choice.recall_at_1:.3f} with these settings), so AUTO does not re-rank"
         )
-        progress(f"no learned gate: {reason}. Fallback: {rule}")
-    training = {
-        "queries": len(evidence),
-        "cross_fitted_queries": len(own_scored),
-        "config": asdict(config),
-        "rerank_grid": [c.as_dict() for c in grid],
-        # whether config's fallback K and w held, no grid point beating them beyond chance
-        "rerank_default_held": default_held,
-        "learned_fusion": learned.as_dict() if learned else None,
-        "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
-    }
+    budget = config.max_fire_rate if config.fallback_fire_rate is None else config.fallback_fire_rate
+    rule_gate = margin_rule(evidence, budgeted_share(budget, len(evidence)) if pays else 0.0, reason)
+    rule = (
+        f"re-rank when the 2D top item leads by at most {rule_gate.max_margin:.4f} "
+        f"({rule_gate.stats['fire_rate']:.2f} of these queries)"
+        if pays
+        else "never re-rank"
+    )
+    progress(f"no learned gate: {reason}. Fallback: {rule}")
+    return rule_gate
+
+
+def fit_answer_calibrator(
+    all_evidence: list[QueryEvidence],
+    catalog: IdentifyBundle,
+    choice: RerankChoice,
+    gate: TrainedGate | MarginRule,
+    confidence: ConfidenceConfig | None,
+    progress: Callable[[str], None],
+) -> Calibrator | None:
+    """The answer's calibrator on every query (unknown items' included), re-ranked where ``gate``
+    fires; None, said why, where it cannot be fitted."""
     fired = [gate_decision(gate, e.stage, RerankPolicy.AUTO)[0] for e in all_evidence]
     calibrator, why = fit_calibrator(
         all_evidence, catalog.index, choice.pool_size, choice.fusion, fired, confidence
@@ -283,36 +351,82 @@ def train_and_publish(
     if calibrator is None:
         progress(f"no calibrator: {why}; answers will have no confidence (verdict UNSPECIFIED)")
     else:
-        point, stats = calibrator.stats["operating_point"], calibrator.stats
+        report_calibrator(calibrator, progress)
+    return calibrator
+
+
+def report_calibrator(calibrator: Calibrator, progress: Callable[[str], None]) -> None:
+    """The calibrator's operating points and whether these answers can show its target precision."""
+    point, stats = calibrator.stats["operating_point"], calibrator.stats
+    progress(
+        f"calibrator: {', '.join(h['method'] for h in stats['heads'])} heads; threshold "
+        f"{calibrator.threshold:.4f} for precision {stats['target_precision']} (out of fold: precision "
+        f"{format_figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
+        f"{format_figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
+        f"AUROC known vs unknown {format_figure(stats['auroc_known_vs_unknown'])} "
+        f"(90% interval over items {format_figure(stats['auroc_interval_90'])})"
+    )
+    absent = stats["absence_point"]
+    if calibrator.absent_threshold is None:
+        progress(f"NOT_IN_CATALOG: never ({absent['why']}); answers not vouched for are AMBIGUOUS")
+    else:
         progress(
-            f"calibrator: {', '.join(h['method'] for h in stats['heads'])} heads; threshold "
-            f"{calibrator.threshold:.4f} for precision {stats['target_precision']} (out of fold: precision "
-            f"{format_figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
-            f"{format_figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "
-            f"AUROC known vs unknown {format_figure(stats['auroc_known_vs_unknown'])} "
-            f"(90% interval over items {format_figure(stats['auroc_interval_90'])})"
+            f"NOT_IN_CATALOG at in-catalog confidence <= {calibrator.absent_threshold:.4f} for precision "
+            f"{absent['target_precision']} at an unknown share of {absent['expected_unknown_share']:.2f} "
+            f"(out of fold: precision {format_figure(absent['precision'])} on {absent['not_in_catalog']} "
+            f"answers, 95% lower bound {format_figure(absent['precision_lower_95'])}; of the unknown and "
+            f"left-out items' answers {absent['unknown_answered']:.2f}, of the known items' "
+            f"{absent['known_answered']:.2f})"
         )
-        absent = stats["absence_point"]
-        if calibrator.absent_threshold is None:
-            progress(f"NOT_IN_CATALOG: never ({absent['why']}); answers not vouched for are AMBIGUOUS")
-        else:
-            progress(
-                f"NOT_IN_CATALOG at in-catalog confidence <= {calibrator.absent_threshold:.4f} for precision "
-                f"{absent['target_precision']} at an unknown share of {absent['expected_unknown_share']:.2f} "
-                f"(out of fold: precision {format_figure(absent['precision'])} on {absent['not_in_catalog']} "
-                f"answers, 95% lower bound {format_figure(absent['precision_lower_95'])}; of the unknown and "
-                f"left-out items' answers {absent['unknown_answered']:.2f}, of the known items' "
-                f"{absent['known_answered']:.2f})"
-            )
-        target, lower = stats["target_precision"], point["precision_lower_95"]
-        if lower is None or lower < target:
-            needed = answers_to_show(target)
-            progress(
-                f"these calibration answers cannot show precision {target} "
-                + (f"(that takes {needed} right IDENTIFIED answers): " if needed else "(no sample can): ")
-                + "IDENTIFIED rests on the calibrator's probabilities; calibrate on more photos to check it"
-            )
+    target, lower = stats["target_precision"], point["precision_lower_95"]
+    if lower is None or lower < target:
+        needed = answers_to_show(target)
+        progress(
+            f"these calibration answers cannot show precision {target} "
+            + (f"(that takes {needed} right IDENTIFIED answers): " if needed else "(no sample can): ")
+            + "IDENTIFIED rests on the calibrator's probabilities; calibrate on more photos to check it"
+        )
+
+
+def train_and_publish(
+    bundle_path: Path,
+    queries: Sequence[LabelledQuery],
+    config: GateTrainingConfig,
+    progress: Callable[[str], None] = print,
+    galleries: Galleries | None = None,
+    max_queries: int | None = None,
+    confidence: ConfidenceConfig | None = None,
+    staged: bool = False,
+) -> Manifest:
+    """Calibrate on the queries (a ``config.seed`` sample of ``max_queries``; those the embedder
+    was fitted on get cross-fitted evidence, or are left out), train the gate, fit the answer's
+    calibrator, publish (``staged``: stage for ``roboeye bundle promote``)."""
+    fitted = IdentifyBundle.load(bundle_path)
+    bundle = fitted.manifest
+    rerank = RerankBundle.load(bundle.directory)
+    own, own_scored, fresh = sample_calibration_queries(bundle, queries, config, max_queries, progress)
+    catalog, embedded, parts, part_grid = choose_stage_one(
+        fitted, embed_queries(fitted, fresh, progress), galleries, progress
+    )
+    all_evidence, config = calibration_evidence(
+        catalog, rerank, embedded, own, own_scored, config, galleries, progress
+    )
+    item_of_reference = catalog.index.item_of_reference
+    evidence = in_catalog_evidence(all_evidence, item_of_reference, progress)  # step 4 sees all
+    settings = choose_k_and_fusion(evidence, item_of_reference, config, progress)
+    gate = train_or_fall_back(evidence, item_of_reference, settings, config, progress)
+    training = {
+        "queries": len(evidence),
+        "cross_fitted_queries": len(own_scored),
+        "config": asdict(config),
+        "rerank_grid": [c.as_dict() for c in settings.grid],
+        # whether config's fallback K and w held, no grid point beating them beyond chance
+        "rerank_default_held": settings.default_held,
+        "learned_fusion": settings.learned_fusion.as_dict() if settings.learned_fusion else None,
+        "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
+    }
+    calibrator = fit_answer_calibrator(all_evidence, catalog, settings.choice, gate, confidence, progress)
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
-    manifest = publish_with_gate(bundle, gate, training, choice, reweighted, calibrator, staged)
+    manifest = publish_with_gate(bundle, gate, training, settings.choice, reweighted, calibrator, staged)
     progress(f"{'staged' if staged else 'published'} {manifest.directory}")
     return manifest
