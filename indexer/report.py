@@ -179,6 +179,136 @@ def _sample(
     return (failures + [i for i in order if i not in set(failures)])[:count]
 
 
+def compared_rankings(ablation: Ablation) -> tuple[str, str, list[str]]:
+    """(the ranking before re-ranking, the one after, every ranking the Recall@k plot draws): after is
+    the gated policy where the table has one, else ALWAYS."""
+    k = ablation.bundle_pool
+    before_name = "2D only"
+    gated = [r.name for r in ablation.rows if r.name.startswith("gated")]
+    after_name = gated[0] if gated else ablation.always_name
+    plotted = [before_name, *(r.name for r in ablation.rows if r.name.startswith("geometric only"))]
+    plotted += [
+        f"always re-rank top {k}, geometric order",
+        ablation.always_name,
+    ]
+    plotted += gated + [r.name for r in ablation.rows if r.name.startswith("oracle")]
+    return before_name, after_name, [n for n in dict.fromkeys(plotted) if n in ablation.rankings]
+
+
+class _SampleDrawer:
+    """Draws one sample query's section: its top 5 before and after re-ranking, the inliers with the
+    answered item and the words read; the PNGs go beside the page."""
+
+    def __init__(self, out: Path, catalog: IdentifyBundle, rerank: RerankBundle, ablation: Ablation) -> None:
+        self.out, self.rerank, self.ablation = out, rerank, ablation
+        self.items = catalog.index.item_of_reference
+        self.before_name, self.after_name, _ = compared_rankings(ablation)
+        self.limits = ImageLimits()
+        sift_side = getattr(getattr(rerank.scorer, "cfg", None), "sift", None)
+        self.long_side = getattr(sift_side, "long_side", 480)
+
+    def reference_image(self, ref: int) -> np.ndarray:
+        return decode_image(self.rerank.store.image_bytes(ref), self.limits, "reference")
+
+    def section(self, n: int, i: int, ev: QueryEvidence) -> str:
+        """The HTML of sample ``n``, the ablation's query ``i``."""
+        query_rgb = decode_image(ev.query.images[0].read_bytes(), self.limits, ev.query.query_id)
+        best_ref: dict[str, int] = {}
+        position = {}
+        for pos, ref in enumerate(ev.ref_ids.tolist()):
+            best_ref.setdefault(self.items[ref], ref)
+            position.setdefault(self.items[ref], pos)
+        strips = {
+            label: self.ranking_strip(n, i, ev, query_rgb, label, name, best_ref, position)
+            for label, name in (("before", self.before_name), ("after", self.after_name))
+        }
+        top_item = self.ablation.rankings[self.after_name][i][0]
+        verdict = "correct" if top_item == ev.truth else "wrong"
+        return (
+            f"<section><h3>{html.escape(ev.query.query_id)}: true item {html.escape(ev.truth)}, "
+            f"answer {html.escape(top_item)} ({verdict}); gate {self.gate_label(i, ev)}</h3>"
+            f"<p>Before re-ranking ({html.escape(self.before_name)}):</p>"
+            f'<img src="{strips["before"]}" alt="before">'
+            f'<p>After ({html.escape(self.after_name)}):</p><img src="{strips["after"]}" alt="after">'
+            f"{self.matches_html(n, query_rgb, top_item, best_ref[top_item])}{self.words_html(ev)}</section>"
+        )
+
+    def ranking_strip(
+        self,
+        n: int,
+        i: int,
+        ev: QueryEvidence,
+        query_rgb: np.ndarray,
+        label: str,
+        name: str,
+        best_ref: dict[str, int],
+        position: dict[str, int],
+    ) -> str:
+        """Saves the query and ranking ``name``'s top 5 (true item framed green) as one PNG; its name."""
+        k = self.ablation.bundle_pool
+        tiles = [_thumb(query_rgb, ["query", ev.truth[:20]], None)]
+        for rank, item in enumerate(self.ablation.rankings[name][i][:5], start=1):
+            ref, pos = best_ref[item], position[item]
+            geo = f"{ev.geo[pos]:.2f}" if pos < min(k, len(ev.geo)) and label == "after" else "-"
+            frame = GREEN if item == ev.truth else RED
+            tiles.append(
+                _thumb(
+                    self.reference_image(ref),
+                    [f"{rank}. {item}", f"2D {ev.ref_scores[pos]:.3f} geo {geo}"],
+                    frame,
+                )
+            )
+        strip = f"q{n:02d}_{label}.png"
+        _save(self.out / strip, _row(tiles))
+        return strip
+
+    def matches_html(self, n: int, query_rgb: np.ndarray, top_item: str, top_ref: int) -> str:
+        """The inlier correspondences with the answered item's reference ("" for a scorer without)."""
+        scorer = self.rerank.scorer
+        if not hasattr(scorer, "inliers"):
+            return ""
+        count, pairs = scorer.inliers(scorer.prepare_query(query_rgb), self.rerank.store.reference(top_ref))
+        match_file = f"q{n:02d}_matches.png"
+        image = _matches_image(query_rgb, self.reference_image(top_ref), pairs, self.long_side)
+        _save(self.out / match_file, image)
+        return (
+            f"<p>{count} inliers, query (left) vs top item {html.escape(top_item)} (right):</p>"
+            f'<img src="{match_file}" alt="correspondences">'
+        )
+
+    def words_html(self, ev: QueryEvidence) -> str:
+        """The words read on the query and each pool item's agreement ("" where none were read)."""
+        text = ev.text_evidence(self.items, self.ablation.bundle_pool)
+        if text is None:
+            return ""
+        read = ", ".join(w.display for w in ev.words or []) or "none"
+        rows = "".join(
+            f"<li>{html.escape(item)}: {m.score:+.2f} "
+            f"{html.escape(describe_words(m.matched, m.contradicting))}</li>"
+            for item, m in text.items()
+            if m.matched or m.contradicting
+        )
+        return f"<p>Words read on the query: {html.escape(read)}</p><ul>{rows}</ul>"
+
+    def gate_label(self, i: int, ev: QueryEvidence) -> str:
+        """The gate's probability and whether it fired, "-" where the query met no gate."""
+        fired = self.ablation.fired[i] if self.ablation.fired else False
+        gate = "-" if ev.gate_fired is None else ("fired" if fired else "held")
+        if ev.gate_probability is not None:
+            gate = f"{ev.gate_probability:.3f} ({gate})"
+        return gate
+
+
+def _summary_html(ablation: Ablation) -> str:
+    """The ablation table, one row per configuration."""
+    header = "".join(f"<th>{html.escape(str(h))}</th>" for h in ablation.rows[0].as_dict())
+    body = "".join(
+        "<tr>" + "".join(f"<td>{_cell(v)}</td>" for v in row.as_dict().values()) + "</tr>"
+        for row in ablation.rows
+    )
+    return f"<h2>Summary</h2><table><tr>{header}</tr>{body}</table>"
+
+
 def write_report(
     out: Path,
     catalog: IdentifyBundle,
@@ -193,95 +323,13 @@ def write_report(
     """Write ``out/index.html`` and its PNGs; returns the page's path. ``open_set``: the figures of
     ``open_set_figures`` for these queries (None: the bundle has no calibrator)."""
     out.mkdir(parents=True, exist_ok=True)
-    items = catalog.index.item_of_reference
-    truths = [e.truth for e in evidence]
-    k = ablation.bundle_pool
-    before_name = "2D only"
-    gated = [r.name for r in ablation.rows if r.name.startswith("gated")]
-    after_name = gated[0] if gated else ablation.always_name
-    plotted = [before_name, *(r.name for r in ablation.rows if r.name.startswith("geometric only"))]
-    plotted += [
-        f"always re-rank top {k}, geometric order",
-        ablation.always_name,
+    _, after_name, plotted = compared_rankings(ablation)
+    recall_plot(ablation, [e.truth for e in evidence], plotted, out / "recall_at_k.png")
+    drawer = _SampleDrawer(out, catalog, rerank, ablation)
+    sections = [
+        drawer.section(n, i, evidence[i])
+        for n, i in enumerate(_sample(evidence, ablation.rankings[after_name], samples, seed))
     ]
-    plotted += gated + [r.name for r in ablation.rows if r.name.startswith("oracle")]
-    plotted = [n for n in dict.fromkeys(plotted) if n in ablation.rankings]
-    recall_plot(ablation, truths, plotted, out / "recall_at_k.png")
-
-    limits = ImageLimits()
-    scorer = rerank.scorer
-    sift_side = getattr(getattr(scorer, "cfg", None), "sift", None)
-    long_side = getattr(sift_side, "long_side", 480)
-
-    def reference_image(ref: int) -> np.ndarray:
-        return decode_image(rerank.store.image_bytes(ref), limits, "reference")
-
-    sections = []
-    for n, i in enumerate(_sample(evidence, ablation.rankings[after_name], samples, seed)):
-        ev = evidence[i]
-        query_rgb = decode_image(ev.query.images[0].read_bytes(), limits, ev.query.query_id)
-        best_ref: dict[str, int] = {}
-        position = {}
-        for pos, ref in enumerate(ev.ref_ids.tolist()):
-            best_ref.setdefault(items[ref], ref)
-            position.setdefault(items[ref], pos)
-        strips = {}
-        for label, name in (("before", before_name), ("after", after_name)):
-            tiles = [_thumb(query_rgb, ["query", ev.truth[:20]], None)]
-            for rank, item in enumerate(ablation.rankings[name][i][:5], start=1):
-                ref, pos = best_ref[item], position[item]
-                geo = f"{ev.geo[pos]:.2f}" if pos < min(k, len(ev.geo)) and label == "after" else "-"
-                frame = GREEN if item == ev.truth else RED
-                tiles.append(
-                    _thumb(
-                        reference_image(ref),
-                        [f"{rank}. {item}", f"2D {ev.ref_scores[pos]:.3f} geo {geo}"],
-                        frame,
-                    )
-                )
-            strips[label] = f"q{n:02d}_{label}.png"
-            _save(out / strips[label], _row(tiles))
-        top_item = ablation.rankings[after_name][i][0]
-        top_ref = best_ref[top_item]
-        match_html = ""
-        if hasattr(scorer, "inliers"):
-            count, pairs = scorer.inliers(scorer.prepare_query(query_rgb), rerank.store.reference(top_ref))
-            match_file = f"q{n:02d}_matches.png"
-            _save(out / match_file, _matches_image(query_rgb, reference_image(top_ref), pairs, long_side))
-            match_html = (
-                f"<p>{count} inliers, query (left) vs top item {html.escape(top_item)} (right):</p>"
-                f'<img src="{match_file}" alt="correspondences">'
-            )
-        words_html = ""
-        text = ev.text_evidence(items, k)
-        if text is not None:
-            read = ", ".join(w.display for w in ev.words or []) or "none"
-            rows = "".join(
-                f"<li>{html.escape(item)}: {m.score:+.2f} "
-                f"{html.escape(describe_words(m.matched, m.contradicting))}</li>"
-                for item, m in text.items()
-                if m.matched or m.contradicting
-            )
-            words_html = f"<p>Words read on the query: {html.escape(read)}</p><ul>{rows}</ul>"
-        fired = ablation.fired[i] if ablation.fired else False
-        verdict = "correct" if top_item == ev.truth else "wrong"
-        gate = "-" if ev.gate_fired is None else ("fired" if fired else "held")
-        if ev.gate_probability is not None:
-            gate = f"{ev.gate_probability:.3f} ({gate})"
-        sections.append(
-            f"<section><h3>{html.escape(ev.query.query_id)}: true item {html.escape(ev.truth)}, "
-            f"answer {html.escape(top_item)} ({verdict}); gate {gate}</h3>"
-            f"<p>Before re-ranking ({html.escape(before_name)}):</p>"
-            f'<img src="{strips["before"]}" alt="before">'
-            f'<p>After ({html.escape(after_name)}):</p><img src="{strips["after"]}" alt="after">'
-            f"{match_html}{words_html}</section>"
-        )
-
-    header = "".join(f"<th>{html.escape(str(h))}</th>" for h in ablation.rows[0].as_dict())
-    body = "".join(
-        "<tr>" + "".join(f"<td>{_cell(v)}</td>" for v in row.as_dict().values()) + "</tr>"
-        for row in ablation.rows
-    )
     page = out / "index.html"
     page.write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>RoboEye evaluation</title>"
@@ -289,9 +337,9 @@ def write_report(
         "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}td:first-child{text-align:left}"
         "img{max-width:100%}section{margin-bottom:2em}</style></head><body>"
         f"<h1>RoboEye evaluation</h1><p>{html.escape(title)}: {ablation.queries} queries, "
-        f"{html.escape(ablation.gallery)} gallery, bundle K={k}, fusion {ablation.fusion.describe()}, "
-        f"gate labels {ablation.label_rule}.</p>"
-        f"<h2>Summary</h2><table><tr>{header}</tr>{body}</table>"
+        f"{html.escape(ablation.gallery)} gallery, bundle K={ablation.bundle_pool}, "
+        f"fusion {ablation.fusion.describe()}, gate labels {ablation.label_rule}.</p>"
+        f"{_summary_html(ablation)}"
         '<h2>Recall@k</h2><img src="recall_at_k.png" alt="Recall at k per configuration">'
         f"{_open_set_html(open_set, out)}"
         f"<h2>Sample queries (seed {seed}, failures first)</h2>{''.join(sections)}</body></html>"
