@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from indexer.ablation import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
 from indexer.evaluate import ONE_SIDED_5_PERCENT, Galleries, beats, mean_reciprocal_rank, recall_at_k
+from indexer.evidence import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyBundle
 from roboeye.ranking import Fusion, item_features, rank_items, sigmoid

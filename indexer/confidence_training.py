@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from indexer.ablation import QueryEvidence, answer_items
 from indexer.calibration import fit_logistic
 from indexer.evaluate import (
     expected_calibration_error,
@@ -38,6 +37,7 @@ from indexer.evaluate import (
     open_set_figures,
     precision_lower_bound,
 )
+from indexer.evidence import QueryEvidence, answer_items
 from roboeye.catalog import CatalogIndex
 from roboeye.confidence import (
     ANSWER_FEATURES,

@@ -17,10 +17,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
-from indexer.ablation import QueryEvidence, collect_evidence
 from indexer.build import decode_catalog_image, embed_images, load_training_photos
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import Galleries
+from indexer.evidence import QueryEvidence, collect_evidence
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.gate import GateInput
 from roboeye.identify import IdentifyBundle

@@ -2,7 +2,7 @@
 
 On calibration queries (photos whose 2D errors look like production's, see
 ``indexer/calibration.py``), one pass of evidence per query (2D ranking and the
-geometric score of the 2D top max(K) references, as the ablation collects it):
+geometric score of the 2D top max(K) references, ``indexer/evidence.py``):
 1. stage one's part weights (colour) are chosen by 2D Recall@1;
 2. the pool size K and the fusion by the ALWAYS policy's Recall@1 (ties: higher
    MRR, then smaller K);
@@ -29,7 +29,6 @@ from pathlib import Path
 
 import numpy as np
 
-from indexer.ablation import EmbeddedQuery, QueryEvidence, collect_evidence, embed_queries, ranking
 from indexer.calibration import (
     PartWeightChoice,
     RerankChoice,
@@ -45,6 +44,7 @@ from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, answers_to_show, beats, format_figure
+from indexer.evidence import EmbeddedQuery, QueryEvidence, collect_evidence, embed_queries, ranking
 from roboeye.bundle import GateRecord, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (

@@ -19,8 +19,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from indexer.ablation import Ablation, QueryEvidence
+from indexer.ablation import Ablation
 from indexer.evaluate import format_figure, recall_at_k
+from indexer.evidence import QueryEvidence
 from roboeye.identification import describe_words
 from roboeye.identify import IdentifyBundle
 from roboeye.images import ImageLimits, decode_image, resize_long_side

@@ -4,7 +4,7 @@
 score of each pair (mean over the views) and, where asked, the words read on the views
 against the pool items' words (``roboeye.text``). The geometric_rerank service wraps
 ``RerankEngine``; in-process evaluation and gate training use it through
-``LocalReranker``, and the ablation's evidence calls ``score_stage_two`` itself.
+``LocalReranker``, and the offline evidence (``indexer/evidence.py``) calls ``score_stage_two`` itself.
 """
 
 from __future__ import annotations

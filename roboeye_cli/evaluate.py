@@ -96,10 +96,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | None, gallery: str) -> int:
-    from indexer.ablation import EmbeddedQuery, ablation_table, collect_evidence, markdown_table
+    from indexer.ablation import ablation_table, markdown_table
     from indexer.calibration import part_weight_rankings
     from indexer.confidence_training import evidence_open_set_figures
     from indexer.evaluate import open_set_markdown
+    from indexer.evidence import EmbeddedQuery, collect_evidence
     from roboeye.identify import IdentifyBundle
     from roboeye.ranking import Fusion
     from roboeye.rerank import RerankBundle

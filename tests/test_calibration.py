@@ -5,7 +5,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from indexer.ablation import collect_evidence, embed_queries, ranking
 from indexer.build import build_bundle, load_catalog_images
 from indexer.calibration import (
     cannot_teach,
@@ -16,6 +15,7 @@ from indexer.calibration import (
     two_d_rankings,
 )
 from indexer.csv_files import read_queries_csv
+from indexer.evidence import collect_evidence, embed_queries, ranking
 from indexer.gate_train import train_and_publish
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.backends.rootsift_vlad import VladConfig

@@ -6,7 +6,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from indexer.ablation import QueryEvidence
 from indexer.confidence_training import (
     LEFT_OUT_SUFFIX,
     absence_point,
@@ -26,6 +25,7 @@ from indexer.evaluate import (
     precision_lower_bound,
     risk_coverage,
 )
+from indexer.evidence import QueryEvidence
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
     ANSWER_FEATURES,

@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from indexer.ablation import QueryEvidence, ablation_table, collect_evidence, markdown_table, ranking
+from indexer.ablation import ablation_table, markdown_table
 from indexer.calibration import budgeted_share, choose_rerank_settings
 from indexer.csv_files import LabelledQuery, read_queries_csv
 from indexer.evaluate import (
@@ -23,6 +23,7 @@ from indexer.evaluate import (
     run_queries,
     summarise,
 )
+from indexer.evidence import QueryEvidence, collect_evidence, ranking
 from indexer.gate_train import label_evidence
 from roboeye.bundle import read_manifest
 from roboeye.errors import BundleError

@@ -130,8 +130,9 @@ def test_text_evidence_crosses_the_wire_both_ways():
 
 
 def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_words():
-    from indexer.ablation import QueryEvidence, ablation_table, brand_of, markdown_table
+    from indexer.ablation import ablation_table, brand_of, markdown_table
     from indexer.csv_files import LabelledQuery
+    from indexer.evidence import QueryEvidence
 
     scores, ids = _stage()
     stage = StageOne(np.zeros(2, np.float32), scores, ids, rank_items(scores, ids, ITEMS))
