@@ -40,7 +40,7 @@ from PIL import Image
 
 from bench.common import jpeg_of_size, ms
 from indexer.evaluate import local_engine
-from roboeye.identification import Identification, IdentifyRequest, RerankPolicy, StageTimings
+from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, StageTimings
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert

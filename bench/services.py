@@ -22,7 +22,7 @@ from bench.common import built_bundle, interleaved, jpeg_of_size, ms
 from bench.grpc_overhead import run as itemised_overhead
 from indexer.csv_files import read_queries_csv, seeded_sample
 from indexer.evaluate import local_engine
-from roboeye.identification import IdentifyRequest, RerankPolicy
+from roboeye.answers import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from roboeye_cli.serve import TORCH_THREADS as SERVE_TORCH_THREADS

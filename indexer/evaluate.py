@@ -24,8 +24,8 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from indexer.shifts import shift_view
+from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.gate import reciprocal_rank
-from roboeye.identification import Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
 from roboeye.rerank import LocalReranker, RerankBundle, RerankEngine
 

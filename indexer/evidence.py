@@ -24,7 +24,7 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import EVAL_TOP_K, Galleries
-from roboeye.identification import RerankPolicy
+from roboeye.answers import RerankPolicy
 from roboeye.identify import IdentifyBundle, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, RankedItem, rank_items

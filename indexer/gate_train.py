@@ -45,6 +45,7 @@ from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, answers_to_show, beats, format_figure
 from indexer.evidence import EmbeddedQuery, QueryEvidence, collect_evidence, embed_queries, ranking
+from roboeye.answers import RerankPolicy
 from roboeye.bundle import GateRecord, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
 from roboeye.gate import (
@@ -59,7 +60,6 @@ from roboeye.gate import (
     margin_2d,
     train_gate,
 )
-from roboeye.identification import RerankPolicy
 from roboeye.identify import IdentifyBundle, gate_decision
 from roboeye.index_spec import INDEX_FILES, write_index
 from roboeye.ranking import Fusion

@@ -22,7 +22,7 @@ import numpy as np
 from indexer.ablation import Ablation
 from indexer.evaluate import format_figure, recall_at_k
 from indexer.evidence import QueryEvidence
-from roboeye.identification import describe_words
+from roboeye.answers import describe_words
 from roboeye.identify import IdentifyBundle
 from roboeye.images import ImageLimits, decode_image, resize_long_side
 from roboeye.rerank import RerankBundle

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from roboeye.answers import Verdict
 from roboeye.errors import BundleError
-from roboeye.identification import Verdict
 from roboeye.ranking import RankedItem, sigmoid
 
 ANSWER_FEATURES = (

@@ -17,6 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
+from roboeye.answers import (
+    Identification,
+    IdentifyRequest,
+    Match,
+    RerankPolicy,
+    StageTimings,
+    StageTwoScores,
+    Verdict,
+)
 from roboeye.backends import GlobalEmbedder
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import (
@@ -30,15 +39,6 @@ from roboeye.catalog import (
 from roboeye.confidence import MAX_LISTED, Assessment, Calibrator
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
-from roboeye.identification import (
-    Identification,
-    IdentifyRequest,
-    Match,
-    RerankPolicy,
-    StageTimings,
-    StageTwoScores,
-    Verdict,
-)
 from roboeye.images import ImageLimits, decode_views
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.rerank import QueryViews, Reranker

@@ -18,12 +18,12 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from roboeye.answers import StageTwoScores
 from roboeye.backends import GeometricScorer, scorer_class
 from roboeye.backends.text_reader import TextLine, TextReader
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_store, load_text_reader
 from roboeye.errors import CatalogMismatchError, InvalidInputError
-from roboeye.identification import StageTwoScores
 from roboeye.images import ImageLimits, decode_views
 from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.text import CatalogText, words_of

@@ -19,9 +19,9 @@ from indexer.csv_files import read_catalog_csv, read_queries_csv
 from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import QueryOutcome, run_queries, summarise
 from indexer.gate_train import train_and_publish
+from roboeye.answers import RerankPolicy
 from roboeye.bundle import STAGED, promote
 from roboeye.gate import GateTrainingConfig
-from roboeye.identification import RerankPolicy
 from roboeye_cli.identify import describe_verdict
 from roboeye_cli.options import default_backends
 from services.embed_gate.client import IdentifierClient

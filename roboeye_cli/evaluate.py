@@ -37,7 +37,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise ValueError("eval needs exactly one of --bundle or --server")
     from indexer.csv_files import read_queries_csv, seeded_sample
     from indexer.evaluate import run_queries, summarise
-    from roboeye.identification import RerankPolicy
+    from roboeye.answers import RerankPolicy
 
     if args.shift:
         from indexer.shifts import check_shift

@@ -7,11 +7,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from roboeye.identification import Identification
+    from roboeye.answers import Identification
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    from roboeye.identification import IdentifyRequest, RerankPolicy, describe_words
+    from roboeye.answers import IdentifyRequest, RerankPolicy, describe_words
     from services.embed_gate.client import IdentifierClient
 
     request = IdentifyRequest(

@@ -15,9 +15,9 @@ from indexer.csv_files import (
 )
 from indexer.demo import DemoConfig, generate_demo
 from indexer.evaluate import local_engine, request_for
+from roboeye.answers import RerankPolicy
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import POINTER, STAGED, read_manifest, versions
-from roboeye.identification import RerankPolicy
 
 
 def _digest(folder):

@@ -26,6 +26,7 @@ from indexer.evaluate import (
     risk_coverage,
 )
 from indexer.evidence import QueryEvidence
+from roboeye.answers import Verdict
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
     ANSWER_FEATURES,
@@ -37,7 +38,6 @@ from roboeye.confidence import (
     answer_features,
 )
 from roboeye.errors import BundleError
-from roboeye.identification import Verdict
 from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.text import TextMatch

@@ -8,10 +8,10 @@ from shared_data import SHARED
 
 import roboeye_cli.main as cli
 from indexer.evaluate import local_engine
+from roboeye.answers import IdentifyRequest, RerankPolicy
 from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.vggt_scorer import VGGTScorer
 from roboeye.errors import CheckpointError
-from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.identify import IdentifyBundle
 from roboeye.rerank import RerankBundle
 

@@ -25,10 +25,10 @@ from indexer.evaluate import (
 )
 from indexer.evidence import QueryEvidence, collect_evidence, ranking
 from indexer.gate_train import label_evidence
+from roboeye.answers import RerankPolicy, Verdict
 from roboeye.bundle import read_manifest
 from roboeye.errors import BundleError
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
-from roboeye.identification import RerankPolicy, Verdict
 from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, rank_items
 from roboeye.rerank import RerankBundle
@@ -384,7 +384,7 @@ def test_coil_multiview_protocol_has_three_views_30_degrees_apart(tmp_path):
 
 def test_views_on_demand_sends_the_next_view_while_the_answer_says_it_may_settle(tmp_path):
     from indexer.evaluate import answer_rows
-    from roboeye.identification import Identification, Match, StageTimings
+    from roboeye.answers import Identification, Match, StageTimings
 
     views = []
     for n in range(3):

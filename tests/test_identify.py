@@ -14,12 +14,12 @@ from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine, run_queries, summarise
 from indexer.gate_train import train_and_publish
+from roboeye.answers import IdentifyRequest, RerankPolicy, Verdict
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
 from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import GateTrainingConfig, MarginRule
-from roboeye.identification import IdentifyRequest, RerankPolicy, Verdict
 from roboeye.identify import IdentifyBundle, IdentifyEngine
 from services.common.convert import from_proto_identification, to_proto_identification
 from services.embed_gate import server as embed_gate_server

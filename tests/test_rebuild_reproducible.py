@@ -18,8 +18,8 @@ from shared_data import coil_subset
 
 from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine, run_queries
+from roboeye.answers import RerankPolicy
 from roboeye.bundle import Manifest, read_manifest
-from roboeye.identification import RerankPolicy
 
 # Measured between torch's default and AVX2 kernels on 1 and 2 threads (and with OpenBLAS, oneDNN and
 # MKL capped to older instruction sets): index vectors (unit rows) 2.5e-6, answer scores 3.6e-7, gate

@@ -14,8 +14,8 @@ from PIL import Image
 
 import roboeye_cli.main as cli
 from indexer.csv_files import read_queries_csv
+from roboeye.answers import IdentifyRequest, RerankPolicy
 from roboeye.bundle import resolve_bundle
-from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.embed_gate import server as embed_gate_server

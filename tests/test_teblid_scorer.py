@@ -11,10 +11,10 @@ from shared_data import require_datasets
 
 import roboeye_cli.main as cli
 from indexer.evaluate import local_engine
+from roboeye.answers import IdentifyRequest, RerankPolicy
 from roboeye.backends import ReferenceData, scorer_class
 from roboeye.backends.teblid_scorer import TeblidConfig, TeblidScorer
 from roboeye.errors import InvalidInputError, OptionError
-from roboeye.identification import IdentifyRequest, RerankPolicy
 from roboeye.images import ImageLimits, decode_image
 
 H_TRUE = np.array([[0.9, 0.08, 30.0], [-0.05, 0.95, 20.0], [1e-4, -5e-5, 1.0]])

@@ -136,7 +136,7 @@ def test_the_grocery_protocols_give_the_catalog_its_items_words(tmp_path: Path) 
 def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(root: Path) -> None:
     from indexer.csv_files import LabelledQuery
     from indexer.evaluate import local_engine, request_for
-    from roboeye.identification import RerankPolicy
+    from roboeye.answers import RerankPolicy
 
     photo = DATASETS / "grocery_store/dataset/val/Packages/Soyghurt/Alpro-Vanilla-Soyghurt"
     query = LabelledQuery("q", "Alpro-Vanilla-Soyghurt", [photo / "Alpro-Vanilla-Soyghurt_001.jpg"])

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from roboeye.answers import Identification, Match, StageTimings, StageTwoScores, Verdict
 from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
-from roboeye.identification import Identification, Match, StageTimings, StageTwoScores, Verdict
 from roboeye.identify import StageOne, siblings_in_contention, words_only
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.text import CatalogText, TextMatch, words_of

@@ -15,7 +15,7 @@ import pytest
 from grpc_tools import protoc
 
 from indexer.csv_files import read_queries_csv
-from roboeye.identification import Identification, Match, StageTimings, Verdict
+from roboeye.answers import Identification, Match, StageTimings, Verdict
 from roboeye.v1 import roboeye_pb2 as pb
 from services.common import convert
 from services.embed_gate import server as embed_gate_server

@@ -6,8 +6,7 @@ import time
 
 import numpy as np
 
-from roboeye.errors import InvalidInputError
-from roboeye.identification import (
+from roboeye.answers import (
     Identification,
     IdentifyRequest,
     Match,
@@ -16,6 +15,7 @@ from roboeye.identification import (
     StageTwoScores,
     Verdict,
 )
+from roboeye.errors import InvalidInputError
 from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.text import TextMatch
 from roboeye.v1 import roboeye_pb2 as pb

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from roboeye.identification import Identification, IdentifyRequest
+from roboeye.answers import Identification, IdentifyRequest
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common import convert

@@ -6,8 +6,8 @@ from collections.abc import Sequence
 
 import grpc
 
+from roboeye.answers import StageTwoScores
 from roboeye.errors import CatalogMismatchError, InvalidInputError, RerankFailedError
-from roboeye.identification import StageTwoScores
 from roboeye.rerank import QueryViews
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import grpc
 
-from roboeye.identification import Identification, IdentifyRequest, RerankPolicy
+from roboeye.answers import Identification, IdentifyRequest, RerankPolicy
 from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb

@@ -18,7 +18,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from roboeye.identification import StageTwoScores
+from roboeye.answers import StageTwoScores
 from roboeye.images import ImageLimits
 from roboeye.local_features import LocalFeatures
 from roboeye.rerank import RerankBundle, RerankEngine
