@@ -255,9 +255,11 @@ def absence_point(
         return None, stats | {"why": f"no threshold reaches precision {target}"}
     best = int(last[meets[-1]])
     hits, answers = int(unknown_below[best]), best + 1
+    weighted = float(precision[meets[-1]])
     return float(p_sorted[best]), stats | {
-        "precision": float(precision[meets[-1]]),
-        "precision_lower_95": precision_lower_bound(hits, answers),
+        "precision": weighted,
+        # the Wilson bound of the weighted precision over the answers' count
+        "precision_lower_95": precision_lower_bound(round(weighted * answers), answers),
         "not_in_catalog": answers,
         "unknown_answered": hits / int(unknown.sum()),
         "known_answered": (answers - hits) / max(int(known.sum()), 1),

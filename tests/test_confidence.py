@@ -173,6 +173,10 @@ def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_p
     # weighed to fewer unknown items than calibration's 0.4, the known one among them weighs more
     threshold, stats = absence_point(in_catalog, known, 0.75, 0.1)
     assert threshold == 0.15 and stats["expected_unknown_share"] == 0.1
+    # 4 unknown and 1 known answer: 0.8 raw, weighed 4 * 0.25 / (4 * 0.25 + 1.5) = 0.4; its bound follows
+    threshold, stats = absence_point(in_catalog, known, 0.4, 0.1)
+    assert threshold == 0.3 and stats["precision"] == pytest.approx(0.4)
+    assert stats["precision_lower_95"] == pytest.approx(precision_lower_bound(2, 5))
     threshold, stats = absence_point(in_catalog, np.ones(10, bool), 0.95, 0.1)
     assert threshold is None and "no calibration answer of an item left out" in stats["why"]
     threshold, stats = absence_point(in_catalog[::-1].copy(), known, 0.95, 0.4)  # unknowns look known
