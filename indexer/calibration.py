@@ -29,7 +29,7 @@ import numpy as np
 from indexer.evaluate import ONE_SIDED_5_PERCENT, Galleries, beats, mean_reciprocal_rank, recall_at_k
 from indexer.evidence import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
 from roboeye.catalog import CatalogIndex, build_flat_index
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion, item_features, rank_items, sigmoid
 
 # ---------------------------------------------------------------- stage one's part weights
@@ -43,8 +43,8 @@ class PartWeightChoice:
 
 
 def reweight_catalog(
-    catalog: IdentifyBundle, weights: dict[str, float], same_index_kind: bool = True
-) -> tuple[IdentifyBundle, Any]:
+    catalog: IdentifyCatalog, weights: dict[str, float], same_index_kind: bool = True
+) -> tuple[IdentifyCatalog, Any]:
     """The catalog with other part weights (same fitted parts, index vectors converted), and the
     map that converts query embeddings the same way. ``same_index_kind`` False: an exact index, to
     compare candidates (exact search is what a compressed index approximates, and it needs no
@@ -59,7 +59,7 @@ def reweight_catalog(
 
 
 def two_d_rankings(
-    catalog: IdentifyBundle, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
 ) -> list[list[str]]:
     """Each query's items in stage-one order (``ranked_depth`` references)."""
     rankings = []
@@ -71,7 +71,7 @@ def two_d_rankings(
 
 
 def part_weight_rankings(
-    catalog: IdentifyBundle, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
 ) -> list[tuple[dict[str, float], list[list[str]]]]:
     """(weights, 2D rankings) for each candidate part weight and the current one; [] when the
     embedder has none to change."""
@@ -88,8 +88,8 @@ def part_weight_rankings(
 
 
 def choose_part_weights(
-    catalog: IdentifyBundle, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
-) -> tuple[PartWeightChoice | None, list[PartWeightChoice], IdentifyBundle, list[EmbeddedQuery]]:
+    catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
+) -> tuple[PartWeightChoice | None, list[PartWeightChoice], IdentifyCatalog, list[EmbeddedQuery]]:
     """The candidate with the best 2D Recall@1, then MRR, then the current value; with the grid, the
     catalog and the query embeddings under it (the same objects when the current value wins).
     (None, [], unchanged) when nothing is re-weightable."""

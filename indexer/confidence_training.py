@@ -51,7 +51,7 @@ from roboeye.confidence import (
     answer_features,
     cumulative_counts,
 )
-from roboeye.identify import IdentifyBundle, StageOne, words_only
+from roboeye.identify import IdentifyCatalog, StageOne, words_only
 from roboeye.ranking import Fusion
 
 METHODS = ("logistic", "isotonic")
@@ -360,7 +360,7 @@ def fit_calibrator(
 
 
 def evidence_open_set_figures(
-    catalog: IdentifyBundle, evidence: Sequence[QueryEvidence], fired: Sequence[bool]
+    catalog: IdentifyCatalog, evidence: Sequence[QueryEvidence], fired: Sequence[bool]
 ) -> dict[str, Any] | None:
     """``open_set_figures`` of the answers the bundle gives (re-ranked where ``fired``), assessed by its
     calibrator as serving does; None when the bundle has no calibrator."""

@@ -23,8 +23,8 @@ from indexer.evaluate import Galleries
 from indexer.evidence import QueryEvidence, collect_evidence
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.gate import GateInput
-from roboeye.identify import IdentifyBundle
-from roboeye.rerank import RerankBundle
+from roboeye.identify import IdentifyCatalog
+from roboeye.rerank import RerankCatalog
 
 GATE_INPUT: GateInput = "profile"
 
@@ -44,8 +44,8 @@ def fold_of(queries: Sequence[LabelledQuery], folds: int) -> dict[str, int]:
 
 
 def cross_fitted_evidence(
-    catalog: IdentifyBundle,
-    rerank: RerankBundle,
+    catalog: IdentifyCatalog,
+    rerank: RerankCatalog,
     fitted: Sequence[LabelledQuery],
     scored: Sequence[LabelledQuery],
     folds: int,

@@ -26,8 +26,8 @@ from indexer.csv_files import LabelledQuery
 from indexer.shifts import shift_view
 from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.gate import reciprocal_rank
-from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
-from roboeye.rerank import LocalReranker, RerankBundle, RerankEngine
+from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
+from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
 
 IdentifyFn = Callable[[IdentifyRequest], Identification]
 EVAL_TOP_K = 100  # MRR is computed over this many ranked items
@@ -476,5 +476,5 @@ def summarise(
 def local_engine(bundle: Path, settings: IdentifySettings | None = None) -> IdentifyEngine:
     """Both stages in this process, on the same domain code the services run."""
     return IdentifyEngine(
-        IdentifyBundle.load(bundle), LocalReranker(RerankEngine(RerankBundle.load(bundle))), settings
+        IdentifyCatalog.load(bundle), LocalReranker(RerankEngine(RerankCatalog.load(bundle))), settings
     )

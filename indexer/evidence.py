@@ -7,7 +7,7 @@ and compute the geometric score of each (query, reference) pair once, for the
 small enough for the ablation's "geometric only" row to cover it.
 
 Stage one, the gate decision, stage two and the orderings are the engine's own
-(``IdentifyBundle.stage_one``, ``gate_decision``, ``roboeye.rerank.score_stage_two``,
+(``IdentifyCatalog.stage_one``, ``gate_decision``, ``roboeye.rerank.score_stage_two``,
 ``roboeye.ranking.rank_items``), so an answer ranked from the evidence is what serving
 would answer with those settings.
 
@@ -25,10 +25,10 @@ import numpy as np
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import EVAL_TOP_K, Galleries
 from roboeye.answers import RerankPolicy
-from roboeye.identify import IdentifyBundle, StageOne, gate_decision
+from roboeye.identify import IdentifyCatalog, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, RankedItem, rank_items
-from roboeye.rerank import RerankBundle, score_stage_two, scorer_takes_features
+from roboeye.rerank import RerankCatalog, score_stage_two, scorer_takes_features
 from roboeye.text import CatalogText, TextMatch, Word
 
 POOL_SIZES = (4, 8, 16, 32, 64)  # the K the ablation sweeps; evidence covers the deepest
@@ -95,20 +95,20 @@ def _decode(query: LabelledQuery) -> list[np.ndarray]:
     ]
 
 
-def ranked_depth(catalog: IdentifyBundle) -> int:
+def ranked_depth(catalog: IdentifyCatalog) -> int:
     """References searched for a query's 2D ranking: enough for its first EVAL_TOP_K items (what
     ``eval`` scores MRR over), not the whole of a large catalog."""
     return min(catalog.index.index.ntotal, EVAL_TOP_K * catalog.index.max_references_per_item)
 
 
-def _embed(catalog: IdentifyBundle, query: LabelledQuery, images: list[np.ndarray]) -> EmbeddedQuery:
+def _embed(catalog: IdentifyCatalog, query: LabelledQuery, images: list[np.ndarray]) -> EmbeddedQuery:
     t = time.perf_counter()
     embedding, features = catalog.embedder.embed_queries_and_features([images])[0]
     return EmbeddedQuery(query, embedding, time.perf_counter() - t, features)
 
 
 def embed_queries(
-    catalog: IdentifyBundle, queries: Sequence[LabelledQuery], progress: Callable[[str], None] | None = None
+    catalog: IdentifyCatalog, queries: Sequence[LabelledQuery], progress: Callable[[str], None] | None = None
 ) -> list[EmbeddedQuery]:
     """Decode and embed every query once."""
     embedded, start = [], time.perf_counter()
@@ -120,8 +120,8 @@ def embed_queries(
 
 
 def collect_evidence(
-    catalog: IdentifyBundle,
-    rerank: RerankBundle,
+    catalog: IdentifyCatalog,
+    rerank: RerankCatalog,
     queries: Sequence[LabelledQuery] | Sequence[EmbeddedQuery],
     geo_depth: int = max(POOL_SIZES),
     galleries: Galleries | None = None,

@@ -60,10 +60,10 @@ from roboeye.gate import (
     margin_2d,
     train_gate,
 )
-from roboeye.identify import IdentifyBundle, gate_decision
+from roboeye.identify import IdentifyCatalog, gate_decision
 from roboeye.index_spec import INDEX_FILES, write_index
 from roboeye.ranking import Fusion
-from roboeye.rerank import RerankBundle
+from roboeye.rerank import RerankCatalog
 
 
 def label_evidence(
@@ -118,7 +118,7 @@ def publish_with_gate(
     gate: TrainedGate | MarginRule,
     training: dict,
     rerank: RerankChoice | None = None,
-    catalog: IdentifyBundle | None = None,
+    catalog: IdentifyCatalog | None = None,
     calibrator: Calibrator | None = None,
     staged: bool = False,
 ) -> Manifest:
@@ -191,11 +191,11 @@ def sample_calibration_queries(
 
 
 def choose_stage_one(
-    catalog: IdentifyBundle,
+    catalog: IdentifyCatalog,
     embedded: list[EmbeddedQuery],
     galleries: Galleries | None,
     progress: Callable[[str], None],
-) -> tuple[IdentifyBundle, list[EmbeddedQuery], PartWeightChoice | None, list[PartWeightChoice]]:
+) -> tuple[IdentifyCatalog, list[EmbeddedQuery], PartWeightChoice | None, list[PartWeightChoice]]:
     """Stage one's part weights by 2D Recall@1: the (re-weighted) catalog, the queries embedded by it,
     the chosen weights (None: the embedder has no parts) and every candidate's figures."""
     parts, part_grid = None, []
@@ -208,8 +208,8 @@ def choose_stage_one(
 
 
 def calibration_evidence(
-    catalog: IdentifyBundle,
-    rerank: RerankBundle,
+    catalog: IdentifyCatalog,
+    rerank: RerankCatalog,
     embedded: list[EmbeddedQuery],
     own: list[LabelledQuery],
     own_scored: list[LabelledQuery],
@@ -336,7 +336,7 @@ def train_or_fall_back(
 
 def fit_answer_calibrator(
     all_evidence: list[QueryEvidence],
-    catalog: IdentifyBundle,
+    catalog: IdentifyCatalog,
     choice: RerankChoice,
     gate: TrainedGate | MarginRule,
     confidence: ConfidenceConfig | None,
@@ -401,9 +401,9 @@ def train_and_publish(
     """Calibrate on the queries (a ``config.seed`` sample of ``max_queries``; those the embedder
     was fitted on get cross-fitted evidence, or are left out), train the gate, fit the answer's
     calibrator, publish (``staged``: stage for ``roboeye bundle promote``)."""
-    fitted = IdentifyBundle.load(bundle_path)
+    fitted = IdentifyCatalog.load(bundle_path)
     bundle = fitted.manifest
-    rerank = RerankBundle.load(bundle.directory)
+    rerank = RerankCatalog.load(bundle.directory)
     own, own_scored, fresh = sample_calibration_queries(bundle, queries, config, max_queries, progress)
     catalog, embedded, parts, part_grid = choose_stage_one(
         fitted, embed_queries(fitted, fresh, progress), galleries, progress

@@ -23,9 +23,9 @@ from indexer.ablation import Ablation
 from indexer.evaluate import format_figure, recall_at_k
 from indexer.evidence import QueryEvidence
 from roboeye.answers import describe_words
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image, resize_long_side
-from roboeye.rerank import RerankBundle
+from roboeye.rerank import RerankCatalog
 
 THUMB = 120  # thumbnail side, pixels
 PLOT_K = 10  # Recall@1..PLOT_K on the plot
@@ -200,7 +200,9 @@ class _SampleDrawer:
     """Draws one sample query's section: its top 5 before and after re-ranking, the inliers with the
     answered item and the words read; the PNGs go beside the page."""
 
-    def __init__(self, out: Path, catalog: IdentifyBundle, rerank: RerankBundle, ablation: Ablation) -> None:
+    def __init__(
+        self, out: Path, catalog: IdentifyCatalog, rerank: RerankCatalog, ablation: Ablation
+    ) -> None:
         self.out, self.rerank, self.ablation = out, rerank, ablation
         self.items = catalog.index.item_of_reference
         self.before_name, self.after_name, _ = compared_rankings(ablation)
@@ -312,8 +314,8 @@ def _summary_html(ablation: Ablation) -> str:
 
 def write_report(
     out: Path,
-    catalog: IdentifyBundle,
-    rerank: RerankBundle,
+    catalog: IdentifyCatalog,
+    rerank: RerankCatalog,
     evidence: Sequence[QueryEvidence],
     ablation: Ablation,
     title: str,

@@ -115,7 +115,10 @@ def load_gate(manifest: Manifest, embedding_dim: int) -> TrainedGate | MarginRul
 
 
 @dataclass
-class IdentifyBundle:
+class IdentifyCatalog:
+    """One catalog version as the embed-gate has loaded it from its bundle (the version directory
+    on disk): stage one, the gate and the calibrator."""
+
     manifest: Manifest
     embedder: GlobalEmbedder
     index: CatalogIndex
@@ -134,7 +137,7 @@ class IdentifyBundle:
         return self.manifest.content.rerank.pool_size
 
     @classmethod
-    def load(cls, path: Path | str) -> IdentifyBundle:
+    def load(cls, path: Path | str) -> IdentifyCatalog:
         manifest = read_manifest(path)
         store = load_reference_store(manifest, with_features=False)
         embedder = load_embedder(manifest)
@@ -189,7 +192,7 @@ class IdentifyBundle:
 
 class IdentifyEngine:
     def __init__(
-        self, catalog: IdentifyBundle, reranker: Reranker, settings: IdentifySettings | None = None
+        self, catalog: IdentifyCatalog, reranker: Reranker, settings: IdentifySettings | None = None
     ) -> None:
         self.catalog = catalog
         self.reranker = reranker

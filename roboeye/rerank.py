@@ -66,7 +66,10 @@ class Reranker(Protocol):
 
 
 @dataclass
-class RerankBundle:
+class RerankCatalog:
+    """One catalog version as the re-ranker has loaded it from its bundle: the references' stored
+    features, the geometric scorer, the items' words and the text reader."""
+
     manifest: Manifest
     store: ReferenceStore
     scorer: GeometricScorer
@@ -83,7 +86,7 @@ class RerankBundle:
         return self.reader is not None and self.text is not None
 
     @classmethod
-    def load(cls, path: Path | str) -> RerankBundle:
+    def load(cls, path: Path | str) -> RerankCatalog:
         manifest = read_manifest(path)
         spec = manifest.content.scorer
         scorer = scorer_class(spec.backend).from_config(spec.config)
@@ -97,7 +100,7 @@ def pool_items_of(store: ReferenceStore, reference_ids: Sequence[int]) -> list[s
 
 
 def score_stage_two(
-    bundle: RerankBundle,
+    bundle: RerankCatalog,
     images: Sequence[np.ndarray | None],
     reference_ids: Sequence[int],
     features: Sequence[Any] | None = None,
@@ -169,7 +172,7 @@ class RerankEngine:
 
     def __init__(
         self,
-        catalog: RerankBundle,
+        catalog: RerankCatalog,
         max_pairs: int = 64,
         max_views: int = 3,
         limits: ImageLimits | None = None,

@@ -101,11 +101,11 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     from indexer.confidence_training import evidence_open_set_figures
     from indexer.evaluate import open_set_markdown
     from indexer.evidence import EmbeddedQuery, collect_evidence
-    from roboeye.identify import IdentifyBundle
+    from roboeye.identify import IdentifyCatalog
     from roboeye.ranking import Fusion
-    from roboeye.rerank import RerankBundle
+    from roboeye.rerank import RerankCatalog
 
-    catalog, rerank = IdentifyBundle.load(args.bundle), RerankBundle.load(args.bundle)
+    catalog, rerank = IdentifyCatalog.load(args.bundle), RerankCatalog.load(args.bundle)
     pool_sizes = sorted(set(args.pool_sizes))
     log = (lambda m: print(m, file=sys.stderr)) if not args.json else None
     evidence = collect_evidence(

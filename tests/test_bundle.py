@@ -242,7 +242,7 @@ def _as_format_1(data):
 def test_a_calibrated_bundle_written_in_format_1_loads_as_it_was_built(coil_root, tmp_path):
     import shutil
 
-    from roboeye.identify import IdentifyBundle
+    from roboeye.identify import IdentifyCatalog
 
     copy = tmp_path / "root"
     shutil.copytree(coil_root, copy)
@@ -250,7 +250,7 @@ def test_a_calibrated_bundle_written_in_format_1_loads_as_it_was_built(coil_root
     _rewrite(bundle, _as_format_1)
     assert json.loads((bundle / MANIFEST).read_text())["gate"]["threshold"] is not None  # a learned gate
     publish(copy, bundle.name)  # re-pin the rewritten manifest
-    old, new = IdentifyBundle.load(copy), IdentifyBundle.load(coil_root)
+    old, new = IdentifyCatalog.load(copy), IdentifyCatalog.load(coil_root)
     assert old.manifest.content == new.manifest.content
     assert (old.fusion, old.pool_size, old.gate.threshold) == (new.fusion, new.pool_size, new.gate.threshold)
     vector = new.index.vectors(np.arange(1))[0]

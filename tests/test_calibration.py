@@ -21,9 +21,9 @@ from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.backends.rootsift_vlad import VladConfig
 from roboeye.bundle import read_manifest
 from roboeye.gate import GATE_FILE, GateTrainingConfig, MarginRule
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion
-from roboeye.rerank import RerankBundle
+from roboeye.rerank import RerankCatalog
 
 
 def test_reweighting_equals_embedding_with_the_other_colour_weight(coil_protocol):
@@ -62,7 +62,7 @@ def fresh_root(tmp_path_factory, coil_protocol):
 
 
 def test_part_weights_are_chosen_by_2d_recall(fresh_root, coil_protocol):
-    catalog = IdentifyBundle.load(fresh_root)
+    catalog = IdentifyCatalog.load(fresh_root)
     embedded = embed_queries(catalog, read_queries_csv(coil_protocol[2]))
     best, grid, chosen_catalog, chosen_queries = choose_part_weights(catalog, embedded)
     truths = [e.query.item_id for e in embedded]
@@ -81,13 +81,13 @@ def test_evidence_that_cannot_teach_publishes_the_margin_rule(fresh_root, coil_p
     gate = manifest.content.gate
     assert GATE_FILE not in manifest.files and gate.kind == "margin_rule" and gate.threshold is None
     assert gate.stats["reason"]  # says why: too few queries change (16 in all)
-    catalog = IdentifyBundle.load(manifest.directory)
+    catalog = IdentifyCatalog.load(manifest.directory)
     assert isinstance(catalog.gate, MarginRule)
     assert catalog.gate.max_margin == gate.max_margin
     # the chosen colour weight is the published one, with the index re-weighted to match
     chosen = gate.training["part_weights"]["chosen"]["colour_weight"]
     assert manifest.content.embedder.config["colour_weight"] == chosen
-    parent = IdentifyBundle.load(fresh_root / gate.parent)
+    parent = IdentifyCatalog.load(fresh_root / gate.parent)
     expected, _ = reweight_catalog(parent, {"colour_weight": chosen})
     probe = expected.index.index.reconstruct(0)
     np.testing.assert_allclose(catalog.index.index.reconstruct(0), probe, atol=1e-6)  # same conversion: 0
@@ -95,9 +95,9 @@ def test_evidence_that_cannot_teach_publishes_the_margin_rule(fresh_root, coil_p
 
 
 def test_cannot_teach_names_its_reason(coil_root, coil_protocol):
-    catalog = IdentifyBundle.load(coil_root)
+    catalog = IdentifyCatalog.load(coil_root)
     queries = read_queries_csv(coil_protocol[2])[:6]
-    evidence = collect_evidence(catalog, RerankBundle.load(coil_root), queries)
+    evidence = collect_evidence(catalog, RerankCatalog.load(coil_root), queries)
     items = catalog.index.item_of_reference
     hit_2d = top1_hits(evidence, items)
     assert hit_2d.tolist() == [ranking(e, items)[:1] == [e.truth] for e in evidence]

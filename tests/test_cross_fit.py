@@ -9,8 +9,8 @@ import indexer.cross_fit as cross_fit
 from indexer.csv_files import LabelledQuery, read_queries_csv
 from roboeye.backends import RootSiftVladEmbedder
 from roboeye.backends.rootsift_vlad import VladConfig
-from roboeye.identify import IdentifyBundle
-from roboeye.rerank import RerankBundle
+from roboeye.identify import IdentifyCatalog
+from roboeye.rerank import RerankCatalog
 
 
 def _queries(items: str) -> list[LabelledQuery]:
@@ -33,7 +33,7 @@ def test_each_fold_is_searched_by_an_embedder_fitted_on_the_others(coil_root, co
     scored = fitted[1:]  # both folds, one query not scored
     fold = cross_fit.fold_of(fitted, 2)
     small = RootSiftVladEmbedder(VladConfig(codebook_size=16, min_training_photos=4))
-    catalog = replace(IdentifyBundle.load(coil_root), embedder=small)
+    catalog = replace(IdentifyCatalog.load(coil_root), embedder=small)
     query_of_photo: dict[int, str] = {}  # id of each decoded photo array -> its query
     calls: list[tuple[set[str], set[str]]] = []  # (trained on, searched)
     real_load, real_collect = cross_fit.load_training_photos, cross_fit.collect_evidence
@@ -59,7 +59,7 @@ def test_each_fold_is_searched_by_an_embedder_fitted_on_the_others(coil_root, co
     monkeypatch.setattr(RootSiftVladEmbedder, "fit", fit)
     monkeypatch.setattr(cross_fit, "collect_evidence", collect)
     evidence = cross_fit.cross_fitted_evidence(
-        catalog, RerankBundle.load(coil_root), fitted, scored, 2, 8, progress=lambda _: None
+        catalog, RerankCatalog.load(coil_root), fitted, scored, 2, 8, progress=lambda _: None
     )
     assert [ev.query.query_id for ev in evidence] == [q.query_id for q in scored]
     assert len(calls) == 2
@@ -74,8 +74,8 @@ def test_each_fold_is_searched_by_an_embedder_fitted_on_the_others(coil_root, co
 def test_a_query_outside_the_training_queries_and_a_failing_fold_are_named(coil_root, coil_protocol):
     _, train, _ = coil_protocol
     fitted = read_queries_csv(train)
-    catalog = IdentifyBundle.load(coil_root)
-    rerank = RerankBundle.load(coil_root)
+    catalog = IdentifyCatalog.load(coil_root)
+    rerank = RerankCatalog.load(coil_root)
     with pytest.raises(ValueError, match="not among the embedder's training queries"):
         cross_fit.cross_fitted_evidence(catalog, rerank, fitted[:4], fitted[4:6], 2, 8)
     with pytest.raises(ValueError, match="cross-fitting fold 1 of 2: learned whitening needs at least"):

@@ -12,8 +12,8 @@ from roboeye.answers import IdentifyRequest, RerankPolicy
 from roboeye.backends.beit3_embedder import Beit3Embedder
 from roboeye.backends.vggt_scorer import VGGTScorer
 from roboeye.errors import CheckpointError
-from roboeye.identify import IdentifyBundle
-from roboeye.rerank import RerankBundle
+from roboeye.identify import IdentifyCatalog
+from roboeye.rerank import RerankCatalog
 
 FIXTURES = SHARED / "fixtures"
 
@@ -66,8 +66,9 @@ def test_a_changed_checkpoint_is_refused(deep_root, tiny_checkpoints):
     torch.save(weights, vggt)
     try:
         with pytest.raises(CheckpointError, match="the bundle was built with"):
-            RerankBundle.load(deep_root)
-        assert isinstance(IdentifyBundle.load(deep_root).embedder, Beit3Embedder)  # the 2D side is unaffected
+            RerankCatalog.load(deep_root)
+        # the 2D side is unaffected
+        assert isinstance(IdentifyCatalog.load(deep_root).embedder, Beit3Embedder)
     finally:
         vggt.write_bytes(original)
-    assert isinstance(RerankBundle.load(deep_root).scorer, VGGTScorer)
+    assert isinstance(RerankCatalog.load(deep_root).scorer, VGGTScorer)

@@ -31,7 +31,7 @@ from roboeye.errors import BundleError
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
 from roboeye.identify import StageOne
 from roboeye.ranking import Fusion, rank_items
-from roboeye.rerank import RerankBundle
+from roboeye.rerank import RerankCatalog
 
 # ---------------------------------------------------------------- metrics and labels, by hand
 
@@ -284,7 +284,7 @@ def test_gate_training_publishes_the_chosen_pool_and_fusion(coil_root):
 def coil_evidence(coil_root, coil_protocol):
     engine = local_engine(coil_root)
     queries = read_queries_csv(coil_protocol[2])[::4]  # 6 of the 24 test queries
-    evidence = collect_evidence(engine.catalog, RerankBundle.load(coil_root), queries)
+    evidence = collect_evidence(engine.catalog, RerankCatalog.load(coil_root), queries)
     return engine, queries, evidence
 
 
@@ -324,7 +324,7 @@ def test_container_evidence_searches_only_the_container(coil_evidence):
     items = sorted(set(catalog.index.item_of_reference))
     galleries = random_galleries(queries[:2], items, 3, seed=0)
     evidence = collect_evidence(
-        catalog, RerankBundle.load(catalog.manifest.directory), queries[:2], galleries=galleries
+        catalog, RerankCatalog.load(catalog.manifest.directory), queries[:2], galleries=galleries
     )
     for ev in evidence:
         assert {catalog.index.item_of_reference[r] for r in ev.ref_ids} == set(galleries[ev.query.query_id])
@@ -349,7 +349,7 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
     page = write_report(
         tmp_path / "report",
         catalog,
-        RerankBundle.load(catalog.manifest.directory),
+        RerankCatalog.load(catalog.manifest.directory),
         evidence,
         table,
         "t",

@@ -20,7 +20,7 @@ from roboeye.bundle import read_manifest
 from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
 from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import GateTrainingConfig, MarginRule
-from roboeye.identify import IdentifyBundle, IdentifyEngine
+from roboeye.identify import IdentifyCatalog, IdentifyEngine
 from services.common.convert import from_proto_identification, to_proto_identification
 from services.embed_gate import server as embed_gate_server
 
@@ -72,7 +72,7 @@ def test_auto_follows_the_gate(engine, query):
 
 
 def test_auto_follows_the_margin_rule_when_the_bundle_has_one(coil_root, query):
-    catalog = IdentifyBundle.load(coil_root)
+    catalog = IdentifyCatalog.load(coil_root)
     never = IdentifyEngine(catalog, _FailingReranker()).identify(_request(query, policy=RerankPolicy.NEVER))
     margin = never.scores_2d[0] - never.scores_2d[1]
     for max_margin, fires in ((margin + 1e-6, True), (margin - 1e-6, False)):
@@ -125,7 +125,7 @@ class _FailingReranker:
 
 
 def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
-    failing = IdentifyEngine(IdentifyBundle.load(coil_root), _FailingReranker())
+    failing = IdentifyEngine(IdentifyCatalog.load(coil_root), _FailingReranker())
     answer = failing.identify(_request(query, policy=RerankPolicy.ALWAYS))
     expected = engine.identify(_request(query, policy=RerankPolicy.NEVER))
     assert answer.degraded and answer.degraded_reason == "reranker_unavailable" and not answer.reranked
@@ -136,7 +136,7 @@ def test_reranker_failure_degrades_to_the_2d_ranking(coil_root, engine, query):
 
 def test_no_time_left_skips_reranking(coil_root, query):
     reranker = _FailingReranker()
-    engine = IdentifyEngine(IdentifyBundle.load(coil_root), reranker)
+    engine = IdentifyEngine(IdentifyCatalog.load(coil_root), reranker)
     answer = engine.identify(_request(query, policy=RerankPolicy.ALWAYS, deadline=time.monotonic() - 1))
     assert answer.degraded and answer.degraded_reason == "deadline" and reranker.calls == 0
 

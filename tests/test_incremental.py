@@ -13,9 +13,9 @@ from indexer.build import read_catalog
 from indexer.incremental import DriftPolicy, add_items, remove_items
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CatalogIndex, load_embedder, load_index, load_reference_store
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.index_spec import IndexSpec, build_index, extend_index, refill_index
-from roboeye.rerank import RerankBundle
+from roboeye.rerank import RerankCatalog
 from roboeye_cli.main import main
 
 
@@ -60,7 +60,7 @@ def test_added_catalog_answers_like_a_full_rebuild_with_the_same_fit(added, coil
     before, change, new_csv = added
     old_store = load_reference_store(before, with_features=False)
     old_index = load_index(before, old_store.item_ids)
-    new = IdentifyBundle.load(change.manifest.directory)
+    new = IdentifyCatalog.load(change.manifest.directory)
     # unchanged references keep their vectors bit for bit
     np.testing.assert_array_equal(new.index.vectors(np.arange(32)), old_index.vectors())
     embedder = load_embedder(before)
@@ -73,7 +73,7 @@ def test_added_catalog_answers_like_a_full_rebuild_with_the_same_fit(added, coil
         got, expected = new.index.search(query, 36), full.search(query, 36)
         assert got[1].tolist() == expected[1].tolist()
     # the re-ranker serves the new segment's features
-    rerank = RerankBundle.load(change.manifest.directory)
+    rerank = RerankCatalog.load(change.manifest.directory)
     assert set(rerank.store.reference(35).arrays) == set(rerank.store.reference(0).arrays)
 
 
@@ -88,7 +88,7 @@ def test_remove_drops_items_and_keeps_the_rest(added):
     store = load_reference_store(change.manifest, with_features=False)
     gone = store.item_ids[0]
     result = remove_items(root, [gone], progress=lambda _: None)
-    catalog = IdentifyBundle.load(root)
+    catalog = IdentifyCatalog.load(root)
     assert catalog.version == result.manifest.version and gone not in catalog.index.references_of_item
     keep = [i for i, item in enumerate(store.item_ids) if item != gone]
     before = load_index(change.manifest, store.item_ids)

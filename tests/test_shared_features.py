@@ -9,10 +9,10 @@ import pytest
 from indexer.csv_files import read_queries_csv
 from roboeye.backends.sift_features import SiftSettings, extract, sift_layout
 from roboeye.errors import InvalidInputError
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
 from roboeye.local_features import FeatureLayout, LocalFeatures
-from roboeye.rerank import RerankBundle, RerankEngine
+from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.convert import from_proto_view_features, to_proto_view_features
@@ -26,7 +26,7 @@ def views(coil_protocol):
 
 
 def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, views):
-    catalog, rerank = IdentifyBundle.load(coil_root), RerankBundle.load(coil_root)
+    catalog, rerank = IdentifyCatalog.load(coil_root), RerankCatalog.load(coil_root)
     embedding, features = catalog.embedder.embed_queries_and_features([views])[0]
     # the same computation twice (measured equal): the atol only spares the memory layout
     np.testing.assert_allclose(embedding, catalog.embedder.embed_views(views), atol=1e-6)
@@ -84,7 +84,7 @@ def test_the_wire_carries_any_layout_it_is_given():
 def test_the_reranker_scores_from_features_without_decoding_the_views(coil_root, views):
     running = rerank_server.create_server(rerank_server.RerankConfig(coil_root))
     try:
-        catalog = IdentifyBundle.load(coil_root)
+        catalog = IdentifyCatalog.load(coil_root)
         _, features = catalog.embedder.embed_queries_and_features([views[:1]])[0]
         stub = pb_grpc.RerankerStub(grpc.insecure_channel(f"127.0.0.1:{running.port}"))
         request = pb.RerankRequest(
@@ -94,7 +94,7 @@ def test_the_reranker_scores_from_features_without_decoding_the_views(coil_root,
             view_features=to_proto_view_features(features),
         )
         scores = stub.Rerank(request, timeout=10).scores
-        expected = RerankEngine(RerankBundle.load(coil_root)).rerank(catalog.version, views[:1], [0, 1, 2])
+        expected = RerankEngine(RerankCatalog.load(coil_root)).rerank(catalog.version, views[:1], [0, 1, 2])
         expected = expected.geometric
         np.testing.assert_allclose(scores, expected, atol=1e-6)
         del request.view_features[:]

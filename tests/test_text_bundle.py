@@ -21,7 +21,7 @@ from roboeye.backends.text_reader import TextLine, TextReader
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CATALOG_TEXT_FILE, load_catalog_text
 from roboeye.images import ImageLimits, decode_image
-from roboeye.rerank import RerankBundle, score_stage_two
+from roboeye.rerank import RerankCatalog, score_stage_two
 
 pytest.importorskip("rapidocr", reason="the rapidocr text reader is an optional install (see README)")
 
@@ -73,7 +73,7 @@ def test_the_build_reads_each_reference_and_joins_the_catalog_text(root: Path) -
 
 
 def test_stage_two_reads_the_query_and_scores_the_pool_items(root: Path) -> None:
-    rerank = RerankBundle.load(root)
+    rerank = RerankCatalog.load(root)
     assert rerank.can_read
     photo = require(DATASETS / "grocery_store/dataset/val/Packages/Soyghurt/Alpro-Vanilla-Soyghurt"
                     / "Alpro-Vanilla-Soyghurt_001.jpg")  # fmt: skip
@@ -182,7 +182,7 @@ class _TwoLines(TextReader):
 
 
 def test_stage_two_counts_the_words_on_the_matched_pack_not_its_neighbours(root: Path) -> None:
-    rerank = dataclasses.replace(RerankBundle.load(root), reader=_TwoLines())
+    rerank = dataclasses.replace(RerankCatalog.load(root), reader=_TwoLines())
     pack = decode_image(_image(PACKS["Alpro-Vanilla-Soyghurt"]).read_bytes(), ImageLimits(), "pack")
     h, w = pack.shape[:2]
     view = np.full((h, 2 * w, 3), 255, np.uint8)

@@ -10,7 +10,7 @@ from pathlib import Path
 import grpc
 
 from roboeye.answers import Identification, IdentifyRequest, RerankPolicy
-from roboeye.identify import IdentifyBundle, IdentifyEngine, IdentifySettings
+from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -48,7 +48,7 @@ ServedIdentify = ServedEngine[IdentifyEngine]
 
 
 def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
-    engine = IdentifyEngine(IdentifyBundle.load(bundle), reranker, config.settings)
+    engine = IdentifyEngine(IdentifyCatalog.load(bundle), reranker, config.settings)
     embedder = engine.catalog.embedder
     batching = for_backend(config.batching, embedder.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, batching)

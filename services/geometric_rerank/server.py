@@ -21,7 +21,7 @@ import numpy as np
 from roboeye.answers import StageTwoScores
 from roboeye.images import ImageLimits
 from roboeye.local_features import LocalFeatures
-from roboeye.rerank import RerankBundle, RerankEngine
+from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -80,7 +80,7 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[StageTwoScore
 
 
 def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
-    engine = RerankEngine(RerankBundle.load(bundle), config.max_pairs, config.max_views, config.limits)
+    engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs, config.max_views, config.limits)
     batching = for_backend(config.batching, engine.catalog.scorer.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), batching)
     engine.rerank(engine.catalog.version, [warm_up_image()], [0])

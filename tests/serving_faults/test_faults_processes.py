@@ -15,7 +15,7 @@ from faults_helpers import Outcome, health, load_run, report
 from grpc_health.v1 import health_pb2
 
 from roboeye.bundle import read_manifest, resolve_bundle
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.v1 import roboeye_pb2 as pb
 from services.common.batching import BatchingConfig
 from services.geometric_rerank.server import RerankConfig
@@ -52,7 +52,7 @@ def test_indexer_killed_at_random_points_never_publishes_a_partial_bundle(tmp_pa
         process.wait()
         current = read_manifest(root)  # verifies every checksum of the published bundle
         published.add(current.version)
-        assert IdentifyBundle.load(root).version == current.version
+        assert IdentifyCatalog.load(root).version == current.version
     assert resolve_bundle(root).name in published
     for version in published:
         read_manifest(root / version)  # every published version is complete

@@ -31,7 +31,7 @@ from roboeye.bundle import (
 )
 from roboeye.errors import BundleError
 from roboeye.gate import TrainedGate
-from roboeye.identify import IdentifyBundle
+from roboeye.identify import IdentifyCatalog
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.bundle_holder import BundleHolder
@@ -142,7 +142,7 @@ def test_a_codebook_removed_from_the_manifest_is_not_loaded(root, tmp_path):
     (bundle / MANIFEST).write_text(json.dumps(data))
     publish(copy, bundle.name)  # even re-pinned by someone who can write CURRENT
     with pytest.raises(BundleError, match="does not list: 'vlad_codebook.npy'"):
-        IdentifyBundle.load(copy)
+        IdentifyCatalog.load(copy)
 
 
 def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_path):
@@ -153,7 +153,7 @@ def test_a_directory_rewritten_after_publishing_does_not_pass_the_pin(root, tmp_
     data["note"] = "rewritten"
     (bundle / MANIFEST).write_text(json.dumps(data))
     with pytest.raises(BundleError, match="does not match the hash"):
-        IdentifyBundle.load(copy)
+        IdentifyCatalog.load(copy)
 
 
 # -- 7. staged versions ---------------------------------------------------------------------------
