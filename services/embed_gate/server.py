@@ -9,7 +9,7 @@ from pathlib import Path
 
 import grpc
 
-from roboeye.answers import Identification, IdentifyRequest, RerankPolicy
+from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
@@ -60,6 +60,9 @@ def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> Serv
 # Made once: every stage's series exists (at 0) from the first scrape, so rate() sees the first
 # requests, and no call pays for the label lookup.
 _STAGE_SECONDS = {stage: metrics.STAGE_SECONDS.labels(SERVICE, stage) for stage in STAGES}
+# Every verdict's series too: a share of IDENTIFIED answers (the drift alert's) is 0 from the start,
+# not missing until the first one.
+_VERDICTS = {verdict: metrics.VERDICTS.labels(verdict.value) for verdict in Verdict}
 
 
 def _observe(answer: Identification, policy: RerankPolicy) -> None:
@@ -69,7 +72,7 @@ def _observe(answer: Identification, policy: RerankPolicy) -> None:
     metrics.GATE_DECISIONS.labels(policy.value, "rerank" if fired else "keep_2d").inc()
     if answer.degraded_reason:
         metrics.DEGRADED.labels(answer.degraded_reason).inc()
-    metrics.VERDICTS.labels(answer.verdict.value).inc()
+    _VERDICTS[answer.verdict].inc()
     if answer.scores_2d:
         metrics.TOP_SCORE_2D.observe(answer.scores_2d[0])
     if answer.confidence is not None:
