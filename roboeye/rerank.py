@@ -100,7 +100,7 @@ def pool_items_of(store: ReferenceStore, reference_ids: Sequence[int]) -> list[s
 
 
 def score_stage_two(
-    bundle: RerankCatalog,
+    catalog: RerankCatalog,
     images: Sequence[np.ndarray | None],
     reference_ids: Sequence[int],
     features: Sequence[Any] | None = None,
@@ -108,17 +108,17 @@ def score_stage_two(
     stop: Callable[[], None] = lambda: None,
 ) -> StageTwoScores:
     """Score one query's S views against K references: geometry always, words with ``read_text``
-    (which needs the views' pixels and a bundle with a reader and words).
+    (which needs the views' pixels and a catalog with a reader and words).
 
     With ``features`` the scorer takes, the views are prepared from them and ``images`` may be None
     each (not decoded) unless the words are read. ``stop`` (which raises to end the call) runs
     before each view, each PAIRS_PER_CHECK pairs and each view read."""
-    scorer = bundle.scorer
+    scorer = catalog.scorer
     from_features = scorer_takes_features(scorer, features)
     pixels_needed = read_text or not from_features
     if pixels_needed and any(image is None for image in images):
         raise InvalidInputError("the views were not decoded and their local features do not fit")
-    references = [bundle.store.reference(int(r)) for r in reference_ids]
+    references = [catalog.store.reference(int(r)) for r in reference_ids]
     prepare_seconds = pair_seconds = 0.0
     per_view = []  # S x (K,)
     prepared = []
@@ -137,21 +137,21 @@ def score_stage_two(
         per_view.append(np.concatenate(parts) if parts else np.zeros(0, np.float32))
     geometric = np.mean(per_view, axis=0).astype(np.float32) if per_view else np.zeros(0, np.float32)
     scores = StageTwoScores(geometric, prepare_seconds=prepare_seconds, pair_seconds=pair_seconds)
-    if read_text and bundle.can_read:
+    if read_text and catalog.can_read:
         t = time.perf_counter()
         # the words on the item geometry matched best, not on its neighbours in the view
         best = references[int(np.argmax(geometric))] if len(references) else None
         lines = []
         for query, image in zip(prepared, images, strict=True):
             stop()
-            read = bundle.reader.read_lines(image)
+            read = catalog.reader.read_lines(image)
             outline = None if best is None else scorer.item_outline(query, best, image.shape[:2])
             margin_px = OUTLINE_MARGIN * max(image.shape[:2])
             kept = read if outline is None else lines_inside(read, outline, margin_px)
             scores.lines_off_item += len(read) - len(kept)
             lines += [line.text for line in kept]
         scores.words = words_of(lines)  # each distinct word of the views once
-        scores.text = bundle.text.score(scores.words, pool_items_of(bundle.store, reference_ids))
+        scores.text = catalog.text.score(scores.words, pool_items_of(catalog.store, reference_ids))
         scores.read_seconds = time.perf_counter() - t
     return scores
 
