@@ -17,6 +17,10 @@ class UnavailableError(RoboEyeError):
     """No catalog loaded, shutting down, or a dependency is down (maps to UNAVAILABLE)."""
 
 
+class NotFoundError(RoboEyeError):
+    """Something the caller named does not exist here, e.g. a catalog version (maps to NOT_FOUND)."""
+
+
 class CatalogMismatchError(RoboEyeError):
     """Two parts disagree on the catalog version (maps to FAILED_PRECONDITION)."""
 

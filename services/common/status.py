@@ -15,6 +15,7 @@ from roboeye.errors import (
     CheckpointError,
     DeadlineExceededError,
     InvalidInputError,
+    NotFoundError,
     OverloadedError,
     RoboEyeError,
     UnavailableError,
@@ -24,6 +25,7 @@ log = logging.getLogger(__name__)
 
 _CODES: list[tuple[type[RoboEyeError], grpc.StatusCode]] = [
     (InvalidInputError, grpc.StatusCode.INVALID_ARGUMENT),
+    (NotFoundError, grpc.StatusCode.NOT_FOUND),
     (OverloadedError, grpc.StatusCode.RESOURCE_EXHAUSTED),
     (UnavailableError, grpc.StatusCode.UNAVAILABLE),
     (BundleError, grpc.StatusCode.UNAVAILABLE),
