@@ -17,6 +17,7 @@ MODULE_OF_COMMAND = {  # command -> the roboeye_cli module that defines it
     "eval": "evaluate",
     "identify": "identify",
     "serve": "serve",
+    "feedback": "feedback",
     "demo": "data",
     "protocol": "data",
     "parity": "models",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from services.common.batching import BatchingConfig
@@ -81,6 +82,7 @@ def _cmd_serve_embed_gate(args: argparse.Namespace) -> int:
         reranker=args.reranker,
         default_deadline_seconds=args.deadline_seconds,
         reranker_tls=reranker_tls,
+        feedback_store=args.feedback_store,
         **_service_options(args),
     )
     serve(config, args.metrics_port)
@@ -152,5 +154,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     embed_gate.add_argument("--reranker-cert", type=Path, help="client certificate for the re-ranker (mTLS)")
     embed_gate.add_argument("--reranker-key", type=Path, help="private key for --reranker-cert")
     embed_gate.add_argument("--reranker-name", help="name to check in the re-ranker's certificate")
+    embed_gate.add_argument(
+        "--feedback-store",
+        default=os.environ.get("ROBOEYE_FEEDBACK_STORE"),
+        metavar="DSN",
+        help="record exception-station feedback through Admin here: sqlite:///PATH or postgresql://... "
+        "(default $ROBOEYE_FEEDBACK_STORE, so a password need not be on the command line; unset: none)",
+    )
     rerank.set_defaults(func=_cmd_serve_rerank)
     embed_gate.set_defaults(func=_cmd_serve_embed_gate)

@@ -8,7 +8,7 @@ the id it will have. Every size and id is checked here, before a store writes an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Protocol
 
 from roboeye.answers import Verdict
@@ -87,9 +87,10 @@ def check_id(value: str, what: str, max_chars: int = MAX_ITEM_ID_CHARS) -> str:
     return value
 
 
-def check_feedback(feedback: Feedback, limits: ImageLimits = ImageLimits()) -> list[str]:
+def check_feedback(feedback: Feedback, limits: ImageLimits | None = None) -> list[str]:
     """Check every size and id of ``feedback`` without decoding a pixel; returns each view's image format
     (JPEG, PNG, WEBP) from its header. Identify's image limits apply to each view."""
+    limits = limits or ImageLimits()
     views = feedback.views
     if not views:
         raise InvalidInputError("the feedback has no views; send the 1 to 3 views the robot sent")
@@ -128,17 +129,14 @@ def check_against_catalog(feedback: Feedback, catalog: KnownCatalog) -> Feedback
             f"true item {feedback.true_item_id!r} is not in catalog {catalog.served_version}: "
             "record it as a new item if the catalog lacks it"
         )
-    answer = AnswerSeen(version, feedback.answer.item_ids, feedback.answer.verdict, feedback.answer.confidence)
-    return Feedback(
-        feedback.views, answer, feedback.true_item_id, feedback.new_item, feedback.station_id, feedback.request_id
-    )
+    return replace(feedback, answer=replace(feedback.answer, catalog_version=version))
 
 
 def record_feedback(
     store: FeedbackStore,
     feedback: Feedback,
     catalog: KnownCatalog | None = None,
-    limits: ImageLimits = ImageLimits(),
+    limits: ImageLimits | None = None,
 ) -> tuple[Feedback, Receipt]:
     """Check ``feedback`` (and, given a catalog, its version and true item), then write it in one
     transaction; returns it as recorded and the receipt, once the record is durable. Nothing is written

@@ -161,7 +161,8 @@ class SqlFeedbackStore(FeedbackStore):
                 existing = db.execute(self._sql(_RECORD_OF_REQUEST), (feedback.request_id,)).fetchone()
                 return Receipt(int(existing[0]), created=False)
             record_id = int(row[0])
-            for position, (data, sha, image_format) in enumerate(zip(feedback.views, hashes, formats, strict=True)):
+            views = zip(feedback.views, hashes, formats, strict=True)
+            for position, (data, sha, image_format) in enumerate(views):
                 db.execute(self._sql(_INSERT_IMAGE), (sha, image_format, len(data), data))
                 db.execute(self._sql(_INSERT_VIEW), (record_id, position, sha))
         return Receipt(record_id, created=True)
@@ -261,7 +262,9 @@ class PostgresFeedbackStore(SqlFeedbackStore):
         try:
             params = psycopg.conninfo.conninfo_to_dict(dsn)
         except psycopg.ProgrammingError as exc:
-            raise InvalidInputError(f"the feedback store DSN is not a PostgreSQL connection string: {exc}") from None
+            raise InvalidInputError(
+                f"the feedback store DSN is not a PostgreSQL connection string: {exc}"
+            ) from None
         self._described = "postgresql feedback store " + " ".join(
             f"{key}={params[key]}" for key in ("host", "port", "dbname", "user") if params.get(key)
         )
@@ -305,8 +308,9 @@ class PostgresFeedbackStore(SqlFeedbackStore):
 
 def open_store(dsn: str) -> FeedbackStore:
     """The store a DSN names: ``sqlite:///PATH`` (PATH as given: ``sqlite:///data/feedback.db`` is
-    relative, ``sqlite:////var/lib/roboeye/feedback.db`` absolute, as SQLAlchemy reads them) or ``postgresql://...`` / ``postgres://...``. Nothing is connected yet: a store that is down makes
-    the calls that need it UNAVAILABLE, never the service that holds it."""
+    relative, ``sqlite:////var/lib/roboeye/feedback.db`` absolute, as SQLAlchemy reads them) or
+    ``postgresql://...`` / ``postgres://...``. Nothing is connected yet: a store that is down makes the
+    calls that need it UNAVAILABLE, never the service that holds it."""
     scheme = urlsplit(dsn).scheme
     if scheme == "sqlite":
         path = unquote(dsn.removeprefix("sqlite:///"))

@@ -76,8 +76,11 @@ def publish_catalog_metrics(service: str, served: Served) -> None:
         manifest.content.item_count,
         datetime.fromisoformat(manifest.created_at).timestamp(),
     )
-    answers = (manifest.content.confidence or {}).get("stats", {}).get("answers")
-    metrics.set_calibration(service, answers["identified_share"] if answers else None)
+    stats = (manifest.content.confidence or {}).get("stats", {})
+    answers = stats.get("answers")
+    metrics.set_calibration(
+        service, answers["identified_share"] if answers else None, stats.get("target_precision")
+    )
 
 
 def backend_identity(manifest: Manifest) -> dict[str, Any]:

@@ -1,5 +1,5 @@
-"""What both services share around their catalog: their common settings, the Admin service (Reload),
-start-up and the serve loop.
+"""What both services share around their catalog: their common settings, the Admin service (Reload, and
+RecordFeedback where a feedback store is configured), start-up and the serve loop.
 
 Admin never shares the service's port: it gets a listener of its own, on loopback unless it is
 served with mutual TLS and an allow-list of client identities.
@@ -15,9 +15,11 @@ from pathlib import Path
 import grpc
 import numpy as np
 
+from roboeye.answers import Verdict
+from roboeye.feedback import Feedback, FeedbackStore, KnownCatalog, record_feedback
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
-from services.common import metrics
+from services.common import convert, metrics
 from services.common.auth import AccessPolicy, AuthorizationInterceptor, describe_caller, is_loopback
 from services.common.batching import BatchingConfig
 from services.common.bundle_holder import BundleHolder
@@ -66,6 +68,15 @@ class CatalogServiceConfig:
     grace_seconds: float = 5.0  # then give in-flight calls this long to finish
 
 
+@dataclass(frozen=True)
+class FeedbackDesk:
+    """Where Admin records exception-station feedback: the store, and the served catalog the records are
+    checked against (asked once per call: the catalog may have been swapped)."""
+
+    store: FeedbackStore
+    catalog: Callable[[], KnownCatalog]
+
+
 def warm_up_image() -> np.ndarray:
     """The view a service scores once on loading a catalog, so the first call pays no first-use costs:
     (96, 96, 3) uint8 noise, the same each time."""
@@ -84,17 +95,46 @@ def service_policy(
 
 
 class AdminServicer(pb_grpc.AdminServicer):
-    def __init__(self, holder: BundleHolder) -> None:
+    def __init__(self, holder: BundleHolder, feedback: FeedbackDesk | None = None) -> None:
         self.holder = holder
+        self.feedback = feedback
+        if feedback is not None:
+            # every series exists (at 0) from the first scrape, so the precision's rate() sees the first
+            self._outcomes = {
+                (verdict, right): metrics.FEEDBACK_RECORDS.labels(verdict.value, outcome)
+                for verdict in Verdict
+                for right, outcome in ((True, "right"), (False, "wrong"))
+            }
 
     def Reload(self, request: pb.ReloadRequest, context: grpc.ServicerContext) -> pb.ReloadResponse:  # noqa: N802
         previous, current, changed = self.holder.reload(request.bundle, caller=describe_caller(context))
         return pb.ReloadResponse(previous_version=previous, catalog_version=current, changed=changed)
 
+    def RecordFeedback(  # noqa: N802
+        self, request: pb.FeedbackRequest, context: grpc.ServicerContext
+    ) -> pb.FeedbackResponse:
+        if self.feedback is None:
+            context.abort(
+                grpc.StatusCode.UNIMPLEMENTED,
+                f"{self.holder.service} records no feedback: serve embed-gate with --feedback-store",
+            )
+        recorded, receipt = record_feedback(
+            self.feedback.store, convert.from_proto_feedback(request), self.feedback.catalog()
+        )
+        if receipt.created:
+            self._observe(recorded)
+        log.info("feedback record %d from %s", receipt.record_id, describe_caller(context))
+        return convert.to_proto_receipt(receipt)
 
-def start_admin(holder: BundleHolder, config: AdminConfig) -> RunningServer:
+    def _observe(self, feedback: Feedback) -> None:
+        self._outcomes[feedback.answer.verdict, feedback.top_right].inc()
+
+
+def start_admin(
+    holder: BundleHolder, config: AdminConfig, feedback: FeedbackDesk | None = None
+) -> RunningServer:
     def register(server: grpc.Server) -> None:
-        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder), server)
+        pb_grpc.add_AdminServicer_to_server(AdminServicer(holder, feedback), server)
 
     running = start_server(
         config.address,
@@ -116,9 +156,11 @@ def start_catalog_service(
     config: CatalogServiceConfig,
     add_servicer: Callable[[grpc.Server], None],
     service_names: list[str],
+    feedback: FeedbackDesk | None = None,
 ) -> RunningServer:
     """Serve a loaded catalog: the service's own servicer (``allow_clients`` may call it, when given),
-    Admin on its own listener if configured (``running.admin_port``), then follow the pointer if asked."""
+    Admin on its own listener if configured (``running.admin_port``; it records ``feedback`` when given),
+    then follow the pointer if asked."""
     tls = config.tls
     if config.allow_clients and (tls is None or tls.client_ca is None):
         raise ValueError("a client allow-list needs mutual TLS (--tls-client-ca)")
@@ -130,7 +172,7 @@ def start_catalog_service(
         tls=tls,
         interceptors=service_policy(service_names, config.allow_clients),
     )
-    admin_server = start_admin(holder, config.admin) if config.admin is not None else None
+    admin_server = start_admin(holder, config.admin, feedback) if config.admin is not None else None
     running.admin_port = admin_server.port if admin_server else None
     if config.watch_seconds:
         holder.watch(config.watch_seconds)
@@ -138,6 +180,8 @@ def start_catalog_service(
     def stop() -> None:
         if admin_server is not None:
             admin_server.stop(0)
+        if feedback is not None:
+            feedback.store.close()
         holder.close()
 
     running.on_stop = stop

@@ -16,6 +16,7 @@ from roboeye.answers import (
     Verdict,
 )
 from roboeye.errors import InvalidInputError
+from roboeye.feedback import AnswerSeen, Feedback, Receipt
 from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.text import TextMatch
 from roboeye.v1 import roboeye_pb2 as pb
@@ -203,3 +204,41 @@ def from_proto_rerank_response(message: pb.RerankResponse, references: int) -> S
             for t in message.item_text
         }
     return StageTwoScores(np.asarray(message.scores, np.float32), text)
+
+
+def from_proto_feedback(message: pb.FeedbackRequest) -> Feedback:
+    if message.verdict not in _VERDICT_FROM_PROTO:
+        raise InvalidInputError(f"unknown verdict {message.verdict}")
+    answer = AnswerSeen(
+        catalog_version=message.catalog_version,
+        item_ids=tuple(message.answered_item_ids),
+        verdict=_VERDICT_FROM_PROTO[message.verdict],
+        confidence=message.confidence if message.HasField("confidence") else None,
+    )
+    return Feedback(
+        views=tuple(message.views),
+        answer=answer,
+        true_item_id=message.true_item_id,
+        new_item=message.new_item,
+        station_id=message.station_id,
+        request_id=message.request_id,
+    )
+
+
+def to_proto_feedback(feedback: Feedback) -> pb.FeedbackRequest:
+    answer = feedback.answer
+    return pb.FeedbackRequest(
+        views=feedback.views,
+        catalog_version=answer.catalog_version,
+        answered_item_ids=answer.item_ids,
+        verdict=_VERDICT_TO_PROTO[answer.verdict],
+        confidence=answer.confidence,
+        true_item_id=feedback.true_item_id,
+        new_item=feedback.new_item,
+        station_id=feedback.station_id,
+        request_id=feedback.request_id,
+    )
+
+
+def to_proto_receipt(receipt: Receipt) -> pb.FeedbackResponse:
+    return pb.FeedbackResponse(record_id=receipt.record_id, created=receipt.created)

@@ -59,6 +59,17 @@ CALIBRATION_IDENTIFIED_SHARE = Gauge(
     "The share of the calibration answers that were IDENTIFIED (out of fold), of the served catalog.",
     ["service"],
 )
+CALIBRATION_TARGET_PRECISION = Gauge(
+    "roboeye_calibration_target_precision",
+    "The precision of IDENTIFIED answers the served catalog was calibrated for (--target-precision).",
+    ["service"],
+)
+FEEDBACK_RECORDS = Counter(
+    "roboeye_feedback_records_total",
+    "Exception-station feedback recorded, by the answer's verdict and whether its top item was the true one "
+    "(outcome right|wrong; an item the catalog lacked is wrong).",
+    ["verdict", "outcome"],
+)
 BATCH_SIZE = Histogram(
     "roboeye_batch_size",
     "Requests per micro-batch.",
@@ -94,11 +105,13 @@ def set_catalog(service: str, version: str, embedder: str, scorer: str, items: i
     CATALOG_CREATED.labels(service).set(created)
 
 
-def set_calibration(service: str, identified_share: float | None) -> None:
-    """Publish the served catalog's calibration IDENTIFIED share; NaN without a calibrator (no
-    comparison with NaN holds, so the drift alert stays silent)."""
+def set_calibration(service: str, identified_share: float | None, target_precision: float | None) -> None:
+    """Publish the served catalog's calibration IDENTIFIED share and target precision; NaN without a
+    calibrator (no comparison with NaN holds, so the drift and precision alerts stay silent)."""
     share = math.nan if identified_share is None else identified_share
     CALIBRATION_IDENTIFIED_SHARE.labels(service).set(share)
+    target = math.nan if target_precision is None else target_precision
+    CALIBRATION_TARGET_PRECISION.labels(service).set(target)
 
 
 def serve_metrics(port: int, host: str = "127.0.0.1") -> int:

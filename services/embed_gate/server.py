@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Container
 from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
 
 from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict
+from roboeye.bundle import MANIFEST
+from roboeye.feedback import open_store
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.images import encode_image
 from roboeye.v1 import roboeye_pb2 as pb
@@ -19,6 +22,7 @@ from services.common.batching import MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import (
     CatalogServiceConfig,
+    FeedbackDesk,
     serve_until_signalled,
     start_catalog_service,
     warm_up_image,
@@ -42,6 +46,11 @@ class EmbedGateConfig(CatalogServiceConfig):
     rerank_margin_seconds: float = 0.05  # kept back from the time left when calling the re-ranker
     settings: IdentifySettings = IdentifySettings()
     reranker_tls: ChannelTls | None = None
+    feedback_store: str | None = None  # DSN (sqlite:///PATH, postgresql://...): Admin records feedback
+
+    def __post_init__(self) -> None:
+        if self.feedback_store and self.admin is None:
+            raise ValueError("a feedback store needs the Admin listener (--admin-port), where it is recorded")
 
 
 ServedIdentify = ServedEngine[IdentifyEngine]
@@ -77,6 +86,27 @@ def _observe(answer: Identification, policy: RerankPolicy) -> None:
         metrics.TOP_SCORE_2D.observe(answer.scores_2d[0])
     if answer.confidence is not None:
         metrics.CONFIDENCE.observe(answer.confidence)
+
+
+@dataclass(frozen=True)
+class ServedCatalogFacts:
+    """The served catalog as feedback is checked against it (``roboeye.feedback.KnownCatalog``)."""
+
+    served_version: str
+    root: Path  # the publish root: an answer may come from a version served before this one
+    items: Container[str]
+
+    def has_version(self, version: str) -> bool:
+        return version == self.served_version or (self.root / version / MANIFEST).is_file()
+
+    def has_item(self, item_id: str) -> bool:
+        return item_id in self.items
+
+
+def served_catalog_facts(holder: BundleHolder[ServedIdentify]) -> ServedCatalogFacts:
+    with holder.lease() as served:
+        catalog = served.engine.catalog
+    return ServedCatalogFacts(catalog.version, holder.root, catalog.index.references_of_item)
 
 
 class IdentifierServicer(pb_grpc.IdentifierServicer):
@@ -122,6 +152,10 @@ class IdentifierServicer(pb_grpc.IdentifierServicer):
 
 def create_server(config: EmbedGateConfig) -> RunningServer:
     """Load and warm the catalog, connect to the re-ranker, then start serving (SERVING once ready)."""
+    feedback = None  # a bad DSN is refused before any catalog is loaded
+    if config.feedback_store:
+        feedback = FeedbackDesk(open_store(config.feedback_store), lambda: served_catalog_facts(holder))
+        log.warning("%s: recording feedback in the %s", SERVICE, feedback.store.describe())
     reranker = GrpcReranker(config.reranker, tls=config.reranker_tls)
     holder = BundleHolder(
         SERVICE,
@@ -134,6 +168,7 @@ def create_server(config: EmbedGateConfig) -> RunningServer:
         config,
         lambda server: pb_grpc.add_IdentifierServicer_to_server(IdentifierServicer(holder, config), server),
         SERVICE_NAMES,
+        feedback,
     )
 
     stop_catalog_service = running.on_stop
