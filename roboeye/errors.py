@@ -21,6 +21,10 @@ class NotFoundError(RoboEyeError):
     """Something the caller named does not exist here, e.g. a catalog version (maps to NOT_FOUND)."""
 
 
+class UnsupportedError(RoboEyeError):
+    """This service, as configured, does not offer the call (maps to UNIMPLEMENTED)."""
+
+
 class CatalogMismatchError(RoboEyeError):
     """Two parts disagree on the catalog version (maps to FAILED_PRECONDITION)."""
 

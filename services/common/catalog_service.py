@@ -16,6 +16,7 @@ import grpc
 import numpy as np
 
 from roboeye.answers import Verdict
+from roboeye.errors import UnsupportedError
 from roboeye.feedback import Feedback, FeedbackStore, KnownCatalog, record_feedback
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
@@ -114,9 +115,8 @@ class AdminServicer(pb_grpc.AdminServicer):
         self, request: pb.FeedbackRequest, context: grpc.ServicerContext
     ) -> pb.FeedbackResponse:
         if self.feedback is None:
-            context.abort(
-                grpc.StatusCode.UNIMPLEMENTED,
-                f"{self.holder.service} records no feedback: serve embed-gate with --feedback-store",
+            raise UnsupportedError(
+                f"{self.holder.service} records no feedback: serve embed-gate with --feedback-store"
             )
         recorded, receipt = record_feedback(
             self.feedback.store, convert.from_proto_feedback(request), self.feedback.catalog()

@@ -19,6 +19,7 @@ from roboeye.errors import (
     OverloadedError,
     RoboEyeError,
     UnavailableError,
+    UnsupportedError,
 )
 
 log = logging.getLogger(__name__)
@@ -33,6 +34,7 @@ _CODES: list[tuple[type[RoboEyeError], grpc.StatusCode]] = [
     (CatalogMismatchError, grpc.StatusCode.FAILED_PRECONDITION),
     (DeadlineExceededError, grpc.StatusCode.DEADLINE_EXCEEDED),
     (CancelledError, grpc.StatusCode.CANCELLED),
+    (UnsupportedError, grpc.StatusCode.UNIMPLEMENTED),
 ]
 
 
