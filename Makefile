@@ -26,6 +26,7 @@ $(STAMP): pyproject.toml setup.py
 	$(PY) -m pip install --quiet --no-deps rapidocr==3.10.0
 	$(PY) -m pip install --quiet -e '.[text]'
 	$(PY) -m pip install --quiet -e '.[ray]'  # the optional Ray build, so its tests run here too
+	$(PY) -m pip install --quiet -e '.[postgres]'  # the PostgreSQL feedback store, so its tests run here too
 	$(PY) -c "import cv2; cv2.xfeatures2d.TEBLID_create" || { echo "install: cv2 has no TEBLID: is opencv-python-headless installed beside opencv-contrib-python-headless?" >&2; exit 1; }
 	touch $@
 

@@ -27,7 +27,8 @@ COPY indexer/ indexer/
 # build environment); none come from the build context (the .dockerignore drops roboeye/v1).
 # The text reader: rapidocr with --no-deps (it declares opencv-python-headless, which must not sit beside
 # the contrib build), the packages it really imports from the `text` extra.
-RUN pip install .[text] \
+# psycopg (the postgres extra): the deployment's shared feedback store (deploy/k8s/base/feedback-db.yaml).
+RUN pip install .[text,postgres] \
  && pip install --no-deps rapidocr==3.10.0 \
  && pip uninstall -y setuptools \
  && find /opt/venv -name '__pycache__' -prune -exec rm -rf {} +

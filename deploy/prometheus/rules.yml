@@ -23,6 +23,15 @@ groups:
         expr: >
           sum(rate(roboeye_verdicts_total{verdict="identified"}[1h]))
           / clamp_min(sum(rate(roboeye_verdicts_total{verdict!="unspecified"}[1h])), 1e-9)
+      # Exception-station feedback (Admin.RecordFeedback), over the last day: how many IDENTIFIED answers
+      # were fed back, and the share of them whose top item was the true one. No records: no precision
+      # (0/0), never a precision of 0.
+      - record: roboeye:feedback_identified_answers:increase1d
+        expr: sum(increase(roboeye_feedback_records_total{verdict="identified"}[1d]))
+      - record: roboeye:feedback_identified_precision:ratio_1d
+        expr: >
+          sum(increase(roboeye_feedback_records_total{verdict="identified", outcome="right"}[1d]))
+          / sum(increase(roboeye_feedback_records_total{verdict="identified"}[1d]))
 
   - name: roboeye.alerts
     rules:
@@ -176,3 +185,23 @@ groups:
             the manifest's confidence stats hold calibration's top 2D score and confidence distributions, the
             dashboard shows the live ones). A camera, its focus or exposure, the lighting or the totes changed.
             Re-calibrate: gate train on fresh photos from the cell as it is now, then bundle promote.
+
+      - alert: RoboEyeFedBackPrecisionLow
+        expr: >
+          roboeye:feedback_identified_precision:ratio_1d
+          < on() min(roboeye_calibration_target_precision{service="embed_gate"})
+          and on()
+          roboeye:feedback_identified_answers:increase1d >= 100
+        for: 30m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of the IDENTIFIED answers fed back over the last day named the right item, under the catalog's target precision"
+          description: >
+            Over the last day at least 100 IDENTIFIED answers came back from the exception stations, and fewer
+            of them named the true item than the precision the served catalog was calibrated for
+            (roboeye_calibration_target_precision). Robots are picking on wrong answers. Look at the wrong
+            ones (roboeye feedback export: queries_feedback.csv) for a pattern: look-alike or new items, a
+            changed cell. Re-calibrate with them (gate train --queries, then bundle promote), and add the
+            new items (index add --catalog catalog_additions.csv). Only answers someone fed back count: if
+            the stations see only the answers that went wrong, this precision is lower than the robots'.

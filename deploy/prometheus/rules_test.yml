@@ -345,3 +345,87 @@ tests:
       - eval_time: 230m
         alertname: RoboEyeIdentifiedShareDrop
         exp_alerts: []
+
+  # Exception-station feedback: 10 IDENTIFIED answers fed back a minute, 1 of them wrong (precision 0.9),
+  # against a catalog calibrated for 0.99. Over 100 such records within about 10 minutes, then 30 minutes
+  # pending.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_calibration_target_precision{job="roboeye-embed-gate", service="embed_gate"}'
+        values: '0.99x120'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="right"}'
+        values: '0+9x120'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="wrong"}'
+        values: '0+1x120'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="not_in_catalog", outcome="wrong"}'
+        values: '0+5x120'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: RoboEyeFedBackPrecisionLow
+        exp_alerts: []   # under 100 records yet
+      - eval_time: 30m
+        alertname: RoboEyeFedBackPrecisionLow
+        exp_alerts: []   # pending
+      - eval_time: 60m
+        alertname: RoboEyeFedBackPrecisionLow
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+            exp_annotations:
+              summary: "90% of the IDENTIFIED answers fed back over the last day named the right item, under the catalog's target precision"
+              description: >
+                Over the last day at least 100 IDENTIFIED answers came back from the exception stations, and fewer
+                of them named the true item than the precision the served catalog was calibrated for
+                (roboeye_calibration_target_precision). Robots are picking on wrong answers. Look at the wrong
+                ones (roboeye feedback export: queries_feedback.csv) for a pattern: look-alike or new items, a
+                changed cell. Re-calibrate with them (gate train --queries, then bundle promote), and add the
+                new items (index add --catalog catalog_additions.csv). Only answers someone fed back count: if
+                the stations see only the answers that went wrong, this precision is lower than the robots'.
+    promql_expr_test:
+      - expr: roboeye:feedback_identified_precision:ratio_1d
+        eval_time: 60m
+        exp_samples:
+          - labels: 'roboeye:feedback_identified_precision:ratio_1d'
+            value: 0.9
+
+  # The same precision on too few records (one IDENTIFIED answer fed back every 10 minutes, half wrong):
+  # silent. And a catalog without a calibrator (its target is NaN): silent however many.
+  - interval: 10m
+    input_series:
+      - series: 'roboeye_calibration_target_precision{job="roboeye-embed-gate", service="embed_gate"}'
+        values: '0.99x60'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="right"}'
+        values: '0+1x60'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="wrong"}'
+        values: '0+1x60'
+    alert_rule_test:
+      - eval_time: 590m
+        alertname: RoboEyeFedBackPrecisionLow
+        exp_alerts: []
+  - interval: 10m
+    input_series:
+      - series: 'roboeye_calibration_target_precision{job="roboeye-embed-gate", service="embed_gate"}'
+        values: 'NaN NaN NaN NaN NaN NaN NaN NaN NaN NaN NaN NaN NaN'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="right"}'
+        values: '0+50x12'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="wrong"}'
+        values: '0+50x12'
+    alert_rule_test:
+      - eval_time: 120m
+        alertname: RoboEyeFedBackPrecisionLow
+        exp_alerts: []
+
+  # All fed-back IDENTIFIED answers right, on plenty of records: silent.
+  - interval: 1m
+    input_series:
+      - series: 'roboeye_calibration_target_precision{job="roboeye-embed-gate", service="embed_gate"}'
+        values: '0.99x120'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="right"}'
+        values: '0+10x120'
+      - series: 'roboeye_feedback_records_total{job="roboeye-embed-gate", verdict="identified", outcome="wrong"}'
+        values: '0x120'
+    alert_rule_test:
+      - eval_time: 100m
+        alertname: RoboEyeFedBackPrecisionLow
+        exp_alerts: []
+

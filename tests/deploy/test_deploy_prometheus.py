@@ -107,7 +107,9 @@ def live_stack(coil_root, coil_protocol, tmp_path_factory):
         reranker.wait_serving()
         embed_gate = MetricsServiceProcess(
             "embed-gate",
-            ["embed-gate", "--bundle", str(coil_root), "--reranker", reranker.target, "--metrics-port", "0"],
+            ["embed-gate", "--bundle", str(coil_root), "--reranker", reranker.target, "--metrics-port", "0",
+             # a feedback store: its counters exist (at 0) for the live-precision panels
+             "--admin-port", "0", "--feedback-store", f"sqlite:///{workdir / 'feedback.db'}"],  # fmt: skip
         )
         started.append(embed_gate)
         embed_gate.wait_serving()
