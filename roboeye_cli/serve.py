@@ -17,8 +17,7 @@ def _server_tls(args: argparse.Namespace) -> ServerTls | None:
     return ServerTls(args.tls_cert, args.tls_key, args.tls_client_ca)
 
 
-def _admin(args: argparse.Namespace) -> AdminConfig | None:
-
+def _admin(args: argparse.Namespace, feedback_clients: tuple[str, ...]) -> AdminConfig | None:
     if args.admin_port is None:
         return None
     tls = (
@@ -26,15 +25,21 @@ def _admin(args: argparse.Namespace) -> AdminConfig | None:
         if args.admin_tls_cert
         else None
     )
-    return AdminConfig(f"{args.admin_host}:{args.admin_port}", tls, tuple(args.admin_allow or ()))
+    return AdminConfig(
+        f"{args.admin_host}:{args.admin_port}",
+        tls,
+        tuple(args.admin_allow or ()),
+        feedback_clients,
+    )
 
 
 def _batching(args: argparse.Namespace) -> BatchingConfig:
     return BatchingConfig(args.max_batch, args.max_delay_ms / 1000, args.max_queue)
 
 
-def _service_options(args: argparse.Namespace) -> dict:
-    """The settings both services take, from the flags both define."""
+def _service_options(args: argparse.Namespace, feedback_clients: tuple[str, ...] = ()) -> dict:
+    """The settings both services take, from the flags both define (embed-gate adds who may record
+    feedback on its Admin listener)."""
     return {
         "bundle": args.bundle,
         "address": f"{args.host}:{args.port}",
@@ -43,7 +48,7 @@ def _service_options(args: argparse.Namespace) -> dict:
         "watch_seconds": args.watch_seconds,
         "tls": _server_tls(args),
         "allow_clients": tuple(args.allow_client or ()),
-        "admin": _admin(args),
+        "admin": _admin(args, feedback_clients),
         "drain_seconds": args.drain_seconds,
         "grace_seconds": args.grace_seconds,
     }
@@ -83,7 +88,7 @@ def _cmd_serve_embed_gate(args: argparse.Namespace) -> int:
         default_deadline_seconds=args.deadline_seconds,
         reranker_tls=reranker_tls,
         feedback_store=args.feedback_store,
-        **_service_options(args),
+        **_service_options(args, tuple(args.feedback_allow or ())),
     )
     serve(config, args.metrics_port)
     return 0
@@ -160,6 +165,12 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         metavar="DSN",
         help="record exception-station feedback through Admin here: sqlite:///PATH or postgresql://... "
         "(default $ROBOEYE_FEEDBACK_STORE, so a password need not be on the command line; unset: none)",
+    )
+    embed_gate.add_argument(
+        "--feedback-allow",
+        action="append",
+        metavar="NAME",
+        help="a client certificate name (an exception station) that may call RecordFeedback only (repeat)",
     )
     rerank.set_defaults(func=_cmd_serve_rerank)
     embed_gate.set_defaults(func=_cmd_serve_embed_gate)

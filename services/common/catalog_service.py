@@ -34,21 +34,35 @@ ADMIN_SERVICE = pb.DESCRIPTOR.services_by_name["Admin"].full_name
 
 @dataclass(frozen=True)
 class AdminConfig:
-    """The Admin listener: loopback, or any address with mTLS and ``allow_clients``."""
+    """The Admin listener: loopback, or any address with mTLS and an allow-list. ``allow_clients`` may call
+    every Admin method; ``feedback_clients`` (exception stations) only RecordFeedback."""
 
     address: str = "127.0.0.1:0"
     tls: ServerTls | None = None
     allow_clients: tuple[str, ...] = ()  # certificate names (SAN or CN) that may call Admin
+    feedback_clients: tuple[str, ...] = ()  # certificate names that may call RecordFeedback only
 
     def __post_init__(self) -> None:
         mutual = self.tls is not None and self.tls.client_ca is not None
-        if self.allow_clients and not mutual:
+        listed = self.allow_clients or self.feedback_clients
+        if listed and not mutual:
             raise ValueError("an Admin allow-list needs mutual TLS (admin cert, key and client CA)")
-        if not is_loopback(self.address.rpartition(":")[0]) and not (mutual and self.allow_clients):
+        if not is_loopback(self.address.rpartition(":")[0]) and not (mutual and listed):
             raise ValueError(
                 f"Admin on {self.address} is not loopback: serve it with mutual TLS and an allow-list "
                 "of client identities, or bind it to 127.0.0.1"
             )
+
+    def policy(self) -> list[grpc.ServerInterceptor]:
+        """The authorisation interceptor of the listener (none on loopback without an allow-list)."""
+        if not (self.allow_clients or self.feedback_clients):
+            return []
+        admin = frozenset(self.allow_clients)
+        rules = {
+            f"/{ADMIN_SERVICE}/": admin,
+            f"/{ADMIN_SERVICE}/RecordFeedback": admin | frozenset(self.feedback_clients),
+        }
+        return [AuthorizationInterceptor(ADMIN_SERVICE, AccessPolicy(rules))]
 
 
 @dataclass(frozen=True)
@@ -143,7 +157,7 @@ def start_admin(
         workers=2,
         max_concurrent_rpcs=4,
         tls=config.tls,
-        interceptors=service_policy([ADMIN_SERVICE], config.allow_clients),
+        interceptors=config.policy(),
     )
     log.warning(
         "%s: Admin listening on %s", holder.service, f"{config.address.rpartition(':')[0]}:{running.port}"

@@ -234,3 +234,67 @@ def test_feedback_needs_the_admin_listener_and_a_store(root):
         assert code == grpc.StatusCode.UNIMPLEMENTED and "--feedback-store" in details
     finally:
         reranker.stop(0)
+
+
+def test_an_exception_station_may_record_feedback_over_mutual_tls_and_nothing_else(
+    root, tmp_path, coil_protocol, capsys
+):
+    from certs import certificates
+
+    from services.common.tls import ServerTls
+
+    certs = certificates(tmp_path, ("server", "station", "operator", "intruder"))
+    tls = ServerTls(certs["server.pem"], certs["server.key"], certs["ca.pem"])
+    admin = AdminConfig("127.0.0.1:0", tls, allow_clients=("operator",), feedback_clients=("station",))
+    dsn = f"sqlite:///{tmp_path / 'feedback.db'}"
+    embed_gate = embed_gate_server.create_server(
+        EmbedGateConfig(root, "127.0.0.1:1", admin=admin, feedback_store=dsn)
+    )
+    target = f"127.0.0.1:{embed_gate.admin_port}"
+    query = read_queries_csv(coil_protocol[2])[0]
+
+    def record(name: str) -> int:
+        return cli.main(
+            [
+                "feedback",
+                "record",
+                "--admin",
+                target,
+                "--views",
+                str(query.images[0]),
+                "--true-item",
+                query.item_id,
+            ]
+            + [
+                "--ca",
+                str(certs["ca.pem"]),
+                "--cert",
+                str(certs[f"{name}.pem"]),
+                "--key",
+                str(certs[f"{name}.key"]),
+            ]
+            + ["--server-name", "localhost"]
+        )
+
+    def reload(name: str) -> grpc.StatusCode:
+        credentials = grpc.ssl_channel_credentials(
+            certs["ca.pem"].read_bytes(), certs[f"{name}.key"].read_bytes(), certs[f"{name}.pem"].read_bytes()
+        )
+        options = [("grpc.ssl_target_name_override", "localhost")]
+        with grpc.secure_channel(target, credentials, options) as channel:
+            try:
+                pb_grpc.AdminStub(channel).Reload(pb.ReloadRequest(), timeout=30)
+                return grpc.StatusCode.OK
+            except grpc.RpcError as error:
+                return error.code()
+
+    try:
+        assert record("station") == 0 and "recorded: feedback record 1" in capsys.readouterr().out
+        assert record("operator") == 0  # Admin's own clients may record too
+        assert record("intruder") == 1  # another certificate of the same CA
+        assert capsys.readouterr().err.startswith("roboeye: PERMISSION_DENIED")
+        assert reload("station") == grpc.StatusCode.PERMISSION_DENIED  # a station cannot switch catalogs
+        assert reload("operator") == grpc.StatusCode.OK
+        assert row_counts(dsn)["feedback_records"] == 2
+    finally:
+        embed_gate.stop(0)
