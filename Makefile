@@ -57,7 +57,8 @@ test-numerics: install
 	done; done
 
 # Deploy checks with the real tools: promtool/prometheus (Debian's prometheus package), kustomize
-# (kubectl's built-in), kubernetes-validate. Installs what is missing; fails loudly if it cannot.
+# (kubectl's built-in), kubernetes-validate, a PostgreSQL server (Debian's postgresql package). Installs
+# what is missing; fails loudly if it cannot.
 test-deploy: install
 	@command -v promtool >/dev/null && command -v prometheus >/dev/null || { \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
@@ -68,6 +69,13 @@ test-deploy: install
 	@PATH="$(abspath $(VENV))/bin:$$PATH"; command -v kubectl >/dev/null || command -v kustomize >/dev/null \
 	  || { echo "test-deploy: neither kubectl nor kustomize could be installed" >&2; exit 1; }
 	PATH="$(abspath $(VENV))/bin:$$PATH" ROBOEYE_DEPLOY_TESTS=1 $(PY) -m pytest -q tests/deploy
+	# The PostgreSQL feedback store on a real server (Debian's postgresql package; the tests start their own
+	# cluster in a temporary folder): here they fail rather than skip when no server can be started.
+	@command -v pg_ctl >/dev/null || ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends postgresql; \
+	  else echo "test-deploy: PostgreSQL server binaries missing and apt-get as root unavailable: install Debian's 'postgresql' package" >&2; exit 1; fi; }
+	ROBOEYE_REQUIRE_POSTGRES=1 $(PY) -m pytest -q tests/feedback/test_feedback_store.py
 
 lint: install
 	$(VENV)/bin/ruff check .

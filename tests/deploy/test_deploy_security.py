@@ -1,5 +1,5 @@
 """The rendered security: certificates from a private CA, mutual TLS to the re-ranker, no manifest
-reaching Admin, NetworkPolicies admitting named peers only."""
+reaching Admin but exception stations' RecordFeedback, NetworkPolicies admitting named peers only."""
 
 from __future__ import annotations
 
@@ -85,25 +85,66 @@ def test_reranker_serves_embed_gate_only_over_mutual_tls(rendered):
     assert eg_parsed.reranker_cert is not None and eg_parsed.reranker_key is not None
 
 
-def test_admin_is_reachable_from_no_manifest(rendered):
+def test_admin_serves_exception_stations_only(rendered):
     """Catalogs reach the services through /catalog/CURRENT (the re-index job's promote step and
-    --watch-seconds): no container starts an Admin listener and no port beyond gRPC and metrics is open."""
+    --watch-seconds), so no one may Reload: only embed-gate serves Admin, over mutual TLS with its own
+    certificate, and only for exception stations' RecordFeedback (--feedback-allow, no --admin-allow),
+    from namespaces labelled roboeye.io/exception-station. The feedback DSN comes from a Secret."""
     _, docs = rendered
+    config_maps = by_kind(docs, "ConfigMap")
     for name, spec in pod_specs(docs):
         for container in spec.get("initContainers", []) + spec["containers"]:
             admin = [a for a in container.get("args", []) + container["command"] if a.startswith("--admin")]
-            assert not admin, f"{name}/{container['name']} starts Admin: {admin}"
+            assert not admin or name == "roboeye-embed-gate", (
+                f"{name}/{container['name']} starts Admin: {admin}"
+            )
             if container["command"][:2] == ["roboeye", "serve"]:
                 assert "--watch-seconds" in " ".join(container["args"]), "follows CURRENT instead"
-    served = {50051, 50052, 9100}
+    eg = by_kind(docs, "Deployment")["roboeye-embed-gate"]
+    (container,) = eg["spec"]["template"]["spec"]["containers"]
+    mount, certificate = tls_mount(docs, eg)
+    args = expand(container["command"] + container["args"], container_env(container, config_maps))
+    parsed = build_parser().parse_args(args[1:])
+    assert parsed.admin_port == 50053 and parsed.admin_allow is None
+    assert parsed.feedback_allow == ["roboeye-exception-station"]
+    files = (parsed.admin_tls_cert, parsed.admin_tls_key, parsed.admin_client_ca)
+    assert [secret_file(mount, str(f)) for f in files] == ["tls.crt", "tls.key", "ca.crt"]
+    assert "server auth" in certificate["spec"]["usages"]
+    (dsn,) = [e for e in container["env"] if e["name"] == "ROBOEYE_FEEDBACK_STORE"]
+    assert dsn["valueFrom"] == {"secretKeyRef": {"name": "roboeye-feedback-db", "key": "dsn"}}
+    served = {50051, 50052, 50053, 9100}
     for deployment in by_kind(docs, "Deployment").values():
         (container,) = deployment["spec"]["template"]["spec"]["containers"]
-        assert {p["containerPort"] for p in container["ports"]} <= served
+        ports = {p["containerPort"] for p in container["ports"]}
+        assert ports <= served and (50053 not in ports or deployment is eg)
     for service in by_kind(docs, "Service").values():
-        assert {p["port"] for p in service["spec"]["ports"]} <= served
+        assert {p["port"] for p in service["spec"]["ports"]} <= served | {5432}
+    stations = [{"namespaceSelector": {"matchLabels": {"roboeye.io/exception-station": "true"}}}]
     for policy in by_kind(docs, "NetworkPolicy").values():
         for rule in policy["spec"].get("ingress", []):
-            assert {p["port"] for p in rule["ports"]} <= served, policy["metadata"]["name"]
+            ports = {p["port"] for p in rule["ports"]}
+            assert ports <= served | {5432}, policy["metadata"]["name"]
+            assert 50053 not in ports or rule["from"] == stations, rule
+    eg_policy = by_kind(docs, "NetworkPolicy")["roboeye-embed-gate"]
+    assert any(50053 in {p["port"] for p in r["ports"]} for r in eg_policy["spec"]["ingress"])
+
+
+def test_only_embed_gate_reaches_the_feedback_database(rendered):
+    _, docs = rendered
+    (database,) = by_kind(docs, "StatefulSet").values()
+    spec = database["spec"]["template"]["spec"]
+    assert spec["securityContext"]["runAsNonRoot"] and not spec["automountServiceAccountToken"]
+    (container,) = spec["containers"]
+    assert container["securityContext"]["readOnlyRootFilesystem"]
+    (password,) = [e for e in container["env"] if e["name"] == "POSTGRES_PASSWORD"]
+    assert password["valueFrom"]["secretKeyRef"]["name"] == "roboeye-feedback-db"
+    labels = database["spec"]["template"]["metadata"]["labels"]
+    (policy,) = [
+        p for p in by_kind(docs, "NetworkPolicy").values()
+        if p["spec"]["podSelector"]["matchLabels"].items() <= labels.items()
+    ]  # fmt: skip
+    eg_name = {"podSelector": {"matchLabels": {"app.kubernetes.io/name": "roboeye-embed-gate"}}}
+    assert policy["spec"]["ingress"] == [{"from": [eg_name], "ports": [{"port": 5432, "protocol": "TCP"}]}]
 
 
 def test_network_policies_admit_named_peers_only(rendered):

@@ -95,7 +95,8 @@ def test_manifest_mtls_serves_reranks_probes_and_refuses(coil_root, coil_protoco
             assert probe.returncode == 0, f"{name}: {probe.stdout}{probe.stderr}"
 
         eg_args = expand(eg["args"], container_env(eg, config_maps))
-        eg_args = _local(eg_args, secrets["roboeye-embed-gate"], **{"--reranker": reranker.target})
+        loopback = {"--reranker": reranker.target, "--admin-host": "127.0.0.1", "--admin-port": "0"}
+        eg_args = _local(eg_args, secrets["roboeye-embed-gate"], **loopback)
         embed_gate = ServiceProcess(
             "embed-gate", ["embed-gate", f"--bundle={coil_root}", "--host=127.0.0.1", *eg_args]
         )

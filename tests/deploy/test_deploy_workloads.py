@@ -97,7 +97,8 @@ def test_services_probe_drain_and_resources(rendered):
         liveness = container["livenessProbe"]
         assert liveness["periodSeconds"] * liveness["failureThreshold"] > drain, "liveness outlasts the drain"
         ports = {p["name"]: p["containerPort"] for p in container["ports"]}
-        assert ports == {"grpc": port, "metrics": int(arg_value(args, "--metrics-port"))}
+        admin = {"admin": int(arg_value(args, "--admin-port"))} if "--admin-port" in " ".join(args) else {}
+        assert ports == {"grpc": port, "metrics": int(arg_value(args, "--metrics-port")), **admin}
         mounts = {m["mountPath"]: m for m in container["volumeMounts"]}
         assert mounts["/catalog"].get("readOnly") and mounts["/models"].get("readOnly")
         assert spec["securityContext"]["runAsNonRoot"] is True
@@ -123,7 +124,7 @@ def test_services_probe_drain_and_resources(rendered):
 
 def test_services_select_their_pods(rendered):
     _, docs = rendered
-    deployments = by_kind(docs, "Deployment")
+    deployments = by_kind(docs, "Deployment") | by_kind(docs, "StatefulSet")
     for kind in ("Service", "PodDisruptionBudget"):
         for obj in by_kind(docs, kind).values():
             selector = obj["spec"]["selector"]

@@ -5,6 +5,10 @@
 # It calls the re-ranker over mutual TLS (tls.yaml) with the roboeye-embed-gate certificate, checking the
 # re-ranker's roboeye-reranker name. Identify (50051) stays plaintext, open to labelled namespaces only
 # (networkpolicy.yaml), so the kubelet's grpc probes keep working on it.
+# Admin (50053) is served for exception stations only: mutual TLS with the same certificate, and
+# --feedback-allow lets the roboeye-exception-station identity call RecordFeedback and nothing else (no
+# --admin-allow: no one may Reload; catalogs come through /catalog/CURRENT). Records go to the shared
+# PostgreSQL (feedback-db.yaml), whose DSN comes from the roboeye-feedback-db Secret.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -82,12 +86,23 @@ spec:
             - --deadline-seconds=$(EG_DEADLINE_SECONDS)
             - --drain-seconds=5
             - --grace-seconds=10
+            - --admin-host=0.0.0.0
+            - --admin-port=50053
+            - --admin-tls-cert=/tls/tls.crt
+            - --admin-tls-key=/tls/tls.key
+            - --admin-client-ca=/tls/ca.crt
+            - --feedback-allow=roboeye-exception-station
           envFrom:
             - configMapRef:
                 name: roboeye-serving
           env:
             - name: HOME
               value: /tmp
+            - name: ROBOEYE_FEEDBACK_STORE  # --feedback-store's default: the DSN stays off the command line
+              valueFrom:
+                secretKeyRef:
+                  name: roboeye-feedback-db
+                  key: dsn
             - name: OMP_NUM_THREADS
               valueFrom:
                 resourceFieldRef:
@@ -98,6 +113,8 @@ spec:
               containerPort: 50051
             - name: metrics
               containerPort: 9100
+            - name: admin
+              containerPort: 50053
           startupProbe:
             # Loading and checking a large catalog takes a while: up to 10 minutes before liveness counts.
             grpc:
@@ -185,6 +202,10 @@ spec:
     - name: metrics
       port: 9100
       targetPort: metrics
+    - name: admin  # RecordFeedback, for exception stations (mutual TLS)
+      port: 50053
+      targetPort: admin
+      appProtocol: grpc
 ---
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler

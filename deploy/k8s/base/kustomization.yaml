@@ -11,6 +11,7 @@ resources:
   - config.yaml
   - tls.yaml
   - storage.yaml
+  - feedback-db.yaml
   - embed-gate.yaml
   - reranker.yaml
   - reindex.yaml

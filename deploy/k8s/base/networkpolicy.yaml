@@ -1,7 +1,9 @@
 # Only embed-gate may call the re-ranker; only namespaces labelled roboeye.io/identify-client=true may call
 # Identify; only the monitoring namespace may scrape /metrics; nothing may reach the re-index job's pods.
-# Admin (Reload) is not in any rule: the services serve it on loopback only (or not at all), so nothing
-# outside the pod reaches it. (kubelet probes come from the node and are not subject to these.)
+# embed-gate's Admin (50053) admits namespaces labelled roboeye.io/exception-station=true only (and
+# mutual TLS lets their certificate call RecordFeedback, nothing else); the re-ranker serves no Admin.
+# Only embed-gate reaches the feedback database. (kubelet probes come from the node and are not subject
+# to these.)
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
@@ -45,6 +47,14 @@ spec:
       ports:
         - port: 50051
           protocol: TCP
+    # Exception stations recording feedback: labelled namespaces only.
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              roboeye.io/exception-station: "true"
+      ports:
+        - port: 50053
+          protocol: TCP
     - from:
         - namespaceSelector:
             matchLabels:
@@ -63,3 +73,21 @@ spec:
       app.kubernetes.io/name: roboeye-reindex
   policyTypes: [Ingress]
   ingress: []
+---
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: roboeye-feedback-db
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/name: roboeye-feedback-db
+  policyTypes: [Ingress]
+  ingress:
+    - from:
+        - podSelector:
+            matchLabels:
+              app.kubernetes.io/name: roboeye-embed-gate
+      ports:
+        - port: 5432
+          protocol: TCP

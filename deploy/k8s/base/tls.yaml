@@ -70,8 +70,9 @@ metadata:
 spec:
   secretName: roboeye-embed-gate-tls
   commonName: roboeye-embed-gate
-  dnsNames: [roboeye-embed-gate]  # the identity the re-ranker's --allow-client names
-  usages: [digital signature, key encipherment, client auth]
+  # the identity the re-ranker's --allow-client names, and the name exception stations check on Admin
+  dnsNames: [roboeye-embed-gate]
+  usages: [digital signature, key encipherment, client auth, server auth]
   duration: 2160h
   renewBefore: 720h
   privateKey:

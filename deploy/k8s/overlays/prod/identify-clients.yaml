@@ -1,4 +1,5 @@
-# Only namespaces labelled roboeye.io/identify-client=true (warehouse control software) may call Identify.
+# Only namespaces labelled roboeye.io/identify-client=true (warehouse control software) may call Identify,
+# and only those labelled roboeye.io/exception-station=true may reach Admin (RecordFeedback).
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
@@ -15,6 +16,13 @@ spec:
               roboeye.io/identify-client: "true"
       ports:
         - port: 50051
+          protocol: TCP
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              roboeye.io/exception-station: "true"
+      ports:
+        - port: 50053
           protocol: TCP
     - from:
         - namespaceSelector:
