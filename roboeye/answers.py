@@ -18,6 +18,8 @@ class RerankPolicy(enum.Enum):
     NEVER = "never"
 
 
+MAX_ITEM_ID_CHARS = 256  # an item id in a request (candidates, feedback)
+
 class Verdict(enum.Enum):
     """What a robot may do with the answer (``roboeye.confidence`` gives it)."""
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from roboeye.answers import MAX_ITEM_ID_CHARS
 from roboeye.backends import GlobalEmbedder, ReferenceData, TextReader, embedder_class, reader_class
 from roboeye.bundle import Manifest
 from roboeye.errors import BundleError, InvalidInputError
@@ -35,7 +36,6 @@ IMAGES_FILE = "reference_images.bin"
 FEATURES_FILE = "reference_features.npz"
 CATALOG_TEXT_FILE = "catalog_text.json"  # ``CatalogText.as_json``: every item's words
 MAX_CANDIDATE_IDS = 10_000  # a container gallery; the whole catalog is searched with none
-MAX_ITEM_ID_CHARS = 256
 SIBLING_CHUNK_ITEMS = 4096  # items whose views are compared at once: bounds the copy of their vectors
 
 

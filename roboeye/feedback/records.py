@@ -11,14 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Protocol
 
-from roboeye.answers import Verdict
+from roboeye.answers import MAX_ITEM_ID_CHARS, Verdict
 from roboeye.bundle.store import VERSION_NAME
-from roboeye.catalog import MAX_ITEM_ID_CHARS
 from roboeye.errors import InvalidInputError, NotFoundError
-from roboeye.images import ImageLimits, read_header
 
 if TYPE_CHECKING:
     from roboeye.feedback.store import FeedbackStore
+    from roboeye.images import ImageLimits
 
 MAX_VIEWS = 3  # as Identify takes
 MAX_ANSWERED_ITEMS = 100  # Identify's largest top_k
@@ -90,6 +89,8 @@ def check_id(value: str, what: str, max_chars: int = MAX_ITEM_ID_CHARS) -> str:
 def check_feedback(feedback: Feedback, limits: ImageLimits | None = None) -> list[str]:
     """Check every size and id of ``feedback`` without decoding a pixel; returns each view's image format
     (JPEG, PNG, WEBP) from its header. Identify's image limits apply to each view."""
+    from roboeye.images import ImageLimits, read_header  # loads cv2: not when a client imports this module
+
     limits = limits or ImageLimits()
     views = feedback.views
     if not views:

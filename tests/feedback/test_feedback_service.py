@@ -298,3 +298,19 @@ def test_an_exception_station_may_record_feedback_over_mutual_tls_and_nothing_el
         assert row_counts(dsn)["feedback_records"] == 2
     finally:
         embed_gate.stop(0)
+
+
+def test_the_feedback_client_loads_no_model_code():
+    """``roboeye feedback record`` runs at a station: no cv2, FAISS or torch to import."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys, roboeye_cli.feedback, services.common.admin_client, roboeye.feedback; "
+        "print(sorted(m for m in ('torch', 'faiss', 'cv2') if m in sys.modules))"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", probe], cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"
