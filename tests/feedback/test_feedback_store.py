@@ -176,50 +176,56 @@ def test_unknown_store_kinds_are_refused():
 
 WRITER = """
 import sys
-from dataclasses import replace
 sys.path.insert(0, "tests/feedback")
 from feedback_helpers import jpeg
 from roboeye.answers import Verdict
 from roboeye.feedback import AnswerSeen, Feedback, open_store, record_feedback
 
 store = open_store(sys.argv[1])
+burst = int(sys.argv[2])
 answer = AnswerSeen("v1", ("obj1", "obj2"), Verdict.IDENTIFIED, 0.9)
-for i in range(100000):
+for i in range(burst * 10**5, (burst + 1) * 10**5):
     # three views of 256 px, the first shared with the record before: a transaction writes up to 3 images
-    views = (jpeg(i, 256), jpeg(i + 1, 256), jpeg(10**6 + i, 256))
+    views = (jpeg(i, 256), jpeg(i + 1, 256), jpeg(10**7 + i, 256))
     _, receipt = record_feedback(store, Feedback(views, answer, "obj2", False, "burst", f"burst-{i}"))
     print(receipt.record_id, flush=True)  # acknowledged: committed
 """
 
 
-def test_every_acknowledged_record_survives_a_kill_9_of_its_writer(store_dsn):
-    open_store(store_dsn).records()  # the tables exist before the burst
+def _burst_then_kill(dsn: str, burst: int, acknowledged_before_kill: int, delay: float) -> list[int]:
+    """Run a writer, kill -9 it ``delay`` seconds after its ``acknowledged_before_kill``-th record; returns
+    the ids of every record it acknowledged."""
     writer = subprocess.Popen(
-        [sys.executable, "-c", WRITER, store_dsn],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        text=True,
+        [sys.executable, "-c", WRITER, dsn, str(burst)], cwd=REPO, stdout=subprocess.PIPE, text=True
     )
     assert writer.stdout is not None
     acknowledged = []
     for line in writer.stdout:
         acknowledged.append(int(line))
-        if len(acknowledged) == 25:
+        if len(acknowledged) == acknowledged_before_kill:
             break
-    time.sleep(0.013)  # somewhere inside a later record's transaction, most likely
+    time.sleep(delay)  # somewhere inside a later record's transaction, most likely
     writer.send_signal(signal.SIGKILL)
     acknowledged += [int(line) for line in writer.stdout]  # printed before the kill: acknowledged too
     assert writer.wait() == -signal.SIGKILL
+    return acknowledged
+
+
+def test_every_acknowledged_record_survives_a_kill_9_of_its_writer(store_dsn):
+    open_store(store_dsn).records()  # the tables exist before the bursts
+    acknowledged = []
+    for burst, delay in enumerate((0.004, 0.011, 0.019)):  # three kills, at three points of a record
+        acknowledged += _burst_then_kill(store_dsn, burst, 12, delay)
     store = open_store(store_dsn)
     records = store.records()  # raises if a record lacks any of its views
     ids = [r.record_id for r in records]
     assert set(acknowledged) <= set(ids)
-    assert len(ids) - len(acknowledged) <= 1  # at most the one committed as it was killed, unprinted
+    assert len(ids) - len(acknowledged) <= 3  # at most the one each writer committed as it was killed
     counts = row_counts(store_dsn)
     assert counts["feedback_views"] == 3 * counts["feedback_records"]
     for record in records:
         for view in record.views:
             assert hashlib.sha256(store.image(view.sha256)).hexdigest() == view.sha256
-    # the killed writer left no lock or open transaction behind: the store takes new records
+    # the killed writers left no lock or open transaction behind: the store takes new records
     _, receipt = record_feedback(store, _feedback((jpeg(5),)))
     assert receipt.record_id > max(ids)
