@@ -314,3 +314,58 @@ def test_the_feedback_client_loads_no_model_code():
     )
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "[]"
+
+
+def test_every_acknowledged_rpc_survives_a_kill_9_of_the_server(coil_root, coil_protocol, store_dsn):
+    """A burst of RecordFeedback calls into a ``roboeye serve embed-gate`` process, killed with SIGKILL:
+    every call answered OK is in the store, whole (on SQLite and on PostgreSQL)."""
+    import signal
+    import socket
+    import threading
+    import time
+
+    from roboeye.feedback import open_store
+    from services.testing import ServiceProcess
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        admin_port = s.getsockname()[1]
+    server = ServiceProcess(
+        "embed-gate",
+        ["embed-gate", "--bundle", str(coil_root), "--reranker", "127.0.0.1:1"]
+        + ["--admin-port", str(admin_port), "--feedback-store", store_dsn],
+    )
+    query = read_queries_csv(coil_protocol[2])[0]
+    views = [p.read_bytes() for p in query.images]
+    acknowledged, refused = [], []
+
+    def burst() -> None:  # calls back to back until the server is gone
+        with grpc.insecure_channel(f"127.0.0.1:{admin_port}") as channel:
+            admin = pb_grpc.AdminStub(channel)
+            for i in range(10_000):
+                request = pb.FeedbackRequest(
+                    views=views, true_item_id=query.item_id, station_id="burst", request_id=f"burst-{i}"
+                )
+                try:
+                    acknowledged.append(admin.RecordFeedback(request, timeout=5).record_id)
+                except grpc.RpcError as error:
+                    refused.append(error.code())
+                    return
+
+    try:
+        server.wait_serving()
+        caller = threading.Thread(target=burst)
+        caller.start()
+        while len(acknowledged) < 15 and caller.is_alive():
+            time.sleep(0.001)
+        time.sleep(0.003)  # a call in flight, most likely
+        server.process.send_signal(signal.SIGKILL)
+        caller.join(30)
+    finally:
+        server.process.kill()
+        server.process.wait()
+    assert server.process.returncode == -signal.SIGKILL and len(acknowledged) >= 15
+    assert refused in ([grpc.StatusCode.UNAVAILABLE], [grpc.StatusCode.DEADLINE_EXCEEDED])
+    records = open_store(store_dsn).records()  # raises if a record lacks a view
+    assert set(acknowledged) <= {r.record_id for r in records}
+    assert len(records) - len(acknowledged) <= 1
