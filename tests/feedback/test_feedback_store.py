@@ -229,3 +229,27 @@ def test_every_acknowledged_record_survives_a_kill_9_of_its_writer(store_dsn):
     # the killed writers left no lock or open transaction behind: the store takes new records
     _, receipt = record_feedback(store, _feedback((jpeg(5),)))
     assert receipt.record_id > max(ids)
+
+
+def test_export_since_a_time_and_a_bad_time(tmp_path, capsys):
+    import csv
+    from datetime import UTC, datetime
+
+    from roboeye_cli.main import main
+
+    dsn = f"sqlite:///{tmp_path / 'feedback.db'}"
+    store = open_store(dsn)
+    record_feedback(store, _feedback((jpeg(1),), true_item_id="new-1", new_item=True))
+    time.sleep(0.01)
+    since = datetime.now(UTC).isoformat()
+    record_feedback(store, _feedback((jpeg(2), jpeg(3))))
+    out = tmp_path / "export"
+    assert main(["feedback", "export", "--store", dsn, "--out", str(out), "--since", since]) == 0
+    assert "1 records: 0 new-item views" in capsys.readouterr().out
+    with open(out / "queries_feedback.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [(r["query_id"], r["item_id"]) for r in rows] == [("feedback-2", "obj2")] * 2
+    assert [(out / r["image"]).read_bytes() for r in rows] == [jpeg(2), jpeg(3)]
+    assert (out / "catalog_additions.csv").read_text().strip() == "item_id,image"
+    assert main(["feedback", "export", "--store", dsn, "--out", str(out), "--since", "yesterday"]) == 2
+    assert "--since 'yesterday' is not an ISO 8601 date or time" in capsys.readouterr().err
