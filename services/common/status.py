@@ -15,15 +15,18 @@ from roboeye.errors import (
     CheckpointError,
     DeadlineExceededError,
     InvalidInputError,
+    NotFoundError,
     OverloadedError,
     RoboEyeError,
     UnavailableError,
+    UnsupportedError,
 )
 
 log = logging.getLogger(__name__)
 
 _CODES: list[tuple[type[RoboEyeError], grpc.StatusCode]] = [
     (InvalidInputError, grpc.StatusCode.INVALID_ARGUMENT),
+    (NotFoundError, grpc.StatusCode.NOT_FOUND),
     (OverloadedError, grpc.StatusCode.RESOURCE_EXHAUSTED),
     (UnavailableError, grpc.StatusCode.UNAVAILABLE),
     (BundleError, grpc.StatusCode.UNAVAILABLE),
@@ -31,6 +34,7 @@ _CODES: list[tuple[type[RoboEyeError], grpc.StatusCode]] = [
     (CatalogMismatchError, grpc.StatusCode.FAILED_PRECONDITION),
     (DeadlineExceededError, grpc.StatusCode.DEADLINE_EXCEEDED),
     (CancelledError, grpc.StatusCode.CANCELLED),
+    (UnsupportedError, grpc.StatusCode.UNIMPLEMENTED),
 ]
 
 
