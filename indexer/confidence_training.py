@@ -2,7 +2,8 @@
 
 Each calibration query gives two answers: its 2D ranking, and its ranking re-ranked
 with the chosen K and fusion, so the calibrator holds under every policy (whether
-re-ranking ran is one of its features). A query of an item left out of the catalog
+re-ranking ran is one of its features); a multi-view query gives them on its first
+views too, under its own id and fold (``query_groups``). A query of an item left out of the catalog
 is never right. For each head (the true item among the first m answered items):
 
 - ``logistic``: ``fit_logistic`` on the standardised ``answer_features``;
@@ -128,6 +129,13 @@ def fit_head(x: np.ndarray, y: np.ndarray, listed: int, method: str) -> Head:
     if method == "isotonic":
         head = Head(listed, head.mean, head.scale, head.coefficients, isotonic_knots(head.logits(x), y))
     return head
+
+
+def query_groups(evidence: Sequence[QueryEvidence]) -> np.ndarray:
+    """(E,) each evidence's query as a dense index over distinct query ids: a query's answers on its
+    first views (``indexer.gate_train.view_prefixes``) share its id, so they share its fold."""
+    ids: dict[str, int] = {}
+    return np.array([ids.setdefault(ev.query.query_id, len(ids)) for ev in evidence], int)
 
 
 def out_of_fold(
@@ -304,8 +312,10 @@ def fit_calibrator(
     share = config.expected_unknown_share
     if not 0.0 < share < 1.0:
         raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
-    if len(evidence) < max(config.min_queries, config.folds):
-        return None, f"{len(evidence)} calibration queries, at least {config.min_queries} are needed"
+    group = query_groups(evidence)
+    queries = int(group.max()) + 1 if len(group) else 0
+    if queries < max(config.min_queries, config.folds):
+        return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
     heads, head_stats, oof, oof_left = [], [], [], []
@@ -317,10 +327,9 @@ def fit_calibrator(
                 "item(s): nothing to calibrate (add queries of items left out of the catalog)"
             )
         scores = {}
+        extra = (left.features[m], group[left_query])
         for method in METHODS:
-            p, p_left = out_of_fold(
-                x, y, rows.query, m + 1, method, config.folds, config.seed, (left.features[m], left_query)
-            )
+            p, p_left = out_of_fold(x, y, group[rows.query], m + 1, method, config.folds, config.seed, extra)
             scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y), p_left)
         method = min(METHODS, key=lambda name: scores[name][1])
         heads.append(fit_head(x, y, m + 1, method))
@@ -346,8 +355,8 @@ def fit_calibrator(
     )
     absent["left_out_answers"] = len(left_in_catalog)
     stats = {
-        "queries": len(evidence),
-        "unknown_queries": int((~known).sum()),
+        "queries": queries,
+        "unknown_queries": len(set(group[rows.query[auto]][~known].tolist())),
         "target_precision": config.target_precision,
         "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
         "absence_point": absent,

@@ -236,6 +236,30 @@ def calibration_evidence(
     return evidence, config
 
 
+def view_prefixes(queries: Sequence[LabelledQuery]) -> list[LabelledQuery]:
+    """Each multi-view query's first 1, 2, ... views short of all, under its own query id: the
+    requests a robot sends while it asks for another view (``another_view_may_settle``)."""
+    return [replace(q, images=q.images[:n]) for q in queries for n in range(1, len(q.images))]
+
+
+def view_prefix_evidence(
+    catalog: IdentifyCatalog,
+    rerank: RerankCatalog,
+    queries: Sequence[LabelledQuery],
+    config: GateTrainingConfig,
+    galleries: Galleries | None,
+    progress: Callable[[str], None],
+) -> list[QueryEvidence]:
+    """The evidence of ``view_prefixes(queries)``, for the calibrator alone: it answers a query's
+    first view as well as all of them, and one view is less sure than three (K, the fusion and
+    the gate keep learning from whole queries). Their folds are their query's (``query_groups``)."""
+    prefixes = view_prefixes(queries)
+    if not prefixes:
+        return []
+    progress(f"the calibrator also learns from {len(prefixes)} answers on a multi-view query's first views")
+    return collect_evidence(catalog, rerank, prefixes, max(config.pool_sizes), galleries, geo_all_max=0)
+
+
 def in_catalog_evidence(
     all_evidence: list[QueryEvidence], item_of_reference: np.ndarray, progress: Callable[[str], None]
 ) -> list[QueryEvidence]:
@@ -425,6 +449,7 @@ def train_and_publish(
         "learned_fusion": settings.learned_fusion.as_dict() if settings.learned_fusion else None,
         "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
     }
+    all_evidence += view_prefix_evidence(catalog, rerank, fresh, config, galleries, progress)
     calibrator = fit_answer_calibrator(all_evidence, catalog, settings.choice, gate, confidence, progress)
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
     manifest = publish_with_gate(bundle, gate, training, settings.choice, reweighted, calibrator, staged)

@@ -2,6 +2,7 @@
 
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,10 +10,13 @@ import pytest
 from indexer.confidence_training import (
     LEFT_OUT_SUFFIX,
     absence_point,
+    answer_rows,
     fit_calibrator,
     isotonic_knots,
     leave_item_out,
     operating_point,
+    out_of_fold,
+    query_groups,
 )
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import (
@@ -26,6 +30,7 @@ from indexer.evaluate import (
     risk_coverage,
 )
 from indexer.evidence import QueryEvidence
+from indexer.gate_train import view_prefixes
 from roboeye.answers import Verdict
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
@@ -47,11 +52,12 @@ INDEX = CatalogIndex(build_flat_index(np.eye(len(ITEMS), dtype=np.float32)), ITE
 SIBLINGS = INDEX.sibling_similarity  # one view an item: 0
 
 
-def _evidence(truth: str, scores: list[float], geo: list[float]) -> QueryEvidence:
+def _evidence(truth: str, scores: list[float], geo: list[float], query_id: str = "") -> QueryEvidence:
     order = np.argsort(scores)[::-1]
     stage = StageOne(np.zeros(4, np.float32), np.array(scores, np.float32)[order], order.astype(np.int64), [])
     geo_sorted = np.array(geo, np.float32)[order][:8]
-    return QueryEvidence(LabelledQuery(f"q-{truth}", truth), stage, geo_sorted, None, None, 0, 0, 0, 0, 0)
+    query = LabelledQuery(query_id or f"q-{truth}", truth)
+    return QueryEvidence(query, stage, geo_sorted, None, None, 0, 0, 0, 0, 0)
 
 
 def synthetic_evidence(seed: int = 0, known: int = 80, unknown: int = 30) -> list[QueryEvidence]:
@@ -69,11 +75,11 @@ def synthetic_evidence(seed: int = 0, known: int = 80, unknown: int = 30) -> lis
         if hard:  # a look-alike beside it
             other = (t + 1) % len(ITEMS)
             scores[other], geo[other] = scores[t] + rng.uniform(-0.03, 0.03), geo[t] + rng.uniform(-0.1, 0.1)
-        evidence.append(_evidence(str(ITEMS[t]), scores.tolist(), geo.tolist()))
+        evidence.append(_evidence(str(ITEMS[t]), scores.tolist(), geo.tolist(), f"known-{n}"))
     for n in range(unknown):
         scores = rng.uniform(0.2, 0.42, len(ITEMS))
         geo = rng.uniform(0.0, 0.15, len(ITEMS))
-        evidence.append(_evidence(f"new-{n}", scores.tolist(), geo.tolist()))
+        evidence.append(_evidence(f"new-{n}", scores.tolist(), geo.tolist(), f"unknown-{n}"))
     return evidence
 
 
@@ -215,6 +221,7 @@ def test_known_items_left_out_one_at_a_time_are_evidence_of_absence():
     assert many.absent_threshold is None or many.absent_threshold < few.absent_threshold
     assert not_in_catalog_rates(many)[0] < unknown
 
+
 def test_leaving_an_item_out_drops_its_references_and_their_geometric_scores():
     ev = synthetic_evidence(known=1, unknown=0)[0]
     left = leave_item_out(ev, ITEMS)
@@ -285,6 +292,39 @@ def test_no_calibrator_without_wrong_answers_or_enough_queries():
     assert calibrator is None and "at least 20" in why
     with pytest.raises(ValueError, match="target precision"):
         fit_calibrator(few, INDEX, 8, fusion, [True] * len(few), ConfidenceConfig(target_precision=0.0))
+
+
+def test_a_querys_answers_on_its_first_views_count_as_that_one_query():
+    views = [Path(f"v{n}.jpg") for n in range(3)]
+    queries = [LabelledQuery("q3", "a", views), LabelledQuery("q1", "b", views[:1])]
+    assert [(q.query_id, q.images) for q in view_prefixes(queries)] == [
+        ("q3", views[:1]), ("q3", views[:2])
+    ]  # fmt: skip
+    few = synthetic_evidence(known=8, unknown=4)
+    with_prefixes = few + [replace(ev, geo=ev.geo * 0.5) for ev in few] * 2  # same ids: first views
+    assert query_groups(with_prefixes).tolist() == list(range(12)) * 3
+    fusion = Fusion("linear", weight=0.5)
+    calibrator, why = fit_calibrator(
+        with_prefixes, INDEX, 8, fusion, [True] * len(with_prefixes), ConfidenceConfig(min_queries=20)
+    )
+    assert calibrator is None and "12 calibration queries" in why  # 36 answers, 12 queries
+
+
+def test_a_querys_first_view_answers_share_its_fold():
+    evidence = synthetic_evidence()
+    again = list(evidence)  # the same answers under the same ids, as a query's first views would be
+    fusion = Fusion("linear", weight=0.5)
+    calibrator, why = fit_calibrator(evidence + again, INDEX, 8, fusion, [True] * 2 * len(evidence))
+    assert why == "" and calibrator.stats["queries"] == len(evidence)
+    assert calibrator.stats["unknown_queries"] == 30
+    rows = answer_rows(evidence + again, INDEX, 8, fusion, [True] * 2 * len(evidence))
+    group = query_groups(evidence + again)[rows.query]
+    p, _ = out_of_fold(rows.features[0], rows.labels[0], group, 1, "logistic", 5, 0)
+    half = len(p) // 2
+    # held out together, a query's copies get one head's prediction; in other folds, other heads'
+    assert np.array_equal(p[:half], p[half:])
+    p_apart, _ = out_of_fold(rows.features[0], rows.labels[0], rows.query, 1, "logistic", 5, 0)
+    assert not np.allclose(p_apart[:half], p_apart[half:])
 
 
 def test_isotonic_regression_pools_adjacent_violators():
