@@ -40,6 +40,13 @@ _AMOUNT = re.compile(r"\d+(?:g|kg|ml|cl|dl|l)")
 _LOOKALIKE = str.maketrans({"0": "o", "1": "l", "5": "s", "8": "b"})
 
 
+def _makes_siblings(key: str) -> bool:
+    """Whether two items sharing ``key`` may be siblings: a word, not an amount. An amount tells
+    sizes apart where it is read, but most of a catalog shares a few sizes (21 of the 31 packaged
+    groceries are 1l), and a shared size is no sign of a look-alike pack."""
+    return _AMOUNT.fullmatch(key) is None
+
+
 @dataclass(frozen=True)
 class Word:
     display: str  # as read or written (case and accents kept, for the answer)
@@ -121,6 +128,10 @@ class CatalogText:
             self._words[item_id] = tuple(distinct.values())
         # item id -> key -> display form
         self._keys = {item_id: {w.key: w.display for w in words} for item_id, words in self._words.items()}
+        # item id -> its keys that are words, not amounts (``_makes_siblings``)
+        self._word_keys = {
+            item_id: {k for k in keys if _makes_siblings(k)} for item_id, keys in self._keys.items()
+        }
         df: dict[str, int] = {}
         for keys in self._keys.values():
             for key in keys:
@@ -141,9 +152,10 @@ class CatalogText:
         return self._idf.get(key, self._unseen_idf)
 
     def siblings(self, item_id: str, others: Sequence[str]) -> list[str]:
-        """Those of ``others`` that share at least one word key with ``item_id`` (same brand, same kind)."""
-        keys = self._keys.get(item_id, {}).keys()
-        return [o for o in others if o != item_id and not keys.isdisjoint(self._keys.get(o, {}))]
+        """Those of ``others`` that share at least one word with ``item_id`` (same brand, same kind;
+        an amount alone makes no sibling: ``_makes_siblings``)."""
+        keys = self._word_keys.get(item_id, set())
+        return [o for o in others if o != item_id and not keys.isdisjoint(self._word_keys.get(o, ()))]
 
     def score(self, query: Sequence[Word], pool: Sequence[str]) -> dict[str, TextMatch]:
         """Each pool item's text evidence from the query's words (pool = the distinct items re-ranked).
@@ -151,9 +163,9 @@ class CatalogText:
         A pool word is seen when a query key matches it (``_similarity``) and weighs
         ``idf * similarity / 100``. An item has a seen word when it has that key or another
         spelling of it (``fuzz.ratio >= RATIO_MIN``: two reads of one printed word). The words
-        only tell an item from its siblings, the pool items that share a word with it: for item i,
-        score = (seen weight i has - seen weight its siblings have and i lacks) / (both + 1), the +1
-        shrinking weak evidence towards 0; 0 for an item with no sibling in the pool. A word of
+        only tell an item from its siblings, the pool items that share a word (not an amount) with
+        it: for item i, score = (seen weight i has - seen weight its siblings have and i lacks) /
+        (both + 1), the +1 shrinking weak evidence towards 0; 0 for an item with no sibling in the pool. A word of
         another brand's pack beside it on the shelf, read in the same photo, therefore counts
         neither for that brand nor against this one.
         """
@@ -186,9 +198,10 @@ class CatalogText:
             alike.astype(np.float32) @ members.T
         ).T > 0  # (I, S) item i has seen word s or a spelling of it
         weights = np.array([weight[k] for k in seen])  # (S,)
-        seen_by = has.astype(np.float32)
-        # (I, I): items sharing a word, or a spelling of a seen one; each item with itself
-        siblings = ((members @ members.T) > 0) | ((seen_by @ seen_by.T) > 0) | np.eye(len(pool), dtype=bool)
+        # (I, I): items sharing a word, or a spelling of a seen one, amounts aside; each item with itself
+        shared = members[:, [_makes_siblings(k) for k in pool_keys]]
+        seen_by = has[:, [_makes_siblings(k) for k in seen]].astype(np.float32)
+        siblings = ((shared @ shared.T) > 0) | ((seen_by @ seen_by.T) > 0) | np.eye(len(pool), dtype=bool)
         out = {}
         for i, item_id in enumerate(pool):
             own = self._keys.get(item_id, {})
