@@ -33,7 +33,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from bench.common import interleaved, shared_datasets, small_protocol
+from bench.common import Scale, interleaved, photo_rows, small_protocol
 from bench.search import K, recall, synthetic_catalog
 from indexer.build import IndexSettings, build_bundle, index_vectors, read_catalog, write_version
 from indexer.incremental import add_items
@@ -131,21 +131,17 @@ def index_kinds(n: int, workdir: Path, repeats: int) -> dict[str, dict]:
     return results
 
 
-def _coil_rows(count: int, skip: int = 0) -> list[list[str]]:
-    folder = shared_datasets() / "coil100"
-    rows = list(csv.DictReader(open(folder / "manifest.csv", newline="")))[skip : skip + count]
-    return [[f"coil-{r['object_id']}", str(folder / r["path"])] for r in rows]
-
-
 def _write_catalog(path: Path, rows: list[list[str]]) -> Path:
     with open(path, "w", newline="") as handle:
         csv.writer(handle).writerows([["item_id", "image"], *rows])
     return path
 
 
-def incremental(workdir: Path, references: int, fit_photos: int) -> dict:
-    """A 10^5-reference bundle (see the module docstring), then ``add_items`` of 1% new photos."""
-    sample_csv = _write_catalog(workdir / "fit.csv", _coil_rows(fit_photos, skip=0))
+def incremental(workdir: Path, references: int, fit_photos: int, synthetic: bool = False) -> dict:
+    """A 10^5-reference bundle (see the module docstring), then ``add_items`` of 1% new photos
+    (``synthetic``: demo photos in place of coil's)."""
+    rows = photo_rows(workdir, fit_photos + references // 100, synthetic=synthetic)
+    sample_csv = _write_catalog(workdir / "fit.csv", rows[:fit_photos])
     start = time.perf_counter()
     seed = build_bundle(
         sample_csv, workdir / "seed", RootSiftVladEmbedder(), SiftRansacScorer(), progress=lambda _: None
@@ -175,7 +171,7 @@ def incremental(workdir: Path, references: int, fit_photos: int) -> dict:
 
     write_version(root, index, content, write_files)
     del index
-    new_csv = _write_catalog(workdir / "new.csv", _coil_rows(references // 100, skip=fit_photos))
+    new_csv = _write_catalog(workdir / "new.csv", rows[fit_photos:])
     change = add_items(root, new_csv, progress=lambda _: None)
     # equal answers: the added index vs one built from scratch over the same vectors
     after = read_manifest(root)
@@ -199,10 +195,10 @@ def incremental(workdir: Path, references: int, fit_photos: int) -> dict:
     }
 
 
-def ray_build(workdir: Path, items: int) -> dict:
+def ray_build(workdir: Path, items: int, synthetic: bool = False) -> dict:
     from indexer.ray_build import RaySettings, ray_embed_step
 
-    paths = small_protocol("coil100", workdir / "ray", items=items, queries_per_item=1)
+    paths = small_protocol("coil100", workdir / "ray", items=items, queries_per_item=1, synthetic=synthetic)
     count = len(paths["catalog"].read_text().splitlines()) - 1
     out: dict = {"images": count}
     built = {}
@@ -226,7 +222,7 @@ def ray_build(workdir: Path, items: int) -> dict:
     return out
 
 
-def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
+def run(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     results: dict = {}
     lines = [
         "Index kinds (synthetic 768-d clustered vectors; product path):",
@@ -234,8 +230,8 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
         "| refs | index | recall@16 | q/s b=1 | q/s b=32 | RSS anon MiB | RSS file MiB | build s |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for n in [20_000] if quick else [100_000, 1_000_000]:
-        res = index_kinds(n, workdir, repeats=5 if quick else 10)
+    for n in scale.pick([100_000, 1_000_000], [20_000], [1_000]):
+        res = index_kinds(n, workdir, repeats=scale.pick(10, 5, 1))
         results[f"index_{n}"] = res
         for kind in ("exact", "ivfpq"):
             r = res[kind]
@@ -251,7 +247,7 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
         )
         for kind in ("exact", "ivfpq"):
             shutil.rmtree(workdir / f"{kind}-{n}")
-    inc = incremental(workdir, 10_000 if quick else 100_000, 40 if quick else 200)
+    inc = incremental(workdir, scale.pick(100_000, 10_000, 500), scale.pick(200, 40, 6), scale.synthetic)
     results["incremental"] = inc
     lines += [
         "",
@@ -267,7 +263,7 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
     except ImportError:
         lines.append("\nRay build: skipped (ray not installed: pip install 'roboeye[ray]')")
         return results, lines
-    rb = ray_build(workdir, 10 if quick else 50)
+    rb = ray_build(workdir, scale.pick(50, 10, 3), scale.synthetic)
     results["ray_build"] = rb
     lines += [
         "",

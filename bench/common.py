@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, TypeVar
 
 import cv2
 import faiss
@@ -21,12 +22,33 @@ from PIL import Image
 
 from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv, write_csv
+from indexer.demo import DemoConfig, generate_demo
 from indexer.gate_train import train_and_publish
 from indexer.protocols import write_protocol
 from roboeye.gate import GateTrainingConfig
 from roboeye_cli.options import default_backends
 
 THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How big a run is: ``full`` (``make bench``), ``quick`` (``make bench QUICK=1``) or ``tiny``, the
+    smoke run of every benchmark that ``make test`` holds (tests/test_bench_smoke.py): the smallest sizes,
+    on a synthetic demo catalog in place of the real photos. Tiny figures only show that a benchmark
+    still runs and reports; they measure nothing."""
+
+    name: Literal["full", "quick", "tiny"] = "full"
+
+    @property
+    def synthetic(self) -> bool:
+        """Whether photos come from the demo generator instead of ../shared/datasets."""
+        return self.name == "tiny"
+
+    def pick(self, full: T, quick: T, tiny: T) -> T:
+        """The value for this scale."""
+        return {"full": full, "quick": quick, "tiny": tiny}[self.name]
 
 
 def pin_threads(threads: int = THREADS) -> dict[str, int]:
@@ -115,8 +137,13 @@ def shared_datasets() -> Path:
     return path
 
 
-def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed: int = 0) -> dict[str, Path]:
-    """A seeded subset of a development protocol: ``items`` catalog items, their references, some queries."""
+def small_protocol(
+    name: str, out: Path, items: int, queries_per_item: int, seed: int = 0, synthetic: bool = False
+) -> dict[str, Path]:
+    """A seeded subset of a development protocol: ``items`` catalog items, their references, some
+    queries; ``synthetic``: demo items in place of protocol ``name``'s photos (``synthetic_protocol``)."""
+    if synthetic:
+        return synthetic_protocol(out, items, queries_per_item, seed)
     full = out / "full"
     write_protocol(name, shared_datasets(), full)
     catalog = list(csv.DictReader(open(full / "catalog.csv", newline="")))
@@ -151,18 +178,57 @@ def small_protocol(name: str, out: Path, items: int, queries_per_item: int, seed
     return paths
 
 
+def synthetic_protocol(out: Path, items: int, queries_per_item: int, seed: int = 0) -> dict[str, Path]:
+    """``small_protocol``'s files over ``items`` seeded demo items of two reference views each: the demo's
+    training queries, and its test queries split per item into calibration and val halves."""
+    config = DemoConfig(items, 2, queries_per_item, 2 * queries_per_item, size=256, seed=seed)
+    generate_demo(out, config)
+    test = read_queries_csv(out / "queries_test.csv")
+    halves: dict[str, list] = {"calib": [], "val": []}
+    for n, query in enumerate(test):  # the demo writes each item's test queries in a row
+        halves["calib" if n % (2 * queries_per_item) < queries_per_item else "val"].append(query)
+    for split, queries in halves.items():
+        write_csv(
+            out / f"queries_{split}.csv",
+            ["query_id", "item_id", "image"],
+            [[q.query_id, q.item_id, q.images[0].relative_to(out).as_posix()] for q in queries],
+        )
+    splits = {split: out / f"queries_{split}.csv" for split in ("train", "calib", "val")}
+    return {"catalog": out / "catalog.csv", **splits}
+
+
+def photo_rows(
+    workdir: Path, count: int, skip: int = 0, step: int = 1, synthetic: bool = False
+) -> list[list[str]]:
+    """``count`` catalog rows (item id, absolute image path) of every ``step``-th photo after the first
+    ``skip``: coil100's in its manifest's order, or (``synthetic``) demo items' reference views."""
+    wanted = skip + count * step
+    if synthetic:
+        folder = workdir / f"synthetic-photos-{wanted}"
+        catalog = synthetic_protocol(folder, (wanted + 1) // 2, 1)["catalog"]
+        rows = [[r["item_id"], str(folder / r["image"])] for r in csv.DictReader(open(catalog, newline=""))]
+    else:
+        folder = shared_datasets() / "coil100"
+        manifest = list(csv.DictReader(open(folder / "manifest.csv", newline="")))
+        rows = [[f"coil-{r['object_id']}", str(folder / r["path"])] for r in manifest]
+    return rows[skip:wanted:step]
+
+
 def built_bundle(
     workdir: Path,
     name: str = "coil100",
     items: int = 30,
     queries_per_item: int = 2,
     max_queries: int | None = None,
+    synthetic: bool = False,
 ) -> tuple[Path, dict[str, Path]]:
-    """A published root over a small real-photo protocol on the default backends, calibrated on its
-    calibration queries (the README's recipe: catalog-only whitening, ``gate train`` on queries_calib,
-    on a seeded sample of ``max_queries`` of them when given); built once per workdir."""
-    root = workdir / f"{name}-{items}" / "root"
-    paths = small_protocol(name, workdir / f"{name}-{items}", items, queries_per_item)
+    """A published root over a small real-photo protocol (``synthetic``: demo items, whatever ``name``)
+    on the default backends, calibrated on its calibration queries (the README's recipe: catalog-only
+    whitening, ``gate train`` on queries_calib, on a seeded sample of ``max_queries`` of them when
+    given); built once per workdir."""
+    folder = workdir / f"{'synthetic' if synthetic else name}-{items}"
+    root = folder / "root"
+    paths = small_protocol(name, folder, items, queries_per_item, synthetic=synthetic)
     if not (root / "CURRENT").exists():
         build_bundle(
             paths["catalog"],

@@ -5,16 +5,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bench.common import Timing, interleaved, ms, small_protocol
+from bench.common import Scale, Timing, interleaved, ms, small_protocol
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, SiftRansacScorer, embedder_class
 from roboeye.images import ImageLimits, decode_image
 
 
-def rerank_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
+def rerank_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
     """Seconds per pair for K = 4..32: against stored reference features vs extracting both sides."""
-    paths = small_protocol("coil100", workdir / "rerank-cost", items=32, queries_per_item=1)
+    repeats = scale.pick(10, 3, 1)
+    paths = small_protocol(
+        "coil100", workdir / "rerank-cost", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic
+    )  # 32 references at least (tiny: 16 demo items of 2 views)
     _, _, _, images = load_catalog_images(paths["catalog"])
     query = decode_image(read_queries_csv(paths["val"])[0].images[0].read_bytes(), ImageLimits())
     scorer = SiftRansacScorer()
@@ -45,9 +48,12 @@ def rerank_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
 STAGE_ONE_BACKENDS = ("rootsift_vlad", "cnn", "cnn_vlad")
 
 
-def stage_one_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
+def stage_one_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
     """Seconds to embed one grocery val photo (one view) per 2D backend, fitted on a 16-item catalog."""
-    paths = small_protocol("grocery", workdir / "stage-one-cost", items=16, queries_per_item=1)
+    repeats = scale.pick(5, 2, 1)
+    paths = small_protocol(
+        "grocery", workdir / "stage-one-cost", scale.pick(16, 16, 4), 1, synthetic=scale.synthetic
+    )
     _, item_ids, _, images = load_catalog_images(paths["catalog"])
     photos = [
         decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])
@@ -82,13 +88,16 @@ def per_photo_table(
 TEXT_DET_SIDES = (736, 480, 400)
 
 
-def text_read_cost(workdir: Path, repeats: int) -> tuple[dict, list[str]]:
+def text_read_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
     """Seconds to read one grocery val photo's words at each detector size, and to score them against
     an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one run."""
     from roboeye.backends import reader_class
     from roboeye.text import CatalogText, words_of
 
-    paths = small_protocol("grocery_packages", workdir / "text-cost", items=16, queries_per_item=1)
+    repeats = scale.pick(3, 1, 1)
+    paths = small_protocol(
+        "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 4), 1, synthetic=scale.synthetic
+    )
     _, item_ids, _, images = load_catalog_images(paths["catalog"])
     photos = [
         decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])

@@ -15,7 +15,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from bench.common import interleaved, ms, shared_datasets
+from bench.common import Scale, interleaved, ms, photo_rows
 from roboeye.catalog import CatalogIndex, build_flat_index
 
 DIM = 768
@@ -51,10 +51,11 @@ class ShortListIndex:
         self, vectors: np.ndarray, folder: Path, nlist: int, m: int, shortlist: int, nprobe: int
     ) -> None:
         quantizer = faiss.IndexFlatIP(vectors.shape[1])
-        self.index = faiss.IndexIVFPQ(quantizer, vectors.shape[1], nlist, m, 8, faiss.METRIC_INNER_PRODUCT)
         train = vectors[
             np.random.default_rng(1).choice(len(vectors), min(len(vectors), 30 * nlist), replace=False)
         ]
+        bits = min(8, int(np.log2(len(train))))  # 8 but in a tiny run: 8-bit codes need 256 to train
+        self.index = faiss.IndexIVFPQ(quantizer, vectors.shape[1], nlist, m, bits, faiss.METRIC_INNER_PRODUCT)
         self.index.train(train)
         self.index.add(vectors)
         self.index.nprobe = nprobe
@@ -132,16 +133,14 @@ def compare(
     return out
 
 
-def real_descriptors(count: int) -> np.ndarray:
-    """RootSIFT-VLAD descriptors of ``count`` coil100 photos, with a codebook fitted on them."""
-    import csv
-
+def real_descriptors(workdir: Path, count: int, synthetic: bool = False) -> np.ndarray:
+    """RootSIFT-VLAD descriptors of ``count`` coil100 photos (``synthetic``: demo photos), with a codebook
+    fitted on them."""
     from roboeye.backends import RootSiftVladEmbedder
     from roboeye.images import ImageLimits, decode_image
 
-    folder = shared_datasets() / "coil100"
-    rows = list(csv.DictReader(open(folder / "manifest.csv", newline="")))[::3][:count]
-    images = [decode_image((folder / r["path"]).read_bytes(), ImageLimits()) for r in rows]
+    rows = photo_rows(workdir, count, step=1 if synthetic else 3, synthetic=synthetic)
+    images = [decode_image(Path(path).read_bytes(), ImageLimits()) for _, path in rows]
     embedder = RootSiftVladEmbedder()
     embedder.fit(images[: min(400, len(images))])
     return embedder.embed(images)
@@ -170,8 +169,8 @@ def _row(catalog: str, name: str, r: dict) -> str:
     )
 
 
-def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
-    sizes = [50_000] if quick else [100_000, 1_000_000]
+def run(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
+    sizes = scale.pick([100_000, 1_000_000], [50_000], [2_000])
     results: dict[str, dict] = {}
     lines = [
         "| catalog | index | recall@16 | qps b=1 | qps b=32 | B/vector | build s | speed-up b=1 | memory |",
@@ -179,7 +178,7 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
     ]
     for n in sizes:
         vectors, queries = synthetic_catalog(n, 200)
-        res = compare(vectors, queries, workdir, repeats=5 if quick else 10, hnsw=n <= 100_000)
+        res = compare(vectors, queries, workdir, repeats=scale.pick(10, 5, 1), hnsw=n <= 100_000)
         results[f"synthetic_{n}"] = res
         lines += [_row(f"synthetic {n:,}", name, r) for name, r in res.items()]
         del vectors
@@ -193,14 +192,16 @@ def run(quick: bool, workdir: Path) -> tuple[dict, list[str]]:
             "ivfpq_ram_gb": 1e7 * results[f"synthetic_{sizes[-1]}"]["ivfpq_rerank"]["bytes_per_vector"] / 1e9,
         }
         lines.append(f"\n10^7 estimated from the trend: {results['estimate_10m']}")
-    descriptors = real_descriptors(300 if quick else 1500)
+    descriptors = real_descriptors(workdir, scale.pick(1500, 300, 20), scale.synthetic)
     held_out = np.random.default_rng(2).permutation(len(descriptors))
     real, real_q = descriptors[held_out[len(held_out) // 10 :]], descriptors[held_out[: len(held_out) // 10]]
     real_res = compare(real, real_q, workdir, repeats=3, hnsw=True)
     results["real_coil100_vlad"] = real_res
-    lines += [_row(f"real coil100 VLAD {len(real)}", name, r) for name, r in real_res.items()]
-    vectors, queries = synthetic_catalog(100_000, 10)
-    results["container"] = container_search(vectors, queries, repeats=10 if quick else 30)
-    lines.append("\n| container search (10^5 refs) | latency ms |\n|---|---|")
+    photos = "demo" if scale.synthetic else "real coil100"
+    lines += [_row(f"{photos} VLAD {len(real)}", name, r) for name, r in real_res.items()]
+    container_refs = scale.pick(100_000, 100_000, 3_000)
+    vectors, queries = synthetic_catalog(container_refs, 10)
+    results["container"] = container_search(vectors, queries, repeats=scale.pick(30, 10, 1))
+    lines.append(f"\n| container search ({container_refs:,} refs) | latency ms |\n|---|---|")
     lines += [f"| {name} | {ms(r['latency_ms'] / 1000)} |" for name, r in results["container"].items()]
     return results, lines

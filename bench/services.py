@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from bench.common import built_bundle, interleaved, jpeg_of_size, ms
+from bench.common import Scale, built_bundle, interleaved, jpeg_of_size, ms
 from bench.grpc_overhead import run as itemised_overhead
 from indexer.csv_files import read_queries_csv, seeded_sample
 from indexer.evaluate import local_engine
@@ -163,7 +163,12 @@ def shared_features(root: Path, queries: list, stack: Stack, pool: int = 16) -> 
     return results, lines
 
 
-def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tuple[dict, list[str]]:
+VIEW_BYTES = (20_000, 50_000, 200_000, 2_000_000)
+
+
+def grpc_overhead(
+    root: Path, queries: list, stack: Stack, repeats: int, view_bytes: tuple[int, ...] = VIEW_BYTES
+) -> tuple[dict, list[str]]:
     """The same NEVER Identify in process and through the service: 1 and 3 views, 20 KB to 2 MB views.
 
     The overhead is measured per call as the client's latency minus the server's own
@@ -178,7 +183,7 @@ def grpc_overhead(root: Path, queries: list, stack: Stack, repeats: int) -> tupl
         "| views | view bytes | in-process ms | gRPC ms | overhead ms (per call) |",
         "|---|---|---|---|---|",
     ]
-    for target in (20_000, 50_000, 200_000, 2_000_000):
+    for target in view_bytes:
         data = jpeg_of_size(image, target)
         for count in (1, 3):
             request = IdentifyRequest(views=[data] * count, policy=RerankPolicy.NEVER)
@@ -229,20 +234,20 @@ def _load(call, concurrency: int, count: int) -> tuple[float, float, int]:
     return len(answered) / elapsed, p99, len(latencies) - len(answered)
 
 
-def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
+def batching(root: Path, queries: list, scale: Scale) -> tuple[dict, list[str]]:
     """Throughput and p99 at concurrency 1..64, with micro-batching (8, 2 ms) and without (batch 1).
 
     The two settings alternate over rounds (on, off, on, off, ...) so that drift in the machine's load
     falls on both; each row is the median over rounds, with the rounds' range beside it.
     """
-    rounds = 1 if quick else 3
-    levels = (1, 4, 16) if quick else (1, 4, 16, 64)
+    rounds = scale.pick(3, 1, 1)
+    levels = scale.pick((1, 4, 16, 64), (1, 4, 16), (1, 4))
     views = [queries[0].images[0].read_bytes()]
     settings = {"on": BatchingConfig(8, 0.002, 256), "off": BatchingConfig(1, 0.0, 256)}
     measured: dict[str, list[tuple[float, float, int]]] = {}
     for _ in range(rounds):
         for label, config in settings.items():
-            for key, figures in _batching_round(root, views, config, levels, quick).items():
+            for key, figures in _batching_round(root, views, config, levels, scale).items():
                 measured.setdefault(f"{key[0]}/{label}/c{key[1]}", []).append(figures)
     results: dict[str, dict] = {}
     lines = [
@@ -279,7 +284,7 @@ def batching(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
 
 
 def _batching_round(
-    root: Path, views: list[bytes], config: BatchingConfig, levels: tuple[int, ...], quick: bool
+    root: Path, views: list[bytes], config: BatchingConfig, levels: tuple[int, ...], scale: Scale
 ) -> dict[tuple[str, int], tuple[float, float, int]]:
     """(service, concurrency) -> (calls/s, p99 s, refused) for one stack under ``config``."""
     stack = Stack(root, config)
@@ -303,18 +308,18 @@ def _batching_round(
             for service, call in calls.items():
                 call()
                 for concurrency in levels:
-                    count = max(8, 2 * concurrency) if quick else max(24, 3 * concurrency)
+                    count = scale.pick(max(24, 3 * concurrency), max(8, 2 * concurrency), 2 * concurrency)
                     out[(service, concurrency)] = _load(call, concurrency, count)
     finally:
         stack.close()
     return out
 
 
-def torch_threads(root: Path, queries: list, quick: bool) -> tuple[dict, list[str]]:
+def torch_threads(root: Path, queries: list, scale: Scale) -> tuple[dict, list[str]]:
     """The embed stage inside embed-gate (NEVER, two calls side by side) with torch on each of
     TORCH_THREAD_COUNTS intra-op threads per call. The counts alternate over rounds, so that drift in
     the machine's load falls on each; each row is the median over rounds of the rounds' medians."""
-    rounds, calls = (1, 8) if quick else (3, 20)
+    rounds, calls = scale.pick((3, 20), (1, 8), (1, 2))
     request = IdentifyRequest(views=[queries[0].images[0].read_bytes()], policy=RerankPolicy.NEVER)
     medians: dict[int, list[float]] = {threads: [] for threads in TORCH_THREAD_COUNTS}
     for _ in range(rounds):
@@ -353,41 +358,52 @@ def _stacked(root: Path, benchmarks: dict[str, Callable[[Stack], tuple[dict, lis
         stack.close()
 
 
-def run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
+def run(scale: Scale, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
     """The ``wanted`` ones of PIPELINES, shared_features, grpc, grpc_overhead, batching and torch_threads,
     with torch on ``roboeye serve``'s threads per call (the services run in this process; in-process rows
     alike) but in torch_threads, which sets its own."""
     threads = torch.get_num_threads()
     torch.set_num_threads(SERVE_TORCH_THREADS)
     try:
-        return _run(quick, workdir, wanted)
+        return _run(scale, workdir, wanted)
     finally:
         torch.set_num_threads(threads)
 
 
-def _run(quick: bool, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
+def _run(scale: Scale, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict, list[str]]]:
     out: dict[str, tuple[dict, list[str]]] = {}
     for name in [n for n in PIPELINES if n in wanted and n != "pipeline"]:
-        protocol, items, per_item, max_queries = PIPELINES[name]
-        root, paths = built_bundle(workdir, protocol, items, per_item, max_queries)
-        queries = seeded_sample(read_queries_csv(paths["val"]), 12 if quick else max_queries, seed=0)
+        root, paths = _pipeline_bundle(workdir, name, scale)
+        queries = seeded_sample(read_queries_csv(paths["val"]), scale.pick(PIPELINES[name][3], 12, 4), seed=0)
         out |= _stacked(root, {name: lambda stack, r=root, q=queries: pipeline(r, q, stack)})
     others = {"pipeline", "shared_features", "grpc", "grpc_overhead", "batching", "torch_threads"}
     if not wanted & others:
         return out
-    root, paths = built_bundle(workdir, *PIPELINES["pipeline"])
-    queries = read_queries_csv(paths["val"])[: 12 if quick else None]
+    root, paths = _pipeline_bundle(workdir, "pipeline", scale)
+    queries = read_queries_csv(paths["val"])[: scale.pick(None, 12, 4)]
     benchmarks = {
         "pipeline": lambda stack: pipeline(root, queries, stack),
-        "shared_features": lambda stack: shared_features(root, queries[: 6 if quick else 30], stack),
-        "grpc": lambda stack: grpc_overhead(root, queries, stack, repeats=5 if quick else 20),
+        "shared_features": lambda stack: shared_features(root, queries[: scale.pick(30, 6, 3)], stack),
+        "grpc": lambda stack: grpc_overhead(
+            root, queries, stack, scale.pick(20, 5, 1), scale.pick(VIEW_BYTES, VIEW_BYTES, VIEW_BYTES[:1])
+        ),
         "grpc_overhead": lambda stack: itemised_overhead(
-            root, queries[0].images[0], stack.target, repeats=100 if quick else 400
+            root, queries[0].images[0], stack.target, repeats=scale.pick(400, 100, 3)
         ),
     }
     out |= _stacked(root, {name: bench for name, bench in benchmarks.items() if name in wanted})
     if "batching" in wanted:
-        out["batching"] = batching(root, queries, quick)
+        out["batching"] = batching(root, queries, scale)
     if "torch_threads" in wanted:
-        out["torch_threads"] = torch_threads(root, queries, quick)
+        out["torch_threads"] = torch_threads(root, queries, scale)
     return out
+
+
+TINY_PIPELINE = (8, 2)  # items, queries per item and split: what a tiny run builds for every pipeline
+
+
+def _pipeline_bundle(workdir: Path, name: str, scale: Scale) -> tuple[Path, dict[str, Path]]:
+    """PIPELINES[name]'s calibrated root; at the tiny scale one synthetic root serves them all."""
+    if scale.synthetic:
+        return built_bundle(workdir, name, *TINY_PIPELINE, synthetic=True)
+    return built_bundle(workdir, *PIPELINES[name])

@@ -1,0 +1,99 @@
+"""Every benchmark in bench/ runs at its tiny scale and reports the figures it promises.
+
+``python -m bench.run --tiny`` runs each benchmark of ``make bench`` on synthetic demo photos
+(``bench.common.Scale``), so a refactor that breaks one fails here, not at the next ``make bench``;
+the two deep-model speed scripts run their random-weight tiny variants. The figures measure
+nothing at this size: only that each is there and a finite number is checked.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# OMP_WAIT_POLICY=PASSIVE changes no figure's meaning: on a busy 2-core machine OpenMP threads that
+# spin made torch 50x slower (see the Makefile's test-numerics)
+ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "ROBOEYE_BENCH_THREADS": "2"}
+
+# section -> the figures (dotted paths into latest.json) it promises
+PROMISED = {
+    "pipeline": ["auto_over_never", "always_over_never", "fire_rate", "grpc.auto.recall@1"],
+    "pipeline_eth80": ["auto_over_never", "always_over_never", "fire_rate", "in_process.never.recall@1"],
+    "shared_features": ["features_over_views", "views_only.median_s", "views_+_features.median_s"],
+    "grpc": ["1x20KB.overhead_s", "3x20KB.overhead_s", "1x20KB.difference_of_medians_s"],
+    "grpc_overhead": ["overhead_s", "layers.bare.median_s", "pieces_s.request: parse (server)"],
+    "batching": ["embed_gate/on_over_off.c4", "geometric_rerank/on_over_off.c4"],
+    "torch_threads": ["threads_1.embed_median_s", "threads_2.embed_median_s"],
+    "stage_one": ["rootsift_vlad.s_per_photo", "cnn.over_base", "cnn_vlad.over_base"],
+    "rerank": [f"K{k}.{key}" for k in (4, 8, 16, 32) for key in ("s_per_pair", "over_stage_one")]
+    + ["fired_query.over_stage_one", "before_over_after.K16"],
+    "text_read": ["read, det_side 736.over_base", "score words, 8-item pool.s_per_photo"],
+    "catalogs": [
+        "index_1000.ratios.qps_batch1",
+        "index_1000.ivfpq.recall@16",
+        "incremental.speedup",
+        "ray_build.ray_over_single",
+    ],
+    "search": [
+        "synthetic_2000.ivfpq_rerank.speedup_batch1_over_exact",
+        "synthetic_2000.hnsw.recall@16",
+        "real_coil100_vlad.exact.qps_batch1",
+        "container.container_100.latency_ms",
+    ],
+}
+
+
+def _figure(report: dict, section: str, path: str) -> float:
+    value = report[section]
+    for key in path.split("."):
+        assert isinstance(value, dict) and key in value, f"{section}: no {path!r} (missing {key!r})"
+        value = value[key]
+    assert isinstance(value, (int, float)) and math.isfinite(value), f"{section}.{path} = {value!r}"
+    return float(value)
+
+
+def _run(args: list[str], timeout: float) -> str:
+    done = subprocess.run(
+        [sys.executable, *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout
+    )
+    assert done.returncode == 0, f"{' '.join(args)} failed:\n{done.stdout[-3000:]}\n{done.stderr[-5000:]}"
+    return done.stdout
+
+
+def test_every_benchmark_reports_its_figures(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the catalogs benchmark's Ray build needs roboeye[ray]")
+    stdout = _run(["-m", "bench.run", "--tiny", "--results", str(tmp_path), "--only", *PROMISED], 600)
+    report = json.loads((tmp_path / "latest.json").read_text())
+    markdown = (tmp_path / "latest.md").read_text()
+    assert report["machine"]["scale"] == "tiny"
+    for section, paths in PROMISED.items():
+        assert f"## {section}\n" in markdown and f"## {section}\n" in stdout, f"no {section} table"
+        for path in paths:
+            _figure(report, section, path)
+
+
+def test_ivfpq_sweep_reports_each_setting() -> None:
+    figures = json.loads(_run(["-m", "bench.catalogs", "1000"], 120))
+    for setting in ("exact", "nprobe=32,k_factor=16", "nprobe=128,k_factor=32"):
+        assert math.isfinite(figures[setting]["qps_batch1"]), setting
+    assert 0 <= figures["nprobe=64,k_factor=16"]["recall@16"] <= 1
+
+
+def test_beit3_speed_times_each_batch_size() -> None:
+    args = ["bench/beit3_speed.py", "--variant", "beit3_tiny_patch16_32", "--batch-sizes", "1", "2"]
+    stdout = _run([*args, "--min-seconds", "0"], 120)
+    assert "batch   1:" in stdout and "batch   2:" in stdout and "images/s" in stdout, stdout
+
+
+def test_vggt_speed_reports_per_pair_cost() -> None:
+    stdout = _run(["bench/vggt_speed.py", "--pairs", "2", "--points", "4", "--repeats", "1"], 120)
+    report = json.loads(stdout)
+    assert report["variant"] == "vggt_tiny" and report["pairs_per_forward"] == 2
+    assert report["per_pair_s_median"] > 0 and report["forward_s_median"] > 0
