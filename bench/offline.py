@@ -1,46 +1,94 @@
-"""Offline stage costs: stage one per photo for each 2D backend, re-ranking per pair (precomputed
-reference features or not)."""
+"""Offline stage costs: stage one per photo for each 2D backend, re-ranking per pair and per fired
+query beside stage one, the words read on a fired query."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from bench.common import Scale, Timing, interleaved, ms, small_protocol
-from indexer.build import load_catalog_images
+from indexer.build import build_bundle, load_catalog_images
 from indexer.csv_files import read_queries_csv
-from roboeye.backends import ReferenceData, SiftRansacScorer, embedder_class
+from roboeye.backends import ReferenceData, embedder_class
+from roboeye.catalog import load_reference_store
+from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
+from roboeye.rerank import RerankCatalog, score_stage_two
+from roboeye_cli.options import default_backends
+
+RERANK_POOLS = (4, 8, 16, 32)
 
 
 def rerank_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
-    """Seconds per pair for K = 4..32: against stored reference features vs extracting both sides."""
-    repeats = scale.pick(10, 3, 1)
-    paths = small_protocol(
-        "coil100", workdir / "rerank-cost", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic
-    )  # 32 references at least (tiny: 16 demo items of 2 views)
+    """Stage two per pair at K = 4..32 and per fired query, beside stage one, in one interleaved run.
+
+    A bundle on the default backends over 32 grocery catalog images (tiny: demo items); each round
+    takes every variant over the same val photos, each query view prepared once outside the pair
+    timings. Per pair: ``ready``, the references as the loaded catalog holds them (RootSIFT once at
+    load, ``GeometricScorer.ready_arrays``); ``as stored``, the bundle's raw SIFT, converted per pair
+    (what every pair paid before ready_arrays); ``both sides``, the reference's features extracted
+    from its pixels per pair too. Per query: ``stage one``, the view embedded (``cnn_vlad``, its
+    SIFT features handed over), and a query fired at K, ``score_stage_two`` from those features
+    against the first K references of its stage-one ranking.
+    """
+    folder = workdir / "rerank-cost"
+    paths = small_protocol("grocery", folder, scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
+    build_bundle(paths["catalog"], folder / "root", *default_backends(), progress=lambda _: None)
+    catalog, identify = RerankCatalog.load(folder / "root"), IdentifyCatalog.load(folder / "root")
+    as_stored = load_reference_store(catalog.manifest, with_features=True)
+    scorer, embedder = catalog.scorer, identify.embedder
+    queries = read_queries_csv(paths["val"])[: scale.pick(4, 2, 1)]
+    photos = [decode_image(query.images[0].read_bytes(), ImageLimits()) for query in queries]
+    embedded = [embedder.embed_queries_and_features([[photo]])[0] for photo in photos]
+    ranked = [identify.stage_one(embedding, max(RERANK_POOLS)).ref_ids for embedding, _ in embedded]
+    prepared = [scorer.prepare_features(features[0]) for _, features in embedded]
     _, _, _, images = load_catalog_images(paths["catalog"])
-    query = decode_image(read_queries_csv(paths["val"])[0].images[0].read_bytes(), ImageLimits())
-    scorer = SiftRansacScorer()
-    stored = [ReferenceData(i, scorer.precompute_reference(image)) for i, image in enumerate(images)]
-    results, lines = {}, ["| K | precomputed ms/pair | both sides ms/pair | ratio |", "|---|---|---|---|"]
-    for k in (4, 8, 16, 32):
+    ready = [catalog.store.reference(r) for r in range(max(RERANK_POOLS))]
+    stored = [ReferenceData(r, as_stored.arrays(r)) for r in range(max(RERANK_POOLS))]
 
-        def precomputed(k: int = k) -> None:
-            scorer.score(scorer.prepare_query(query), stored[:k])
+    def pairs(references: list[ReferenceData]) -> None:
+        for query in prepared:
+            scorer.score(query, references)
 
-        def both_sides(k: int = k) -> None:
-            refs = [ReferenceData(i, scorer.precompute_reference(images[i])) for i in range(k)]
-            scorer.score(scorer.prepare_query(query), refs)
+    def both_sides(k: int) -> None:
+        for query in prepared:
+            scorer.score(query, [ReferenceData(r, scorer.precompute_reference(images[r])) for r in range(k)])
 
-        t = interleaved({"precomputed": precomputed, "both_sides": both_sides}, repeats=repeats)
-        ratio = t["both_sides"].median / t["precomputed"].median
-        results[f"K{k}"] = {
-            "precomputed_s_per_pair": t["precomputed"].median / k,
-            "both_sides_s_per_pair": t["both_sides"].median / k,
-            "both_over_precomputed": ratio,
+    def fired(k: int) -> None:
+        for (_, features), ids in zip(embedded, ranked, strict=True):
+            score_stage_two(catalog, [None], ids[:k].tolist(), features)
+
+    variants = {"stage one": lambda: [embedder.embed_queries_and_features([[photo]]) for photo in photos]}
+    for k in RERANK_POOLS:
+        variants[f"ready K{k}"] = lambda k=k: pairs(ready[:k])
+        variants[f"as stored K{k}"] = lambda k=k: pairs(stored[:k])
+        variants[f"both sides K{k}"] = lambda k=k: both_sides(k)
+        variants[f"fired K{k}"] = lambda k=k: fired(k)
+    t = {
+        name: timing.median / len(photos)
+        for name, timing in interleaved(variants, scale.pick(5, 2, 1)).items()
+    }
+    results: dict = {"photos": len(photos), "stage_one_s": t["stage one"]}
+    lines = [
+        f"{len(photos)} val photos a round; stage one (cnn_vlad embed) {ms(t['stage one'])} ms per query",
+        "",
+        "| K | ready ms/pair | as stored ms/pair | as stored / ready | both sides ms/pair "
+        "| fired query ms | fired / stage one |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for k in RERANK_POOLS:
+        ready_s, stored_s, both_s = (t[f"{v} K{k}"] / k for v in ("ready", "as stored", "both sides"))
+        results[f"K{k}"] = figures = {
+            "ready_s_per_pair": ready_s,
+            "as_stored_s_per_pair": stored_s,
+            "both_sides_s_per_pair": both_s,
+            "as_stored_over_ready": stored_s / ready_s,
+            "both_sides_over_ready": both_s / ready_s,
+            "fired_query_s": t[f"fired K{k}"],
+            "fired_over_stage_one": t[f"fired K{k}"] / t["stage one"],
         }
         lines.append(
-            f"| {k} | {ms(t['precomputed'].median / k)} | {ms(t['both_sides'].median / k)} | {ratio:.1f} |"
+            f"| {k} | {ms(ready_s)} | {ms(stored_s)} | {figures['as_stored_over_ready']:.2f} | {ms(both_s)} "
+            f"| {ms(figures['fired_query_s'])} | {figures['fired_over_stage_one']:.2f} |"
         )
     return results, lines
 

@@ -32,8 +32,17 @@ PROMISED = {
     "batching": ["embed_gate/on_over_off.c4", "geometric_rerank/on_over_off.c4"],
     "torch_threads": ["threads_1.embed_median_s", "threads_2.embed_median_s"],
     "stage_one": ["rootsift_vlad.s_per_photo", "cnn.over_base", "cnn_vlad.over_base"],
-    "rerank": [f"K{k}.{key}" for k in (4, 8, 16, 32) for key in ("s_per_pair", "over_stage_one")]
-    + ["fired_query.over_stage_one", "before_over_after.K16"],
+    "rerank": ["stage_one_s"]
+    + [
+        f"K{k}.{key}"
+        for k in (4, 8, 16, 32)
+        for key in (
+            "ready_s_per_pair",
+            "as_stored_over_ready",
+            "both_sides_over_ready",
+            "fired_over_stage_one",
+        )
+    ],
     "text_read": ["read, det_side 736.over_base", "score words, 8-item pool.s_per_photo"],
     "catalogs": [
         "index_1000.ratios.qps_batch1",
