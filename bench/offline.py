@@ -5,15 +5,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bench.common import Scale, Timing, interleaved, ms, small_protocol
-from indexer.build import build_bundle, load_catalog_images
+from bench.common import Scale, Timing, built_bundle, interleaved, ms, small_protocol
+from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, embedder_class
 from roboeye.catalog import load_reference_store
 from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog, score_stage_two
-from roboeye_cli.options import default_backends
 
 RERANK_POOLS = (4, 8, 16, 32)
 
@@ -21,7 +20,7 @@ RERANK_POOLS = (4, 8, 16, 32)
 def rerank_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
     """Stage two per pair at K = 4..32 and per fired query, beside stage one, in one interleaved run.
 
-    A bundle on the default backends over 32 grocery catalog images (tiny: demo items); each round
+    A calibrated root over 32 grocery catalog images (``built_bundle``; tiny: demo items); each round
     takes every variant over the same val photos, each query view prepared once outside the pair
     timings. Per pair: ``ready``, the references as the loaded catalog holds them (RootSIFT once at
     load, ``GeometricScorer.ready_arrays``); ``as stored``, the bundle's raw SIFT, converted per pair
@@ -30,10 +29,9 @@ def rerank_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
     SIFT features handed over), and a query fired at K, ``score_stage_two`` from those features
     against the first K references of its stage-one ranking.
     """
-    folder = workdir / "rerank-cost"
-    paths = small_protocol("grocery", folder, scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
-    build_bundle(paths["catalog"], folder / "root", *default_backends(), progress=lambda _: None)
-    catalog, identify = RerankCatalog.load(folder / "root"), IdentifyCatalog.load(folder / "root")
+    # 32 references (tiny: 16 demo items of 2 views, the pipelines' tiny root)
+    root, paths = built_bundle(workdir, "grocery", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
+    catalog, identify = RerankCatalog.load(root), IdentifyCatalog.load(root)
     as_stored = load_reference_store(catalog.manifest, with_features=True)
     scorer, embedder = catalog.scorer, identify.embedder
     queries = read_queries_csv(paths["val"])[: scale.pick(4, 2, 1)]

@@ -399,7 +399,9 @@ def _run(scale: Scale, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict,
     return out
 
 
-TINY_PIPELINE = (8, 2)  # items, queries per item and split: what a tiny run builds for every pipeline
+# items, queries per item and split: the one root a tiny run builds for every pipeline (and the rerank
+# benchmark: 32 references)
+TINY_PIPELINE = (16, 1)
 
 
 def _pipeline_bundle(workdir: Path, name: str, scale: Scale) -> tuple[Path, dict[str, Path]]:
