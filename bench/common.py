@@ -180,9 +180,10 @@ def small_protocol(
 
 def synthetic_protocol(out: Path, items: int, queries_per_item: int, seed: int = 0) -> dict[str, Path]:
     """``small_protocol``'s files over ``items`` seeded demo items of two reference views each: the demo's
-    training queries, and its test queries split per item into calibration and val halves."""
-    config = DemoConfig(items, 2, queries_per_item, 2 * queries_per_item, size=256, seed=seed)
-    generate_demo(out, config)
+    training queries, and its test queries split per item into calibration and val halves; generated
+    once per ``out``."""
+    if not (out / "queries_test.csv").is_file():  # the demo writes it last
+        generate_demo(out, DemoConfig(items, 2, queries_per_item, 2 * queries_per_item, size=256, seed=seed))
     test = read_queries_csv(out / "queries_test.csv")
     halves: dict[str, list] = {"calib": [], "val": []}
     for n, query in enumerate(test):  # the demo writes each item's test queries in a row

@@ -120,9 +120,11 @@ def _server(servicer: pb_grpc.IdentifierServicer, interceptors: list | None) -> 
     return server, port
 
 
-def run(root: Path, image_path: Path, real_target: str, repeats: int) -> tuple[dict, list[str]]:
+def run(
+    root: Path, image_path: Path, real_target: str, repeats: int, work_repeats: int
+) -> tuple[dict, list[str]]:
     """Each row's per-call overhead: the client's latency minus the server's reported total (0 where
-    the servicer does no work), medians over ``repeats`` interleaved rounds (a quarter as many for
+    the servicer does no work), medians over ``repeats`` interleaved rounds (``work_repeats`` for
     the rows with work)."""
     view = jpeg_of_size(np.asarray(Image.open(image_path).convert("RGB")), VIEW_BYTES)
     request = IdentifyRequest(views=[view], policy=RerankPolicy.NEVER)
@@ -171,7 +173,7 @@ def run(root: Path, image_path: Path, real_target: str, repeats: int) -> tuple[d
         # The rows without work in rounds of their own: a call right after one that computed for tens
         # of milliseconds runs cold, which the work rows measure.
         heavy = [name for name in calls if name not in light]
-        for group, rounds in ((light, repeats), (heavy, max(20, repeats // 4))):
+        for group, rounds in ((light, repeats), (heavy, work_repeats)):
             for _ in range(rounds):
                 for name in group:
                     start = time.perf_counter()

@@ -17,7 +17,7 @@ from roboeye.rerank import RerankCatalog, score_stage_two
 RERANK_POOLS = (4, 8, 16, 32)
 
 
-def rerank_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
+def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     """Stage two per pair at K = 4..32 and per fired query, beside stage one, in one interleaved run.
 
     A calibrated root over 32 grocery catalog images (``built_bundle``; tiny: demo items); each round
@@ -94,7 +94,7 @@ def rerank_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
 STAGE_ONE_BACKENDS = ("rootsift_vlad", "cnn", "cnn_vlad")
 
 
-def stage_one_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
+def stage_one_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     """Seconds to embed one grocery val photo (one view) per 2D backend, fitted on a 16-item catalog."""
     repeats = scale.pick(5, 2, 1)
     paths = small_protocol(
@@ -134,7 +134,7 @@ def per_photo_table(
 TEXT_DET_SIDES = (736, 480, 400)
 
 
-def text_read_cost(workdir: Path, scale: Scale) -> tuple[dict, list[str]]:
+def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     """Seconds to read one grocery val photo's words at each detector size, and to score them against
     an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one run."""
     from roboeye.backends import reader_class

@@ -44,22 +44,27 @@ def main(argv: list[str] | None = None) -> int:
     wanted = set(args.only or every)
     info = machine()
     sections: dict[str, tuple[dict, list[str]]] = {}
+    seconds: dict[str, float] = {}  # wall time of each group below
     started = time.perf_counter()
+    offline_runs = {
+        "stage_one": offline.stage_one_cost,
+        "rerank": offline.rerank_cost,
+        "text_read": offline.text_read_cost,  # the words read on a fired query, beside stage one
+        "catalogs": catalogs.run,  # index kinds, incremental add, Ray build vs single process
+        "search": search.run,
+    }
     with tempfile.TemporaryDirectory(prefix="roboeye-bench-") as tmp:
         workdir = Path(tmp)
         sections.update(services.run(scale, workdir, wanted))
-        if "stage_one" in wanted:
-            sections["stage_one"] = offline.stage_one_cost(workdir, scale)
-        if "rerank" in wanted:
-            sections["rerank"] = offline.rerank_cost(workdir, scale)
-        if "text_read" in wanted:  # the words read on a fired query, beside stage one
-            sections["text_read"] = offline.text_read_cost(workdir, scale)
-        if "catalogs" in wanted:  # index kinds, incremental add, Ray build vs single process
-            sections["catalogs"] = catalogs.run(scale, workdir)
-        if "search" in wanted:
-            sections["search"] = search.run(scale, workdir)
+        seconds["services"] = time.perf_counter() - started
+        for name, run in offline_runs.items():
+            if name in wanted:
+                start = time.perf_counter()
+                sections[name] = run(scale, workdir)
+                seconds[name] = time.perf_counter() - start
     report = {name: figures for name, (figures, _) in sections.items()}
-    report["machine"] = {**info, "scale": scale.name, "seconds": time.perf_counter() - started}
+    total = time.perf_counter() - started
+    report["machine"] = {**info, "scale": scale.name, "seconds": total, "group_seconds": seconds}
     lines = [
         f"# Benchmarks ({scale.name})",
         "",

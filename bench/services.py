@@ -388,7 +388,7 @@ def _run(scale: Scale, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict,
             root, queries, stack, scale.pick(20, 5, 1), scale.pick(VIEW_BYTES, VIEW_BYTES, VIEW_BYTES[:1])
         ),
         "grpc_overhead": lambda stack: itemised_overhead(
-            root, queries[0].images[0], stack.target, repeats=scale.pick(400, 100, 3)
+            root, queries[0].images[0], stack.target, scale.pick(400, 100, 3), scale.pick(100, 25, 2)
         ),
     }
     out |= _stacked(root, {name: bench for name, bench in benchmarks.items() if name in wanted})
