@@ -142,7 +142,7 @@ def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
 
     repeats = scale.pick(3, 1, 1)
     paths = small_protocol(
-        "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 4), 1, synthetic=scale.synthetic
+        "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 2), 1, synthetic=scale.synthetic
     )
     _, item_ids, _, images = load_catalog_images(paths["catalog"])
     photos = [

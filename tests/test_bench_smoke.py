@@ -8,14 +8,13 @@ nothing at this size: only that each is there and a finite number is checked.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 # OMP_WAIT_POLICY=PASSIVE changes no figure's meaning: on a busy 2-core machine OpenMP threads that
@@ -48,7 +47,8 @@ PROMISED = {
         "index_1000.ratios.qps_batch1",
         "index_1000.ivfpq.recall@16",
         "incremental.speedup",
-        "ray_build.ray_over_single",
+        # without roboeye[ray] the benchmark says it skipped the Ray build
+        *(["ray_build.ray_over_single"] if importlib.util.find_spec("ray") else []),
     ],
     "search": [
         "synthetic_2000.ivfpq_rerank.speedup_batch1_over_exact",
@@ -77,7 +77,6 @@ def _run(args: list[str], timeout: float) -> str:
 
 
 def test_every_benchmark_reports_its_figures(tmp_path: Path) -> None:
-    pytest.importorskip("ray", reason="the catalogs benchmark's Ray build needs roboeye[ray]")
     stdout = _run(["-m", "bench.run", "--tiny", "--results", str(tmp_path), "--only", *PROMISED], 600)
     report = json.loads((tmp_path / "latest.json").read_text())
     markdown = (tmp_path / "latest.md").read_text()
