@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="roboeye-bench-") as tmp:
         workdir = Path(tmp)
         sections.update(services.run(scale, workdir, wanted))
-        seconds["services"] = time.perf_counter() - started
+        if sections:
+            seconds["services"] = time.perf_counter() - started
         for name, run in offline_runs.items():
             if name in wanted:
                 start = time.perf_counter()
