@@ -26,7 +26,7 @@ PROMISED = {
     "pipeline": ["auto_over_never", "always_over_never", "fire_rate", "grpc.auto.recall@1"],
     "pipeline_eth80": ["auto_over_never", "always_over_never", "fire_rate", "in_process.never.recall@1"],
     "shared_features": ["features_over_views", "views_only.median_s", "views_+_features.median_s"],
-    "grpc": ["1x20KB.overhead_s", "3x20KB.overhead_s", "1x20KB.difference_of_medians_s"],
+    "grpc": ["*.overhead_s", "*.difference_of_medians_s", "*.grpc.median_s"],  # keyed by view size
     "grpc_overhead": ["overhead_s", "layers.bare.median_s", "pieces_s.request: parse (server)"],
     "batching": ["embed_gate/on_over_off.c4", "geometric_rerank/on_over_off.c4"],
     "torch_threads": ["threads_1.embed_median_s", "threads_2.embed_median_s"],
@@ -59,13 +59,19 @@ PROMISED = {
 }
 
 
-def _figure(report: dict, section: str, path: str) -> float:
-    value = report[section]
-    for key in path.split("."):
-        assert isinstance(value, dict) and key in value, f"{section}: no {path!r} (missing {key!r})"
-        value = value[key]
-    assert isinstance(value, (int, float)) and math.isfinite(value), f"{section}.{path} = {value!r}"
-    return float(value)
+def _check_figures(value: object, path: str, where: str) -> None:
+    """The figure at dotted ``path`` under ``value`` is a finite number (``*``: under every key)."""
+    if not path:
+        assert isinstance(value, (int, float)) and math.isfinite(value), f"{where} = {value!r}"
+        return
+    key, _, rest = path.partition(".")
+    assert isinstance(value, dict) and value, f"{where}: no figures under it"
+    if key == "*":
+        for name, child in value.items():
+            _check_figures(child, rest, f"{where}.{name}")
+    else:
+        assert key in value, f"{where}: no {key!r} (has {sorted(value)[:8]})"
+        _check_figures(value[key], rest, f"{where}.{key}")
 
 
 def _run(args: list[str], timeout: float) -> str:
@@ -84,7 +90,7 @@ def test_every_benchmark_reports_its_figures(tmp_path: Path) -> None:
     for section, paths in PROMISED.items():
         assert f"## {section}\n" in markdown and f"## {section}\n" in stdout, f"no {section} table"
         for path in paths:
-            _figure(report, section, path)
+            _check_figures(report[section], path, section)
 
 
 def test_ivfpq_sweep_reports_each_setting() -> None:
