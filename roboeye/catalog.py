@@ -6,7 +6,7 @@ Legend: R references (catalog images), I items, D embedding dimension.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -263,13 +263,7 @@ def write_reference_files(
     )
 
 
-def load_reference_store(
-    manifest: Manifest,
-    with_features: bool,
-    ready: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
-) -> ReferenceStore:
-    """The bundle's reference table and segments; ``with_features``: each segment's per-reference
-    arrays too, as ``ready`` (``GeometricScorer.ready_arrays``) makes them of the stored ones."""
+def load_reference_store(manifest: Manifest, with_features: bool) -> ReferenceStore:
     table = json.loads(manifest.file(REFERENCES_FILE).read_text())
     if "segments" not in table:  # written before segments: one segment under the default names
         table["segments"] = [
@@ -305,11 +299,9 @@ def load_reference_store(
     if with_features:
         for segment in segments:
             with np.load(manifest.file(segment.features_file)) as packed:
-                stored = {key: packed[key] for key in packed.files if not key.endswith("__offsets")}
-                kept = ready(stored) if ready is not None else stored
-                for key, values in kept.items():
-                    assert len(values) == len(stored[key]), f"ready_arrays changed the rows of {key}"
-                    segment.features[key] = (values, packed[key + "__offsets"])
+                for key in packed.files:
+                    if not key.endswith("__offsets"):
+                        segment.features[key] = (packed[key], packed[key + "__offsets"])
     return store
 
 

@@ -90,7 +90,7 @@ class RerankCatalog:
         manifest = read_manifest(path)
         spec = manifest.content.scorer
         scorer = scorer_class(spec.backend).from_config(spec.config)
-        store = load_reference_store(manifest, with_features=True, ready=scorer.ready_arrays)
+        store = load_reference_store(manifest, with_features=True)
         return cls(manifest, store, scorer, load_catalog_text(manifest), load_text_reader(manifest))
 
 

@@ -37,43 +37,6 @@ def test_verifier_finds_the_box_in_clutter_and_not_elsewhere(opencv_samples):
     assert scores[0] > 0.95 and scores[1] < 0.3
 
 
-def test_ready_references_score_as_the_stored_ones(opencv_samples):
-    """A loaded catalog's references hold RootSIFT already (``ready_arrays`` on packed rows of
-    several references): the same inliers and scores as converting each stored reference per pair."""
-    scorer = SiftRansacScorer()
-    stored = [scorer.precompute_reference(opencv_samples[name]) for name in ("box.png", "graf1.png")]
-    packed = {key: np.concatenate([s[key] for s in stored]) for key in stored[0]}
-    ready = scorer.ready_arrays(packed)
-    assert ready["descriptors"].dtype == np.float32 and ready["descriptors"].flags.c_contiguous
-    assert np.array_equal(ready["points"], packed["points"])
-    bounds = np.cumsum([0] + [len(s["points"]) for s in stored])
-    loaded = [
-        ReferenceData(i, {key: values[a:b] for key, values in ready.items()})
-        for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))
-    ]
-    raw = [ReferenceData(i, s) for i, s in enumerate(stored)]
-    for photo in ("box_in_scene.png", "graf3.png"):
-        query = scorer.prepare_query(opencv_samples[photo])
-        assert np.array_equal(scorer.score(query, loaded), scorer.score(query, raw))
-        for a, b in zip(loaded, raw, strict=True):
-            (count_a, pairs_a), (count_b, pairs_b) = scorer.inliers(query, a), scorer.inliers(query, b)
-            assert count_a == count_b and np.array_equal(pairs_a, pairs_b)
-
-
-def test_a_loaded_catalog_keeps_its_references_ready(coil_root):
-    from roboeye.backends.sift_features import root_sift
-    from roboeye.catalog import load_reference_store
-    from roboeye.rerank import RerankCatalog
-
-    catalog = RerankCatalog.load(coil_root)
-    as_stored = load_reference_store(catalog.manifest, with_features=True)
-    for ref_id in (0, len(catalog.store.item_ids) - 1):
-        ready, raw = catalog.store.arrays(ref_id), as_stored.arrays(ref_id)
-        assert raw["descriptors"].dtype == np.uint8 and ready["descriptors"].dtype == np.float32
-        np.testing.assert_array_equal(ready["descriptors"], root_sift(raw["descriptors"]))
-        np.testing.assert_array_equal(ready["points"], raw["points"])
-
-
 def test_verifier_handles_a_textureless_reference():
     scorer = SiftRansacScorer()
     flat = np.full((200, 200, 3), 127, np.uint8)

@@ -156,8 +156,8 @@ class ReferenceData:
     """What the scorer gets for one catalog reference.
 
     ``arrays`` holds what ``GeometricScorer.precompute_reference`` stored at index
-    time, or, from a loaded catalog, what the scorer's ``ready_arrays`` made of it;
-    ``load_image`` fetches the reference pixels from the bundle when a backend needs them.
+    time; ``load_image`` fetches the reference pixels from the bundle when a
+    backend needs them.
     """
 
     reference_id: int
@@ -184,12 +184,6 @@ class GeometricScorer(ABC):
     @abstractmethod
     def precompute_reference(self, image: np.ndarray) -> dict[str, np.ndarray]:
         """Per-reference data the indexer stores so a query pays only for itself ({} if none)."""
-
-    def ready_arrays(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """What a loaded catalog keeps of its stored per-reference arrays: ``precompute_reference``'s
-        keys, the rows of many references concatenated, each key's rows in the same order and number
-        (row-wise work that every pair would repeat, done once at load). The default: as stored."""
-        return arrays
 
     @abstractmethod
     def prepare_query(self, image: np.ndarray) -> Any:

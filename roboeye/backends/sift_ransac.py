@@ -65,11 +65,6 @@ class SiftRansacScorer(InlierVerifier):
         points, descriptors = detect_sift(image, self.cfg.sift)
         return {"points": points, "descriptors": descriptors}
 
-    def ready_arrays(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The stored uint8 SIFT descriptors as RootSIFT, float32 and contiguous (4x their bytes in
-        memory), so that no pair converts its reference's again."""
-        return {**arrays, "descriptors": np.ascontiguousarray(root_sift(arrays["descriptors"]))}
-
     def prepare_query(self, image: np.ndarray) -> PreparedQuery:
         points, descriptors = detect_sift(image, self.cfg.sift)
         return PreparedQuery(points, root_sift(descriptors))
@@ -92,8 +87,7 @@ class SiftRansacScorer(InlierVerifier):
     def inliers(self, query: PreparedQuery, reference: ReferenceData) -> tuple[int, np.ndarray]:
         """Homography inliers between a query and one reference; also returns the (M, 4) inlier pairs."""
         ref_points = reference.arrays["points"]
-        stored = reference.arrays["descriptors"]  # RootSIFT from a loaded catalog (ready_arrays), else raw
-        ref_descriptors = stored if stored.dtype == np.float32 else root_sift(stored)
+        ref_descriptors = root_sift(reference.arrays["descriptors"])
         none = np.zeros((0, 4), np.float32)
         if len(query.descriptors) < 2 or len(ref_descriptors) < 2:
             return 0, none
