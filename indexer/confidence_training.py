@@ -312,6 +312,9 @@ def fit_calibrator(
     share = config.expected_unknown_share
     if not 0.0 < share < 1.0:
         raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
+    if not config.features or not set(config.features) <= set(ANSWER_FEATURES):
+        raise ValueError(f"the calibrator's features must be some of {ANSWER_FEATURES}: {config.features}")
+    columns = [ANSWER_FEATURES.index(name) for name in config.features]
     group = query_groups(evidence)
     queries = int(group.max()) + 1 if len(group) else 0
     if queries < max(config.min_queries, config.folds):
@@ -320,14 +323,14 @@ def fit_calibrator(
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
     heads, head_stats, oof, oof_left = [], [], [], []
     for m in range(MAX_LISTED):
-        x, y = rows.features[m], rows.labels[m]
+        x, y = rows.features[m][:, columns], rows.labels[m]
         if y.min() == y.max():
             return None, (
                 f"every calibration answer is {'right' if y[0] else 'wrong'} for the first {m + 1} "
                 "item(s): nothing to calibrate (add queries of items left out of the catalog)"
             )
         scores = {}
-        extra = (left.features[m], group[left_query])
+        extra = (left.features[m][:, columns], group[left_query])
         for method in METHODS:
             p, p_left = out_of_fold(x, y, group[rows.query], m + 1, method, config.folds, config.seed, extra)
             scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y), p_left)
@@ -365,7 +368,7 @@ def fit_calibrator(
         **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[auto]]),
         "heads": head_stats,
     }
-    return Calibrator(tuple(heads), threshold, stats, absent_threshold=absent_threshold), ""
+    return Calibrator(tuple(heads), threshold, stats, tuple(config.features), absent_threshold), ""
 
 
 def evidence_open_set_figures(

@@ -41,6 +41,12 @@ from roboeye.ranking import RankedItem, sigmoid
 ANSWER_FEATURES = (
     "score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d", "text", "lead_text"
 )
+# What gate training fits its calibrators on: every feature but the absolute 2D scores
+# (``score_2d``, ``over_siblings_2d``). A new camera moves those first, so a calibrator that reads them
+# takes a known item's photo from another camera for an unknown item's: on coil100, calibrated on
+# clean photos, they sent 0.17-0.50 of known items' shifted photos to NOT_IN_CATALOG (JPEG 30, blur,
+# a colour cast), 0.01-0.11 without them (README, "Confidence under a camera shift").
+CALIBRATOR_FEATURES = tuple(name for name in ANSWER_FEATURES if name not in ("score_2d", "over_siblings_2d"))
 MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
 # The bucket bounds (Prometheus ``le``) of the answers' top 2D score and confidence, both in the
 # embed-gate's histograms and in the calibration's record of them, so live answers can be
@@ -103,6 +109,7 @@ def cumulative_counts(values: Sequence[float], bounds: Sequence[float]) -> list[
 class ConfidenceConfig:
     """How gate training fits the calibrator (``indexer/confidence_training.py``)."""
 
+    features: tuple[str, ...] = CALIBRATOR_FEATURES  # of ANSWER_FEATURES, those the heads read
     target_precision: float = 0.99  # of IDENTIFIED answers, at the published operating point
     absent_precision: float = 0.95  # of NOT_IN_CATALOG answers: the share of them truly not in the catalog
     # the share of production's queries whose item the catalog lacks (new SKUs not yet indexed, a wrong

@@ -35,6 +35,7 @@ from roboeye.answers import Verdict
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
     ANSWER_FEATURES,
+    CALIBRATOR_FEATURES,
     MAX_LISTED,
     UNREACHABLE,
     Calibrator,
@@ -127,6 +128,26 @@ def test_fitted_calibrator_identifies_known_and_refuses_unknown_items(fitted):
     absent = fitted.stats["absence_point"]
     assert fitted.absent_threshold is not None and absent["precision"] >= 0.95
     assert Calibrator.from_manifest(fitted.as_dict()).absent_threshold == fitted.absent_threshold
+
+
+def test_a_camera_that_lowers_every_2d_score_sends_known_items_to_not_in_catalog_only_with_absolute_scores():
+    evidence = synthetic_evidence()
+    fusion = Fusion("linear", weight=0.5)
+    known = [ev for ev in synthetic_evidence(seed=1) if not ev.truth.startswith("new")]
+    dimmer = [replace(ev, stage=replace(ev.stage, ref_scores=ev.stage.ref_scores * 0.8)) for ev in known]
+    absent = {}
+    for features in (ANSWER_FEATURES, CALIBRATOR_FEATURES):
+        config = ConfidenceConfig(features=features)
+        calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence), config)
+        assert why == "" and calibrator.features == features
+        results = _assessments(calibrator, dimmer)
+        absent[features] = np.mean([a.verdict is Verdict.NOT_IN_CATALOG for _, a in results])
+        assert all(items[0].item_id == ev.truth for (items, a), ev in zip(results, dimmer, strict=True)
+                   if a.verdict is Verdict.IDENTIFIED)  # fmt: skip
+    assert "score_2d" not in CALIBRATOR_FEATURES and "over_siblings_2d" not in CALIBRATOR_FEATURES
+    assert absent[CALIBRATOR_FEATURES] <= 0.05 < 0.1 <= absent[ANSWER_FEATURES]  # measured 0.025, 0.175
+    with pytest.raises(ValueError, match="features must be some of"):
+        fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence), ConfidenceConfig(features=("x",)))
 
 
 def test_min_confidence_moves_the_operating_point(fitted):
