@@ -9,7 +9,6 @@ from bench.common import Scale, Timing, built_bundle, interleaved, ms, small_pro
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, embedder_class
-from roboeye.catalog import load_reference_store
 from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
 from roboeye.rerank import RerankCatalog, score_stage_two
@@ -22,17 +21,15 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
 
     A calibrated root over 32 grocery catalog images (``built_bundle``; tiny: demo items); each round
     takes every variant over the same val photos, each query view prepared once outside the pair
-    timings. Per pair: ``ready``, the references as the loaded catalog holds them (RootSIFT once at
-    load, ``GeometricScorer.ready_arrays``); ``as stored``, the bundle's raw SIFT, converted per pair
-    (what every pair paid before ready_arrays); ``both sides``, the reference's features extracted
-    from its pixels per pair too. Per query: ``stage one``, the view embedded (``cnn_vlad``, its
-    SIFT features handed over), and a query fired at K, ``score_stage_two`` from those features
-    against the first K references of its stage-one ranking.
+    timings. Per pair: ``stored``, the references as the loaded catalog holds them (the bundle's
+    precomputed features); ``both sides``, the reference's features extracted from its pixels per
+    pair too (what a scorer without stored features pays). Per query: ``stage one``, the view
+    embedded (``cnn_vlad``, its SIFT features handed over), and a query fired at K,
+    ``score_stage_two`` from those features against the first K references of its stage-one ranking.
     """
     # 32 references (tiny: 16 demo items of 2 views, the pipelines' tiny root)
     root, paths = built_bundle(workdir, "grocery", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
     catalog, identify = RerankCatalog.load(root), IdentifyCatalog.load(root)
-    as_stored = load_reference_store(catalog.manifest, with_features=True)
     scorer, embedder = catalog.scorer, identify.embedder
     queries = read_queries_csv(paths["val"])[: scale.pick(4, 2, 1)]
     photos = [decode_image(query.images[0].read_bytes(), ImageLimits()) for query in queries]
@@ -40,8 +37,7 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     ranked = [identify.stage_one(embedding, max(RERANK_POOLS)).ref_ids for embedding, _ in embedded]
     prepared = [scorer.prepare_features(features[0]) for _, features in embedded]
     _, _, _, images = load_catalog_images(paths["catalog"])
-    ready = [catalog.store.reference(r) for r in range(max(RERANK_POOLS))]
-    stored = [ReferenceData(r, as_stored.arrays(r)) for r in range(max(RERANK_POOLS))]
+    stored = [catalog.store.reference(r) for r in range(max(RERANK_POOLS))]
 
     def pairs(references: list[ReferenceData]) -> None:
         for query in prepared:
@@ -57,8 +53,7 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
 
     variants = {"stage one": lambda: [embedder.embed_queries_and_features([[photo]]) for photo in photos]}
     for k in RERANK_POOLS:
-        variants[f"ready K{k}"] = lambda k=k: pairs(ready[:k])
-        variants[f"as stored K{k}"] = lambda k=k: pairs(stored[:k])
+        variants[f"stored K{k}"] = lambda k=k: pairs(stored[:k])
         variants[f"both sides K{k}"] = lambda k=k: both_sides(k)
         variants[f"fired K{k}"] = lambda k=k: fired(k)
     t = {
@@ -69,23 +64,21 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     lines = [
         f"{len(photos)} val photos a round; stage one (cnn_vlad embed) {ms(t['stage one'])} ms per query",
         "",
-        "| K | ready ms/pair | as stored ms/pair | as stored / ready | both sides ms/pair "
-        "| fired query ms | fired / stage one |",
-        "|---|---|---|---|---|---|---|",
+        "| K | stored ms/pair | both sides ms/pair | both sides / stored | fired query ms "
+        "| fired / stage one |",
+        "|---|---|---|---|---|---|",
     ]
     for k in RERANK_POOLS:
-        ready_s, stored_s, both_s = (t[f"{v} K{k}"] / k for v in ("ready", "as stored", "both sides"))
+        stored_s, both_s = (t[f"{v} K{k}"] / k for v in ("stored", "both sides"))
         results[f"K{k}"] = figures = {
-            "ready_s_per_pair": ready_s,
-            "as_stored_s_per_pair": stored_s,
+            "stored_s_per_pair": stored_s,
             "both_sides_s_per_pair": both_s,
-            "as_stored_over_ready": stored_s / ready_s,
-            "both_sides_over_ready": both_s / ready_s,
+            "both_sides_over_stored": both_s / stored_s,
             "fired_query_s": t[f"fired K{k}"],
             "fired_over_stage_one": t[f"fired K{k}"] / t["stage one"],
         }
         lines.append(
-            f"| {k} | {ms(ready_s)} | {ms(stored_s)} | {figures['as_stored_over_ready']:.2f} | {ms(both_s)} "
+            f"| {k} | {ms(stored_s)} | {ms(both_s)} | {figures['both_sides_over_stored']:.2f} "
             f"| {ms(figures['fired_query_s'])} | {figures['fired_over_stage_one']:.2f} |"
         )
     return results, lines

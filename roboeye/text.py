@@ -165,9 +165,9 @@ class CatalogText:
         spelling of it (``fuzz.ratio >= RATIO_MIN``: two reads of one printed word). The words
         only tell an item from its siblings, the pool items that share a word (not an amount) with
         it: for item i, score = (seen weight i has - seen weight its siblings have and i lacks) /
-        (both + 1), the +1 shrinking weak evidence towards 0; 0 for an item with no sibling in the pool. A word of
-        another brand's pack beside it on the shelf, read in the same photo, therefore counts
-        neither for that brand nor against this one.
+        (both + 1), the +1 shrinking weak evidence towards 0; 0 for an item with no sibling in the
+        pool. A word of another brand's pack beside it on the shelf, read in the same photo,
+        therefore counts neither for that brand nor against this one.
         """
         pool = list(dict.fromkeys(pool))
         display: dict[str, str] = {}

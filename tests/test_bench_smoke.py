@@ -36,9 +36,8 @@ PROMISED = {
         f"K{k}.{key}"
         for k in (4, 8, 16, 32)
         for key in (
-            "ready_s_per_pair",
-            "as_stored_over_ready",
-            "both_sides_over_ready",
+            "stored_s_per_pair",
+            "both_sides_over_stored",
             "fired_over_stage_one",
         )
     ],
