@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from roboeye.confidence import ConfidenceConfig
+from roboeye.confidence import ANSWER_FEATURES, CALIBRATOR_FEATURES, ConfidenceConfig
 from roboeye.gate import GATE_INPUTS, LABEL_RULES, GateTrainingConfig
 
 
@@ -23,17 +23,27 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         fusion_weights=tuple(args.fusion_weights),
         cross_fit_folds=args.cross_fit_folds,
     )
-    confidence = ConfidenceConfig(
+    queries = read_queries_csv(args.queries)
+    train_and_publish(
+        args.bundle,
+        queries,
+        config,
+        max_queries=args.max_queries,
+        confidence=confidence_config(args),
+        staged=args.stage,
+    )
+    return 0
+
+
+def confidence_config(args: argparse.Namespace) -> ConfidenceConfig:
+    """How ``gate train``'s arguments have the answer's calibrator fitted."""
+    return ConfidenceConfig(
         target_precision=args.target_precision,
         absent_precision=args.absent_precision,
         expected_unknown_share=args.expected_unknown_share,
+        features=CALIBRATOR_FEATURES if args.calibrator_features == "relative" else ANSWER_FEATURES,
         seed=args.seed,
     )
-    queries = read_queries_csv(args.queries)
-    train_and_publish(
-        args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence, staged=args.stage
-    )
-    return 0
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -133,5 +143,13 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         default=ConfidenceConfig.expected_unknown_share,
         help="the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's "
         "precision is weighed to",
+    )
+    train.add_argument(
+        "--calibrator-features",
+        choices=("relative", "all"),
+        default="relative",
+        help="relative: the calibrator reads no absolute 2D score, which a new camera moves (its known "
+        "items' photos then read as unknown); all: those too, more answers IDENTIFIED where production's "
+        "photos look like the calibration photos (README, \"Confidence under a camera shift\")",
     )
     train.set_defaults(func=_cmd_gate_train)
