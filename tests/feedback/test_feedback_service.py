@@ -369,3 +369,10 @@ def test_every_acknowledged_rpc_survives_a_kill_9_of_the_server(coil_root, coil_
     records = open_store(store_dsn).records()  # raises if a record lacks a view
     assert set(acknowledged) <= {r.record_id for r in records}
     assert len(records) - len(acknowledged) <= 1
+
+
+def test_the_cli_offers_every_verdict_and_no_other():
+    from roboeye.answers import Verdict
+    from roboeye_cli.feedback import VERDICTS  # spelled out: the CLI's parser imports no numpy
+
+    assert VERDICTS == tuple(v.value for v in Verdict)
