@@ -11,12 +11,14 @@ is never right. For each head (the true item among the first m answered items):
   (pool-adjacent-violators), which corrects a logistic that is mis-specified.
 
 The one with the lower out-of-fold Brier score (folds by query, so a query's two
-answers fall in the same fold) is refitted on all queries and published. The
-operating point is the lowest threshold at which the IDENTIFIED answers reach the
-target precision, on the out-of-fold confidences of the answers AUTO gives with
-the published gate. NOT_IN_CATALOG's operating point (``absence_point``) is the highest
-``in_catalog`` at or below which the answers are of items the catalog lacks at
-``absent_precision``, weighed to the expected unknown share. Its evidence of absence: the
+answers fall in the same fold) is refitted on all queries and published. The heads are fitted
+twice, on ``config.features`` and on ``config.relative_features`` (``roboeye.confidence``: a
+claim's confidence is the more confident of the two). The operating point is the lowest
+threshold at which the IDENTIFIED answers reach the target precision, on the out-of-fold
+confidences of the answers AUTO gives with the published gate. NOT_IN_CATALOG's operating point
+(``absence_point``) is the highest ``in_catalog`` (of the relative heads, where there are any) at
+or below which the answers are of items the catalog lacks at ``absent_precision``, weighed to
+the expected unknown share. Its evidence of absence: the
 queries of items left out of the catalog, and every known item's query answered as if its
 item had been left out (``leave_item_out``), all out of fold; the heads learn from neither of
 the latter.
@@ -50,6 +52,7 @@ from roboeye.confidence import (
     ConfidenceConfig,
     Head,
     answer_features,
+    check_features,
     cumulative_counts,
 )
 from roboeye.identify import IdentifyCatalog, StageOne, words_only
@@ -295,6 +298,53 @@ def calibration_answers(
     }
 
 
+@dataclass
+class FittedHeads:
+    """One head per claim (the true item among the first m), fitted on some of the features, with
+    its out-of-fold probabilities of the calibration answers and of the left-out ones."""
+
+    heads: list[Head]
+    stats: list[dict[str, Any]]
+    oof: list[np.ndarray]  # per head, (N,)
+    oof_left: list[np.ndarray]  # per head, the left-out answers'
+
+
+def fit_heads(
+    rows: AnswerRows,
+    left: AnswerRows,
+    group: np.ndarray,
+    left_query: np.ndarray,
+    features: Sequence[str],
+    config: ConfidenceConfig,
+) -> FittedHeads | str:
+    """The heads on ``features``, each logistic or isotonic by the lower out-of-fold Brier score;
+    why not, when an answer set has one class only."""
+    columns = [ANSWER_FEATURES.index(name) for name in features]
+    fitted = FittedHeads([], [], [], [])
+    for m in range(MAX_LISTED):
+        x, y = rows.features[m][:, columns], rows.labels[m]
+        if y.min() == y.max():
+            return (
+                f"every calibration answer is {'right' if y[0] else 'wrong'} for the first {m + 1} "
+                "item(s): nothing to calibrate (add queries of items left out of the catalog)"
+            )
+        scores = {}
+        extra = (left.features[m][:, columns], group[left_query])
+        for method in METHODS:
+            p, p_left = out_of_fold(x, y, group[rows.query], m + 1, method, config.folds, config.seed, extra)
+            scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y), p_left)
+        method = min(METHODS, key=lambda name: scores[name][1])
+        fitted.heads.append(fit_head(x, y, m + 1, method))
+        fitted.oof.append(scores[method][0])
+        fitted.oof_left.append(scores[method][3])
+        fitted.stats.append(
+            {"listed": m + 1, "method": method}
+            | {f"{name}_brier": s[1] for name, s in scores.items()}
+            | {f"{name}_ece": s[2] for name, s in scores.items()}
+        )
+    return fitted
+
+
 def fit_calibrator(
     evidence: Sequence[QueryEvidence],
     index: CatalogIndex,
@@ -312,44 +362,38 @@ def fit_calibrator(
     share = config.expected_unknown_share
     if not 0.0 < share < 1.0:
         raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
-    if not config.features or not set(config.features) <= set(ANSWER_FEATURES):
-        raise ValueError(f"the calibrator's features must be some of {ANSWER_FEATURES}: {config.features}")
-    columns = [ANSWER_FEATURES.index(name) for name in config.features]
+    features = check_features(config.features)
+    relative_features = (
+        () if config.relative_features in ((), features) else check_features(config.relative_features)
+    )
     group = query_groups(evidence)
     queries = int(group.max()) + 1 if len(group) else 0
     if queries < max(config.min_queries, config.folds):
         return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
-    heads, head_stats, oof, oof_left = [], [], [], []
-    for m in range(MAX_LISTED):
-        x, y = rows.features[m][:, columns], rows.labels[m]
-        if y.min() == y.max():
-            return None, (
-                f"every calibration answer is {'right' if y[0] else 'wrong'} for the first {m + 1} "
-                "item(s): nothing to calibrate (add queries of items left out of the catalog)"
-            )
-        scores = {}
-        extra = (left.features[m][:, columns], group[left_query])
-        for method in METHODS:
-            p, p_left = out_of_fold(x, y, group[rows.query], m + 1, method, config.folds, config.seed, extra)
-            scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y), p_left)
-        method = min(METHODS, key=lambda name: scores[name][1])
-        heads.append(fit_head(x, y, m + 1, method))
-        oof.append(scores[method][0])
-        oof_left.append(scores[method][3])
-        head_stats.append(
-            {"listed": m + 1, "method": method}
-            | {f"{name}_brier": s[1] for name, s in scores.items()}
-            | {f"{name}_ece": s[2] for name, s in scores.items()}
-        )
+    fitted = fit_heads(rows, left, group, left_query, features, config)
+    if isinstance(fitted, str):
+        return None, fitted
+    relative = (
+        fit_heads(rows, left, group, left_query, relative_features, config) if relative_features else None
+    )
+    if isinstance(relative, str):
+        return None, relative
     auto = rows.auto
+    # a claim's confidence: the more confident heads; the evidence of absence: the relative ones'
+    oof = (
+        [np.maximum(a, b) for a, b in zip(fitted.oof, relative.oof, strict=True)] if relative else fitted.oof
+    )
+    absence_oof, absence_left = (
+        (relative.oof, relative.oof_left) if relative else (fitted.oof, fitted.oof_left)
+    )
     correct = rows.labels[0][auto]
     threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
-    in_catalog = np.max([p[auto] for p in oof], axis=0)
+    in_catalog = np.max([p[auto] for p in absence_oof], axis=0)
     known = rows.known[auto]
     # NOT_IN_CATALOG's evidence: the unknown items' answers and every known item's left out
-    left_in_catalog = np.max([p[left.auto] for p in oof_left], axis=0) if len(left.query) else np.zeros(0)
+    left_in_catalog = np.max([p[left.auto] for p in absence_left], axis=0) if len(left.query) else np.zeros(0)
     absent_threshold, absent = absence_point(
         np.r_[in_catalog, left_in_catalog],
         np.r_[known, np.zeros(len(left_in_catalog), bool)],
@@ -366,9 +410,19 @@ def fit_calibrator(
         "answers": calibration_answers(rows.features[0][auto], oof[0][auto], point["coverage"]),
         "ece_auto": expected_calibration_error(oof[0][auto], correct),
         **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[auto]]),
-        "heads": head_stats,
+        "heads": fitted.stats,
+        "relative_heads": relative.stats if relative else [],
     }
-    return Calibrator(tuple(heads), threshold, stats, tuple(config.features), absent_threshold), ""
+    calibrator = Calibrator(
+        tuple(fitted.heads),
+        threshold,
+        stats,
+        features,
+        absent_threshold,
+        tuple(relative.heads) if relative else (),
+        relative_features,
+    )
+    return calibrator, ""
 
 
 def evidence_open_set_figures(

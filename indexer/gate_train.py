@@ -382,8 +382,13 @@ def fit_answer_calibrator(
 def report_calibrator(calibrator: Calibrator, progress: Callable[[str], None]) -> None:
     """The calibrator's operating points and whether these answers can show its target precision."""
     point, stats = calibrator.stats["operating_point"], calibrator.stats
+    relative = stats.get("relative_heads") and (
+        f" and {', '.join(h['method'] for h in stats['relative_heads'])} relative heads "
+        f"({len(calibrator.relative_features)} features)"
+    )
     progress(
-        f"calibrator: {', '.join(h['method'] for h in stats['heads'])} heads; threshold "
+        f"calibrator: {', '.join(h['method'] for h in stats['heads'])} heads ({len(calibrator.features)} "
+        f"features){relative or ''}; threshold "
         f"{calibrator.threshold:.4f} for precision {stats['target_precision']} (out of fold: precision "
         f"{format_figure(point['precision'])} on {point['identified']} answers, 95% lower bound "
         f"{format_figure(point['precision_lower_95'])}, coverage {point['coverage']:.3f}), "

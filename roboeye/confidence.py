@@ -1,14 +1,20 @@
 """The answer's calibrated confidence and its verdict: identified, ambiguous, or not in the catalog.
 
-A ``Calibrator`` holds one calibrated head per claim "the true item is among the
-first m answered items", m = 1..MAX_LISTED. Each head is a logistic model over
-``answer_features`` of the answer (stage one's top score and lead, that score over
-how alike the item's own catalog views are, the geometric score and lead of the
-claimed items, whether re-ranking ran),
-optionally followed by an isotonic map of its logit; gate training fits it on
-calibration evidence that includes items left out of the catalog (labels: the
-true item is among the first m, never for an unknown item) and chooses the
-operating point ``threshold`` for a target precision of IDENTIFIED answers.
+A ``Calibrator`` holds one calibrated head per claim "the true item is among the first m answered
+items", m = 1..MAX_LISTED. Each head is a logistic model over ``answer_features`` of the answer
+(stage one's top score and lead, that score over how alike the item's own catalog views are, the
+geometric score and lead of the claimed items, the words' evidence, whether re-ranking ran),
+optionally followed by an isotonic map of its logit; gate training fits it on calibration evidence
+that includes items left out of the catalog (labels: the true item is among the first m, never for
+an unknown item) and chooses the operating point ``threshold`` for a target precision of IDENTIFIED
+answers.
+
+Two sets of heads answer the same claims: ``heads`` on the features gate training was asked for (all
+of them by default) and ``relative_heads`` on ``RELATIVE_FEATURES``, which read no absolute 2D score.
+A new camera lowers the absolute scores: heads that read them grow cautious there, and sharp where
+the photos look like calibration's; the relative heads hold across cameras. A claim's confidence is
+the more confident of the two, and the evidence of absence is the relative heads' alone, so a
+known item's photo from another camera is not taken for an unknown item's.
 
 The verdict at a minimum confidence t (the request's, or the bundle's threshold):
 IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and, where the top item has
@@ -16,12 +22,12 @@ siblings in contention (items of its words, ``roboeye.identify.siblings_in_conte
 the words read on the query favour it over them (``words_confirm``); otherwise
 AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
 t; otherwise NOT_IN_CATALOG only on evidence of absence: the answer's ``in_catalog``
-(the best head) is at most ``absent_threshold``, the operating point at which calibration's
-answers of items left out of the catalog reached the target precision of NOT_IN_CATALOG;
-otherwise AMBIGUOUS, listing the first MAX_LISTED items: not sure is not "not ours". A
-calibrator that saw no unknown item has no ``absent_threshold`` and never answers
-NOT_IN_CATALOG (but for an answer with no item at all). A bundle without a calibrator answers
-with verdict UNSPECIFIED and no confidence.
+(the best relative head, or the best head where there are none) is at most ``absent_threshold``,
+the operating point at which calibration's answers of items left out of the catalog reached the
+target precision of NOT_IN_CATALOG; otherwise AMBIGUOUS, listing the first MAX_LISTED items: not
+sure is not "not ours". A calibrator that saw no unknown item has no ``absent_threshold`` and never
+answers NOT_IN_CATALOG (but for an answer with no item at all). A bundle without a calibrator
+answers with verdict UNSPECIFIED and no confidence.
 Legend: I answered items, F = len(ANSWER_FEATURES).
 """
 
@@ -29,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -39,14 +45,21 @@ from roboeye.errors import BundleError
 from roboeye.ranking import RankedItem, sigmoid
 
 ANSWER_FEATURES = (
-    "score_2d", "lead_2d", "geometric", "lead_geometric", "reranked", "over_siblings_2d", "text", "lead_text"
+    "score_2d",
+    "lead_2d",
+    "geometric",
+    "lead_geometric",
+    "reranked",
+    "over_siblings_2d",
+    "text",
+    "lead_text",
 )
-# What gate training fits its calibrators on: every feature but the absolute 2D scores
-# (``score_2d``, ``over_siblings_2d``). A new camera moves those first, so a calibrator that reads them
-# takes a known item's photo from another camera for an unknown item's: on coil100, calibrated on
-# clean photos, they sent 0.17-0.50 of known items' shifted photos to NOT_IN_CATALOG (JPEG 30, blur,
-# a colour cast), 0.01-0.11 without them (README, "Confidence under a camera shift").
-CALIBRATOR_FEATURES = tuple(name for name in ANSWER_FEATURES if name not in ("score_2d", "over_siblings_2d"))
+# Every feature but the absolute 2D scores (``score_2d``, ``over_siblings_2d``), which a new camera
+# moves first: heads that read them took a known item's photo from another camera for an unknown
+# item's (coil100, calibrated on clean photos: 0.17-0.50 of known items' shifted photos sent to
+# NOT_IN_CATALOG under JPEG 30, blur, a colour cast; 0.01-0.11 without them; README, "Confidence
+# under a camera shift"). The relative heads read these, and only they give evidence of absence.
+RELATIVE_FEATURES = tuple(name for name in ANSWER_FEATURES if name not in ("score_2d", "over_siblings_2d"))
 MAX_LISTED = 3  # an AMBIGUOUS answer lists at most this many items
 # The bucket bounds (Prometheus ``le``) of the answers' top 2D score and confidence, both in the
 # embed-gate's histograms and in the calibration's record of them, so live answers can be
@@ -109,7 +122,9 @@ def cumulative_counts(values: Sequence[float], bounds: Sequence[float]) -> list[
 class ConfidenceConfig:
     """How gate training fits the calibrator (``indexer/confidence_training.py``)."""
 
-    features: tuple[str, ...] = CALIBRATOR_FEATURES  # of ANSWER_FEATURES, those the heads read
+    features: tuple[str, ...] = ANSWER_FEATURES  # of ANSWER_FEATURES, those the heads read
+    # those the relative heads read (``Calibrator.relative_heads``); () or the same as ``features``: none
+    relative_features: tuple[str, ...] = RELATIVE_FEATURES
     target_precision: float = 0.99  # of IDENTIFIED answers, at the published operating point
     absent_precision: float = 0.95  # of NOT_IN_CATALOG answers: the share of them truly not in the catalog
     # the share of production's queries whose item the catalog lacks (new SKUs not yet indexed, a wrong
@@ -180,11 +195,30 @@ class Assessment:
     listed_confidences: tuple[float, ...] = ()  # P(the true item is among the first m), m = 1..MAX_LISTED
     threshold: float | None = None  # the minimum confidence the verdict was given at
     ambiguous_item_ids: list[str] = field(default_factory=list)  # AMBIGUOUS: the items too close to call
+    in_catalog: float | None = None  # how sure the calibrator is that the catalog holds the item
 
-    @property
-    def in_catalog(self) -> float | None:
-        """The best of the listed confidences: how sure the calibrator is that the catalog holds the item."""
-        return max(self.listed_confidences) if self.listed_confidences else None
+
+def head_probabilities(
+    heads: Sequence[Head],
+    features: Sequence[str],
+    items: Sequence[RankedItem],
+    reranked: bool,
+    sibling_similarity: np.ndarray,
+) -> tuple[float, ...]:
+    """Each head's probability of its claim on ``items``, the heads reading ``features``."""
+    columns = [ANSWER_FEATURES.index(name) for name in features]
+    return tuple(
+        float(h.probabilities(answer_features(items, h.listed, reranked, sibling_similarity)[columns])[0])
+        for h in heads
+    )
+
+
+def check_features(features: Sequence[str]) -> tuple[str, ...]:
+    """``features`` as a tuple, if they are distinct ones of ANSWER_FEATURES."""
+    unknown = [name for name in features if name not in ANSWER_FEATURES]
+    if unknown or len(set(features)) != len(features) or not features:
+        raise ValueError(f"the features {list(features)} are not distinct ones of {ANSWER_FEATURES}")
+    return tuple(features)
 
 
 @dataclass(frozen=True)
@@ -194,6 +228,8 @@ class Calibrator:
     stats: dict[str, Any] = field(default_factory=dict)
     features: tuple[str, ...] = ANSWER_FEATURES  # those its heads read, in order (older bundles: fewer)
     absent_threshold: float | None = None  # NOT_IN_CATALOG when in_catalog <= this; None: never
+    relative_heads: tuple[Head, ...] = ()  # the same claims on ``relative_features`` (older bundles: none)
+    relative_features: tuple[str, ...] = ()
 
     def assess(
         self,
@@ -208,34 +244,43 @@ class Calibrator:
         the items in contention that share the top item's words."""
         t = self.threshold if min_confidence is None else min_confidence
         if not items:
-            return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t)
-        columns = [ANSWER_FEATURES.index(name) for name in self.features]
-        features = np.stack(
-            [answer_features(items, h.listed, reranked, sibling_similarity)[columns] for h in self.heads]
-        )
-        listed = tuple(float(h.probabilities(f)[0]) for h, f in zip(self.heads, features, strict=True))
+            return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t, in_catalog=0.0)
+        listed = head_probabilities(self.heads, self.features, items, reranked, sibling_similarity)
+        in_catalog = max(listed)
+        if self.relative_heads:
+            relative = head_probabilities(
+                self.relative_heads, self.relative_features, items, reranked, sibling_similarity
+            )
+            listed = tuple(max(a, b) for a, b in zip(listed, relative, strict=True))
+            in_catalog = max(relative)
+        answer = Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, in_catalog=in_catalog)
         unsettled = bool(siblings) and not words_confirm(items, siblings)
         if listed[0] >= t and not unsettled:
-            return Assessment(Verdict.IDENTIFIED, listed[0], listed, t)
+            return replace(answer, verdict=Verdict.IDENTIFIED)
         if listed[0] >= t:  # sure of the item's kind, not of which sibling: list those not ruled out
             last = max(n for n, i in enumerate(items[:MAX_LISTED], start=1) if i.item_id in siblings)
-            return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, [i.item_id for i in items[:last]])
+            return replace(answer, ambiguous_item_ids=[i.item_id for i in items[:last]])
         for head, p in zip(self.heads[1:], listed[1:], strict=True):
             if p >= t and len(items) >= head.listed:
-                ids = [i.item_id for i in items[: head.listed]]
-                return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, ids)
-        if self.absent_threshold is not None and max(listed) <= self.absent_threshold:
-            return Assessment(Verdict.NOT_IN_CATALOG, listed[0], listed, t)
-        unsure = [i.item_id for i in items[:MAX_LISTED]]
-        return Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, unsure)
+                return replace(answer, ambiguous_item_ids=[i.item_id for i in items[: head.listed]])
+        if self.absent_threshold is not None and in_catalog <= self.absent_threshold:
+            return replace(answer, verdict=Verdict.NOT_IN_CATALOG)
+        return replace(answer, ambiguous_item_ids=[i.item_id for i in items[:MAX_LISTED]])
 
     def as_dict(self) -> dict[str, Any]:
         """The manifest's ``confidence`` section."""
+        relative = None
+        if self.relative_heads:
+            relative = {
+                "features": list(self.relative_features),
+                "heads": [h.as_dict() for h in self.relative_heads],
+            }
         return {
             "features": list(self.features),
             "threshold": self.threshold,
             "absent_threshold": self.absent_threshold,
             "heads": [h.as_dict() for h in self.heads],
+            "relative": relative,
             "stats": self.stats,
         }
 
@@ -245,13 +290,13 @@ class Calibrator:
         if not section:
             return None
         try:
-            features = tuple(section["features"])
-            unknown = [name for name in features if name not in ANSWER_FEATURES]
-            if unknown or len(set(features)) != len(features) or not features:
-                raise ValueError(f"its features {list(features)} are not distinct ones of {ANSWER_FEATURES}")
-            heads = tuple(Head.from_dict(h, len(features)) for h in section["heads"])
-            if [h.listed for h in heads] != list(range(1, len(heads) + 1)):
-                raise ValueError(f"its heads claim {[h.listed for h in heads]} items, not 1, 2, ...")
+            features = check_features(section["features"])
+            heads = _heads(section["heads"], len(features))
+            relative = section.get("relative")  # older bundles: none
+            relative_features = check_features(relative["features"]) if relative else ()
+            relative_heads = _heads(relative["heads"], len(relative_features)) if relative else ()
+            if relative and len(relative_heads) != len(heads):
+                raise ValueError(f"{len(relative_heads)} relative heads for {len(heads)} heads")
             absent = section.get("absent_threshold")  # older bundles: none, so never NOT_IN_CATALOG
             return cls(
                 heads,
@@ -259,6 +304,15 @@ class Calibrator:
                 dict(section.get("stats", {})),
                 features,
                 None if absent is None else float(absent),
+                relative_heads,
+                relative_features,
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"the bundle's confidence section is not valid: {exc}") from None
+
+
+def _heads(specs: Sequence[dict[str, Any]], f: int) -> tuple[Head, ...]:
+    heads = tuple(Head.from_dict(h, f) for h in specs)
+    if [h.listed for h in heads] != list(range(1, len(heads) + 1)):
+        raise ValueError(f"its heads claim {[h.listed for h in heads]} items, not 1, 2, ...")
+    return heads

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from roboeye.confidence import ANSWER_FEATURES, CALIBRATOR_FEATURES, ConfidenceConfig
+from roboeye.confidence import ANSWER_FEATURES, RELATIVE_FEATURES, ConfidenceConfig
 from roboeye.gate import GATE_INPUTS, LABEL_RULES, GateTrainingConfig
 
 
@@ -41,7 +41,8 @@ def confidence_config(args: argparse.Namespace) -> ConfidenceConfig:
         target_precision=args.target_precision,
         absent_precision=args.absent_precision,
         expected_unknown_share=args.expected_unknown_share,
-        features=CALIBRATOR_FEATURES if args.calibrator_features == "relative" else ANSWER_FEATURES,
+        features=RELATIVE_FEATURES if args.calibrator_features == "relative" else ANSWER_FEATURES,
+        relative_features=RELATIVE_FEATURES if args.calibrator_features == "both" else (),
         seed=args.seed,
     )
 
@@ -146,10 +147,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     )
     train.add_argument(
         "--calibrator-features",
-        choices=("relative", "all"),
-        default="relative",
-        help="relative: the calibrator reads no absolute 2D score, which a new camera moves (its known "
-        "items' photos then read as unknown); all: those too, more answers IDENTIFIED where production's "
-        "photos look like the calibration photos (README, \"Confidence under a camera shift\")",
+        choices=("both", "relative", "all"),
+        default="both",
+        help="both: heads on every feature and heads on the relative ones (no absolute 2D score, which "
+        "a new camera moves), the more confident answering and only the relative ones giving evidence "
+        "of absence; relative: only those; all: only every feature, so a known item's photo from "
+        'another camera may read as unknown (README, "Confidence under a camera shift")',
     )
     train.set_defaults(func=_cmd_gate_train)

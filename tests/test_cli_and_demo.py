@@ -126,14 +126,20 @@ def test_eval_json_on_the_coil_bundle_and_every_answer_on_file(coil_root, coil_p
 
 
 def test_gate_train_fits_the_calibrator_on_the_features_asked_for():
-    from roboeye.confidence import ANSWER_FEATURES, CALIBRATOR_FEATURES
+    from roboeye.confidence import ANSWER_FEATURES, RELATIVE_FEATURES
     from roboeye_cli.gate import confidence_config
     from roboeye_cli.main import build_parser
 
     base = ["gate", "train", "--bundle", "b", "--queries", "q.csv"]
     parse = build_parser().parse_args
-    assert confidence_config(parse(base)).features == CALIBRATOR_FEATURES
-    assert confidence_config(parse([*base, "--calibrator-features", "all"])).features == ANSWER_FEATURES
+    chosen = {
+        name: confidence_config(parse([*base, "--calibrator-features", name]))
+        for name in ("both", "relative", "all")
+    }
+    assert confidence_config(parse(base)) == chosen["both"]
+    assert (chosen["both"].features, chosen["both"].relative_features) == (ANSWER_FEATURES, RELATIVE_FEATURES)
+    assert (chosen["relative"].features, chosen["relative"].relative_features) == (RELATIVE_FEATURES, ())
+    assert (chosen["all"].features, chosen["all"].relative_features) == (ANSWER_FEATURES, ())
     assert confidence_config(parse([*base, "--absent-precision", "0.9"])).absent_precision == 0.9
     with pytest.raises(SystemExit):
         parse([*base, "--calibrator-features", "absolute"])

@@ -35,8 +35,8 @@ from roboeye.answers import Verdict
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
     ANSWER_FEATURES,
-    CALIBRATOR_FEATURES,
     MAX_LISTED,
+    RELATIVE_FEATURES,
     UNREACHABLE,
     Calibrator,
     ConfidenceConfig,
@@ -130,24 +130,61 @@ def test_fitted_calibrator_identifies_known_and_refuses_unknown_items(fitted):
     assert Calibrator.from_manifest(fitted.as_dict()).absent_threshold == fitted.absent_threshold
 
 
-def test_a_camera_that_lowers_every_2d_score_sends_known_items_to_not_in_catalog_only_with_absolute_scores():
+def test_a_camera_that_lowers_every_2d_score_sends_known_items_to_not_in_catalog_without_relative_heads():
     evidence = synthetic_evidence()
     fusion = Fusion("linear", weight=0.5)
     known = [ev for ev in synthetic_evidence(seed=1) if not ev.truth.startswith("new")]
     dimmer = [replace(ev, stage=replace(ev.stage, ref_scores=ev.stage.ref_scores * 0.8)) for ev in known]
-    absent = {}
-    for features in (ANSWER_FEATURES, CALIBRATOR_FEATURES):
-        config = ConfidenceConfig(features=features)
+    configs = {
+        "all": ConfidenceConfig(relative_features=()),
+        "relative": ConfidenceConfig(features=RELATIVE_FEATURES, relative_features=()),
+        "both": ConfidenceConfig(),  # the default
+    }
+    absent, identified = {}, {}
+    for name, config in configs.items():
         calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence), config)
-        assert why == "" and calibrator.features == features
+        assert why == "" and calibrator.features == config.features
+        assert bool(calibrator.relative_heads) == (name == "both")
         results = _assessments(calibrator, dimmer)
-        absent[features] = np.mean([a.verdict is Verdict.NOT_IN_CATALOG for _, a in results])
-        assert all(items[0].item_id == ev.truth for (items, a), ev in zip(results, dimmer, strict=True)
-                   if a.verdict is Verdict.IDENTIFIED)  # fmt: skip
-    assert "score_2d" not in CALIBRATOR_FEATURES and "over_siblings_2d" not in CALIBRATOR_FEATURES
-    assert absent[CALIBRATOR_FEATURES] <= 0.05 < 0.1 <= absent[ANSWER_FEATURES]  # measured 0.025, 0.175
-    with pytest.raises(ValueError, match="features must be some of"):
+        absent[name] = np.mean([a.verdict is Verdict.NOT_IN_CATALOG for _, a in results])
+        hits = [items[0].item_id == ev.truth for (items, a), ev in zip(results, dimmer, strict=True)
+                if a.verdict is Verdict.IDENTIFIED]  # fmt: skip
+        assert all(hits)
+        identified[name] = len(hits)
+    assert "score_2d" not in RELATIVE_FEATURES and "over_siblings_2d" not in RELATIVE_FEATURES
+    # measured 0.025, 0.025, 0.175
+    assert max(absent["both"], absent["relative"]) <= 0.05 < 0.1 <= absent["all"]
+    assert identified["both"] > identified["all"]  # measured 55 against 32
+    with pytest.raises(ValueError, match="not distinct ones of"):
         fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence), ConfidenceConfig(features=("x",)))
+
+
+def test_both_sets_of_heads_answer_the_more_confident_and_only_the_relative_ones_say_absent(fitted):
+    assert fitted.relative_features == RELATIVE_FEATURES and len(fitted.relative_heads) == MAX_LISTED
+    assert fitted.stats["relative_heads"] and len(fitted.stats["relative_heads"]) == MAX_LISTED
+    items = _items("a", "b", "c", "d")
+    sure, unsure = (_constant_head(m, 0.995) for m in (1, 2, 3)), (_constant_head(m, 0.1) for m in (1, 2, 3))
+    relative = tuple(_constant_head(m, 0.3, len(RELATIVE_FEATURES)) for m in (1, 2, 3))
+    sharp = Calibrator(tuple(sure), 0.99, {}, ANSWER_FEATURES, 0.5, relative, RELATIVE_FEATURES)
+    answer = sharp.assess(items, False, SIBLINGS)
+    assert answer.verdict is Verdict.IDENTIFIED and answer.confidence == pytest.approx(0.995)
+    assert answer.in_catalog == pytest.approx(0.3)  # the relative heads' alone
+    cautious = replace(sharp, heads=tuple(unsure))  # a new camera: the absolute scores fell
+    answer = cautious.assess(items, False, SIBLINGS)
+    assert answer.listed_confidences == pytest.approx((0.3, 0.3, 0.3))
+    assert answer.verdict is Verdict.NOT_IN_CATALOG  # the relative heads are sure enough of absence
+    held = replace(
+        cautious, relative_heads=tuple(_constant_head(m, 0.6, len(RELATIVE_FEATURES)) for m in (1, 2, 3))
+    )
+    assert (
+        held.assess(items, False, SIBLINGS).verdict is Verdict.AMBIGUOUS
+    )  # not "not ours" on the others' say
+    restored = Calibrator.from_manifest(sharp.as_dict())
+    assert restored.relative_heads == sharp.relative_heads and restored.relative_features == RELATIVE_FEATURES
+    with pytest.raises(BundleError, match="relative heads"):
+        Calibrator.from_manifest(
+            {**sharp.as_dict(), "relative": {"features": list(RELATIVE_FEATURES), "heads": []}}
+        )
 
 
 def test_min_confidence_moves_the_operating_point(fitted):
