@@ -4,14 +4,15 @@ Calibration queries must have 2D errors like production's: photos from another
 capture session than the embedder's training photos (``roboeye protocol`` writes
 them as ``queries_calib.csv``). From them, in this order:
 
-1. stage one's part weights (the VLAD embedder's colour weight) by 2D Recall@1;
+1. stage one's part weights (``cnn_vlad``'s CNN weight and its VLAD part's colour weight,
+   searched together on the grid of their candidates) by 2D Recall@1;
 2. the pool size K and the fusion (linear weights, the geometric order, reciprocal
    rank fusion, a learned re-scorer judged out of fold), each with and without the text
-   evidence at each of TEXT_WEIGHTS where the words were read, by ALWAYS Recall@1, where
-   the evidence shows it: a stated default holds unless a candidate beats it by
-   more than chance (``beats``: a paired sign test over the queries where the two
-   differ), since a few hundred, often a few dozen, calibration queries rank the
-   grid's neighbours by noise;
+   evidence at each of TEXT_WEIGHTS where the words were read, by ALWAYS Recall@1.
+For both, where the evidence shows it, the stated setting holds unless a candidate beats it
+by more than chance (``beats``: a paired sign test over the queries where the two
+differ), since a few hundred, often a few dozen, calibration queries rank the
+grid's neighbours by noise (``beyond_chance_best``); then
 3. whether the evidence can teach a gate at all (``cannot_teach``), and the share of
    them a fallback fires on so that a fire budget holds in production
    (``budgeted_share``).
@@ -19,8 +20,9 @@ them as ``queries_calib.csv``). From them, in this order:
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -32,6 +34,22 @@ from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion, item_features, rank_items, sigmoid
 
+
+def beyond_chance_best(
+    hits: Sequence[np.ndarray], at_default: int, key: Callable[[int], Any]
+) -> tuple[int, bool]:
+    """The grid point that ``key`` ranks first among the default (index ``at_default``) and those
+    whose top answers (``hits``: (Q,) bool per point) beat its beyond chance; whether the default held
+    because none did."""
+    winners = [i for i in range(len(hits)) if beats(hits[i], hits[at_default])]
+    return max(winners or [at_default], key=key), not winners
+
+
+def top1_of(rankings: Sequence[list[str]], truths: Sequence[str]) -> np.ndarray:
+    """(Q,) whether each ranking's first item is its query's truth."""
+    return np.array([r[:1] == [t] for r, t in zip(rankings, truths, strict=True)], bool)
+
+
 # ---------------------------------------------------------------- stage one's part weights
 
 
@@ -40,6 +58,13 @@ class PartWeightChoice:
     weights: dict[str, float]
     recall_at_1: float
     mrr: float
+
+
+@dataclass(frozen=True)
+class PartWeightSearch:
+    chosen: PartWeightChoice
+    grid: list[PartWeightChoice]  # every point of the grid, the stated weights among them
+    default_held: bool  # the stated weights held: no grid point beat them beyond chance
 
 
 def reweight_catalog(
@@ -73,39 +98,60 @@ def two_d_rankings(
 def part_weight_rankings(
     catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
 ) -> list[tuple[dict[str, float], list[list[str]]]]:
-    """(weights, 2D rankings) for each candidate part weight and the current one; [] when the
-    embedder has none to change."""
+    """(weights, 2D rankings) at each point of the grid: the product of every part weight's
+    candidates, each with its current value; [] when the embedder has none to change."""
     parts = catalog.embedder.part_weights()
-    if len(parts) > 1:
-        raise NotImplementedError("calibration chooses one part weight; this embedder has several")
+    if not parts:
+        return []
+    axes = [
+        [(name, v) for v in sorted(set(candidates) | {current})]
+        for name, (current, candidates) in parts.items()
+    ]
     out = []
-    for name, (current, candidates) in parts.items():
-        for value in sorted(set(candidates) | {current}):
-            candidate, convert = reweight_catalog(catalog, {name: value}, same_index_kind=False)
-            queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
-            out.append(({name: value}, two_d_rankings(candidate, queries, galleries)))
+    for point in itertools.product(*axes):
+        weights = dict(point)
+        candidate, convert = reweight_catalog(catalog, weights, same_index_kind=False)
+        queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
+        out.append((weights, two_d_rankings(candidate, queries, galleries)))
     return out
+
+
+def choose_among_part_weights(
+    grid_rankings: Sequence[tuple[dict[str, float], list[list[str]]]],
+    truths: Sequence[str],
+    current: dict[str, float],
+) -> PartWeightSearch:
+    """The grid point with the best 2D Recall@1, then MRR, then the ``current`` weights, among
+    ``current`` and the points that beat it beyond chance (``beyond_chance_best``)."""
+    grid = [
+        PartWeightChoice(weights, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths))
+        for weights, ranked in grid_rankings
+    ]
+    at_current = [c.weights for c in grid].index(current)
+    hits = [top1_of(ranked, truths) for _, ranked in grid_rankings]
+
+    def key(i: int) -> tuple[float, float, bool]:
+        return round(grid[i].recall_at_1, 9), round(grid[i].mrr, 9), i == at_current
+
+    best, held = beyond_chance_best(hits, at_current, key)
+    return PartWeightSearch(grid[best], grid, held)
 
 
 def choose_part_weights(
     catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
-) -> tuple[PartWeightChoice | None, list[PartWeightChoice], IdentifyCatalog, list[EmbeddedQuery]]:
-    """The candidate with the best 2D Recall@1, then MRR, then the current value; with the grid, the
-    catalog and the query embeddings under it (the same objects when the current value wins).
-    (None, [], unchanged) when nothing is re-weightable."""
-    truths = [e.query.item_id for e in embedded]
-    grid = [
-        PartWeightChoice(weights, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths))
-        for weights, ranked in part_weight_rankings(catalog, embedded, galleries)
-    ]
-    if not grid:
-        return None, [], catalog, list(embedded)
+) -> tuple[PartWeightSearch | None, IdentifyCatalog, list[EmbeddedQuery]]:
+    """Stage one's part weights on the grid (``choose_among_part_weights``), with the catalog and the
+    query embeddings under them (the same objects when the current weights hold). (None, unchanged)
+    when nothing is re-weightable."""
+    grid_rankings = part_weight_rankings(catalog, embedded, galleries)
+    if not grid_rankings:
+        return None, catalog, list(embedded)
     current = {name: value for name, (value, _) in catalog.embedder.part_weights().items()}
-    best = max(grid, key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), c.weights == current))
-    if best.weights == current:
-        return best, grid, catalog, list(embedded)
-    chosen, convert = reweight_catalog(catalog, best.weights)  # the bundle's index kind, built once
-    return best, grid, chosen, [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
+    search = choose_among_part_weights(grid_rankings, [e.query.item_id for e in embedded], current)
+    if search.chosen.weights == current:
+        return search, catalog, list(embedded)
+    chosen, convert = reweight_catalog(catalog, search.chosen.weights)  # the bundle's index kind, built once
+    return search, chosen, [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
 
 
 # ---------------------------------------------------------------- K and the fusion
@@ -195,7 +241,9 @@ def top1_hits(
     fusion: Fusion | None = None,
 ) -> np.ndarray:
     """(Q,) whether each query's top answer is its item, re-ranking the 2D top ``pool`` (0: 2D order)."""
-    return np.array([ranking(e, item_of_reference, pool, fusion)[:1] == [e.truth] for e in evidence])
+    return top1_of(
+        [ranking(e, item_of_reference, pool, fusion) for e in evidence], [e.truth for e in evidence]
+    )
 
 
 def choose_rerank_settings(
@@ -220,10 +268,10 @@ def choose_rerank_settings(
     def add(k: int, fusion: Fusion, ranked: list[list[str]]) -> None:
         recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
         grid.append(RerankChoice(k, fusion, recall, mrr))
-        hits.append(np.array([r[:1] == [t] for r, t in zip(ranked, truths, strict=True)]))
+        hits.append(top1_of(ranked, truths))
 
-    def key(c: RerankChoice) -> tuple[float, float, int]:
-        return round(c.recall_at_1, 9), round(c.mrr, 9), -c.pool_size
+    def key(i: int) -> tuple[float, float, int]:
+        return round(grid[i].recall_at_1, 9), round(grid[i].mrr, 9), -grid[i].pool_size
 
     text_weights = (0.0,) + (TEXT_WEIGHTS if any(e.words is not None for e in evidence) else ())
     for k in sorted(set(pool_sizes)):
@@ -240,9 +288,8 @@ def choose_rerank_settings(
     if default not in [(c.pool_size, c.fusion) for c in grid]:  # a grid without the default's K or w
         add(*default, [ranking(e, item_of_reference, *default) for e in evidence])
     at_default = [(c.pool_size, c.fusion) for c in grid].index(default)
-    winners = [i for i in range(len(grid)) if beats(hits[i], hits[at_default])]
-    best = max((grid[i] for i in winners or [at_default]), key=key)
-    return best, grid, not winners
+    best, held = beyond_chance_best(hits, at_default, key)
+    return grid[best], grid, held
 
 
 def cannot_teach(

@@ -3,7 +3,7 @@
 On calibration queries (photos whose 2D errors look like production's, see
 ``indexer/calibration.py``), one pass of evidence per query (2D ranking and the
 geometric score of the 2D top max(K) references, ``indexer/evidence.py``):
-1. stage one's part weights (colour) are chosen by 2D Recall@1;
+1. stage one's part weights (CNN and colour, on their grid) are chosen by 2D Recall@1;
 2. the pool size K and the fusion by the ALWAYS policy's Recall@1 (ties: higher
    MRR, then smaller K);
 3. each query is labelled by the M3AT MRR rule (or the published top-3 rule) with
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from indexer.calibration import (
-    PartWeightChoice,
+    PartWeightSearch,
     RerankChoice,
     budgeted_share,
     cannot_teach,
@@ -195,16 +195,27 @@ def choose_stage_one(
     embedded: list[EmbeddedQuery],
     galleries: Galleries | None,
     progress: Callable[[str], None],
-) -> tuple[IdentifyCatalog, list[EmbeddedQuery], PartWeightChoice | None, list[PartWeightChoice]]:
+) -> tuple[IdentifyCatalog, list[EmbeddedQuery], PartWeightSearch | None]:
     """Stage one's part weights by 2D Recall@1: the (re-weighted) catalog, the queries embedded by it,
-    the chosen weights (None: the embedder has no parts) and every candidate's figures."""
-    parts, part_grid = None, []
+    and the search (None: the embedder has no parts), every grid point's figures in it."""
+    search = None
     if embedded:
-        parts, part_grid, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
-    if parts is not None:
-        table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in part_grid)
-        progress(f"stage one: {parts.weights} (2D Recall@1 per candidate: {table})")
-    return catalog, embedded, parts, part_grid
+        search, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
+    if search is not None:
+        table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in search.grid)
+        held = "the stated weights held, none beating them beyond chance; " if search.default_held else ""
+        progress(f"stage one: {search.chosen.weights} ({held}2D Recall@1 per grid point: {table})")
+    return catalog, embedded, search
+
+
+def part_weights_record(search: PartWeightSearch) -> dict:
+    """What the manifest keeps of stage one's search: the chosen weights, the grid, whether the stated
+    weights held (no grid point beating them beyond chance)."""
+    return {
+        "chosen": search.chosen.weights,
+        "grid": [asdict(c) for c in search.grid],
+        "default_held": search.default_held,
+    }
 
 
 def calibration_evidence(
@@ -429,7 +440,7 @@ def train_and_publish(
     bundle = fitted.manifest
     rerank = RerankCatalog.load(bundle.directory)
     own, own_scored, fresh = sample_calibration_queries(bundle, queries, config, max_queries, progress)
-    catalog, embedded, parts, part_grid = choose_stage_one(
+    catalog, embedded, parts = choose_stage_one(
         fitted, embed_queries(fitted, fresh, progress), galleries, progress
     )
     all_evidence, config = calibration_evidence(
@@ -447,7 +458,7 @@ def train_and_publish(
         # whether config's fallback K and w held, no grid point beating them beyond chance
         "rerank_default_held": settings.default_held,
         "learned_fusion": settings.learned_fusion.as_dict() if settings.learned_fusion else None,
-        "part_weights": parts and {"chosen": parts.weights, "grid": [asdict(c) for c in part_grid]},
+        "part_weights": parts and part_weights_record(parts),
     }
     all_evidence += view_prefix_evidence(catalog, rerank, fresh, config, galleries, progress)
     calibrator = fit_answer_calibrator(all_evidence, catalog, settings.choice, gate, confidence, progress)

@@ -1,13 +1,17 @@
 """Calibration: stage one's part weights, the learned re-scorer, when evidence cannot teach, the fallback."""
 
+import itertools
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+import roboeye_cli.main as cli
 from indexer.build import build_bundle, load_catalog_images
 from indexer.calibration import (
     cannot_teach,
+    choose_among_part_weights,
     choose_part_weights,
     fit_logistic,
     reweight_catalog,
@@ -16,8 +20,10 @@ from indexer.calibration import (
 )
 from indexer.csv_files import read_queries_csv
 from indexer.evidence import collect_evidence, embed_queries, ranking
-from indexer.gate_train import train_and_publish
+from indexer.gate_train import publish_with_gate, train_and_publish
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+from roboeye.backends.cnn_embedder import CnnConfig, CnnEmbedder
+from roboeye.backends.cnn_vlad import DEFAULT_CANDIDATES, CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import VladConfig
 from roboeye.bundle import read_manifest
 from roboeye.gate import GATE_FILE, GateTrainingConfig, MarginRule
@@ -64,14 +70,103 @@ def fresh_root(tmp_path_factory, coil_protocol):
 def test_part_weights_are_chosen_by_2d_recall(fresh_root, coil_protocol):
     catalog = IdentifyCatalog.load(fresh_root)
     embedded = embed_queries(catalog, read_queries_csv(coil_protocol[2]))
-    best, grid, chosen_catalog, chosen_queries = choose_part_weights(catalog, embedded)
+    search, chosen_catalog, chosen_queries = choose_part_weights(catalog, embedded)
     truths = [e.query.item_id for e in embedded]
-    assert [c.weights["colour_weight"] for c in grid] == list(VladConfig().colour_weight_candidates)
-    assert best.recall_at_1 == max(c.recall_at_1 for c in grid)
+    assert [c.weights["colour_weight"] for c in search.grid] == list(VladConfig().colour_weight_candidates)
+    best = search.chosen
+    assert search.default_held == (best.weights == {"colour_weight": 0.5})
     ranked = two_d_rankings(chosen_catalog, chosen_queries)
     recall = np.mean([r[0] == t for r, t in zip(ranked, truths, strict=True)])
     assert recall == pytest.approx(best.recall_at_1)
     assert chosen_catalog.embedder.config()["colour_weight"] == best.weights["colour_weight"]
+
+
+def test_stated_part_weights_hold_on_a_tie_or_noise_and_give_way_to_a_clear_win():
+    truths = [f"item{q}" for q in range(12)]
+
+    def rankings(right: int, wrong_at: int = 3) -> list[list[str]]:
+        """The first ``right`` queries' truth first, the others' at rank ``wrong_at``."""
+        return [[t] if q < right else ["x", "y"][: wrong_at - 1] + [t] for q, t in enumerate(truths)]
+
+    current = {"w": 0.5}
+    tie = ({"w": 0.25}, rankings(6, wrong_at=2))  # the same answers right, a better MRR
+    noise = ({"w": 0.75}, rankings(8))  # 2 more right, none fewer: chance
+    grid = [tie, (current, rankings(6)), noise]
+    search = choose_among_part_weights(grid, truths, current)
+    assert search.chosen.weights == current and search.default_held
+    assert [c.weights for c in search.grid] == [{"w": 0.25}, current, {"w": 0.75}]
+    assert search.grid[0].mrr > search.grid[1].mrr and search.grid[2].recall_at_1 == 8 / 12
+    clear = ({"w": 1.0}, rankings(10))  # 4 more right, none fewer: beyond chance (one-sided 5%)
+    search = choose_among_part_weights([*grid, clear], truths, current)
+    assert search.chosen.weights == {"w": 1.0} and not search.default_held
+    assert search.chosen.recall_at_1 == 10 / 12
+
+
+@pytest.fixture(scope="module")
+def cnn_vlad_root(tmp_path_factory, coil_protocol):
+    """A catalog-only ``cnn_vlad`` root over the coil subset (two part weights to search), and its
+    first version's directory."""
+    root = tmp_path_factory.mktemp("cnn_vlad")
+    embedder = CnnVladEmbedder(CnnEmbedder(CnnConfig(img_size=96)), RootSiftVladEmbedder())
+    built = build_bundle(coil_protocol[0], root, embedder, SiftRansacScorer(), progress=lambda _: None)
+    return root, built.directory
+
+
+def test_stage_one_is_chosen_on_the_grid_of_both_weights_and_the_ablation_shows_it(
+    cnn_vlad_root, coil_protocol, capsys
+):
+    root, first = cnn_vlad_root
+    lines = []
+    manifest = train_and_publish(
+        root, read_queries_csv(coil_protocol[2]), GateTrainingConfig(), progress=lines.append
+    )
+    record = manifest.content.gate.training["part_weights"]
+    colours = VladConfig().colour_weight_candidates
+    product = [
+        {"cnn_weight": w, "colour_weight": c} for w, c in itertools.product(DEFAULT_CANDIDATES, colours)
+    ]
+    assert [c["weights"] for c in record["grid"]] == product  # 0 and 1 (each part alone) included
+    assert isinstance(record["default_held"], bool)
+    assert record["default_held"] == (record["chosen"] == {"cnn_weight": 0.5, "colour_weight": 0.5})
+    assert any(line.startswith("stage one: ") and "per grid point" in line for line in lines)
+    config = manifest.content.embedder.config  # the published embedder is the chosen one
+    assert config["cnn_weight"] == record["chosen"]["cnn_weight"]
+    assert config["vlad"]["colour_weight"] == record["chosen"]["colour_weight"]
+
+    # the ablation of the version calibrated from: a row per grid point, on the queries it is given
+    run = ["eval", "--bundle", str(first), "--queries", str(coil_protocol[2]), "--ablation", "--json"]
+    assert cli.main(run) == 0
+    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"]
+    grid_rows = [r["row"] for r in rows if r["row"].startswith("2D only, cnn_weight=")]
+    assert len(grid_rows) == len(product) and "2D only, cnn_weight=0, colour_weight=0.25" in grid_rows
+
+
+@pytest.mark.parametrize("end", [0.0, 1.0])
+def test_a_chosen_end_point_publishes_and_loads_as_a_final_embedder(
+    cnn_vlad_root, coil_protocol, monkeypatch, end
+):
+    parent = IdentifyCatalog.load(cnn_vlad_root[1])
+    chosen, convert = reweight_catalog(parent, {"cnn_weight": end})
+    manifest = publish_with_gate(parent.manifest, MarginRule(0.1, {}), {}, catalog=chosen, staged=True)
+    loaded = IdentifyCatalog.load(manifest.directory)
+    assert loaded.embedder.cnn_weight == end and loaded.embedder.part_weights() == {}
+    np.testing.assert_allclose(
+        loaded.index.index.reconstruct(3), chosen.index.index.reconstruct(3), atol=1e-6
+    )
+    [query] = read_queries_csv(coil_protocol[2])[:1]
+    [before] = embed_queries(parent, [query])
+
+    def not_run(*_):
+        raise AssertionError("the part at weight 0 was computed")
+
+    skipped = (loaded.embedder.cnn, "embed") if end == 0.0 else (loaded.embedder.vlad, "embed_with_features")
+    monkeypatch.setattr(*skipped, not_run)
+    [after] = embed_queries(loaded, [query])
+    # the query scaled from 0.5 against embedded at the end point: float32 rounding (bound 1e-5)
+    np.testing.assert_allclose(after.embedding, convert(before.embedding)[0], atol=1e-5)
+    assert two_d_rankings(loaded, [after]) == two_d_rankings(
+        chosen, [replace(before, embedding=after.embedding)]
+    )
 
 
 def test_evidence_that_cannot_teach_publishes_the_margin_rule(fresh_root, coil_protocol):

@@ -260,19 +260,85 @@ def test_cnn_vlad_concatenates_weighted_parts_keeps_sift_features_and_reweights(
     [(query, query_features)] = combined.embed_queries_and_features([catalog[:2]])
     assert query.shape == (combined.dim,) and len(query_features) == 2
 
-    assert combined.part_weights() == {"cnn_weight": (0.75, (0.25, 0.5, 0.75, 0.9))}
+    colour = VladConfig().colour_weight_candidates
+    assert combined.part_weights() == {
+        "cnn_weight": (0.75, (0.0, 0.25, 0.5, 0.75, 0.9, 1.0)),
+        "colour_weight": (0.5, colour),  # the VLAD part's own (catalog-only whitening)
+    }
     other, convert = combined.reweighted({"cnn_weight": 0.25})
     reweighted = other.embed(catalog)
     np.testing.assert_allclose(convert(vectors), reweighted, atol=1e-5)  # rescaled vs re-embedded: 3e-8
     np.testing.assert_allclose(convert(query), other.embed_views(catalog[:2])[None], atol=1e-5)
     with pytest.raises(ValueError, match="cannot re-weight"):
-        combined.reweighted({"colour_weight": 0.1})
+        combined.reweighted({"codebook_size": 8})
     assert CnnVladEmbedder(cnn_part, combined.vlad, cnn_weight=1.0).part_weights() == {}
 
     written = combined.save(tmp_path)
     assert set(written) == {"vlad_codebook.npy", "vlad_pca.faiss"}  # catalog-only: no CNN file
     loaded = CnnVladEmbedder.load(tmp_path, json.loads(json.dumps(other.config())))
     np.testing.assert_allclose(loaded.embed(catalog), reweighted, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def fitted_cnn_vlad():
+    """A catalog-only ``cnn_vlad`` at cnn_weight 0.75 fitted on 6 blocky images, and the images."""
+    catalog = _images(6, seed=3, size=(128, 160))
+    combined = CnnVladEmbedder(
+        CnnEmbedder(CnnConfig(img_size=96)),
+        RootSiftVladEmbedder(VladConfig(SiftSettings(long_side=160), codebook_size=8)),
+        cnn_weight=0.75,
+    )
+    combined.fit(catalog, [f"item{i}" for i in range(6)])
+    return combined, catalog
+
+
+def test_cnn_vlad_reweights_the_cnn_and_colour_weights_at_once(fitted_cnn_vlad):
+    combined, catalog = fitted_cnn_vlad
+    other, convert = combined.reweighted({"cnn_weight": 0.25, "colour_weight": 0.1})
+    assert other.cnn_weight == 0.25 and other.vlad.cfg.colour_weight == 0.1
+    assert combined.vlad.cfg.colour_weight == 0.5  # the original's parts are untouched
+    direct = CnnVladEmbedder(combined.cnn, RootSiftVladEmbedder(VladConfig(
+        SiftSettings(long_side=160), codebook_size=8, colour_weight=0.1)), cnn_weight=0.25)  # fmt: skip
+    direct.vlad.centroids, direct.vlad.pca = combined.vlad.centroids, combined.vlad.pca
+    # three blocks rescaled against a re-embedding: float32 rounding of unit rows
+    np.testing.assert_allclose(convert(combined.embed(catalog)), direct.embed(catalog), atol=1e-5)
+    assert other.part_weights()["colour_weight"][0] == 0.1
+    with pytest.raises(OptionError, match=r"numbers in \[0, 1\], got 1.5"):
+        combined.reweighted({"cnn_weight": 1.5})
+
+
+@pytest.mark.parametrize("end", [0.0, 1.0])
+def test_cnn_vlad_end_points_are_reached_by_scaling_skip_the_lost_part_and_round_trip(
+    fitted_cnn_vlad, tmp_path, monkeypatch, end
+):
+    combined, catalog = fitted_cnn_vlad
+    vectors, features = combined.embed_with_features(catalog)
+    fused = combined.embed_views(catalog[:2])
+    alone, convert = combined.reweighted({"cnn_weight": end, "colour_weight": 0.25})
+    assert alone.part_weights() == {}  # a part is lost: final
+    with pytest.raises(ValueError, match="cannot re-weight"):
+        alone.reweighted({"cnn_weight": 0.5})
+    combined.save(tmp_path)
+    loaded = CnnVladEmbedder.load(tmp_path, json.loads(json.dumps(alone.config())))  # the manifest's
+    assert loaded.cnn_weight == end and loaded.vlad.cfg.colour_weight == 0.25 and loaded.dim == combined.dim
+
+    def not_run(*_):
+        raise AssertionError("the part at weight 0 was computed")
+
+    if end == 0.0:
+        monkeypatch.setattr(loaded.cnn, "embed", not_run)
+    else:  # no VLAD aggregation, but the SIFT features the verifier reuses
+        monkeypatch.setattr(loaded.vlad, "embed_with_features", not_run)
+        monkeypatch.setattr("roboeye.backends.rootsift_vlad.vlad", not_run)
+    direct, direct_features = loaded.embed_with_features(catalog)
+    # scaled from 0.75 against embedded at the end point: float32 rounding of unit rows (measured 6e-8)
+    np.testing.assert_allclose(convert(vectors), direct, atol=1e-5)
+    lost = slice(0, 1280) if end == 0.0 else slice(1280, None)
+    assert not direct[:, lost].any()
+    assert [len(f.points) for f in direct_features] == [len(f.points) for f in features]
+    np.testing.assert_array_equal(direct_features[0].descriptors, features[0].descriptors)
+    [(query, _)] = loaded.embed_queries_and_features([catalog[:2]])
+    np.testing.assert_allclose(query, convert(fused)[0], atol=1e-5)
 
 
 @pytest.mark.parametrize("backend", ["cnn", "cnn_vlad"])

@@ -32,12 +32,21 @@ def dataclass_option_names(config_type: type) -> frozenset[str]:
     return frozenset(f.name for f in fields(config_type))
 
 
-def two_part_rescaling(dim: int, split: int, old: float, new: float) -> Callable[[np.ndarray], np.ndarray]:
-    """For vectors of two unit parts side by side, ``[:split]`` holding ``old`` of the squared norm
-    and ``[split:]`` the rest (0 < old < 1): the map of (N, dim) such vectors, or means of them, to
-    unit rows where the first part holds ``new``."""
-    scale = np.ones(dim, np.float32)
-    scale[:split], scale[split:] = np.sqrt(new / old), np.sqrt((1 - new) / (1 - old))
+Blocks = Sequence[tuple[int, float]]  # (length, share of the squared norm) of each unit block, in order
+
+
+def block_rescaling(old: Blocks, new: Blocks) -> Callable[[np.ndarray], np.ndarray]:
+    """For vectors of unit blocks side by side with the shares ``old``: the map of (N, D) such
+    vectors, or means of them, to unit rows with the shares ``new`` (same lengths). A block at 0
+    is zeros, so one that holds 0 in ``old`` cannot be scaled back."""
+    if [size for size, _ in old] != [size for size, _ in new]:
+        raise ValueError(f"the blocks' lengths differ: {list(old)} against {list(new)}")
+    lost = [i for i, ((_, o), (_, n)) in enumerate(zip(old, new, strict=True)) if o <= 0.0 < n]
+    if lost:
+        raise ValueError(f"blocks {lost} hold 0 of the norm in {list(old)}, so not {list(new)}")
+    factors = [np.sqrt(n / o) if o > 0.0 else 0.0 for (_, o), (_, n) in zip(old, new, strict=True)]
+    scale = np.repeat(np.array(factors, np.float32), [size for size, _ in old])  # (D,)
+    dim = len(scale)
 
     def convert(vectors: np.ndarray) -> np.ndarray:
         rows = np.asarray(vectors, np.float32).reshape(-1, dim) * scale

@@ -3,11 +3,13 @@
 Each part is a unit vector, fitted and whitened on its own (catalog-only, or learned from training
 photos); the combination is ``[sqrt(w) cnn, sqrt(1 - w) vlad]`` with ``w = cnn_weight``, a unit vector
 whose cosine is w x the CNN's cosine + (1 - w) x VLAD's. Because the parts are never mixed, ``w`` can
-change without refitting (``part_weights``/``reweighted``), and gate training chooses it among
-``cnn_weight_candidates`` on the calibration photos like the VLAD colour weight. The VLAD part's own
-colour weight stays as configured (calibration picks one weight).
+change without refitting (``part_weights``/``reweighted``), and so can the VLAD part's own colour
+weight where it has one (catalog-only whitening): gate training searches the two together on the
+calibration photos. ``w`` 0 or 1 is one part alone, reachable from any 0 < w < 1 (the other part
+scaled to 0) and final: the part at 0 is zeros, and is not computed.
 
-The VLAD part's SIFT features come out of ``embed_with_features``, so the SIFT verifier reuses them.
+The VLAD part's SIFT features come out of ``embed_with_features`` (at ``w`` 1 too, without the VLAD
+aggregation), so the SIFT verifier reuses them.
 
 Legend: N images, D = D_cnn + D_vlad.
 """
@@ -20,13 +22,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from roboeye.backends.base import GlobalEmbedder, check_options, two_part_rescaling
+from roboeye.backends.base import Blocks, GlobalEmbedder, block_rescaling, check_options
 from roboeye.backends.cnn_embedder import CnnEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder
 from roboeye.errors import BundleError, OptionError
 from roboeye.local_features import LocalFeatures
 
-DEFAULT_CANDIDATES = (0.25, 0.5, 0.75, 0.9)
+DEFAULT_CANDIDATES = (0.0, 0.25, 0.5, 0.75, 0.9, 1.0)  # 0 and 1: a part alone
 
 
 class CnnVladEmbedder(GlobalEmbedder):
@@ -95,28 +97,39 @@ class CnnVladEmbedder(GlobalEmbedder):
         return self.embed_with_features(images)[0]
 
     def embed_with_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
-        vlad, features = self.vlad.embed_with_features(images)  # (N, D_vlad) unit rows
-        cnn = self.cnn.embed(images)  # (N, D_cnn) unit rows
-        w = self.cnn_weight
+        w, n = self.cnn_weight, len(images)
+        if w < 1.0:
+            vlad, features = self.vlad.embed_with_features(images)  # (N, D_vlad) unit rows
+        else:  # the verifier's SIFT features still
+            vlad, features = np.zeros((n, self.vlad.dim), np.float32), self.vlad.local_features(images)
+        cnn = self.cnn.embed(images) if w > 0.0 else np.zeros((n, self.cnn.dim), np.float32)  # (N, D_cnn)
         return np.concatenate([cnn * np.sqrt(w), vlad * np.sqrt(1 - w)], axis=1).astype(np.float32), features
 
     def part_weights(self) -> dict[str, tuple[float, tuple[float, ...]]]:
-        """The CNN weight, unless it is 0 or 1 (a part is lost and cannot be scaled back)."""
+        """The CNN weight and the VLAD part's own, unless the CNN weight is 0 or 1 (a part is lost
+        and cannot be scaled back: the embedder is final)."""
         if not 0.0 < self.cnn_weight < 1.0:
             return {}
-        return {"cnn_weight": (self.cnn_weight, self.cnn_weight_candidates)}
+        return {"cnn_weight": (self.cnn_weight, self.cnn_weight_candidates), **self.vlad.part_weights()}
+
+    def part_blocks(self) -> Blocks:
+        """The CNN's unit block, then the VLAD part's (``RootSiftVladEmbedder.part_blocks``)."""
+        w = self.cnn_weight
+        return [(self.cnn.dim, w)] + [(size, (1.0 - w) * share) for size, share in self.vlad.part_blocks()]
 
     def reweighted(
         self, weights: dict[str, float]
     ) -> tuple[CnnVladEmbedder, Callable[[np.ndarray], np.ndarray]]:
-        unknown = set(weights) - set(self.part_weights())
-        if unknown or not self.part_weights():
-            raise ValueError(
-                f"cannot re-weight {sorted(unknown)}; re-weightable now: {sorted(self.part_weights())}"
-            )
-        new = float(weights.get("cnn_weight", self.cnn_weight))
-        copy = CnnVladEmbedder(self.cnn, self.vlad, new, self.cnn_weight_candidates)
-        return copy, two_part_rescaling(self.dim, self.cnn.dim, self.cnn_weight, new)
+        """Any of ``part_weights`` at once; the map stays one scaling per block (``block_rescaling``)."""
+        known = self.part_weights()
+        unknown = set(weights) - set(known)
+        if unknown or not known:
+            raise ValueError(f"cannot re-weight {sorted(unknown)}; re-weightable now: {sorted(known)}")
+        vlad_weights = {name: value for name, value in weights.items() if name != "cnn_weight"}
+        vlad = self.vlad.reweighted(vlad_weights)[0] if vlad_weights else self.vlad
+        new = weights.get("cnn_weight", self.cnn_weight)
+        copy = CnnVladEmbedder(self.cnn, vlad, new, self.cnn_weight_candidates)
+        return copy, block_rescaling(self.part_blocks(), copy.part_blocks())
 
     def config(self) -> dict[str, Any]:
         return {

@@ -22,7 +22,7 @@ import cv2
 import faiss
 import numpy as np
 
-from roboeye.backends.base import GlobalEmbedder, dataclass_option_names, two_part_rescaling
+from roboeye.backends.base import Blocks, GlobalEmbedder, block_rescaling, dataclass_option_names
 from roboeye.backends.sift_features import (
     SiftSettings,
     detect_sift,
@@ -140,12 +140,20 @@ class RootSiftVladEmbedder(GlobalEmbedder):
         if unknown:
             known = sorted(self.part_weights())
             raise ValueError(f"cannot re-weight {sorted(unknown)}; re-weightable now: {known}")
-        old, new = self.cfg.colour_weight, float(weights.get("colour_weight", self.cfg.colour_weight))
+        new = float(weights.get("colour_weight", self.cfg.colour_weight))
         if not 0.0 <= new <= 1.0:
             raise ValueError(f"colour_weight must be in [0, 1], got {new}")
         copy = RootSiftVladEmbedder(replace(self.cfg, colour_weight=new))
         copy.centroids, copy.pca = self.centroids, self.pca
-        return copy, two_part_rescaling(self.dim, self.pca.d_out, 1 - old, 1 - new)
+        return copy, block_rescaling(self.part_blocks(), copy.part_blocks())
+
+    def part_blocks(self) -> Blocks:
+        """The embedding's unit blocks and their shares of the squared norm: VLAD then colour with
+        catalog-only whitening; one block with learned whitening (it mixes the two)."""
+        if self.pca is None:
+            return [(self.dim, 1.0)]
+        w = self.cfg.colour_weight
+        return [(self.pca.d_out, 1.0 - w), (self._colour_dim, w)]
 
     @property
     def _colour_dim(self) -> int:
@@ -224,10 +232,14 @@ class RootSiftVladEmbedder(GlobalEmbedder):
     def embed(self, images: Sequence[np.ndarray]) -> np.ndarray:
         return self.embed_with_features(images)[0]
 
+    def local_features(self, images: Sequence[np.ndarray]) -> list[LocalFeatures]:
+        """The N images' SIFT features, what the embedding aggregates and a SIFT verifier reuses."""
+        return [extract(rgb, self.cfg.sift) for rgb in images]
+
     def embed_with_features(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[LocalFeatures]]:
         if self.centroids is None or (self.pca is None and self.learned is None):
             raise RuntimeError("the VLAD embedder is not fitted")
-        features = [extract(rgb, self.cfg.sift) for rgb in images]
+        features = self.local_features(images)
         vlads = np.stack([vlad(root_sift(f.descriptors), self.centroids) for f in features])
         if self.learned is not None:
             return unit_rows(self.learned.apply(self._joint(vlads, images))), features
