@@ -208,7 +208,7 @@ def choose_stage_one(
     return catalog, embedded, search
 
 
-def part_weights_record(search: PartWeightSearch) -> dict:
+def part_weights_record(search: PartWeightSearch) -> dict[str, object]:
     """What the manifest keeps of stage one's search: the chosen weights, the grid, whether the stated
     weights held (no grid point beating them beyond chance)."""
     return {
