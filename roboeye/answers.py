@@ -84,7 +84,7 @@ class Identification:
     confidence: float | None = None  # calibrated P(the top item is the true one); None without a calibrator
     confidence_threshold: float | None = None  # the minimum confidence the verdict was given at
     ambiguous_item_ids: list[str] = field(default_factory=list)  # AMBIGUOUS: the items too close to call
-    in_catalog_confidence: float | None = None  # P(the true item is among the first few); not sent
+    in_catalog_confidence: float | None = None  # P(the catalog holds the item); not sent
     # AMBIGUOUS on fewer views than the service takes: send this call's views again with another
     another_view_may_settle: bool = False
 
