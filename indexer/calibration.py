@@ -99,7 +99,9 @@ def part_weight_rankings(
     catalog: IdentifyCatalog, embedded: Sequence[EmbeddedQuery], galleries: Galleries | None = None
 ) -> list[tuple[dict[str, float], list[list[str]]]]:
     """(weights, 2D rankings) at each point of the grid: the product of every part weight's
-    candidates, each with its current value; [] when the embedder has none to change."""
+    candidates, each with its current value, less the points that embed like an earlier one (the
+    same ``part_blocks``: at ``cnn_weight`` 1 the colour weight is moot); [] when the embedder has
+    none to change."""
     parts = catalog.embedder.part_weights()
     if not parts:
         return []
@@ -107,9 +109,13 @@ def part_weight_rankings(
         [(name, v) for v in sorted(set(candidates) | {current})]
         for name, (current, candidates) in parts.items()
     ]
-    out = []
+    out, seen = [], set()
     for point in itertools.product(*axes):
         weights = dict(point)
+        blocks = tuple(catalog.embedder.reweighted(weights)[0].part_blocks())
+        if blocks in seen:
+            continue
+        seen.add(blocks)
         candidate, convert = reweight_catalog(catalog, weights, same_index_kind=False)
         queries = [replace(e, embedding=convert(e.embedding)[0]) for e in embedded]
         out.append((weights, two_d_rankings(candidate, queries, galleries)))

@@ -122,10 +122,13 @@ def test_stage_one_is_chosen_on_the_grid_of_both_weights_and_the_ablation_shows_
     )
     record = manifest.content.gate.training["part_weights"]
     colours = VladConfig().colour_weight_candidates
-    product = [
-        {"cnn_weight": w, "colour_weight": c} for w, c in itertools.product(DEFAULT_CANDIDATES, colours)
+    product = [  # at cnn_weight 1 the colour weight is moot: one point, not one per colour
+        {"cnn_weight": w, "colour_weight": c}
+        for w, c in itertools.product(DEFAULT_CANDIDATES, colours)
+        if w < 1.0 or c == min(colours)
     ]
     assert [c["weights"] for c in record["grid"]] == product  # 0 and 1 (each part alone) included
+    assert len(product) == len(colours) * (len(DEFAULT_CANDIDATES) - 1) + 1
     assert isinstance(record["default_held"], bool)
     assert record["default_held"] == (record["chosen"] == {"cnn_weight": 0.5, "colour_weight": 0.5})
     assert any(line.startswith("stage one: ") and "per grid point" in line for line in lines)

@@ -129,6 +129,11 @@ class GlobalEmbedder(ABC):
         name -> (current value, candidate values). Empty when there are none (the default)."""
         return {}
 
+    def part_blocks(self) -> Blocks:
+        """The embedding's unit blocks and their shares of the squared norm: one block (the default).
+        Two settings of ``part_weights`` with the same blocks embed alike."""
+        return [(self.dim, 1.0)]
+
     def reweighted(
         self, weights: dict[str, float]
     ) -> tuple[GlobalEmbedder, Callable[[np.ndarray], np.ndarray]]:
