@@ -199,18 +199,12 @@ class Assessment:
 
 
 def head_probabilities(
-    heads: Sequence[Head],
-    features: Sequence[str],
-    items: Sequence[RankedItem],
-    reranked: bool,
-    sibling_similarity: np.ndarray,
+    heads: Sequence[Head], names: Sequence[str], features: np.ndarray
 ) -> tuple[float, ...]:
-    """Each head's probability of its claim on ``items``, the heads reading ``features``."""
-    columns = [ANSWER_FEATURES.index(name) for name in features]
-    return tuple(
-        float(h.probabilities(answer_features(items, h.listed, reranked, sibling_similarity)[columns])[0])
-        for h in heads
-    )
+    """Each head's probability of its claim, the heads reading the features ``names`` of
+    (len(heads), F) ``features``, one row per claim."""
+    columns = [ANSWER_FEATURES.index(name) for name in names]
+    return tuple(float(h.probabilities(f[columns])[0]) for h, f in zip(heads, features, strict=True))
 
 
 def check_features(features: Sequence[str]) -> tuple[str, ...]:
@@ -245,12 +239,13 @@ class Calibrator:
         t = self.threshold if min_confidence is None else min_confidence
         if not items:
             return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t, in_catalog=0.0)
-        listed = head_probabilities(self.heads, self.features, items, reranked, sibling_similarity)
+        features = np.stack(
+            [answer_features(items, h.listed, reranked, sibling_similarity) for h in self.heads]
+        )  # (heads, F): each claim's features, read by both sets of heads
+        listed = head_probabilities(self.heads, self.features, features)
         in_catalog = max(listed)
         if self.relative_heads:
-            relative = head_probabilities(
-                self.relative_heads, self.relative_features, items, reranked, sibling_similarity
-            )
+            relative = head_probabilities(self.relative_heads, self.relative_features, features)
             listed = tuple(max(a, b) for a, b in zip(listed, relative, strict=True))
             in_catalog = max(relative)
         answer = Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, in_catalog=in_catalog)
