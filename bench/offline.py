@@ -84,11 +84,19 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     return results, lines
 
 
-STAGE_ONE_BACKENDS = ("rootsift_vlad", "cnn", "cnn_vlad")
+# variant -> (2D backend, options): the CNN's forward on each runtime (onnxruntime is the CPU default)
+STAGE_ONE_VARIANTS = {
+    "rootsift_vlad": ("rootsift_vlad", {}),
+    "cnn (onnxruntime)": ("cnn", {}),
+    "cnn (torch)": ("cnn", {"runtime": "torch"}),
+    "cnn_vlad (onnxruntime)": ("cnn_vlad", {}),
+    "cnn_vlad (torch)": ("cnn_vlad", {"cnn": {"runtime": "torch"}}),
+}
 
 
 def stage_one_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
-    """Seconds to embed one grocery val photo (one view) per 2D backend, fitted on a 16-item catalog."""
+    """Seconds to embed one grocery val photo (one view) per 2D backend and CNN runtime, fitted on a
+    16-item catalog."""
     repeats = scale.pick(5, 2, 1)
     paths = small_protocol(
         "grocery", workdir / "stage-one-cost", scale.pick(16, 16, 4), 1, synthetic=scale.synthetic
@@ -98,15 +106,15 @@ def stage_one_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
         decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])
     ]
     variants = {}
-    for backend in STAGE_ONE_BACKENDS:
-        embedder = embedder_class(backend).from_options({})
+    for name, (backend, options) in STAGE_ONE_VARIANTS.items():
+        embedder = embedder_class(backend).from_options(options)
         embedder.fit(images, item_ids)
 
         def embed_each(embedder=embedder) -> None:
             for photo in photos:
                 embedder.embed_views([photo])
 
-        variants[backend] = embed_each
+        variants[name] = embed_each
     heading = f"{len(photos)} photos a round, {repeats} rounds interleaved"
     return per_photo_table(interleaved(variants, repeats=repeats), len(photos), "rootsift_vlad", heading)
 

@@ -30,7 +30,8 @@ PROMISED = {
     "grpc_overhead": ["overhead_s", "layers.bare.median_s", "pieces_s.request: parse (server)"],
     "batching": ["embed_gate/on_over_off.c4", "geometric_rerank/on_over_off.c4"],
     "torch_threads": ["threads_1.embed_median_s", "threads_2.embed_median_s"],
-    "stage_one": ["rootsift_vlad.s_per_photo", "cnn.over_base", "cnn_vlad.over_base"],
+    "stage_one": ["rootsift_vlad.s_per_photo"]
+    + [f"{b} ({r}).over_base" for b in ("cnn", "cnn_vlad") for r in ("onnxruntime", "torch")],
     "rerank": ["stage_one_s"]
     + [
         f"K{k}.{key}"

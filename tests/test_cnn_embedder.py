@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+import roboeye.backends.cnn_embedder as cnn_embedder
 import roboeye_cli.main as cli
 from indexer.demo import DemoConfig, generate_demo
 from roboeye.backends import embedder_class
 from roboeye.backends.cnn_embedder import (
     LEARNED_WHITENING_FILE,
+    ONNX_FILE,
     CnnConfig,
     CnnEmbedder,
     centre_window,
@@ -23,7 +25,7 @@ from roboeye.backends.cnn_vlad import CnnVladEmbedder
 from roboeye.backends.rootsift_vlad import RootSiftVladEmbedder, VladConfig
 from roboeye.backends.sift_features import SiftSettings
 from roboeye.bundle import read_manifest, sha256_file
-from roboeye.errors import CheckpointError, InvalidInputError, OptionError
+from roboeye.errors import BundleError, CheckpointError, InvalidInputError, OptionError
 from roboeye.local_features import LocalFeatures
 from roboeye.models.efficientnet_lite import (
     SamePadConv2d,
@@ -146,6 +148,51 @@ def test_a_bundle_recorded_before_the_pooling_options_keeps_pooling_the_whole_ma
         CnnEmbedder.from_options({"background_threshold": 300})
 
 
+@pytest.mark.numerics
+def test_onnxruntime_runs_the_forward_on_the_cpu_as_torch_does():
+    config = {"img_size": 96, "extra_sizes": (64,), "batch_size": 3}
+    onnx, plain = CnnEmbedder(CnnConfig(**config)), CnnEmbedder(CnnConfig(**config, runtime="torch"))
+    assert (onnx.runtime, plain.runtime) == ("onnxruntime", "torch") and sorted(onnx.onnx_models) == [64, 96]
+    catalog = _images(8)
+    queries = _images(4, seed=1)
+    # 1280-d unit rows: 2.5e-7 apart here, 4e-7 on 348 px photos at 224 px; the scores in a row lie
+    # 1e-3 or more apart, so the same order means the runtimes agree, not that ties broke alike
+    np.testing.assert_allclose(onnx.embed(catalog), plain.embed(catalog), atol=1e-4)
+    orders = [np.argsort(-(e.embed(queries) @ e.embed(catalog).T), axis=1) for e in (onnx, plain)]
+    np.testing.assert_array_equal(orders[0], orders[1])  # each query ranks the catalog alike
+
+
+def test_the_onnx_forward_is_stored_in_the_bundle_and_run_from_there(tmp_path, monkeypatch):
+    built = CnnEmbedder(CnnConfig(img_size=64))
+    assert built.save(tmp_path) == [ONNX_FILE.format(size=64)]
+    stored = tmp_path / ONNX_FILE.format(size=64)
+    config = json.loads(json.dumps(built.config()))  # what the manifest keeps
+    assert config["runtime"] == "auto" and config["onnx_sha256"] == {"64": sha256_file(stored)}
+
+    def no_export(*args):
+        raise AssertionError("exported again")
+
+    monkeypatch.setattr(cnn_embedder, "_exported_feature_map", no_export)
+    loaded = CnnEmbedder.load(tmp_path, config)
+    np.testing.assert_array_equal(loaded.embed(_images(2)), built.embed(_images(2)))
+    stored.write_bytes(stored.read_bytes()[:-1] + b"x")
+    with pytest.raises(BundleError, match="does not have the sha256 the bundle recorded"):
+        CnnEmbedder.load(tmp_path, config)
+    stored.unlink()
+    with pytest.raises(BundleError, match="cannot read the CNN's ONNX forward"):
+        CnnEmbedder.load(tmp_path, config)
+    del config["runtime"], config["onnx_sha256"]  # recorded before the runtime option: torch, as built
+    assert CnnEmbedder.load(tmp_path, config).runtime == "torch"
+
+
+def test_runtime_options_are_checked():
+    with pytest.raises(OptionError, match="runtime must be one of auto, onnxruntime, torch, got 'tensorrt'"):
+        CnnEmbedder.from_options({"runtime": "tensorrt"})
+    with pytest.raises(OptionError, match="onnxruntime runs on the CPU only, not on device cuda"):
+        CnnEmbedder.from_options({"runtime": "onnxruntime", "device": "cuda"})
+    assert CnnEmbedder.from_options({"runtime": "torch", "img_size": 64}).onnx_models == {}
+
+
 def test_same_padding_gives_ceil_of_input_over_stride_with_the_extra_pad_after():
     conv = SamePadConv2d(1, 1, 3, 2, bias=False)
     torch.nn.init.ones_(conv.weight)
@@ -179,7 +226,9 @@ def test_the_shipped_weights_load_strictly_and_a_changed_state_dict_is_refused(t
 def test_a_bundle_refuses_a_weight_file_whose_sha256_changed(tmp_path):
     weights = tmp_path / "lite0.pth"
     shutil.copy(package_weights(), weights)
-    recorded = CnnEmbedder(CnnConfig(weights=str(weights), img_size=64)).config()
+    built = CnnEmbedder(CnnConfig(weights=str(weights), img_size=64))
+    built.save(tmp_path)
+    recorded = built.config()
     assert recorded["weights_sha256"] == CnnEmbedder.from_config(recorded).weights_sha256
     state = torch.load(weights, map_location="cpu", weights_only=True)
     state["_bn1.bias"] = state["_bn1.bias"] + 1e-3  # same keys and shapes, other values
@@ -233,7 +282,7 @@ def test_learned_whitening_round_trips_and_needs_enough_photos(cnn, tmp_path):
     vectors = fitted.embed(catalog)
     assert vectors.shape == (6, 8)
     np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
-    assert fitted.save(tmp_path) == [LEARNED_WHITENING_FILE]
+    assert fitted.save(tmp_path) == [ONNX_FILE.format(size=96), LEARNED_WHITENING_FILE]
     config = json.loads(json.dumps(fitted.config()))  # what the manifest keeps
     np.testing.assert_allclose(CnnEmbedder.load(tmp_path, config).embed(catalog), vectors, atol=1e-5)
     with pytest.raises(ValueError, match="needs at least 50 training photos, got 12"):
@@ -274,7 +323,8 @@ def test_cnn_vlad_concatenates_weighted_parts_keeps_sift_features_and_reweights(
     assert CnnVladEmbedder(cnn_part, combined.vlad, cnn_weight=1.0).part_weights() == {}
 
     written = combined.save(tmp_path)
-    assert set(written) == {"vlad_codebook.npy", "vlad_pca.faiss"}  # catalog-only: no CNN file
+    # catalog-only: no CNN whitening, its ONNX forward only
+    assert set(written) == {"vlad_codebook.npy", "vlad_pca.faiss", ONNX_FILE.format(size=96)}
     loaded = CnnVladEmbedder.load(tmp_path, json.loads(json.dumps(other.config())))
     np.testing.assert_allclose(loaded.embed(catalog), reweighted, atol=1e-5)
 

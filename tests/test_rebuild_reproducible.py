@@ -29,8 +29,9 @@ VECTOR_ATOL = 2e-5
 SCORE_ATOL = 5e-6
 FIGURE_RTOL = 1e-5
 CODEBOOK_ATOL = 1e-5  # float32 means of a few thousand descriptors; a flipped assignment moves one by ~0.1
-# written bit for bit by any rebuild: decoded pixels and SIFT features (integer descriptors)
-SAME_FILES = ("references.json", "reference_images.bin", "reference_features.npz")
+# written bit for bit by any rebuild: decoded pixels and SIFT features (integer descriptors),
+# and the CNN's ONNX forward (the exporter's bytes depend on the weights alone)
+SAME_FILES = ("references.json", "reference_images.bin", "reference_features.npz", "cnn_features_96.onnx")
 
 
 def _other_path() -> tuple[str, int]:
