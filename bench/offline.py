@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from bench.common import Scale, Timing, built_bundle, interleaved, ms, small_protocol
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
@@ -136,9 +138,13 @@ TEXT_DET_SIDES = (736, 480, 400)
 
 
 def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
-    """Seconds to read one grocery val photo's words at each detector size, and to score them against
-    an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one run."""
-    from roboeye.backends import reader_class
+    """Seconds to read one grocery val photo's words at each detector size, in the region of the item
+    geometry matched best (stage two's read: ``sift_ransac`` against the catalog images), and to score
+    them against an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one
+    run."""
+    from roboeye.backends import SiftRansacScorer, reader_class
+    from roboeye.backends.text_reader import Region
+    from roboeye.rerank import OUTLINE_MARGIN
     from roboeye.text import CatalogText, words_of
 
     repeats = scale.pick(3, 1, 1)
@@ -159,7 +165,23 @@ def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     variants = {"stage one (cnn_vlad)": lambda: [embedder.embed_views([photo]) for photo in photos]}
     for side, reader in readers.items():
         variants[f"read, det_side {side}"] = lambda reader=reader: [reader.read(photo) for photo in photos]
+    scorer = SiftRansacScorer()
+    references = [ReferenceData(r, scorer.precompute_reference(image)) for r, image in enumerate(images)]
+
+    def region_of(photo: np.ndarray) -> Region | None:
+        query = scorer.prepare_query(photo)
+        best = references[int(np.argmax(scorer.score(query, references)))]
+        outline = scorer.item_outline(query, best, photo.shape[:2])
+        return None if outline is None else Region(outline, OUTLINE_MARGIN * max(photo.shape[:2]))
+
+    regions = [region_of(photo) for photo in photos]
+    variants["read in the item's region, det_side 736"] = lambda: [
+        readers[736].read_lines(photo, region) for photo, region in zip(photos, regions, strict=True)
+    ]
     variants["score words, 8-item pool"] = lambda: [text.score(words, pool) for words in query_words]
-    heading = f"{len(photos)} grocery Packages val photos a round, {repeats} rounds interleaved"
+    heading = (
+        f"{len(photos)} grocery Packages val photos a round ({sum(r is not None for r in regions)} with "
+        f"a matched item's region), {repeats} rounds interleaved"
+    )
     timings = interleaved(variants, repeats=repeats)
     return per_photo_table(timings, len(photos), "stage one (cnn_vlad)", heading)

@@ -96,7 +96,6 @@ class StageTwoScores:
     geometric: np.ndarray  # (K,) float32 in [0, 1], one per reference, mean over the views
     text: dict[str, TextMatch] | None = None  # per distinct item of the references; None: words not read
     words: list[Word] | None = None  # what was read on the views (None: not read)
-    lines_off_item: int = 0  # lines read outside the best-matched item's outline, left out of ``words``
     prepare_seconds: float = 0.0  # the views' geometric preparation
     pair_seconds: float = 0.0  # all K pairs' geometric scores
     read_seconds: float = 0.0  # reading the views' words

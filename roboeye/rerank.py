@@ -15,12 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-import cv2
 import numpy as np
 
 from roboeye.answers import StageTwoScores
 from roboeye.backends import GeometricScorer, scorer_class
-from roboeye.backends.text_reader import TextLine, TextReader
+from roboeye.backends.text_reader import Region, TextReader
 from roboeye.bundle import Manifest, read_manifest
 from roboeye.catalog import ReferenceStore, load_catalog_text, load_reference_store, load_text_reader
 from roboeye.errors import CatalogMismatchError, InvalidInputError
@@ -144,26 +143,13 @@ def score_stage_two(
         lines = []
         for query, image in zip(prepared, images, strict=True):
             stop()
-            read = catalog.reader.read_lines(image)
             outline = None if best is None else scorer.item_outline(query, best, image.shape[:2])
-            margin_px = OUTLINE_MARGIN * max(image.shape[:2])
-            kept = read if outline is None else lines_inside(read, outline, margin_px)
-            scores.lines_off_item += len(read) - len(kept)
-            lines += [line.text for line in kept]
+            region = None if outline is None else Region(outline, OUTLINE_MARGIN * max(image.shape[:2]))
+            lines += [line.text for line in catalog.reader.read_lines(image, region)]
         scores.words = words_of(lines)  # each distinct word of the views once
         scores.text = catalog.text.score(scores.words, pool_items_of(catalog.store, reference_ids))
         scores.read_seconds = time.perf_counter() - t
     return scores
-
-
-def lines_inside(lines: Sequence[TextLine], outline: np.ndarray, margin_px: float) -> list[TextLine]:
-    """The lines whose box centre lies inside the (N, 2) ``outline`` or within ``margin_px`` of it."""
-    polygon = np.ascontiguousarray(outline, np.float32).reshape(-1, 1, 2)
-    return [
-        line
-        for line in lines
-        if cv2.pointPolygonTest(polygon, tuple(float(v) for v in line.box.mean(axis=0)), True) >= -margin_px
-    ]
 
 
 class RerankEngine:

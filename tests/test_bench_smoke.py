@@ -42,7 +42,11 @@ PROMISED = {
             "fired_over_stage_one",
         )
     ],
-    "text_read": ["read, det_side 736.over_base", "score words, 8-item pool.s_per_photo"],
+    "text_read": [
+        "read, det_side 736.over_base",
+        "read in the item's region, det_side 736.over_base",
+        "score words, 8-item pool.s_per_photo",
+    ],
     "catalogs": [
         "index_1000.ratios.qps_batch1",
         "index_1000.ivfpq.recall@16",

@@ -17,7 +17,7 @@ from indexer.build import build_bundle
 from indexer.csv_files import write_csv
 from indexer.incremental import add_items, remove_items
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
-from roboeye.backends.text_reader import TextLine, TextReader
+from roboeye.backends.text_reader import Region, TextLine, TextReader
 from roboeye.bundle import read_manifest
 from roboeye.catalog import CATALOG_TEXT_FILE, load_catalog_text
 from roboeye.images import ImageLimits, decode_image
@@ -164,10 +164,11 @@ class _TwoLines(TextReader):
 
     backend_id = "two-lines"
 
-    def read_lines(self, image: np.ndarray) -> list[TextLine]:
+    def read_lines(self, image: np.ndarray, region: Region | None = None) -> list[TextLine]:
         h, w = image.shape[:2]
         box = np.array([[-20, -8], [20, -8], [20, 8], [-20, 8]], np.float32)
-        return [TextLine("Vanilla", box + (w / 4, h / 2)), TextLine("Blueberry", box + (3 * w / 4, h / 2))]
+        lines = [TextLine("Vanilla", box + (w / 4, h / 2)), TextLine("Blueberry", box + (3 * w / 4, h / 2))]
+        return [line for line in lines if region is None or region.holds(line.box)]
 
     @classmethod
     def option_names(cls) -> frozenset[str]:
@@ -190,7 +191,7 @@ def test_stage_two_counts_the_words_on_the_matched_pack_not_its_neighbours(root:
     vanilla = rerank.store.item_ids.index("Alpro-Vanilla-Soyghurt")
     others = [r for r in range(len(rerank.store.item_ids)) if r != vanilla]
     scores = score_stage_two(rerank, [view], [vanilla, *others], read_text=True)
-    assert [word.display for word in scores.words] == ["Vanilla"] and scores.lines_off_item == 1
+    assert [word.display for word in scores.words] == ["Vanilla"]
     blank = np.full_like(view, 255)  # nothing matched: no outline, every line counts
     scores = score_stage_two(rerank, [blank], [vanilla], read_text=True)
-    assert [word.display for word in scores.words] == ["Vanilla", "Blueberry"] and scores.lines_off_item == 0
+    assert [word.display for word in scores.words] == ["Vanilla", "Blueberry"]

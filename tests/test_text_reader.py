@@ -55,6 +55,18 @@ def test_a_blank_image_reads_nothing_and_a_bad_one_is_refused(reader: tr.RapidOc
         reader.read(np.zeros((120, 200), np.uint8))
 
 
+def test_a_region_is_read_alone(reader: tr.RapidOcrReader, bravo: np.ndarray) -> None:
+    h, w = bravo.shape[:2]  # 198 x 198: every line read lies in the top half (centres at y 49-88)
+    top = tr.Region(np.float32([[0, 0], [w, 0], [w, h / 2], [0, h / 2]]), margin_px=10)
+    keys = {word.key for word in words_of(line.text for line in reader.read_lines(bravo, top))}
+    # the brand and the flavour as in the whole image's read; its reading of the script word beside
+    # them ("Crpulet") changes with the boxes' sub-pixel edges
+    assert {"bravo", "apple", "juice"} <= keys and len(keys) == len(words_of(reader.read(bravo)))
+    bottom = tr.Region(np.float32([[0, 0.7 * h], [w, 0.7 * h], [w, h], [0, h]]), margin_px=10)
+    assert reader.read_lines(bravo, bottom) == []
+    assert reader.read_lines(bravo, tr.Region(np.float32([[500, 500], [600, 600], [500, 600]]), 10)) == []
+
+
 def test_max_lines_bounds_the_lines_read(bravo: np.ndarray) -> None:
     assert len(tr.RapidOcrReader(tr.RapidOcrConfig(max_lines=1)).read(bravo)) <= 1
 

@@ -163,14 +163,16 @@ def test_a_neighbouring_brands_words_count_neither_for_it_nor_against_the_siblin
     assert "Arla" not in shelf["alpro-blueberry"].contradicting
 
 
-def test_only_the_lines_on_the_matched_item_count():
-    from roboeye.backends.text_reader import TextLine
-    from roboeye.rerank import lines_inside
+def test_a_region_holds_the_lines_on_the_matched_item_and_bounds_the_read():
+    from roboeye.backends.text_reader import Region
 
-    def line(text: str, x: float, y: float) -> TextLine:  # a 20 x 10 px box centred on (x, y)
-        return TextLine(text, np.array([[x - 10, y - 5], [x + 10, y - 5], [x + 10, y + 5], [x - 10, y + 5]]))
+    def box(x: float, y: float) -> np.ndarray:  # a 20 x 10 px box centred on (x, y)
+        return np.array([[x - 10, y - 5], [x + 10, y - 5], [x + 10, y + 5], [x - 10, y + 5]])
 
     outline = np.array([[100, 100], [200, 100], [200, 300], [100, 300]], np.float32)
-    lines = [line("Vanilla", 150, 200), line("edge", 205, 200), line("apple", 260, 200)]
-    assert [x.text for x in lines_inside(lines, outline, margin_px=10)] == ["Vanilla", "edge"]
-    assert [x.text for x in lines_inside(lines, outline, margin_px=0)] == ["Vanilla"]
+    boxes = {"Vanilla": box(150, 200), "edge": box(205, 200), "apple": box(260, 200)}
+    assert [t for t, b in boxes.items() if Region(outline, margin_px=10).holds(b)] == ["Vanilla", "edge"]
+    assert [t for t, b in boxes.items() if Region(outline, margin_px=0).holds(b)] == ["Vanilla"]
+    assert Region(outline, 10).bounds((400, 600)) == (90, 90, 210, 310)
+    assert Region(outline, 10).bounds((250, 150)) == (90, 90, 150, 250)  # within the image
+    assert Region(outline + 1000, 10).bounds((250, 150)) == (150, 250, 150, 250)  # off it: empty

@@ -5,10 +5,12 @@ files inside the installed ``rapidocr`` package (Apache-2.0; https://github.com/
 models from PaddleOCR). No angle classifier. Nothing is downloaded: the files are given to rapidocr by
 path, and their sha256 is recorded in ``config()`` and checked in ``from_config``.
 
-The pipeline is rapidocr's own detector and recognizer, driven here for two reasons: the detector
-is run at a bounded scale (the short side at ``det_side``, down as well as up), and the
-``max_lines`` lines kept are chosen by detection score before recognition (rapidocr 3.10 sorts its
-boxes without their scores).
+The pipeline is rapidocr's own detector and recognizer, driven here for three reasons: the detector
+is run at a bounded scale (the short side at ``det_side``, down as well as up), the ``max_lines``
+lines kept are chosen by detection score before recognition (rapidocr 3.10 sorts its boxes without
+their scores), and a view whose item has been located (a ``Region``) is read there alone: the
+detector sees the item's bounding box at the whole view's scale, and only the lines on the item are
+recognised.
 
 Install (rapidocr declares opencv-python-headless, which must not sit beside our contrib build):
 ``pip install --no-deps rapidocr==3.10.0 && pip install 'roboeye[text]'``.
@@ -44,6 +46,30 @@ class TextLine:
     box: np.ndarray  # (4, 2) float32 corners, (x, y) px of the image read
 
 
+@dataclass(frozen=True)
+class Region:
+    """Where the item lies in a view: its (N, 2) outline, px, and how far outside it a line's centre
+    may lie and still count as on the item."""
+
+    outline: np.ndarray
+    margin_px: float
+
+    def holds(self, box: np.ndarray) -> bool:
+        """Whether a (4, 2) box's centre lies inside the outline or within the margin of it."""
+        polygon = np.ascontiguousarray(self.outline, np.float32).reshape(-1, 1, 2)
+        centre = tuple(float(v) for v in box.mean(axis=0))
+        return cv2.pointPolygonTest(polygon, centre, True) >= -self.margin_px
+
+    def bounds(self, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1): the outline's bounding box grown by the margin, within an (H, W) image
+        (empty when the outline lies outside it)."""
+        low = np.floor(self.outline.min(axis=0) - self.margin_px)
+        high = np.ceil(self.outline.max(axis=0) + self.margin_px)
+        x0, y0 = (int(np.clip(v, 0, n)) for v, n in zip(low, (shape[1], shape[0]), strict=True))
+        x1, y1 = (int(np.clip(v, 0, n)) for v, n in zip(high, (shape[1], shape[0]), strict=True))
+        return x0, y0, max(x0, x1), max(y0, y1)
+
+
 class TextReader(ABC):
     """Reads the text lines in an image. Images are RGB ``uint8`` arrays of shape (H, W, 3)."""
 
@@ -60,9 +86,9 @@ class TextReader(ABC):
         return cls.from_config(check_options(cls.backend_id, cls.option_names(), options))
 
     @abstractmethod
-    def read_lines(self, image: np.ndarray) -> list[TextLine]:
+    def read_lines(self, image: np.ndarray, region: Region | None = None) -> list[TextLine]:
         """The text lines read in one (H, W, 3) RGB uint8 image with where they are, in reading order
-        (top to bottom, left to right)."""
+        (top to bottom, left to right); with ``region``, only the lines whose box it ``holds``."""
 
     def read(self, image: np.ndarray) -> list[str]:
         """The text of ``read_lines``."""
@@ -198,26 +224,37 @@ class RapidOcrReader(TextReader):
         self._engine = _engine(self.models["det"], self.models["rec"], self.cfg.threads)
         self._lock = threading.Lock()
 
-    def _detector_input(self, bgr: np.ndarray) -> np.ndarray:
-        """(1, 3, H', W') float32 in [-1, 1]: the short side at det_side, the long at most MAX_SIDE,
-        both rounded to multiples of 32."""
+    def _detector_input(self, bgr: np.ndarray, ratio: float) -> np.ndarray:
+        """(1, 3, H', W') float32 in [-1, 1]: the image scaled by ``ratio``, each side rounded to a
+        multiple of 32."""
         h, w = bgr.shape[:2]
-        ratio = min(self.cfg.det_side / min(h, w), MAX_SIDE / max(h, w))
         size = (max(32, round(w * ratio / 32) * 32), max(32, round(h * ratio / 32) * 32))  # (W', H')
         resized = cv2.resize(bgr, size).astype(np.float32)
         return ((resized / 127.5 - 1.0).transpose(2, 0, 1))[None]  # (1, 3, H', W')
 
-    def read_lines(self, image: np.ndarray) -> list[TextLine]:
+    def read_lines(self, image: np.ndarray, region: Region | None = None) -> list[TextLine]:
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InvalidInputError(f"expected an RGB uint8 (H, W, 3) image, got {image.dtype} {image.shape}")
         bgr = np.ascontiguousarray(image[..., ::-1])  # rapidocr's models take OpenCV's BGR
+        h, w = bgr.shape[:2]
+        # the whole view's scale: the short side at det_side, the long at most MAX_SIDE
+        ratio = min(self.cfg.det_side / min(h, w), MAX_SIDE / max(h, w))
+        x0, y0, x1, y1 = (0, 0, w, h) if region is None else region.bounds((h, w))
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return []
+        window = bgr[y0:y1, x0:x1]
         engine = self._engine
         with self._lock:
-            prediction = engine.detector.session(self._detector_input(bgr))
-            boxes, scores = engine.detector.postprocess_op(prediction, bgr.shape[:2])  # (N, 4, 2) original px
+            prediction = engine.detector.session(self._detector_input(window, ratio))
+            boxes, scores = engine.detector.postprocess_op(prediction, window.shape[:2])  # window px
+            boxes = np.asarray(boxes, np.float32).reshape(-1, 4, 2) + np.float32([x0, y0])
+            scores = np.asarray(scores, np.float64).reshape(-1)
+            if region is not None:
+                held = np.array([region.holds(box) for box in boxes], bool)
+                boxes, scores = boxes[held], scores[held]
             if len(boxes) == 0:
                 return []
-            keep = np.argsort(-np.asarray(scores), kind="stable")[: self.cfg.max_lines]
+            keep = np.argsort(-scores, kind="stable")[: self.cfg.max_lines]
             boxes = boxes[keep][_reading_order(boxes[keep])]
             crops = [engine.crop(bgr, box.astype(np.float32)) for box in boxes]
             result = engine.recognizer(engine.rec_input(img=crops))
