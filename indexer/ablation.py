@@ -20,7 +20,14 @@ from indexer.evaluate import (
     precision_recall,
     recall_at_k,
 )
-from indexer.evidence import GEOMETRIC_ORDER, POOL_SIZES, QueryEvidence, ranking
+from indexer.evidence import (
+    GEOMETRIC_ORDER,
+    POOL_SIZES,
+    QueryEvidence,
+    ranking,
+    verified_pairs,
+    with_pool_margin,
+)
 from roboeye.gate import LABEL_RULES, LabelRule
 from roboeye.ranking import Fusion
 
@@ -83,6 +90,7 @@ class Ablation:
     label_rule: LabelRule
     rankings: dict[str, list[list[str]]]  # row name -> per-query item rankings (for reports)
     fired: list[bool]  # the gate's decision per query (all False without a gate)
+    pool_margin: float | None = None  # the bundle's: re-ranking verifies the references within it
 
     @property
     def always_name(self) -> str:
@@ -109,8 +117,13 @@ def ablation_table(
     fusion_weights: Sequence[float] = (),
     other_fusions: Mapping[str, Fusion] | None = None,
     two_d_variants: Mapping[str, list[list[str]]] | None = None,
+    pool_margin: float | None = None,
 ) -> Ablation:
     """All rows from the evidence; gate precision/recall are against its own labels (``label_rule``).
+
+    Re-ranking rows verify the pool references within the bundle's ``pool_margin`` of the best 2D
+    score, as serving does (unless the words are read); one more row at the bundle's K verifies them
+    all, and "geometric only" scores every reference it names.
 
     Per K: the geometric order and the bundle's fusion; at the bundle's K also linear fusions
     with each of ``fusion_weights``, reciprocal-rank fusion and ``other_fusions`` (name -> fusion).
@@ -119,6 +132,7 @@ def ablation_table(
     """
     if not evidence:
         raise ValueError("no queries to tabulate")
+    whole_pool, evidence = with_pool_margin(evidence, None), with_pool_margin(evidence, pool_margin)
     truths = [e.truth for e in evidence]
     base = np.array([e.embed_seconds + e.search_seconds for e in evidence])
     prep = np.array([e.prepare_seconds for e in evidence])
@@ -151,13 +165,12 @@ def ablation_table(
             )
         )  # fmt: skip
 
-    def cost(k: int, f: Fusion = fusion) -> np.ndarray:
-        geometric = base + prep + pair * np.array([min(k, len(e.ref_ids)) for e in evidence])
-        return geometric + read
+    def cost(k: int, among: Sequence[QueryEvidence] = evidence) -> np.ndarray:
+        return base + prep + pair * np.array([verified_pairs(e, k) for e in among]) + read
 
     def always(k: int, f: Fusion, name: str | None = None) -> list[list[str]]:
         ranked = [ranking(e, item_of_reference, k, f) for e in evidence]
-        add(name or f"always re-rank top {k}, {f.describe()}", ranked, k, every, cost(k, f))
+        add(name or f"always re-rank top {k}, {f.describe()}", ranked, k, every, cost(k))
         return ranked
 
     none, every = np.zeros(len(evidence), bool), np.ones(len(evidence), bool)
@@ -171,7 +184,8 @@ def ablation_table(
     geo_depth = min(len(e.geo) for e in evidence)
     geo_pool = max(len(e.ref_ids) for e in evidence) if all_geo else geo_depth
     name = "geometric only, whole gallery" if all_geo else f"geometric only, 2D top {geo_pool}"
-    add(name, [ranking(e, item_of_reference, geo_pool) for e in evidence], geo_pool, every, cost(geo_pool))
+    add(name, [ranking(e, item_of_reference, geo_pool) for e in whole_pool], geo_pool, every,
+        cost(geo_pool, whole_pool))  # fmt: skip
 
     sizes = [k for k in pool_sizes if k <= geo_depth or all_geo]
     fusions = [GEOMETRIC_ORDER, fusion]
@@ -188,6 +202,10 @@ def ablation_table(
     for label, f in (other_fusions or {}).items():
         always(k, f, f"always re-rank top {k}, {label}")
     after = always(k, fusion)
+    if pool_margin is not None:
+        whole = [ranking(e, item_of_reference, k, fusion) for e in whole_pool]
+        add(f"always re-rank top {k}, {fusion.describe()}, every reference verified", whole, k, every,
+            cost(k, whole_pool))  # fmt: skip
     labels = np.array(
         [_label(b, a, t, label_rule) for b, a, t in zip(two_d, after, truths, strict=True)], bool
     )
@@ -201,7 +219,9 @@ def ablation_table(
             base + gate_cost + np.where(fired, cost(k) - base, 0.0), precision, recall)  # fmt: skip
     add(f"oracle gate ({label_rule} labels), top {k} {fusion.describe()}", oracle, k, labels,
         base + np.where(labels, cost(k) - base, 0.0))  # fmt: skip
-    return Ablation(rows, len(evidence), gallery, fusion, bundle_pool, label_rule, rankings, fired.tolist())
+    return Ablation(
+        rows, len(evidence), gallery, fusion, bundle_pool, label_rule, rankings, fired.tolist(), pool_margin
+    )
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -215,7 +235,8 @@ def markdown_table(ablation: Ablation, title: str = "") -> str:
         lines += [f"### {title}", ""]
     lines += [
         f"{ablation.queries} queries, {ablation.gallery} gallery, bundle K={ablation.bundle_pool}, "
-        f"fusion {ablation.fusion.describe()}, gate labels: {ablation.label_rule}; seconds are "
+        f"fusion {ablation.fusion.describe()}, pool margin {ablation.pool_margin}, gate labels: "
+        f"{ablation.label_rule}; seconds are "
         "per query on this machine, estimated from the measured per-stage costs.",
         "",
         "| configuration | K | R@1 | vs 2D (R@1) | same-brand errors | R@2 | R@3 | MRR | ceiling R@K "

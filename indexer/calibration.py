@@ -29,7 +29,15 @@ from typing import Any
 import numpy as np
 
 from indexer.evaluate import ONE_SIDED_5_PERCENT, Galleries, beats, mean_reciprocal_rank, recall_at_k
-from indexer.evidence import EmbeddedQuery, QueryEvidence, ranked_depth, ranking
+from indexer.evidence import (
+    EmbeddedQuery,
+    QueryEvidence,
+    ranked_depth,
+    ranking,
+    verified_geo_mask,
+    verified_pairs,
+    with_pool_margin,
+)
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.identify import IdentifyCatalog
 from roboeye.ranking import Fusion, item_features, rank_items, sigmoid
@@ -171,6 +179,7 @@ class RerankChoice:
     fusion: Fusion
     recall_at_1: float
     mrr: float
+    pool_margin: float | None = None  # chosen after K and the fusion (``choose_pool_margin``)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -296,6 +305,53 @@ def choose_rerank_settings(
     at_default = [(c.pool_size, c.fusion) for c in grid].index(default)
     best, held = beyond_chance_best(hits, at_default, key)
     return grid[best], grid, held
+
+
+@dataclass(frozen=True)
+class MarginChoice:
+    margin: float | None  # None: every pool reference verified
+    recall_at_1: float  # ALWAYS, at the chosen K and fusion
+    mean_pairs: float  # references verified per query
+    lost: int  # queries right with the whole pool verified, wrong at this margin
+    out_of_reach: int  # 2D errors whose item the pool holds, left unverified at this margin
+
+
+def truth_in_reach(ev: QueryEvidence, item_of_reference: np.ndarray, pool: int) -> bool:
+    """Whether stage two verifies one of the true item's references among the 2D top ``pool``."""
+    refs = ev.ref_ids[: min(pool, len(ev.geo))]
+    checked = verified_geo_mask(ev, len(refs))
+    return any(item_of_reference[r] == ev.truth for r in refs[checked].tolist())
+
+
+def choose_pool_margin(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    choice: RerankChoice,
+    margins: Sequence[float],
+) -> tuple[float | None, list[MarginChoice]]:
+    """The smallest margin at which, with ``choice``, every 2D error whose item the pool holds stays
+    in stage two's reach and ALWAYS keeps every query right that it gets right with the whole pool
+    verified; and every candidate's figures (the whole pool last). None where no margin qualifies or
+    2D makes no such error to judge one by. A margin saves pairs and cannot add right answers beyond
+    chance, so it is kept on losing nothing, not on a gain."""
+    k, fusion = choice.pool_size, choice.fusion
+    whole_pool = with_pool_margin(evidence, None)
+    whole = top1_hits(whole_pool, item_of_reference, k, fusion)
+    errors = [
+        i for i, ev in enumerate(whole_pool)
+        if ranking(ev, item_of_reference)[:1] != [ev.truth] and truth_in_reach(ev, item_of_reference, k)
+    ]  # fmt: skip
+
+    def measured(margin: float | None) -> MarginChoice:
+        at = with_pool_margin(evidence, margin)
+        hits = top1_hits(at, item_of_reference, k, fusion)
+        pairs = float(np.mean([verified_pairs(e, k) for e in at]))
+        out = sum(not truth_in_reach(at[i], item_of_reference, k) for i in errors)
+        return MarginChoice(margin, float(hits.mean()), pairs, int((whole & ~hits).sum()), out)
+
+    grid = [measured(m) for m in sorted(set(margins))] + [measured(None)]
+    chosen = next((c.margin for c in grid if not c.lost and not c.out_of_reach), None)
+    return (chosen if errors else None), grid
 
 
 def cannot_teach(

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from indexer.evaluate import EVAL_TOP_K, Galleries
 from roboeye.answers import RerankPolicy
 from roboeye.identify import IdentifyCatalog, StageOne, gate_decision
 from roboeye.images import ImageLimits, decode_image
-from roboeye.ranking import Fusion, RankedItem, rank_items
+from roboeye.ranking import Fusion, RankedItem, rank_items, verified
 from roboeye.rerank import RerankCatalog, score_stage_two, scorer_takes_features
 from roboeye.text import CatalogText, TextMatch, Word
 
@@ -63,6 +63,9 @@ class QueryEvidence:
     words: list[Word] | None = None  # the words read on the views; None: not read
     text: CatalogText | None = None  # the catalog's words they are scored against
     read_seconds: float = 0.0  # reading the views' words (once per query)
+    # stage two verifies the pool references within this of the best 2D score where the words are not
+    # read (``ranking.verified``): the others' geometric scores count as 0, as serving leaves them
+    pool_margin: float | None = None
     _text_by_pool: dict[int, dict[str, TextMatch]] = field(default_factory=dict, repr=False)
 
     @property
@@ -188,4 +191,26 @@ def answer_items(
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
     text = ev.text_evidence(item_of_reference, pool)
-    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, ev.geo[:pool], fusion, text)
+    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, verified_geo(ev)[:pool], fusion, text)
+
+
+def verified_geo_mask(ev: QueryEvidence, pool: int) -> np.ndarray:
+    """(pool,) bool: which of the 2D top ``pool`` references stage two verifies for this query (all
+    where the words are read or ``ev.pool_margin`` is None)."""
+    margin = None if ev.words is not None else ev.pool_margin
+    return verified(ev.ref_scores[:pool], margin)
+
+
+def verified_geo(ev: QueryEvidence) -> np.ndarray:
+    """(G,) the geometric scores stage two gives: 0 for the references it leaves unverified."""
+    return np.where(verified_geo_mask(ev, len(ev.geo)), ev.geo, 0.0).astype(np.float32)
+
+
+def with_pool_margin(evidence: Sequence[QueryEvidence], margin: float | None) -> list[QueryEvidence]:
+    """The evidence as stage two with ``margin`` gives it."""
+    return [replace(ev, pool_margin=margin) for ev in evidence]
+
+
+def verified_pairs(ev: QueryEvidence, pool: int) -> int:
+    """How many of the 2D top ``pool`` references stage two scores for this query."""
+    return int(verified_geo_mask(ev, min(pool, len(ev.geo))).sum())

@@ -30,11 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from indexer.calibration import (
+    MarginChoice,
     PartWeightSearch,
     RerankChoice,
     budgeted_share,
     cannot_teach,
     choose_part_weights,
+    choose_pool_margin,
     choose_rerank_settings,
     fit_learned_fusion,
     top1_hits,
@@ -44,7 +46,14 @@ from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
 from indexer.evaluate import Galleries, answers_to_show, beats, format_figure
-from indexer.evidence import EmbeddedQuery, QueryEvidence, collect_evidence, embed_queries, ranking
+from indexer.evidence import (
+    EmbeddedQuery,
+    QueryEvidence,
+    collect_evidence,
+    embed_queries,
+    ranking,
+    with_pool_margin,
+)
 from roboeye.answers import RerankPolicy
 from roboeye.bundle import GateRecord, Manifest, Rerank, publish_root_of, release, write_version
 from roboeye.confidence import Calibrator, ConfidenceConfig
@@ -137,7 +146,9 @@ def publish_with_gate(
     )
     content = replace(content, gate=record, confidence=calibrator.as_dict() if calibrator else None)
     if rerank is not None:
-        content = replace(content, rerank=Rerank(rerank.pool_size, rerank.fusion.as_dict()))
+        content = replace(
+            content, rerank=Rerank(rerank.pool_size, rerank.fusion.as_dict(), rerank.pool_margin)
+        )
     replaced = {GATE_FILE}
     if catalog is not None:
         content = replace(content, embedder=replace(content.embedder, config=catalog.embedder.config()))
@@ -318,6 +329,34 @@ def choose_k_and_fusion(
     return RerankSettings(choice, grid, default_held, learned, hit_2d, hit_choice, too_easy, reason)
 
 
+def choose_margin(
+    evidence: list[QueryEvidence],
+    item_of_reference: np.ndarray,
+    settings: RerankSettings,
+    config: GateTrainingConfig,
+    progress: Callable[[str], None],
+) -> tuple[RerankSettings, list[MarginChoice]]:
+    """The settings with the pool margin chosen at their K and fusion (``choose_pool_margin``), and
+    every candidate's figures; none where the photos look like the embedder's own (``too_easy``):
+    their 2D errors, by which a margin is judged, are not production's."""
+    if not config.pool_margins:
+        return settings, []
+    if settings.too_easy:
+        progress("pool margin: none, every pool reference verified (these queries cannot judge one)")
+        return settings, []
+    choice = settings.choice
+    margin, grid = choose_pool_margin(evidence, item_of_reference, choice, config.pool_margins)
+    table = ", ".join(
+        f"{'all' if c.margin is None else c.margin} {c.recall_at_1:.3f} ({c.mean_pairs:.1f})" for c in grid
+    )
+    progress(
+        f"pool margin: {'none, every pool reference verified' if margin is None else margin} "
+        f"(ALWAYS Recall@1 and references verified per query, by margin: {table})"
+    )
+    hits = top1_hits(with_pool_margin(evidence, margin), item_of_reference, choice.pool_size, choice.fusion)
+    return replace(settings, choice=replace(choice, pool_margin=margin), hit_choice=hits), grid
+
+
 def train_or_fall_back(
     evidence: list[QueryEvidence],
     item_of_reference: np.ndarray,
@@ -454,6 +493,9 @@ def train_and_publish(
     item_of_reference = catalog.index.item_of_reference
     evidence = in_catalog_evidence(all_evidence, item_of_reference, progress)  # step 4 sees all
     settings = choose_k_and_fusion(evidence, item_of_reference, config, progress)
+    settings, margins = choose_margin(evidence, item_of_reference, settings, config, progress)
+    margin = settings.choice.pool_margin
+    evidence, all_evidence = with_pool_margin(evidence, margin), with_pool_margin(all_evidence, margin)
     gate = train_or_fall_back(evidence, item_of_reference, settings, config, progress)
     training = {
         "queries": len(evidence),
@@ -463,9 +505,11 @@ def train_and_publish(
         # whether config's fallback K and w held, no grid point beating them beyond chance
         "rerank_default_held": settings.default_held,
         "learned_fusion": settings.learned_fusion.as_dict() if settings.learned_fusion else None,
+        "pool_margins": [asdict(c) for c in margins],
         "part_weights": parts and part_weights_record(parts),
     }
-    all_evidence += view_prefix_evidence(catalog, rerank, fresh, config, galleries, progress)
+    prefixes = view_prefix_evidence(catalog, rerank, fresh, config, galleries, progress)
+    all_evidence += with_pool_margin(prefixes, margin)
     calibrator = fit_answer_calibrator(all_evidence, catalog, settings.choice, gate, confidence, progress)
     reweighted = catalog if catalog is not fitted else None  # the index is rewritten only if it changed
     manifest = publish_with_gate(bundle, gate, training, settings.choice, reweighted, calibrator, staged)

@@ -21,7 +21,7 @@ import numpy as np
 
 from indexer.ablation import Ablation
 from indexer.evaluate import format_figure, recall_at_k
-from indexer.evidence import QueryEvidence
+from indexer.evidence import QueryEvidence, verified_geo_mask
 from roboeye.answers import describe_words
 from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image, resize_long_side
@@ -248,11 +248,11 @@ class _SampleDrawer:
         position: dict[str, int],
     ) -> str:
         """Saves the query and ranking ``name``'s top 5 (true item framed green) as one PNG; its name."""
-        k = self.ablation.bundle_pool
+        checked = verified_geo_mask(ev, min(self.ablation.bundle_pool, len(ev.geo)))  # what stage two scored
         tiles = [_thumb(query_rgb, ["query", ev.truth[:20]], None)]
         for rank, item in enumerate(self.ablation.rankings[name][i][:5], start=1):
             ref, pos = best_ref[item], position[item]
-            geo = f"{ev.geo[pos]:.2f}" if pos < min(k, len(ev.geo)) and label == "after" else "-"
+            geo = f"{ev.geo[pos]:.2f}" if pos < len(checked) and checked[pos] and label == "after" else "-"
             frame = GREEN if item == ev.truth else RED
             tiles.append(
                 _thumb(

@@ -80,6 +80,7 @@ class Identification:
     ranking_2d: list[str]  # every searched item in stage-one order
     scores_2d: list[float]  # their stage-one scores
     pool_items: int = 0  # how many of ranking_2d the K re-ranked references cover (0 = unknown)
+    references_verified: int = 0  # pool references stage two scored (0: it gave no scores)
     verdict: Verdict = Verdict.UNSPECIFIED
     confidence: float | None = None  # calibrated P(the top item is the true one); None without a calibrator
     confidence_threshold: float | None = None  # the minimum confidence the verdict was given at

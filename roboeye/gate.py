@@ -178,6 +178,9 @@ class GateTrainingConfig:
     # the re-ranking settings gate training chooses first, by ALWAYS Recall@1 on the same queries
     pool_sizes: tuple[int, ...] = (4, 8, 16, 32)
     fusion_weights: tuple[float, ...] = (0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
+    # then the pool margin: stage two verifies the pool references within it of the best 2D score
+    # (cosine units; indexer.calibration.choose_pool_margin); () verifies them all
+    pool_margins: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3)
     # evidence that cannot teach a gate: 2D Recall@1 this high (photos like the embedder's own), or
     # fewer queries than this whose top-1 correctness re-ranking changes
     max_teachable_recall: float = 0.98
@@ -198,6 +201,8 @@ class GateTrainingConfig:
             raise ValueError(f"unknown label rule {self.label_rule!r}; known: {', '.join(LABEL_RULES)}")
         if self.input_kind not in GATE_INPUTS:
             raise ValueError(f"unknown gate input {self.input_kind!r}; known: {', '.join(GATE_INPUTS)}")
+        if any(not margin >= 0 for margin in self.pool_margins):
+            raise ValueError(f"pool margins must be numbers >= 0, got {list(self.pool_margins)}")
 
 
 @dataclass

@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +40,7 @@ from roboeye.confidence import MAX_LISTED, Assessment, Calibrator
 from roboeye.errors import CancelledError, CatalogMismatchError, InvalidInputError, RerankFailedError
 from roboeye.gate import GATE_FILE, MarginRule, TrainedGate, gate_input
 from roboeye.images import ImageLimits, decode_views
-from roboeye.ranking import Fusion, RankedItem, rank_items
+from roboeye.ranking import Fusion, RankedItem, rank_items, verified
 from roboeye.rerank import QueryViews, Reranker
 from roboeye.text import CatalogText
 
@@ -135,6 +135,10 @@ class IdentifyCatalog:
     @property
     def pool_size(self) -> int:
         return self.manifest.content.rerank.pool_size
+
+    @property
+    def pool_margin(self) -> float | None:
+        return self.manifest.content.rerank.pool_margin
 
     @classmethod
     def load(cls, path: Path | str) -> IdentifyCatalog:
@@ -258,12 +262,14 @@ class IdentifyEngine:
         timings.gate_seconds = time.perf_counter() - t
         t = time.perf_counter()
 
-        scores, degraded_reason = None, ""
+        scores, degraded_reason, checked = None, "", np.zeros(0, bool)
         if cancelled is not None and cancelled.is_set():
             raise CancelledError("the call was cancelled")
         if (fire or words_needed) and len(stage.ref_ids):
             pool_ids = stage.ref_ids[:pool]
-            scores, degraded_reason = self._rerank(views, pool_ids, request.deadline, words_needed)
+            # the words are read against the whole pool; geometry alone checks those within the margin
+            checked = verified(stage.ref_scores[:pool], None if words_needed else catalog.pool_margin)
+            scores, degraded_reason = self._rerank(views, pool_ids, checked, request.deadline, words_needed)
         timings.rerank_seconds = time.perf_counter() - t
 
         reranked = fire and scores is not None
@@ -283,6 +289,7 @@ class IdentifyEngine:
             ranking_2d=[item.item_id for item in stage.items],
             scores_2d=stage.scores_2d,
             pool_items=len({catalog.index.item_of_reference[r] for r in stage.ref_ids[:pool].tolist()}),
+            references_verified=int(checked.sum()) if scores is not None else 0,
             verdict=assessment.verdict,
             confidence=assessment.confidence,
             confidence_threshold=assessment.threshold,
@@ -294,27 +301,36 @@ class IdentifyEngine:
         )
 
     def _rerank(
-        self, views: QueryViews, pool_ids: np.ndarray, deadline: float | None, read_text: bool
+        self,
+        views: QueryViews,
+        pool_ids: np.ndarray,
+        checked: np.ndarray,
+        deadline: float | None,
+        read_text: bool,
     ) -> tuple[StageTwoScores | None, str]:
-        """Stage two's scores of the pool, or (None, reason) when the answer must fall back to 2D."""
+        """Stage two's scores of the pool (0 for the references not ``checked``), or (None, reason)
+        when the answer must fall back to 2D."""
         timeout = None
         if deadline is not None:
             timeout = deadline - time.monotonic()
             if timeout < self.settings.min_rerank_seconds:
                 return None, "deadline"
+        sent = pool_ids[checked]
         try:
-            scores = self.reranker.rerank(self.catalog.version, views, pool_ids.tolist(), timeout, read_text)
+            scores = self.reranker.rerank(self.catalog.version, views, sent.tolist(), timeout, read_text)
         except RerankFailedError as exc:
             log.warning("re-ranking failed, answering with the 2D ranking: %s", exc)
             return None, exc.reason
         except CatalogMismatchError as exc:
             log.warning("re-ranker serves another catalog, answering with the 2D ranking: %s", exc)
             return None, "catalog_mismatch"
-        if scores.geometric.shape != (len(pool_ids),):
+        if scores.geometric.shape != (len(sent),):
             shape = scores.geometric.shape
-            log.warning("the re-ranker gave %s scores for %d references", shape, len(pool_ids))
+            log.warning("the re-ranker gave %s scores for %d references", shape, len(sent))
             return None, "reranker_error"
-        return scores, ""
+        geometric = np.zeros(len(pool_ids), np.float32)
+        geometric[checked] = scores.geometric
+        return replace(scores, geometric=geometric), ""
 
 
 def _match(item: RankedItem, names: Sequence[str]) -> Match:

@@ -17,6 +17,9 @@ Where the words on the pack were read (``roboeye.text``), every fusion adds
 item's own words seen raise it, a pool sibling's words that the item lacks lower it.
 The items carry their text evidence whatever the weight: the verdict reads it.
 
+Stage two verifies only the pool references whose 2D score lies within the bundle's pool margin of
+the best one (``verified``; the others keep g = 0 and stay in the pool), unless the words are read.
+
 Ties keep the 2D order. Legend: R references searched (2D order), G references
 with a geometric score (the first G of them), I items.
 """
@@ -104,6 +107,15 @@ class RankedItem:
     rank_2d: int  # 1-based
     reference: int  # the reference the score comes from
     text: TextMatch | None = None  # the words read on the query against the item's; None: not read
+
+
+def verified(scores_2d: np.ndarray, margin: float | None) -> np.ndarray:
+    """(K,) bool: which references of a pool (2D scores in stage one's order, best first) stage two
+    verifies: those within ``margin`` of the best (None: all)."""
+    scores = np.asarray(scores_2d, np.float64)
+    if margin is None or not len(scores):
+        return np.ones(len(scores), bool)
+    return scores >= scores[0] - margin
 
 
 def _two_d_items(

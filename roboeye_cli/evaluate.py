@@ -100,7 +100,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     from indexer.calibration import part_weight_rankings
     from indexer.confidence_training import evidence_open_set_figures
     from indexer.evaluate import open_set_markdown
-    from indexer.evidence import EmbeddedQuery, collect_evidence
+    from indexer.evidence import EmbeddedQuery, collect_evidence, with_pool_margin
     from roboeye.identify import IdentifyCatalog
     from roboeye.ranking import Fusion
     from roboeye.rerank import RerankCatalog
@@ -111,6 +111,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     evidence = collect_evidence(
         catalog, rerank, queries, max(pool_sizes + [catalog.pool_size]), galleries, progress=log
     )
+    evidence = with_pool_margin(evidence, catalog.pool_margin)  # as serving verifies the pool
     gate = catalog.manifest.content.gate
     learned = gate.training.get("learned_fusion") if gate else None
     embedded = [EmbeddedQuery(e.query, e.stage.embedding, e.embed_seconds) for e in evidence]
@@ -130,6 +131,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
             ", ".join(f"{k}={v:g}" for k, v in weights.items()): ranked
             for weights, ranked in part_weight_rankings(catalog, embedded, galleries)
         },
+        pool_margin=catalog.pool_margin,
     )
     title = f"{args.queries} on {catalog.version}"
     open_set = evidence_open_set_figures(catalog, evidence, ablation.fired)

@@ -13,16 +13,7 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
     from indexer.csv_files import read_queries_csv
     from indexer.gate_train import train_and_publish
 
-    config = GateTrainingConfig(
-        seed=args.seed,
-        label_rule=args.label_rule,
-        max_fire_rate=args.max_fire_rate,
-        fallback_fire_rate=args.fallback_fire_rate,
-        input_kind=args.gate_input,
-        pool_sizes=tuple(args.pool_sizes),
-        fusion_weights=tuple(args.fusion_weights),
-        cross_fit_folds=args.cross_fit_folds,
-    )
+    config = training_config(args)
     queries = read_queries_csv(args.queries)
     train_and_publish(
         args.bundle,
@@ -33,6 +24,21 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
         staged=args.stage,
     )
     return 0
+
+
+def training_config(args: argparse.Namespace) -> GateTrainingConfig:
+    """How ``gate train``'s arguments have the gate and the re-ranking settings chosen."""
+    return GateTrainingConfig(
+        seed=args.seed,
+        label_rule=args.label_rule,
+        max_fire_rate=args.max_fire_rate,
+        fallback_fire_rate=args.fallback_fire_rate,
+        input_kind=args.gate_input,
+        pool_sizes=tuple(args.pool_sizes),
+        fusion_weights=tuple(args.fusion_weights),
+        pool_margins=tuple(args.pool_margins),
+        cross_fit_folds=args.cross_fit_folds,
+    )
 
 
 def confidence_config(args: argparse.Namespace) -> ConfidenceConfig:
@@ -116,6 +122,14 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         nargs="+",
         default=list(GateTrainingConfig.fusion_weights),
         help="candidate w of the fused score (1-w)*2D + w*geometric, chosen with K",
+    )
+    train.add_argument(
+        "--pool-margins",
+        type=float,
+        nargs="*",
+        default=list(GateTrainingConfig.pool_margins),
+        help="candidate pool margins (2D score): stage two verifies only the pool references within it "
+        "of the best; the smallest that turns no calibration query wrong is kept (none given: verify all)",
     )
     train.add_argument(
         "--cross-fit-folds",

@@ -189,6 +189,8 @@ def _rewrite(bundle, change):
         (lambda d: d.update(dimension="4"), "dimension is str, expected int"),
         (lambda d: d.update(colour=1), r"unknown keys \['colour'\]; known: \["),
         (lambda d: d["rerank"].update(pool_size=True), "rerank: pool_size is bool"),
+        (lambda d: d["rerank"].update(pool_margin="0.1"), "rerank: pool_margin is str"),
+        (lambda d: d["rerank"].update(pool_margin=-0.1), "pool_margin must be >= 0, got -0.1"),
         (lambda d: d.update(gate={"kind": "coin", "parent": "", "stats": {}, "training": {}}), "kind 'coin'"),
         (lambda d: d["embedder"].update(fitted_on_queries=[1]), "not a list of str"),
         (lambda d: d["files"].update({"x.bin": {"sha256": "0" * 64}}), "files.x.bin lacks 'bytes'"),

@@ -127,7 +127,8 @@ def test_eval_json_on_the_coil_bundle_and_every_answer_on_file(coil_root, coil_p
 
 def test_gate_train_fits_the_calibrator_on_the_features_asked_for():
     from roboeye.confidence import ANSWER_FEATURES, RELATIVE_FEATURES
-    from roboeye_cli.gate import confidence_config
+    from roboeye.gate import GateTrainingConfig
+    from roboeye_cli.gate import confidence_config, training_config
     from roboeye_cli.main import build_parser
 
     base = ["gate", "train", "--bundle", "b", "--queries", "q.csv"]
@@ -143,6 +144,11 @@ def test_gate_train_fits_the_calibrator_on_the_features_asked_for():
     assert confidence_config(parse([*base, "--absent-precision", "0.9"])).absent_precision == 0.9
     with pytest.raises(SystemExit):
         parse([*base, "--calibrator-features", "absolute"])
+    assert training_config(parse(base)).pool_margins == GateTrainingConfig.pool_margins
+    assert training_config(parse([*base, "--pool-margins", "0.1", "0.3"])).pool_margins == (0.1, 0.3)
+    assert training_config(parse([*base, "--pool-margins"])).pool_margins == ()  # verify every reference
+    with pytest.raises(ValueError, match="pool margins must be numbers >= 0"):
+        training_config(parse([*base, "--pool-margins", "-0.1"]))
 
 
 def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_rest(
@@ -160,10 +166,11 @@ def test_index_build_learns_from_training_queries_and_the_gate_trains_on_the_res
     assert "vlad_learned_whitening.faiss" in read_manifest(root).files
 
     train_gate = ["gate", "train", "--bundle", str(root), "--queries", str(train)]
-    assert cli.main([*train_gate, "--cross-fit-folds", "0"]) == 0
+    assert cli.main([*train_gate, "--cross-fit-folds", "0", "--pool-margins"]) == 0
     training = read_manifest(root).content.gate.training
     assert training["queries"] == len(train_ids) - 8  # only the queries the embedder never saw
     assert training["cross_fitted_queries"] == 0
+    assert training["pool_margins"] == [] and read_manifest(root).content.rerank.pool_margin is None
     assert cli.main(train_gate) == 0  # the 8 it was fitted on get cross-fitted evidence
     training = read_manifest(root).content.gate.training
     assert training["queries"] == len(train_ids) and training["cross_fitted_queries"] == 8

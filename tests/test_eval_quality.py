@@ -1,12 +1,13 @@
 """Evaluation: metrics, label rules, threshold choice, containers, the ablation table and the report."""
 
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from indexer.ablation import ablation_table, markdown_table
-from indexer.calibration import budgeted_share, choose_rerank_settings
+from indexer.calibration import RerankChoice, budgeted_share, choose_pool_margin, choose_rerank_settings
 from indexer.csv_files import LabelledQuery, read_queries_csv
 from indexer.evaluate import (
     beats,
@@ -23,8 +24,8 @@ from indexer.evaluate import (
     run_queries,
     summarise,
 )
-from indexer.evidence import QueryEvidence, collect_evidence, ranking
-from indexer.gate_train import label_evidence
+from indexer.evidence import QueryEvidence, collect_evidence, ranking, verified_pairs, with_pool_margin
+from indexer.gate_train import RerankSettings, choose_margin, label_evidence
 from roboeye.answers import RerankPolicy, Verdict
 from roboeye.bundle import read_manifest
 from roboeye.errors import BundleError
@@ -239,6 +240,42 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
     assert labels.tolist() == [1, 0] and hit_2d.tolist() == [0, 1] and hit_reranked.tolist() == [1, 0]
 
 
+def test_a_pool_margin_verifies_only_the_references_near_the_best_and_is_kept_losing_no_query():
+    items = np.array(["a", "a", "b", "c"], dtype=object)
+    ev = _evidence(items, [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2], truth="b")  # 2D: a 0.9, b, c, a 0.1
+    [near] = with_pool_margin([ev], 0.15)  # verifies a 0.9 and b 0.8; c 0.7 keeps geometric score 0
+    assert ranking(ev, items, pool=3) == ["b", "c", "a"] and ranking(near, items, pool=3) == ["b", "a", "c"]
+    assert (verified_pairs(ev, 3), verified_pairs(near, 3), verified_pairs(near, 1)) == (3, 2, 1)
+    read = replace(near, words=[])  # where the words are read, the whole pool is verified
+    assert ranking(read, items, pool=3) == ranking(ev, items, pool=3) and verified_pairs(read, 3) == 3
+    # K=3, geometric order: b is first unless the margin leaves it unverified (0.05: a alone)
+    choice = RerankChoice(3, Fusion("linear", weight=1.0), 1.0, 1.0)
+    margin, grid = choose_pool_margin([ev] * 4, items, choice, (0.25, 0.05, 0.15))
+    assert margin == 0.15 and [c.margin for c in grid] == [0.05, 0.15, 0.25, None]
+    # 0.05 loses the query and leaves b, which 2D ranks second, unverified
+    figures = [(c.lost, c.out_of_reach, c.recall_at_1, c.mean_pairs) for c in grid]
+    assert figures == [(4, 4, 0, 1), (0, 0, 1, 2), (0, 0, 1, 3), (0, 0, 1, 3)]
+    assert choose_pool_margin([ev], items, choice, (0.05,))[0] is None  # each loses one: verify all
+    right_in_2d = _evidence(items, [0.9, 0.1, 0.8, 0.7], [0.0, 1.0, 0.9, 0.2], truth="a")
+    assert choose_pool_margin([right_in_2d] * 4, items, choice, (0.15,))[0] is None  # no 2D error to judge by
+    # gate training keeps the margin that loses none, unless the queries cannot teach a gate
+    hits = np.ones(4, bool)
+    settings = RerankSettings(choice, [choice], True, None, hits, hits, False, "")
+    said = []
+    config = GateTrainingConfig(pool_margins=(0.15,))
+    chosen, margins = choose_margin([ev] * 4, items, settings, config, said.append)
+    assert chosen.choice.pool_margin == 0.15 and [c.margin for c in margins] == [0.15, None]
+    assert said == ["pool margin: 0.15 (ALWAYS Recall@1 and references verified per query, by margin: "
+                    "0.15 1.000 (2.0), all 1.000 (3.0))"]  # fmt: skip
+    too_easy = replace(settings, too_easy=True, reason="2D Recall@1 is 1.000")
+    assert choose_margin([ev] * 4, items, too_easy, GateTrainingConfig(), said.append) == (too_easy, [])
+    table = ablation_table([ev], items, Fusion("linear", weight=1.0), bundle_pool=3, pool_sizes=(3,),
+                           pool_margin=0.05)  # fmt: skip
+    rows = {r.name: r for r in table.rows}
+    assert rows["always re-rank top 3, geometric order"].recall[0] == 0.0
+    assert rows["always re-rank top 3, geometric order, every reference verified"].recall[0] == 1.0
+
+
 def test_the_default_settings_hold_unless_beaten_beyond_chance():
     assert beats(np.array([1, 1, 1, 0], bool), np.array([0, 0, 0, 0], bool))  # 3 wins, no loss
     assert not beats(np.array([1, 1, 0, 0], bool), np.array([0, 0, 0, 0], bool))  # 2 wins: a coin could
@@ -292,7 +329,13 @@ def test_ablation_rows_match_the_engine(coil_evidence):
     engine, queries, evidence = coil_evidence
     catalog = engine.catalog
     assert all(len(e.geo) == len(e.ref_ids) == 32 for e in evidence)  # small gallery: every pair scored
-    table = ablation_table(evidence, catalog.index.item_of_reference, catalog.fusion, catalog.pool_size)
+    table = ablation_table(
+        evidence,
+        catalog.index.item_of_reference,
+        catalog.fusion,
+        catalog.pool_size,
+        pool_margin=catalog.pool_margin,  # as serving verifies the pool
+    )
     k = catalog.pool_size
     expected = {
         RerankPolicy.NEVER: "2D only",

@@ -21,6 +21,7 @@ from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
 from roboeye.errors import InvalidInputError, RerankFailedError
 from roboeye.gate import GateTrainingConfig, MarginRule
 from roboeye.identify import IdentifyCatalog, IdentifyEngine
+from roboeye.images import ImageLimits, decode_image
 from services.common.convert import from_proto_identification, to_proto_identification
 from services.embed_gate import server as embed_gate_server
 
@@ -141,6 +142,38 @@ def test_no_time_left_skips_reranking(coil_root, query):
     assert answer.degraded and answer.degraded_reason == "deadline" and reranker.calls == 0
 
 
+class _Recording:
+    """The real re-ranker, recording which references each call sends."""
+
+    def __init__(self, reranker):
+        self.reranker, self.sent = reranker, []
+
+    def rerank(self, catalog_version, views, reference_ids, timeout, read_text=False):
+        self.sent.append(list(reference_ids))
+        return self.reranker.rerank(catalog_version, views, reference_ids, timeout, read_text)
+
+
+def test_stage_two_verifies_only_the_pool_references_within_the_margin(engine, query):
+    catalog = engine.catalog
+    views = [decode_image(path.read_bytes(), ImageLimits()) for path in query.images]
+    embedding, _ = catalog.embedder.embed_queries_and_features([views])[0]
+    stage = catalog.stage_one(embedding, catalog.pool_size)
+    margin = float(stage.ref_scores[0] - stage.ref_scores[2]) + 1e-6  # the first three references
+    content = catalog.manifest.content
+    content = replace(content, rerank=replace(content.rerank, pool_margin=margin))
+    manifest = replace(catalog.manifest, content=content)
+    recording = _Recording(engine.reranker)
+    narrow = IdentifyEngine(replace(catalog, manifest=manifest), recording)
+    answer = narrow.identify(_request(query, policy=RerankPolicy.ALWAYS))
+    assert recording.sent == [stage.ref_ids[:3].tolist()] and answer.reranked
+    assert answer.references_verified == 3
+    by_item = {m.item_id: m for m in answer.matches}
+    unverified = {catalog.index.item_of_reference[r] for r in stage.ref_ids[3 : catalog.pool_size].tolist()}
+    unverified -= {catalog.index.item_of_reference[r] for r in stage.ref_ids[:3].tolist()}
+    assert unverified & by_item.keys()  # items the margin left unverified are in the answer
+    assert all(by_item[i].geometric_score == 0.0 for i in unverified if i in by_item)
+
+
 KNOWN = 6  # of the subset's 8 objects; the other two are not in the catalog
 
 
@@ -203,6 +236,13 @@ def test_verdicts_are_counted(engine, query):
     embed_gate_server._observe(calibrated, RerankPolicy.AUTO)
     assert observed("roboeye_answer_confidence", "0.95") == low  # 0.97 is above the 0.95 bucket
     assert observed("roboeye_answer_confidence", "0.99") == high + 1
+    verified = observed("roboeye_rerank_references", "4.0"), observed("roboeye_rerank_references")
+    embed_gate_server._observe(replace(answer, references_verified=3), RerankPolicy.AUTO)
+    embed_gate_server._observe(replace(answer, references_verified=0), RerankPolicy.AUTO)  # none scored
+    assert (observed("roboeye_rerank_references", "4.0"), observed("roboeye_rerank_references")) == (
+        verified[0] + 1,
+        verified[1] + 1,
+    )
 
 
 def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_path, coil_protocol):

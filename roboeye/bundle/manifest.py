@@ -54,6 +54,13 @@ class Embedder(Backend):
 class Rerank:
     pool_size: int  # K, the 2D top references sent to re-ranking
     fusion: dict[str, Any]  # ``roboeye.ranking.Fusion.as_dict()``
+    # stage two verifies the pool references within this of the best 2D score (``ranking.verified``),
+    # all of them where the words are read; None: all of them
+    pool_margin: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.pool_margin is not None and not self.pool_margin >= 0:
+            raise BundleError(f"manifest rerank pool_margin must be >= 0, got {self.pool_margin}")
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,11 @@ GRPC_SECONDS = Histogram(
 STAGE_SECONDS = Histogram(
     "roboeye_stage_seconds", "Time spent per pipeline stage.", ["service", "stage"], buckets=LATENCY_BUCKETS
 )
+RERANK_REFERENCES = Histogram(
+    "roboeye_rerank_references",
+    "Pool references stage two verified per answer it scored (the pool margin leaves the far ones out).",
+    buckets=(1, 2, 4, 8, 16, 32, 64, 128),
+)
 GATE_DECISIONS = Counter(
     "roboeye_gate_decisions_total", "Re-rank decisions, by policy and outcome.", ["policy", "decision"]
 )

@@ -86,6 +86,8 @@ def _observe(answer: Identification, policy: RerankPolicy) -> None:
         metrics.TOP_SCORE_2D.observe(answer.scores_2d[0])
     if answer.confidence is not None:
         metrics.CONFIDENCE.observe(answer.confidence)
+    if answer.references_verified:
+        metrics.RERANK_REFERENCES.observe(answer.references_verified)
 
 
 @dataclass(frozen=True)
