@@ -86,6 +86,17 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     return results, lines
 
 
+def catalog_and_photos(
+    protocol: str, folder: Path, items: int, scale: Scale
+) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
+    """A small protocol's catalog (item ids and images, one a reference) and its val photos' first
+    views, decoded."""
+    paths = small_protocol(protocol, folder, items, 1, synthetic=scale.synthetic)
+    _, item_ids, _, images = load_catalog_images(paths["catalog"])
+    queries = read_queries_csv(paths["val"])
+    return item_ids, images, [decode_image(q.images[0].read_bytes(), ImageLimits()) for q in queries]
+
+
 # variant -> (2D backend, options): the CNN's forward on each runtime (onnxruntime is the CPU default)
 STAGE_ONE_VARIANTS = {
     "rootsift_vlad": ("rootsift_vlad", {}),
@@ -100,13 +111,8 @@ def stage_one_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     """Seconds to embed one grocery val photo (one view) per 2D backend and CNN runtime, fitted on a
     16-item catalog."""
     repeats = scale.pick(5, 2, 1)
-    paths = small_protocol(
-        "grocery", workdir / "stage-one-cost", scale.pick(16, 16, 4), 1, synthetic=scale.synthetic
-    )
-    _, item_ids, _, images = load_catalog_images(paths["catalog"])
-    photos = [
-        decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])
-    ]
+    folder, items = workdir / "stage-one-cost", scale.pick(16, 16, 4)
+    item_ids, images, photos = catalog_and_photos("grocery", folder, items, scale)
     variants = {}
     for name, (backend, options) in STAGE_ONE_VARIANTS.items():
         embedder = embedder_class(backend).from_options(options)
@@ -148,13 +154,9 @@ def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     from roboeye.text import CatalogText, words_of
 
     repeats = scale.pick(3, 1, 1)
-    paths = small_protocol(
-        "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 2), 1, synthetic=scale.synthetic
+    item_ids, images, photos = catalog_and_photos(
+        "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 2), scale
     )
-    _, item_ids, _, images = load_catalog_images(paths["catalog"])
-    photos = [
-        decode_image(query.images[0].read_bytes(), ImageLimits()) for query in read_queries_csv(paths["val"])
-    ]
     embedder = embedder_class("cnn_vlad").from_options({})
     embedder.fit(images, item_ids)
     readers = {side: reader_class("rapidocr").from_options({"det_side": side}) for side in TEXT_DET_SIDES}
