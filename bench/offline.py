@@ -11,11 +11,14 @@ from bench.common import Scale, Timing, built_bundle, interleaved, ms, small_pro
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, embedder_class
+from roboeye.gate import GateTrainingConfig
 from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
+from roboeye.ranking import verified
 from roboeye.rerank import RerankCatalog, score_stage_two
 
 RERANK_POOLS = (4, 8, 16, 32)
+MARGINS = GateTrainingConfig.pool_margins
 
 
 def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
@@ -27,7 +30,9 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     precomputed features); ``both sides``, the reference's features extracted from its pixels per
     pair too (what a scorer without stored features pays). Per query: ``stage one``, the view
     embedded (``cnn_vlad``, its SIFT features handed over), and a query fired at K,
-    ``score_stage_two`` from those features against the first K references of its stage-one ranking.
+    ``score_stage_two`` from those features against the first K references of its stage-one ranking;
+    at K=32 also with each candidate pool margin of ``gate train`` (only the references within it
+    of the best 2D score, ``ranking.verified``).
     """
     # 32 references (tiny: 16 demo items of 2 views, the pipelines' tiny root)
     root, paths = built_bundle(workdir, "grocery", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
@@ -36,7 +41,12 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     queries = read_queries_csv(paths["val"])[: scale.pick(4, 2, 1)]
     photos = [decode_image(query.images[0].read_bytes(), ImageLimits()) for query in queries]
     embedded = [embedder.embed_queries_and_features([[photo]])[0] for photo in photos]
-    ranked = [identify.stage_one(embedding, max(RERANK_POOLS)).ref_ids for embedding, _ in embedded]
+    stages = [identify.stage_one(embedding, max(RERANK_POOLS)) for embedding, _ in embedded]
+    ranked = [stage.ref_ids for stage in stages]
+    within = {  # margin -> each photo's references at K=32 within it
+        m: [s.ref_ids[: max(RERANK_POOLS)][verified(s.ref_scores[: max(RERANK_POOLS)], m)] for s in stages]
+        for m in MARGINS
+    }
     prepared = [scorer.prepare_features(features[0]) for _, features in embedded]
     _, _, _, images = load_catalog_images(paths["catalog"])
     stored = [catalog.store.reference(r) for r in range(max(RERANK_POOLS))]
@@ -49,15 +59,18 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
         for query in prepared:
             scorer.score(query, [ReferenceData(r, scorer.precompute_reference(images[r])) for r in range(k)])
 
-    def fired(k: int) -> None:
-        for (_, features), ids in zip(embedded, ranked, strict=True):
-            score_stage_two(catalog, [None], ids[:k].tolist(), features)
+    def fired(k: int, margin: float | None = None) -> None:
+        for i, (_, features) in enumerate(embedded):
+            ids = ranked[i][:k] if margin is None else within[margin][i]
+            score_stage_two(catalog, [None], ids.tolist(), features)
 
     variants = {"stage one": lambda: [embedder.embed_queries_and_features([[photo]]) for photo in photos]}
     for k in RERANK_POOLS:
         variants[f"stored K{k}"] = lambda k=k: pairs(stored[:k])
         variants[f"both sides K{k}"] = lambda k=k: both_sides(k)
         variants[f"fired K{k}"] = lambda k=k: fired(k)
+    for m in MARGINS:
+        variants[f"fired K32 margin {m}"] = lambda m=m: fired(max(RERANK_POOLS), m)
     t = {
         name: timing.median / len(photos)
         for name, timing in interleaved(variants, scale.pick(5, 2, 1)).items()
@@ -82,6 +95,18 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
         lines.append(
             f"| {k} | {ms(stored_s)} | {ms(both_s)} | {figures['both_sides_over_stored']:.2f} "
             f"| {ms(figures['fired_query_s'])} | {figures['fired_over_stage_one']:.2f} |"
+        )
+    lines += ["", "| K=32, pool margin | references verified | fired query ms | fired / stage one |"]
+    lines.append("|---|---|---|---|")
+    for m in MARGINS:
+        fired_s = t[f"fired K32 margin {m}"]
+        results[f"K32_margin_{m}"] = figures = {
+            "references": float(np.mean([len(ids) for ids in within[m]])),
+            "fired_query_s": fired_s,
+            "fired_over_stage_one": fired_s / t["stage one"],
+        }
+        lines.append(
+            f"| {m} | {figures['references']:.1f} | {ms(fired_s)} | {figures['fired_over_stage_one']:.2f} |"
         )
     return results, lines
 

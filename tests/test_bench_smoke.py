@@ -41,7 +41,8 @@ PROMISED = {
             "both_sides_over_stored",
             "fired_over_stage_one",
         )
-    ],
+    ]
+    + [f"K32_margin_{m}.{key}" for m in (0.05, 0.3) for key in ("references", "fired_over_stage_one")],
     "text_read": [
         "read, det_side 736.over_base",
         "read in the item's region, det_side 736.over_base",
