@@ -474,7 +474,7 @@ def test_auroc_interval_over_items_is_wider_when_an_items_photos_are_alike():
     rng = np.random.default_rng(3)
     items = np.repeat([f"known-{i}" for i in range(12)] + [f"new-{i}" for i in range(4)], 10)
     known = np.char.startswith(items.astype(str), "known")
-    offset = {i: rng.normal() for i in set(items)}  # what one item's photos share
+    offset = {i: rng.normal() for i in sorted(set(items))}  # what one item's photos share (sorted: seeded)
     scores = np.array([offset[i] + 0.3 * rng.normal() for i in items]) + 1.5 * known
     by_query, by_item = auroc_interval(scores, known), auroc_interval(scores, known, items)
     assert by_item[0] <= auroc(scores, known) <= by_item[1]
