@@ -110,7 +110,17 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
         "queries": len(queries),
         **results,
     }
+    catalog, gate = engine.catalog, engine.catalog.manifest.content.gate
+    results["bundle"] = {
+        "pool_size": catalog.pool_size,
+        "fusion": catalog.fusion.describe(),
+        "pool_margin": catalog.pool_margin,
+        "gate": gate.kind if gate else None,
+    }
     lines = [
+        f"{len(queries)} val queries; the calibrated bundle: K={catalog.pool_size}, "
+        f"{catalog.fusion.describe()}, pool margin {catalog.pool_margin}, gate {results['bundle']['gate']}",
+        "",
         "| where | policy | s/query | p95 s | R@1 | fire | decode | embed | search | gate | rerank (ms) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]

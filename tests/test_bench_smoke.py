@@ -23,7 +23,13 @@ ENV = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE", "ROBOEYE_BENCH_THREADS": "2"}
 
 # section -> the figures (dotted paths into latest.json) it promises
 PROMISED = {
-    "pipeline": ["auto_over_never", "always_over_never", "fire_rate", "grpc.auto.recall@1"],
+    "pipeline": [
+        "auto_over_never",
+        "always_over_never",
+        "fire_rate",
+        "grpc.auto.recall@1",
+        "bundle.pool_size",
+    ],
     "pipeline_eth80": ["auto_over_never", "always_over_never", "fire_rate", "in_process.never.recall@1"],
     "shared_features": ["features_over_views", "views_only.median_s", "views_+_features.median_s"],
     "grpc": ["*.overhead_s", "*.difference_of_medians_s", "*.grpc.median_s"],  # keyed by view size
