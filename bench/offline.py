@@ -100,7 +100,7 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     lines.append("|---|---|---|---|")
     for m in MARGINS:
         fired_s = t[f"fired K32 margin {m}"]
-        results[f"K32_margin_{m}"] = figures = {
+        results[f"K32_margin_{m:g}".replace(".", "_")] = figures = {  # no dot: a key of figure paths
             "references": float(np.mean([len(ids) for ids in within[m]])),
             "fired_query_s": fired_s,
             "fired_over_stage_one": fired_s / t["stage one"],

@@ -48,7 +48,7 @@ PROMISED = {
             "fired_over_stage_one",
         )
     ]
-    + [f"K32_margin_{m}.{key}" for m in (0.05, 0.3) for key in ("references", "fired_over_stage_one")],
+    + [f"K32_margin_{m}.{key}" for m in ("0_05", "0_3") for key in ("references", "fired_over_stage_one")],
     "text_read": [
         "read, det_side 736.over_base",
         "read in the item's region, det_side 736.over_base",
