@@ -1,9 +1,10 @@
 """A torch module's forward on ONNX Runtime (CPU): exported once by torch's exporter, run by onnxruntime.
 
-On the CPU at batch 1, onnxruntime runs the EfficientNet-Lite0 forward about 3x faster than torch
-(README, Backends). The export (``torch.onnx.export(dynamo=True)``, which needs ``onnx`` and
-``onnxscript``) takes seconds and gives the same bytes for the same weights, so a bundle stores the
-file it embedded its catalog with and a service runs that file without exporting.
+On the CPU at batch 1 and one thread, onnxruntime runs the EfficientNet-Lite0 embedding in about
+half torch's time (13.9 against 28.2 ms a photo; README, Backends). The export
+(``torch.onnx.export(dynamo=True)``, which needs ``onnx`` and ``onnxscript``) takes seconds and gives
+the same bytes for the same weights, so a bundle stores the file it embedded its catalog with and a
+service runs that file without exporting.
 
 Legend: N images, C channels.
 """
