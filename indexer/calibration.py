@@ -5,14 +5,17 @@ capture session than the embedder's training photos (``roboeye protocol`` writes
 them as ``queries_calib.csv``). From them, in this order:
 
 1. stage one's part weights (``cnn_vlad``'s CNN weight and its VLAD part's colour weight,
-   searched together on the grid of their candidates) by 2D Recall@1;
+   searched together on the grid of their candidates): the grid's best 2D Recall@1 (then MRR,
+   then the stated weights). A mixing weight's stated value is no safer than its neighbours
+   (the best weight moves with the photos: 0.75 on grocery, 0.5 on eth80), so it gets no
+   benefit of the doubt; the record says whether the choice beats it beyond chance;
 2. the pool size K and the fusion (linear weights, the geometric order, reciprocal
    rank fusion, a learned re-scorer judged out of fold), each with and without the text
-   evidence at each of TEXT_WEIGHTS where the words were read, by ALWAYS Recall@1.
-For both, where the evidence shows it, the stated setting holds unless a candidate beats it
-by more than chance (``beats``: a paired sign test over the queries where the two
-differ), since a few hundred, often a few dozen, calibration queries rank the
-grid's neighbours by noise (``beyond_chance_best``); then
+   evidence at each of TEXT_WEIGHTS where the words were read, by ALWAYS Recall@1. The
+   stated setting holds unless a candidate beats it by more than chance (``beats``: a
+   paired sign test over the queries where the two differ), since re-ranking can break
+   many answers that stage one got right and a few dozen calibration queries rank the
+   grid's neighbours by noise (``beyond_chance_best``); then
 3. whether the evidence can teach a gate at all (``cannot_teach``), and the share of
    them a fallback fires on so that a fire budget holds in production
    (``budgeted_share``).
@@ -72,7 +75,8 @@ class PartWeightChoice:
 class PartWeightSearch:
     chosen: PartWeightChoice
     grid: list[PartWeightChoice]  # every point of the grid, the stated weights among them
-    default_held: bool  # the stated weights held: no grid point beat them beyond chance
+    stated: dict[str, float]  # the embedder's weights before the search
+    beyond_chance: bool  # the chosen weights beat the stated ones beyond chance (False: they are them)
 
 
 def reweight_catalog(
@@ -135,20 +139,23 @@ def choose_among_part_weights(
     truths: Sequence[str],
     current: dict[str, float],
 ) -> PartWeightSearch:
-    """The grid point with the best 2D Recall@1, then MRR, then the ``current`` weights, among
-    ``current`` and the points that beat it beyond chance (``beyond_chance_best``)."""
+    """The grid point with the best 2D Recall@1, then MRR, then the ``current`` weights.
+
+    Not held to beat ``current`` beyond chance, as K and the fusion are: over the development
+    protocols' reported photos that rule kept the stated 0.5 where calibration's best point was
+    also val's best (grocery 81, learned: 0.789 against 0.842; Packages, learned: 0.842 against
+    0.860), and lost nothing elsewhere by choosing (eth80 0.879 against 0.882)."""
     grid = [
         PartWeightChoice(weights, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths))
         for weights, ranked in grid_rankings
     ]
     at_current = [c.weights for c in grid].index(current)
+    best = max(
+        range(len(grid)),
+        key=lambda i: (round(grid[i].recall_at_1, 9), round(grid[i].mrr, 9), i == at_current),
+    )
     hits = [top1_of(ranked, truths) for _, ranked in grid_rankings]
-
-    def key(i: int) -> tuple[float, float, bool]:
-        return round(grid[i].recall_at_1, 9), round(grid[i].mrr, 9), i == at_current
-
-    best, held = beyond_chance_best(hits, at_current, key)
-    return PartWeightSearch(grid[best], grid, held)
+    return PartWeightSearch(grid[best], grid, current, beats(hits[best], hits[at_current]))
 
 
 def choose_part_weights(

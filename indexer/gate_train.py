@@ -214,18 +214,22 @@ def choose_stage_one(
         search, catalog, embedded = choose_part_weights(catalog, embedded, galleries)
     if search is not None:
         table = ", ".join(f"{c.weights} {c.recall_at_1:.3f}" for c in search.grid)
-        held = "the stated weights held, none beating them beyond chance; " if search.default_held else ""
-        progress(f"stage one: {search.chosen.weights} ({held}2D Recall@1 per grid point: {table})")
+        lead = "the stated weights"
+        if search.chosen.weights != search.stated:
+            chance = "beyond chance" if search.beyond_chance else "within chance"
+            lead = f"ahead of the stated weights {chance}"
+        progress(f"stage one: {search.chosen.weights} ({lead}; 2D Recall@1 per grid point: {table})")
     return catalog, embedded, search
 
 
 def part_weights_record(search: PartWeightSearch) -> dict[str, object]:
-    """What the manifest keeps of stage one's search: the chosen weights, the grid, whether the stated
-    weights held (no grid point beating them beyond chance)."""
+    """What the manifest keeps of stage one's search: the chosen weights, the grid, the stated weights
+    and whether the choice beats them beyond chance."""
     return {
         "chosen": search.chosen.weights,
         "grid": [asdict(c) for c in search.grid],
-        "default_held": search.default_held,
+        "stated": search.stated,
+        "beyond_chance": search.beyond_chance,
     }
 
 

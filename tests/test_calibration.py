@@ -74,14 +74,16 @@ def test_part_weights_are_chosen_by_2d_recall(fresh_root, coil_protocol):
     truths = [e.query.item_id for e in embedded]
     assert [c.weights["colour_weight"] for c in search.grid] == list(VladConfig().colour_weight_candidates)
     best = search.chosen
-    assert search.default_held == (best.weights == {"colour_weight": 0.5})
+    assert best.recall_at_1 == max(c.recall_at_1 for c in search.grid)
+    assert search.stated == {"colour_weight": 0.5}
+    assert not search.beyond_chance or best.weights != search.stated
     ranked = two_d_rankings(chosen_catalog, chosen_queries)
     recall = np.mean([r[0] == t for r, t in zip(ranked, truths, strict=True)])
     assert recall == pytest.approx(best.recall_at_1)
     assert chosen_catalog.embedder.config()["colour_weight"] == best.weights["colour_weight"]
 
 
-def test_stated_part_weights_hold_on_a_tie_or_noise_and_give_way_to_a_clear_win():
+def test_part_weights_are_the_grids_best_then_by_mrr_then_the_stated_ones():
     truths = [f"item{q}" for q in range(12)]
 
     def rankings(right: int, wrong_at: int = 3) -> list[list[str]]:
@@ -89,17 +91,21 @@ def test_stated_part_weights_hold_on_a_tie_or_noise_and_give_way_to_a_clear_win(
         return [[t] if q < right else ["x", "y"][: wrong_at - 1] + [t] for q, t in enumerate(truths)]
 
     current = {"w": 0.5}
-    tie = ({"w": 0.25}, rankings(6, wrong_at=2))  # the same answers right, a better MRR
-    noise = ({"w": 0.75}, rankings(8))  # 2 more right, none fewer: chance
-    grid = [tie, (current, rankings(6)), noise]
-    search = choose_among_part_weights(grid, truths, current)
-    assert search.chosen.weights == current and search.default_held
-    assert [c.weights for c in search.grid] == [{"w": 0.25}, current, {"w": 0.75}]
-    assert search.grid[0].mrr > search.grid[1].mrr and search.grid[2].recall_at_1 == 8 / 12
+    same = ({"w": 0.25}, rankings(6))  # the stated weights' answers exactly
+    tie = ({"w": 0.1}, rankings(6, wrong_at=2))  # as many right, a better MRR
+    search = choose_among_part_weights([same, (current, rankings(6))], truths, current)
+    assert search.chosen.weights == current and not search.beyond_chance  # a full tie: the stated ones
+    search = choose_among_part_weights([same, (current, rankings(6)), tie], truths, current)
+    assert search.chosen.weights == {"w": 0.1} and not search.beyond_chance
+    assert [c.weights for c in search.grid] == [{"w": 0.25}, current, {"w": 0.1}]
+    assert search.grid[2].mrr > search.grid[1].mrr
+    noise = ({"w": 0.75}, rankings(8))  # 2 more right, none fewer: the best, though within chance
+    search = choose_among_part_weights([tie, (current, rankings(6)), noise], truths, current)
+    assert search.chosen.weights == {"w": 0.75} and search.chosen.recall_at_1 == 8 / 12
+    assert not search.beyond_chance and search.stated == current
     clear = ({"w": 1.0}, rankings(10))  # 4 more right, none fewer: beyond chance (one-sided 5%)
-    search = choose_among_part_weights([*grid, clear], truths, current)
-    assert search.chosen.weights == {"w": 1.0} and not search.default_held
-    assert search.chosen.recall_at_1 == 10 / 12
+    search = choose_among_part_weights([tie, (current, rankings(6)), noise, clear], truths, current)
+    assert search.chosen.weights == {"w": 1.0} and search.beyond_chance
 
 
 @pytest.fixture(scope="module")
@@ -129,8 +135,11 @@ def test_stage_one_is_chosen_on_the_grid_of_both_weights_and_the_ablation_shows_
     ]
     assert [c["weights"] for c in record["grid"]] == product  # 0 and 1 (each part alone) included
     assert len(product) == len(colours) * (len(DEFAULT_CANDIDATES) - 1) + 1
-    assert isinstance(record["default_held"], bool)
-    assert record["default_held"] == (record["chosen"] == {"cnn_weight": 0.5, "colour_weight": 0.5})
+    assert record["stated"] == {"cnn_weight": 0.5, "colour_weight": 0.5}
+    best = max(c["recall_at_1"] for c in record["grid"])
+    assert [c["recall_at_1"] for c in record["grid"] if c["weights"] == record["chosen"]] == [best]
+    assert isinstance(record["beyond_chance"], bool)
+    assert not record["beyond_chance"] or record["chosen"] != record["stated"]
     assert any(line.startswith("stage one: ") and "per grid point" in line for line in lines)
     config = manifest.content.embedder.config  # the published embedder is the chosen one
     assert config["cnn_weight"] == record["chosen"]["cnn_weight"]
