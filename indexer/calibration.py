@@ -144,7 +144,7 @@ def choose_among_part_weights(
     Not held to beat ``current`` beyond chance, as K and the fusion are: over the development
     protocols' reported photos that rule kept the stated 0.5 where calibration's best point was
     also val's best (grocery 81, learned: 0.789 against 0.842; Packages, learned: 0.842 against
-    0.860), and lost nothing elsewhere by choosing (eth80 0.879 against 0.882)."""
+    0.860); choosing cost 0.003 on eth80 and nothing on coil100 (README, "Calibration")."""
     grid = [
         PartWeightChoice(weights, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths))
         for weights, ranked in grid_rankings
