@@ -20,7 +20,7 @@ from typing import Any
 import faiss
 import numpy as np
 
-from indexer.csv_files import LabelledQuery, read_catalog_csv
+from indexer.csv_files import ItemTexts, LabelledQuery, read_catalog_csv
 from roboeye.backends import GeometricScorer, GlobalEmbedder, TextReader
 from roboeye.bundle import Backend, Content, Embedder, Fit, Manifest, Rerank, Text, release
 from roboeye.bundle import store as bundle_store
@@ -56,7 +56,7 @@ class CatalogImages:
     paths: list[Path]
     blobs: list[bytes]
     images: list[np.ndarray]
-    texts: dict[str, list[str]] = field(default_factory=dict)  # item id -> its catalog text columns
+    text: ItemTexts = field(default_factory=ItemTexts)  # the items' catalog text columns and brands
 
 
 def read_catalog(catalog_csv: Path, decode: bool = True) -> CatalogImages:
@@ -74,8 +74,7 @@ def read_catalog(catalog_csv: Path, decode: bool = True) -> CatalogImages:
         out.names.append(os.path.relpath(row.image, catalog_csv.parent))
         out.paths.append(row.image)
         out.blobs.append(blob)
-        if row.text:
-            out.texts.setdefault(row.item_id, []).extend(row.text)
+        out.text.add(row.item_id, row.text, row.brand, f"{catalog_csv}:{line}")
     return out
 
 
@@ -143,14 +142,21 @@ def catalog_words(
 
 
 def text_block(
-    words: dict[str, list[Word]], reader: TextReader | None, sources: Sequence[str], read_seconds: float
+    words: dict[str, list[Word]],
+    brands: dict[str, str],
+    reader: TextReader | None,
+    sources: Sequence[str],
+    read_seconds: float,
 ) -> tuple[CatalogText, Text] | None:
-    """The catalog's words and the manifest's record of them; None when no item has any."""
+    """The catalog's words (and its items' brands) and the manifest's record of them; None when no
+    item has any words."""
     items_with_words = sum(1 for found in words.values() if found)
     if not items_with_words:
         return None
+    text = CatalogText(words, brands)
     read_with = None if reader is None else Backend(reader.backend_id, reader.config())
-    return CatalogText(words), Text(read_with, tuple(sources), items_with_words, round(read_seconds, 3))
+    record = Text(read_with, tuple(sources), items_with_words, round(read_seconds, 3), len(text.brands()))
+    return text, record
 
 
 def write_catalog_text(directory: Path, text: CatalogText) -> None:
@@ -287,7 +293,7 @@ def build_bundle(
     engine: str = "local",
     staged: bool = False,
     reader: TextReader | None = None,
-    item_texts: dict[str, list[str]] | None = None,
+    item_texts: ItemTexts | None = None,
     read_references: bool = True,
 ) -> Manifest:
     """Fit and run the embedder, precompute re-ranking features, index, write a bundle version and
@@ -297,8 +303,8 @@ def build_bundle(
     so that gate training leaves them out). ``embed_step`` runs the embedding and feature
     extraction (``indexer.ray_build`` passes one that runs them on Ray; ``engine`` names it).
     ``reader`` reads each reference's words in the same step (not with ``read_references`` False:
-    the catalog's text alone, the reader recorded for the queries); ``item_texts`` (item id ->
-    texts) add to the catalog CSV's own text columns. The items' words go into ``catalog_text.json``.
+    the catalog's text alone, the reader recorded for the queries); ``item_texts`` (texts and
+    brands) add to the catalog CSV's own text columns. The items' words go into ``catalog_text.json``.
     """
     if training_queries and not embedder.learns_from_photos:
         raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
@@ -318,13 +324,15 @@ def build_bundle(
         f"embedded {len(vectors)} references to {vectors.shape[1]}-d and precomputed "
         f"{scorer.backend_id} features{read} on {engine} ({time.perf_counter() - start:.1f} s)"
     )
-    texts = {**catalog.texts}
-    for item, written in (item_texts or {}).items():
-        texts[item] = texts.get(item, []) + written
-    sources = (["references"] if reading else []) + (["catalog"] if texts else [])
-    text = text_block(catalog_words(catalog.item_ids, lines, texts), reader, sources, read_seconds)
+    own = catalog.text
+    if item_texts:
+        own.join(item_texts, "--item-text")
+    sources = (["references"] if reading else []) + (["catalog"] if own else [])
+    words = catalog_words(catalog.item_ids, lines, own.texts)
+    text = text_block(words, own.brands, reader, sources, read_seconds)
     if text is not None:
-        progress(f"{text[1].items_with_words} of {len(set(catalog.item_ids))} items have words")
+        record, items = text[1], len(set(catalog.item_ids))
+        progress(f"{record.items_with_words} of {items} items have words, {record.items_with_brand} a brand")
     faiss_index, spec = index_vectors(vectors, index)
     recall = spec.extra["recall"]
     progress(f"indexed with {spec.kind} ({spec.factory}): recall@{recall['k']} {recall['value']:.4f}")

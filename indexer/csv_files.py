@@ -1,8 +1,9 @@
 """The CSV inputs of the offline jobs.
 
 Catalog: ``item_id,image`` (one row per reference image), optionally with the item's own
-words in ``title`` and ``text`` columns (any row of the item may carry them; they add up).
-Item text: ``item_id`` with ``title`` and/or ``text`` (``index build --item-text``). Queries:
+words in ``title`` and ``text`` columns (any row of the item may carry them; they add up) and its
+maker in ``brand`` (its words count as the item's too; every row that gives one must agree).
+Item text: ``item_id`` with ``title``, ``text`` and/or ``brand`` (``index build --item-text``). Queries:
 ``query_id,item_id,image`` (rows sharing a query_id are the views of one query,
 in order). Image paths are relative to the CSV's folder (absolute paths work too).
 """
@@ -19,17 +20,48 @@ from pathlib import Path
 from roboeye.files import write_atomic
 
 TEXT_COLUMNS = ("title", "text")  # an item's own words, as a catalog holds them
+BRAND_COLUMN = "brand"  # the item's maker: its items are the siblings only their words tell apart
 
 
 @dataclass
 class CatalogRow:
     item_id: str
     image: Path
-    text: list[str] = field(default_factory=list)  # the row's non-empty TEXT_COLUMNS
+    text: list[str] = field(default_factory=list)  # the row's non-empty TEXT_COLUMNS and brand
+    brand: str = ""
 
 
 def _texts(row: dict[str, str]) -> list[str]:
-    return [value.strip() for c in TEXT_COLUMNS if (value := row.get(c) or "").strip()]
+    return [value.strip() for c in (*TEXT_COLUMNS, BRAND_COLUMN) if (value := row.get(c) or "").strip()]
+
+
+def _brand(row: dict[str, str]) -> str:
+    return (row.get(BRAND_COLUMN) or "").strip()
+
+
+@dataclass
+class ItemTexts:
+    """The catalog's own words and makers, per item (catalog CSV columns or ``--item-text``)."""
+
+    texts: dict[str, list[str]] = field(default_factory=dict)  # item id -> its text columns
+    brands: dict[str, str] = field(default_factory=dict)  # item id -> its brand, where given
+
+    def add(self, item_id: str, texts: list[str], brand: str, where: str) -> None:
+        """Join one row's texts; ValueError at ``where`` if its brand contradicts one given before."""
+        if texts:
+            self.texts.setdefault(item_id, []).extend(texts)
+        if brand:
+            known = self.brands.setdefault(item_id, brand)
+            if known != brand:
+                raise ValueError(f"{where}: item {item_id!r} has brand {brand!r}, and {known!r} before")
+
+    def join(self, other: ItemTexts, where: str) -> None:
+        """Add ``other``'s texts and brands (ValueError at ``where`` on a contradicting brand)."""
+        for item_id in dict.fromkeys([*other.texts, *other.brands]):
+            self.add(item_id, other.texts.get(item_id, []), other.brands.get(item_id, ""), where)
+
+    def __bool__(self) -> bool:
+        return bool(self.texts or self.brands)
 
 
 @dataclass
@@ -62,20 +94,22 @@ def _rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
 def read_catalog_csv(path: Path) -> list[CatalogRow]:
     base = path.parent
     return [
-        CatalogRow(r["item_id"].strip(), base / r["image"].strip(), _texts(r))
+        CatalogRow(r["item_id"].strip(), base / r["image"].strip(), _texts(r), _brand(r))
         for r in _rows(path, ("item_id", "image"))
     ]
 
 
-def read_item_text_csv(path: Path) -> dict[str, list[str]]:
-    """item id -> its texts, from a CSV with ``item_id`` and at least one of TEXT_COLUMNS."""
+def read_item_text_csv(path: Path) -> ItemTexts:
+    """Each item's texts and brand, from a CSV with ``item_id`` and at least one of TEXT_COLUMNS
+    and BRAND_COLUMN."""
     rows = _rows(path, ("item_id",))
-    if not set(TEXT_COLUMNS) & set(rows[0]):
-        raise ValueError(f"{path}: header has none of the text columns {', '.join(TEXT_COLUMNS)}")
-    texts: dict[str, list[str]] = {}
-    for row in rows:
-        texts.setdefault(row["item_id"].strip(), []).extend(_texts(row))
-    return texts
+    columns = (*TEXT_COLUMNS, BRAND_COLUMN)
+    if not set(columns) & set(rows[0]):
+        raise ValueError(f"{path}: header has none of the text columns {', '.join(columns)}")
+    out = ItemTexts()
+    for line, row in enumerate(rows, start=2):
+        out.add(row["item_id"].strip(), _texts(row), _brand(row), f"{path}:{line}")
+    return out
 
 
 def read_queries_csv(path: Path) -> list[LabelledQuery]:

@@ -117,17 +117,21 @@ def _checked_recall(index: CatalogIndex, block: dict[str, Any]) -> dict[str, Any
     return {**block, "recall": {**recall, "value": round(value, 5), "sample": sample}}
 
 
-def _changed_words(old: Manifest, added: dict[str, list[Word]], removed: set[str]) -> dict[str, list[Word]]:
-    """The items' words after the change: the removed items' gone, the added references' joined to
-    their items' (new or known)."""
+def _changed_text(
+    old: Manifest, added: dict[str, list[Word]], added_brands: dict[str, str], removed: set[str]
+) -> tuple[dict[str, list[Word]], dict[str, str]]:
+    """The items' words and brands after the change: the removed items' gone, the added references'
+    words joined to their items' (new or known), a brand given now replacing the one before."""
     text = load_catalog_text(old)
     words = {} if text is None else {item: list(text.words(item)) for item in text.items()}
+    brands = {} if text is None else text.brands()
     for item in removed:
         words.pop(item, None)
+        brands.pop(item, None)
     for item, found in added.items():
         known = {w.key for w in words.get(item, [])}
         words[item] = words.get(item, []) + [w for w in found if w.key not in known]
-    return words
+    return words, {**brands, **added_brands}
 
 
 def _publish_change(
@@ -139,6 +143,7 @@ def _publish_change(
     added_items: int,
     policy: DriftPolicy,
     words: dict[str, list[Word]],
+    brands: dict[str, str],
     read_seconds: float = 0.0,
     new_sources: tuple[str, ...] = (),
 ) -> tuple[Manifest, list[str]]:
@@ -146,7 +151,8 @@ def _publish_change(
     before_text = content.text
     reader = load_text_reader(old.manifest)
     sources = tuple(dict.fromkeys((before_text.sources if before_text else ()) + new_sources))
-    text = text_block(words, reader, sources, read_seconds + (before_text.read_seconds if before_text else 0))
+    read_seconds += before_text.read_seconds if before_text else 0
+    text = text_block(words, brands, reader, sources, read_seconds)
     before = content.changes_since_fit
     changes = Changes(
         before.added_references + update.get("added_references", 0),
@@ -196,7 +202,8 @@ def add_items(
     scorer = scorer_class(manifest.content.scorer.backend).from_config(manifest.content.scorer.config)
     vectors, features = embed_references(new.images, embedder, scorer, load_text_reader(manifest))
     lines, read_seconds = take_text_lines(features)
-    words = _changed_words(manifest, catalog_words(new.item_ids, lines, new.texts), set())
+    added = catalog_words(new.item_ids, lines, new.text.texts)
+    words, brands = _changed_text(manifest, added, new.text.brands, set())
     progress(f"embedded {len(vectors)} new references ({time.perf_counter() - start:.1f} s)")
     extend_index(old.index.index, old.index.spec, vectors)
     item_ids = list(old.store.item_ids) + new.item_ids
@@ -220,9 +227,9 @@ def add_items(
         "added_references": len(new.item_ids),
         "added_items": added_items,
     }
-    new_sources = ("catalog",) if new.texts else ()
+    new_sources = ("catalog",) if new.text else ()
     published, advice = _publish_change(
-        old, store, index, write_files, update, added_items, policy, words, read_seconds, new_sources
+        old, store, index, write_files, update, added_items, policy, words, brands, read_seconds, new_sources
     )
     seconds = time.perf_counter() - start
     progress(f"published {published.directory}: +{len(new.item_ids)} references ({seconds:.1f} s)")
@@ -265,8 +272,8 @@ def remove_items(
     )
     removed_refs = len(old.store.item_ids) - len(keep)
     update = {"op": "remove", "removed_items": len(removed), "removed_references": removed_refs}
-    words = _changed_words(old.manifest, {}, removed)
-    published, advice = _publish_change(old, store, index, lambda _: None, update, 0, policy, words)
+    words, brands = _changed_text(old.manifest, {}, {}, removed)
+    published, advice = _publish_change(old, store, index, lambda _: None, update, 0, policy, words, brands)
     seconds = time.perf_counter() - start
     progress(f"published {published.directory}: -{removed_refs} references of {len(removed)} items")
     return CatalogChange(published, 0, removed_refs, seconds, advice)

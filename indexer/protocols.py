@@ -9,8 +9,9 @@ production's, so never the embedder's own capture session) and ``val`` (reported
 - grocery: catalog = the 81 iconic images; train = query_train; query_val (another
   capture session) is split per item, seeded, into calib and val halves.
 - grocery_packages: the same restricted to the 31 packaged SKUs (catalog and queries).
-  Both give each catalog row its item's own words from ``item_text.csv``: ``title`` and, in
-  ``text``, the maker and volume (what a warehouse catalog holds; the descriptions are left out).
+  Both give each catalog row its item's own words from ``item_text.csv``: ``title``; in
+  ``text``, the maker and volume; in ``brand``, the maker (what a warehouse catalog holds; the
+  descriptions are left out). Produce has no maker, so no brand.
 - coil100: catalog = poses 0/90/180/270; val = the other multiples of 15 degrees;
   train = poses 5, 50, 95, ... (every 45 degrees from 5); calib = poses 10, 25, 40, ...
   (15k + 10), which neither the embedder nor the report sees.
@@ -35,7 +36,7 @@ import random
 from collections.abc import Callable
 from pathlib import Path
 
-from indexer.csv_files import TEXT_COLUMNS, write_csv
+from indexer.csv_files import BRAND_COLUMN, TEXT_COLUMNS, write_csv
 
 ETH80_CATALOG_VIEWS = {"000-000", "090-000", "090-090", "090-180", "090-270"}
 QUERY_SPLITS = ("train", "calib", "val")
@@ -131,9 +132,14 @@ def _leave_out(
 
 
 def _item_text(folder: Path) -> dict[str, list[str]]:
-    """item id -> [title, maker and volume] from the data set's ``item_text.csv``."""
+    """item id -> [title, maker and volume, maker] from the data set's ``item_text.csv``
+    (``manufacturer_volume`` is "MAKER , VOLUME")."""
     with open(folder / "item_text.csv", newline="") as handle:
-        return {r["object_id"]: [r["title"], r["manufacturer_volume"]] for r in csv.DictReader(handle)}
+        rows = list(csv.DictReader(handle))
+    return {
+        r["object_id"]: [r["title"], r["manufacturer_volume"], r["manufacturer_volume"].split(",")[0].strip()]
+        for r in rows
+    }
 
 
 def _write(out: Path, catalog: list[list[str]], queries: dict[str, list[list[str]]], share: float,
@@ -224,6 +230,6 @@ def write_protocol(
     if folders[name] == "grocery_store":
         queries["calib"], queries["val"] = split_per_item(queries["val"], CALIBRATION_SEED)
         texts = _item_text(folder)
-        catalog = [row + texts.get(row[0], ["", ""]) for row in catalog]
-        header += TEXT_COLUMNS
+        catalog = [row + texts.get(row[0], ["", "", ""]) for row in catalog]
+        header += (*TEXT_COLUMNS, BRAND_COLUMN)
     return _write(out, catalog, queries, unknown_share, unknown_seed, header)

@@ -6,6 +6,10 @@ sibling in the pool has and the candidate lacks counts against the candidate.
 
 The words come from two sources: what a ``TextReader`` read on the item's reference images, and the
 catalog's own text (title, maker, volume). Both go through ``words_of``. Nothing here runs OCR.
+
+Which items are siblings (what only the words tell apart) is the catalog's brand where it records
+one: produce titled "Class 1" or "Ecological" shares words across brands and kinds, and two fruits are
+told apart by their look. A catalog without brands takes the items that share a word.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from rapidfuzz import fuzz, process
 
 from roboeye.errors import BundleError
 
-__all__ = ["CatalogText", "TextMatch", "Word", "words_of"]
+__all__ = ["CatalogText", "TextMatch", "Word", "brand_keys", "words_of"]
 
 # Shorter reads are mostly pieces of a stylised logo ("GOR", "GUN" of God Morgon) or of a price tag:
 # unique to the one reference they were read on, they would weigh as much as a flavour. The words
@@ -53,10 +57,15 @@ class Word:
     key: str  # normalised for matching
 
 
+def _folded(token: str) -> str:
+    """Case and accents folded (the accents decomposed and dropped)."""
+    folded = unicodedata.normalize("NFKD", token.casefold())
+    return "".join(c for c in folded if not unicodedata.combining(c))
+
+
 def _key(token: str) -> str | None:
     """The matching key of one token, or None for noise (too short, under two letters)."""
-    folded = unicodedata.normalize("NFKD", token.casefold())
-    key = "".join(c for c in folded if not unicodedata.combining(c))
+    key = _folded(token)
     letters = sum(c.isalpha() for c in key)
     if _AMOUNT.fullmatch(key):
         return key
@@ -66,6 +75,16 @@ def _key(token: str) -> str | None:
     if letters >= 2 and len(key) - letters <= 1:
         key = key.translate(_LOOKALIKE)
     return key if len(key) >= MIN_KEY_LENGTH else None
+
+
+def brand_keys(brand: str) -> frozenset[str]:
+    """A brand's tokens of two or more characters, folded: items whose brands share one are
+    siblings ("ARLA" and "ARLA KO"). Catalog data, not a read, so short names count ("ICA")."""
+    return frozenset(
+        key
+        for token in _TOKEN.findall(unicodedata.normalize("NFC", brand))
+        if len(key := _folded(token)) >= 2
+    )
 
 
 def words_of(texts: Iterable[str]) -> list[Word]:
@@ -116,9 +135,12 @@ def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:
 
 
 class CatalogText:
-    """Every item's words (from the references' reads and the catalog's own text) and their rarity."""
+    """Every item's words (from the references' reads and the catalog's own text), their rarity,
+    and the items' brands where the catalog records them."""
 
-    def __init__(self, item_words: Mapping[str, Sequence[Word]]) -> None:
+    def __init__(
+        self, item_words: Mapping[str, Sequence[Word]], brands: Mapping[str, str] | None = None
+    ) -> None:
         self._words: dict[str, tuple[Word, ...]] = {}
         for item_id, words in item_words.items():
             distinct: dict[str, Word] = {}
@@ -132,6 +154,18 @@ class CatalogText:
         self._word_keys = {
             item_id: {k for k in keys if _makes_siblings(k)} for item_id, keys in self._keys.items()
         }
+        self._brands = {  # of the items it has words of
+            item_id: brand.strip()
+            for item_id, brand in (brands or {}).items()
+            if brand.strip() and item_id in self._words
+        }
+        self._brand_keys = {item_id: brand_keys(brand) for item_id, brand in self._brands.items()}
+        # item id -> what makes its siblings: its brand's keys where the catalog has brands, else its words
+        self._sibling_keys = (
+            {item_id: self._brand_keys.get(item_id, frozenset()) for item_id in self._words}
+            if self._brands
+            else self._word_keys
+        )
         df: dict[str, int] = {}
         for keys in self._keys.values():
             for key in keys:
@@ -143,6 +177,15 @@ class CatalogText:
     def items(self) -> tuple[str, ...]:
         return tuple(self._words)
 
+    @property
+    def by_brand(self) -> bool:
+        """Whether siblings are the items of one brand (the catalog records brands), not of shared words."""
+        return bool(self._brands)
+
+    def brands(self) -> dict[str, str]:
+        """item id -> brand, for the items the catalog gives one."""
+        return dict(self._brands)
+
     def words(self, item_id: str) -> tuple[Word, ...]:
         """The item's distinct words; () for an item with none or one the catalog does not know."""
         return self._words.get(item_id, ())
@@ -152,10 +195,11 @@ class CatalogText:
         return self._idf.get(key, self._unseen_idf)
 
     def siblings(self, item_id: str, others: Sequence[str]) -> list[str]:
-        """Those of ``others`` that share at least one word with ``item_id`` (same brand, same kind;
-        an amount alone makes no sibling: ``_makes_siblings``)."""
-        keys = self._word_keys.get(item_id, set())
-        return [o for o in others if o != item_id and not keys.isdisjoint(self._word_keys.get(o, ()))]
+        """Those of ``others`` of ``item_id``'s brand (``brand_keys``) where the catalog records
+        brands (an item without one has none); else those sharing at least one word with it (same
+        brand, same kind; an amount alone makes no sibling: ``_makes_siblings``)."""
+        keys = self._sibling_keys.get(item_id, set())
+        return [o for o in others if o != item_id and not keys.isdisjoint(self._sibling_keys.get(o, ()))]
 
     def score(self, query: Sequence[Word], pool: Sequence[str]) -> dict[str, TextMatch]:
         """Each pool item's text evidence from the query's words (pool = the distinct items re-ranked).
@@ -163,11 +207,11 @@ class CatalogText:
         A pool word is seen when a query key matches it (``_similarity``) and weighs
         ``idf * similarity / 100``. An item has a seen word when it has that key or another
         spelling of it (``fuzz.ratio >= RATIO_MIN``: two reads of one printed word). The words
-        only tell an item from its siblings, the pool items that share a word (not an amount) with
-        it: for item i, score = (seen weight i has - seen weight its siblings have and i lacks) /
-        (both + 1), the +1 shrinking weak evidence towards 0; 0 for an item with no sibling in the
-        pool. A word of another brand's pack beside it on the shelf, read in the same photo,
-        therefore counts neither for that brand nor against this one.
+        only tell an item from its siblings (``_sibling_matrix``): for item i, score = (seen weight
+        i has - seen weight its siblings have and i lacks) / (both + 1), the +1 shrinking weak
+        evidence towards 0; 0 for an item with no sibling in the pool. A word of another brand's
+        pack beside it on the shelf, read in the same photo, therefore counts neither for that
+        brand nor against this one.
         """
         pool = list(dict.fromkeys(pool))
         display: dict[str, str] = {}
@@ -198,10 +242,7 @@ class CatalogText:
             alike.astype(np.float32) @ members.T
         ).T > 0  # (I, S) item i has seen word s or a spelling of it
         weights = np.array([weight[k] for k in seen])  # (S,)
-        # (I, I): items sharing a word, or a spelling of a seen one, amounts aside; each item with itself
-        shared = members[:, [_makes_siblings(k) for k in pool_keys]]
-        seen_by = has[:, [_makes_siblings(k) for k in seen]].astype(np.float32)
-        siblings = ((shared @ shared.T) > 0) | ((seen_by @ seen_by.T) > 0) | np.eye(len(pool), dtype=bool)
+        siblings = self._sibling_matrix(pool, members, pool_keys, has, seen)
         out = {}
         for i, item_id in enumerate(pool):
             own = self._keys.get(item_id, {})
@@ -223,16 +264,39 @@ class CatalogText:
             )
         return out
 
+    def _sibling_matrix(
+        self, pool: Sequence[str], members: np.ndarray, pool_keys: Sequence[str], has: np.ndarray,
+        seen: Sequence[str],
+    ) -> np.ndarray:  # fmt: skip
+        """(I, I) bool, each item with itself: the pool items of one brand where the catalog records
+        brands; else those sharing a word, or a spelling of a seen one, amounts aside."""
+        alone = np.eye(len(pool), dtype=bool)
+        if self.by_brand:
+            keys = [self._brand_keys.get(item_id, frozenset()) for item_id in pool]
+            return alone | np.array([[not a.isdisjoint(b) for b in keys] for a in keys], dtype=bool)
+        shared = members[:, [_makes_siblings(k) for k in pool_keys]]
+        seen_by = has[:, [_makes_siblings(k) for k in seen]].astype(np.float32)
+        return alone | ((shared @ shared.T) > 0) | ((seen_by @ seen_by.T) > 0)
+
     # -- bundle -------------------------------------------------------------------------------
     def as_json(self) -> dict[str, Any]:
-        """item id -> list of [display, key], for the bundle."""
-        return {item_id: [[w.display, w.key] for w in words] for item_id, words in self._words.items()}
+        """{"words": item id -> list of [display, key], "brands": item id -> brand}, for the bundle."""
+        words = {item_id: [[w.display, w.key] for w in words] for item_id, words in self._words.items()}
+        return {"words": words, "brands": dict(self._brands)}
 
     @classmethod
     def from_json(cls, data: Any) -> CatalogText:
-        """Inverse of ``as_json``; BundleError naming the first malformed entry."""
+        """Inverse of ``as_json``, or the item id -> word lists of bundles from before brands;
+        BundleError naming the first malformed entry."""
         if not isinstance(data, dict):
-            raise BundleError(f"catalog text must map item ids to word lists, got {type(data).__name__}")
+            raise BundleError(f"catalog text must be a JSON object, got {type(data).__name__}")
+        brands: Any = {}
+        if set(data) == {"words", "brands"} and isinstance(data["words"], dict):
+            data, brands = data["words"], data["brands"]
+        if not isinstance(brands, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in brands.items()
+        ):
+            raise BundleError("catalog text: brands must map item ids to strings")
         item_words: dict[str, list[Word]] = {}
         for item_id, words in data.items():
             if not isinstance(item_id, str) or not isinstance(words, list):
@@ -249,4 +313,4 @@ class CatalogText:
                         "(two non-empty strings)"
                     )
                 item_words[item_id].append(Word(entry[0], entry[1]))
-        return cls(item_words)
+        return cls(item_words, brands)

@@ -194,8 +194,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     build.add_argument(
         "--item-text",
         type=Path,
-        help="CSV item_id with title and/or text columns: the items' own words (the catalog CSV may carry "
-        "the same columns)",
+        help="CSV item_id with title, text and/or brand columns: the items' own words and makers (the "
+        "catalog CSV may carry the same columns; where brands are given, an item's siblings, which only "
+        "the words tell apart, are its brand's items)",
     )
     build.add_argument("--ray-actors", type=int, default=2, help="Ray actors holding the fitted backends")
     build.add_argument("--ray-batch-size", type=int, default=16, help="images per map_batches batch")

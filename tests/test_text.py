@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import random
 import string
 import time
@@ -9,7 +10,7 @@ import time
 import pytest
 
 from roboeye.errors import BundleError
-from roboeye.text import CatalogText, TextMatch, Word, words_of
+from roboeye.text import CatalogText, TextMatch, Word, brand_keys, words_of
 
 
 def keys(texts: list[str]) -> list[str]:
@@ -158,6 +159,53 @@ def test_idf_weighs_a_word_many_items_share_less() -> None:
 def test_siblings_share_a_word(alpro: CatalogText) -> None:
     assert alpro.siblings("vanilla", ["vanilla", "blueberry", "bare", "unknown"]) == ["blueberry"]
     assert alpro.siblings("bare", ["vanilla", "blueberry"]) == []
+
+
+# -- brands --------------------------------------------------------------------------------------
+@pytest.fixture
+def grocer() -> CatalogText:
+    """Produce whose titles share "Class", two Arla packs under two spellings of the maker."""
+    return CatalogText(
+        {
+            "banana": words_of(["Banana Ecological Class 1"]),
+            "leek": words_of(["Leek Class 1"]),
+            "milk": words_of(["Skimmed milk Ecological", "ARLA"]),
+            "cream": words_of(["Gräddfil 12%", "ARLA KO"]),
+            "oatly": words_of(["Havredryck Ecological", "OATLY"]),
+        },
+        {"milk": "ARLA", "cream": "ARLA KO", "oatly": "OATLY", "nowhere": "ICA"},
+    )
+
+
+def test_brand_keys_fold_case_and_accents_and_keep_short_names() -> None:
+    assert brand_keys("ARLA KO") == {"arla", "ko"}
+    assert brand_keys(" Ica ") == {"ica"}
+    assert brand_keys("Gärd-Å") == {"gard"}  # one letter alone is no name
+
+
+def test_with_brands_siblings_are_the_brands_items_not_those_sharing_words(grocer: CatalogText) -> None:
+    assert grocer.by_brand
+    assert grocer.brands() == {"milk": "ARLA", "cream": "ARLA KO", "oatly": "OATLY"}  # of its items only
+    assert grocer.siblings("milk", ["banana", "cream", "oatly"]) == ["cream"]  # "Ecological" is no brand
+    assert grocer.siblings("banana", ["leek", "milk"]) == []  # "Class": produce has no maker
+    without = CatalogText({item: grocer.words(item) for item in grocer.items()})
+    assert not without.by_brand and without.siblings("banana", ["leek", "milk"]) == ["leek", "milk"]
+
+
+def test_with_brands_another_brands_word_neither_confirms_nor_contradicts(grocer: CatalogText) -> None:
+    scores = grocer.score(words_of(["Havredryck", "Ecological"]), ["milk", "oatly", "cream"])
+    assert scores["milk"].contradicting == () and scores["oatly"].score == 0.0  # no sibling in the pool
+    scores = grocer.score(words_of(["Gräddfil"]), ["milk", "cream"])
+    assert scores["cream"].score > 0 > scores["milk"].score
+
+
+def test_brands_survive_the_bundle_and_old_bundles_read_without(grocer: CatalogText) -> None:
+    again = CatalogText.from_json(json.loads(json.dumps(grocer.as_json())))
+    assert again.brands() == grocer.brands() and again.words("milk") == grocer.words("milk")
+    old = CatalogText.from_json({"milk": [["ARLA", "arla"]], "cream": [["ARLA", "arla"]]})
+    assert not old.by_brand and old.siblings("milk", ["cream"]) == ["cream"]
+    with pytest.raises(BundleError, match="brands must map item ids to strings"):
+        CatalogText.from_json({"words": {}, "brands": {"milk": 3}})
 
 
 def test_a_large_pool_scores_in_milliseconds() -> None:

@@ -14,7 +14,7 @@ import pytest
 from shared_data import DATASETS, require
 
 from indexer.build import build_bundle
-from indexer.csv_files import write_csv
+from indexer.csv_files import read_item_text_csv, write_csv
 from indexer.incremental import add_items, remove_items
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.backends.text_reader import Region, TextLine, TextReader
@@ -69,7 +69,7 @@ def test_the_build_reads_each_reference_and_joins_the_catalog_text(root: Path) -
     assert "alpro" in keys["Alpro-Vanilla-Soyghurt"]  # read off the pack
     assert {"yofu", "750g"} <= keys["Alpro-Blueberry-Soyghurt"]  # from the catalog's own text
     assert words.siblings("Alpro-Vanilla-Soyghurt", list(PACKS)) == ["Alpro-Blueberry-Soyghurt"]
-    assert json.loads(manifest.file(CATALOG_TEXT_FILE).read_text()).keys() == set(PACKS)
+    assert json.loads(manifest.file(CATALOG_TEXT_FILE).read_text())["words"].keys() == set(PACKS)
 
 
 def test_stage_two_reads_the_query_and_scores_the_pool_items(root: Path) -> None:
@@ -129,8 +129,40 @@ def test_the_grocery_protocols_give_the_catalog_its_items_words(tmp_path: Path) 
     from indexer.protocols import write_protocol
 
     write_protocol("grocery_packages", require(DATASETS), tmp_path)
-    rows = {row.item_id: row.text for row in read_catalog_csv(tmp_path / "catalog.csv")}
-    assert rows["Alpro-Vanilla-Soyghurt"] == ["Mild & Creamy Vanilla Soyghurt", "ALPRO , 750g"]
+    rows = {row.item_id: row for row in read_catalog_csv(tmp_path / "catalog.csv")}
+    assert rows["Alpro-Vanilla-Soyghurt"].text == ["Mild & Creamy Vanilla Soyghurt", "ALPRO , 750g", "ALPRO"]
+    assert rows["Alpro-Vanilla-Soyghurt"].brand == "ALPRO"
+    assert rows["Arla-Sour-Cream"].brand == "ARLA KO"
+    assert rows["Arla-Ecological-Medium-Fat-Milk"].brand == "ARLA"  # the data set's spellings differ
+
+
+def test_brands_come_from_the_catalog_and_item_text_and_follow_add_and_remove(tmp_path: Path) -> None:
+    brands = ["ALPRO", "", ""]
+    rows = [[item, str(_image(path)), b] for (item, path), b in zip(PACKS.items(), brands, strict=True)]
+    write_csv(tmp_path / "catalog.csv", ["item_id", "image", "brand"], rows)
+    write_csv(tmp_path / "text.csv", ["item_id", "brand"], [["Alpro-Vanilla-Soyghurt", "ALPRO"]])
+    embedder = RootSiftVladEmbedder.from_options({"codebook_size": 8})
+    manifest = build_bundle(
+        tmp_path / "catalog.csv", tmp_path / "root", embedder, SiftRansacScorer(), pool_size=4,
+        progress=lambda _: None, item_texts=read_item_text_csv(tmp_path / "text.csv"),
+    )  # fmt: skip
+    assert manifest.content.text.items_with_brand == 2 and manifest.content.text.sources == ("catalog",)
+    words = load_catalog_text(manifest)
+    assert words.by_brand and words.brands() == {p: "ALPRO" for p in list(PACKS)[:2]}
+    assert words.siblings("Alpro-Vanilla-Soyghurt", list(PACKS)) == ["Alpro-Blueberry-Soyghurt"]
+    assert words.siblings("Yoggi-Vanilla-Yoghurt", list(PACKS)) == []  # no brand: no siblings
+    item, path = ADDED
+    write_csv(tmp_path / "add.csv", ["item_id", "image", "brand"], [[item, str(_image(path)), "Yoggi"]])
+    added = add_items(tmp_path / "root", tmp_path / "add.csv", progress=lambda _: None).manifest
+    assert load_catalog_text(added).brands()[item] == "Yoggi" and added.content.text.items_with_brand == 3
+    removed = remove_items(added.directory, ["Alpro-Vanilla-Soyghurt"], progress=lambda _: None).manifest
+    assert set(load_catalog_text(removed).brands()) == {"Alpro-Blueberry-Soyghurt", item}
+    write_csv(tmp_path / "clash.csv", ["item_id", "brand"], [["Alpro-Blueberry-Soyghurt", "Oatly"]])
+    with pytest.raises(ValueError, match="has brand 'Oatly', and 'ALPRO' before"):
+        build_bundle(
+            tmp_path / "catalog.csv", tmp_path / "other", embedder, SiftRansacScorer(), pool_size=4,
+            progress=lambda _: None, item_texts=read_item_text_csv(tmp_path / "clash.csv"),
+        )  # fmt: skip
 
 
 def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(root: Path) -> None:

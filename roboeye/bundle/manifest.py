@@ -106,6 +106,7 @@ class Text:
     sources: tuple[str, ...]  # "references" (read off the reference views), "catalog" (its text columns)
     items_with_words: int
     read_seconds: float = 0.0  # what reading the references cost the build
+    items_with_brand: int = 0  # items whose brand the catalog gives: their siblings are its items
 
 
 @dataclass(frozen=True)
