@@ -30,6 +30,7 @@ from indexer.evidence import (
 )
 from roboeye.gate import LABEL_RULES, LabelRule
 from roboeye.ranking import Fusion
+from roboeye.text import CatalogText
 
 DEFAULT_TEXT_WEIGHT = 0.5  # the ablation's text rows where the bundle gives the words no weight
 
@@ -50,7 +51,7 @@ class AblationRow:
     gate_precision: float | None = None
     gate_recall: float | None = None
     vs_2d: tuple[int, int] | None = None  # (queries whose top answer it made right, made wrong) against 2D
-    same_brand_errors: int = 0  # wrong top answers of the true item's brand (``brand_of``)
+    same_brand_errors: int = 0  # wrong top answers of the true item's brand (``same_brand``)
 
     @property
     def vs_2d_verdict(self) -> str:
@@ -98,8 +99,16 @@ class Ablation:
 
 
 def brand_of(item_id: str) -> str:
-    """An item's brand as the ablation counts it: the first word of its id (``Alpro-Vanilla-Soyghurt``)."""
+    """An item's brand where the catalog gives none: the first word of its id (``Alpro-Vanilla-Soyghurt``)."""
     return re.split(r"[-_ ]", item_id, maxsplit=1)[0].casefold()
+
+
+def same_brand(a: str, b: str, text: CatalogText | None) -> bool:
+    """Whether two items share a brand as the ablation counts it: the catalog's brands where it gives
+    them (``CatalogText.siblings``; an item without one shares none), else ``brand_of``."""
+    if text is not None and text.by_brand:
+        return bool(text.siblings(a, [b]))
+    return brand_of(a) == brand_of(b)
 
 
 def _label(before: list[str], after: list[str], truth: str, rule: LabelRule) -> int:
@@ -134,6 +143,7 @@ def ablation_table(
         raise ValueError("no queries to tabulate")
     whole_pool, evidence = with_pool_margin(evidence, None), with_pool_margin(evidence, pool_margin)
     truths = [e.truth for e in evidence]
+    text = evidence[0].text
     base = np.array([e.embed_seconds + e.search_seconds for e in evidence])
     prep = np.array([e.prepare_seconds for e in evidence])
     pair = np.array([e.pair_seconds for e in evidence])
@@ -151,8 +161,8 @@ def ablation_table(
         if pool is not None:
             ceiling = float(np.mean([e.truth in pool_items(e, item_of_reference, pool) for e in evidence]))
         hits = np.array([r[:1] == [t] for r, t in zip(ranked, truths, strict=True)])
-        same_brand = sum(
-            1 for r, t in zip(ranked, truths, strict=True) if r[:1] != [t] and brand_of(r[0]) == brand_of(t)
+        same_brand_errors = sum(
+            1 for r, t in zip(ranked, truths, strict=True) if r[:1] != [t] and same_brand(r[0], t, text)
         )
         vs_2d = None
         if rows:  # the first row is 2D's
@@ -161,7 +171,7 @@ def ablation_table(
             AblationRow(
                 name, pool, tuple(recall_at_k(ranked, truths, k) for k in (1, 2, 3)),
                 mean_reciprocal_rank(ranked, truths), ceiling, float(np.mean(fired)),
-                float(np.mean(seconds)), precision, recall, vs_2d, same_brand,
+                float(np.mean(seconds)), precision, recall, vs_2d, same_brand_errors,
             )
         )  # fmt: skip
 

@@ -130,7 +130,7 @@ def test_text_evidence_crosses_the_wire_both_ways():
 
 
 def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_words():
-    from indexer.ablation import ablation_table, brand_of, markdown_table
+    from indexer.ablation import ablation_table, brand_of, markdown_table, same_brand
     from indexer.csv_files import LabelledQuery
     from indexer.evidence import QueryEvidence
 
@@ -142,6 +142,9 @@ def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_wor
         words_of(["alpro", "vanilla"]), TEXT, 0.5,
     )  # fmt: skip
     assert brand_of("Alpro-Vanilla-Soyghurt") == brand_of("alpro_blueberry") == "alpro"
+    branded = CatalogText({"red-beet": [], "red-pepper": [], "a": [], "b": []}, {"a": "ARLA", "b": "Arla Ko"})
+    assert same_brand("a", "b", branded) and not same_brand("red-beet", "red-pepper", branded)
+    assert same_brand("red-beet", "red-pepper", None)  # without brands, the first word of the ids
     table = ablation_table([evidence], ITEMS, Fusion("linear", weight=0.5), bundle_pool=4, pool_sizes=(4,))
     rows = {r.name: r for r in table.rows}
     assert rows["2D only"].same_brand_errors == 1  # the blueberry pack answered for the vanilla one
