@@ -20,8 +20,9 @@ confidences of the answers AUTO gives with the published gate. NOT_IN_CATALOG's 
 or below which the answers are of items the catalog lacks at ``absent_precision``, weighed to
 the expected unknown share. Its evidence of absence: the
 queries of items left out of the catalog, and every known item's query answered as if its
-item had been left out (``leave_item_out``), all out of fold; the heads learn from neither of
-the latter.
+item had been left out (``leave_item_out``), all out of fold. The heads learn from the latter
+only where the calibration queries hold no unknown item (``with_stand_ins``): a draw of them,
+at the expected unknown share, stands in for the unknown items production will send.
 Legend: N answers (about 2 per query), F = len(ANSWER_FEATURES).
 """
 
@@ -200,6 +201,27 @@ def left_out_rows(
     return rows, np.asarray(known, int)[rows.query]
 
 
+def with_stand_ins(
+    rows: AnswerRows, left: AnswerRows, left_query: np.ndarray, share: float, seed: int
+) -> tuple[AnswerRows, np.ndarray]:
+    """``rows`` and, standing in for the unknown items a calibration without any lacks, the left-out
+    answers of a seeded draw of its queries, as many as make ``share`` of the queries; and (N,) bool
+    marking the stand-ins. A head fitted on known items alone rates a new item's photo as sure as a
+    known one's (it has seen no wrong answer like it); these make it pay for them at production's mix."""
+    queries = np.unique(left_query)
+    wanted = min(len(queries), round(share / (1.0 - share) * len(np.unique(rows.query))))
+    drawn = np.random.default_rng(seed).choice(queries, size=wanted, replace=False)
+    take = np.isin(left_query, drawn)
+    joined = AnswerRows(
+        np.concatenate([rows.features, left.features[:, take]], axis=1),
+        np.concatenate([rows.labels, left.labels[:, take]], axis=1),
+        np.r_[rows.query, left_query[take]],
+        np.r_[rows.auto, left.auto[take]],
+        np.r_[rows.known, np.zeros(int(take.sum()), bool)],
+    )
+    return joined, np.r_[np.zeros(len(rows.query), bool), np.ones(int(take.sum()), bool)]
+
+
 def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[float, dict[str, Any]]:
     """The lowest threshold, ``target`` or above, whose answers (p >= threshold) reach ``target``
     precision, and its figures; UNREACHABLE (nothing IDENTIFIED) when no threshold does.
@@ -324,9 +346,10 @@ def fit_heads(
     for m in range(MAX_LISTED):
         x, y = rows.features[m][:, columns], rows.labels[m]
         if y.min() == y.max():
+            more = "of items left out of the catalog" if y[0] else "of the catalog's items"
             return (
                 f"every calibration answer is {'right' if y[0] else 'wrong'} for the first {m + 1} "
-                "item(s): nothing to calibrate (add queries of items left out of the catalog)"
+                f"item(s): nothing to calibrate (add queries {more})"
             )
         scores = {}
         extra = (left.features[m][:, columns], group[left_query])
@@ -372,6 +395,9 @@ def fit_calibrator(
         return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
+    stand_in = np.zeros(len(rows.query), bool)
+    if rows.known.all() and len(left_query):  # no unknown item among the calibration queries
+        rows, stand_in = with_stand_ins(rows, left, left_query, share, config.seed)
     fitted = fit_heads(rows, left, group, left_query, features, config)
     if isinstance(fitted, str):
         return None, fitted
@@ -390,8 +416,9 @@ def fit_calibrator(
     )
     correct = rows.labels[0][auto]
     threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
-    in_catalog = np.max([p[auto] for p in absence_oof], axis=0)
-    known = rows.known[auto]
+    own = auto & ~stand_in  # the calibration queries' own answers (the stand-ins are among the left-out)
+    in_catalog = np.max([p[own] for p in absence_oof], axis=0)
+    known = rows.known[own]
     # NOT_IN_CATALOG's evidence: the unknown items' answers and every known item's left out
     left_in_catalog = np.max([p[left.auto] for p in absence_left], axis=0) if len(left.query) else np.zeros(0)
     absent_threshold, absent = absence_point(
@@ -403,13 +430,15 @@ def fit_calibrator(
     absent["left_out_answers"] = len(left_in_catalog)
     stats = {
         "queries": queries,
-        "unknown_queries": len(set(group[rows.query[auto]][~known].tolist())),
+        "unknown_queries": len(set(group[rows.query[own]][~known].tolist())),
+        # known items' queries answered as if left out that the heads learned from, for want of unknown ones
+        "stand_in_unknown_queries": len(set(group[rows.query[stand_in]].tolist())),
         "target_precision": config.target_precision,
         "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
         "absence_point": absent,
         "answers": calibration_answers(rows.features[0][auto], oof[0][auto], point["coverage"]),
         "ece_auto": expected_calibration_error(oof[0][auto], correct),
-        **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[auto]]),
+        **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[own]]),
         "heads": fitted.stats,
         "relative_heads": relative.stats if relative else [],
     }

@@ -450,6 +450,12 @@ def report_calibrator(calibrator: Calibrator, progress: Callable[[str], None]) -
         f"(90% interval over items {format_figure(stats['auroc_interval_90'])})"
     )
     absent = stats["absence_point"]
+    if stats.get("stand_in_unknown_queries"):
+        progress(
+            f"no calibration query of an item the catalog lacks: the heads also learned from "
+            f"{stats['stand_in_unknown_queries']} known items' queries answered with their item left out, "
+            f"standing in for unknown items at a share of {absent['expected_unknown_share']:.2f}"
+        )
     if calibrator.absent_threshold is None:
         progress(f"NOT_IN_CATALOG: never ({absent['why']}); answers not vouched for are AMBIGUOUS")
     else:

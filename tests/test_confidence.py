@@ -247,10 +247,10 @@ def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_p
     assert threshold is None and "no threshold reaches precision 0.95" in stats["why"]
 
 
-def test_known_items_left_out_one_at_a_time_are_evidence_of_absence():
+def test_without_unknown_items_known_ones_left_out_stand_in_for_them():
     def fitted_without_unknowns(unrecognisable: int) -> Calibrator:
         # no query of an unknown item: ``unrecognisable`` photos of known items with the flat,
-        # unsupported scores of an unknown item's photo (the heads need some wrong answers)
+        # unsupported scores of an unknown item's photo
         evidence = [
             replace(ev, query=LabelledQuery(ev.query.query_id, str(ITEMS[n % len(ITEMS)])))
             if ev.truth.startswith("new-") else ev
@@ -259,25 +259,34 @@ def test_known_items_left_out_one_at_a_time_are_evidence_of_absence():
         fusion = Fusion("linear", weight=0.5)
         calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence))
         assert why == "" and calibrator is not None and calibrator.stats["unknown_queries"] == 0
+        # the heads learned from a draw of the left-out answers: 0.1 / 0.9 of the queries
+        assert calibrator.stats["stand_in_unknown_queries"] == round(len(evidence) / 9)
         absent = calibrator.stats["absence_point"]
         assert absent["left_out_answers"] == len(evidence) and absent["expected_unknown_share"] == 0.1
         return calibrator
 
-    def not_in_catalog_rates(calibrator: Calibrator) -> tuple[float, float]:
+    def rates(calibrator: Calibrator) -> dict[str, float]:
         fresh = synthetic_evidence(seed=1)
         results = _assessments(calibrator, fresh)
-        new = [ev.truth.startswith("new-") for ev in fresh]
-        refused = [a.verdict is Verdict.NOT_IN_CATALOG for _, a in results]
-        return float(np.mean(np.array(refused)[new])), float(np.mean(np.array(refused)[~np.array(new)]))
+        new = np.array([ev.truth.startswith("new-") for ev in fresh])
+        verdicts = np.array([a.verdict.name for _, a in results])
+        return {
+            "unknown absent": float(np.mean(verdicts[new] == "NOT_IN_CATALOG")),
+            "unknown identified": float(np.mean(verdicts[new] == "IDENTIFIED")),
+            "known absent": float(np.mean(verdicts[~new] == "NOT_IN_CATALOG")),
+            "known identified": float(np.mean(verdicts[~new] == "IDENTIFIED")),
+        }
 
-    few = fitted_without_unknowns(3)
-    assert few.absent_threshold is not None and few.stats["absence_point"]["precision"] >= 0.95
-    unknown, known = not_in_catalog_rates(few)
-    assert unknown > 0.3 and known <= 0.05
-    # known items that look like unknown ones lower the bar: the answers below it must be absences
+    # every calibration answer right: before, nothing to calibrate; the stand-ins are its wrong answers
+    clean = fitted_without_unknowns(0)
+    assert clean.absent_threshold is not None and clean.stats["absence_point"]["precision"] >= 0.95
+    figures = rates(clean)
+    assert figures["unknown absent"] > 0.5 and figures["unknown identified"] == 0.0
+    assert figures["known absent"] <= 0.05 and figures["known identified"] > 0.5
+    # known items whose photos look as unknown as the left-out answers: absence is no longer evidenced
     many = fitted_without_unknowns(30)
-    assert many.absent_threshold is None or many.absent_threshold < few.absent_threshold
-    assert not_in_catalog_rates(many)[0] < unknown
+    assert many.absent_threshold is None or many.absent_threshold < clean.absent_threshold
+    assert rates(many)["unknown absent"] < figures["unknown absent"]
 
 
 def test_leaving_an_item_out_drops_its_references_and_their_geometric_scores():
@@ -338,11 +347,11 @@ def test_an_older_bundles_calibrator_reads_the_features_it_was_fitted_on():
 
 
 def test_no_calibrator_without_wrong_answers_or_enough_queries():
-    easy = [ev for ev in synthetic_evidence(unknown=0) if ev.ref_ids[0] == int(ev.truth.split("-")[1])]
-    easy = [ev for ev in easy if ITEMS[ev.ref_ids[:3]].tolist().count(ev.truth)]  # right first and listed
     fusion = Fusion("linear", weight=0.5)
-    calibrator, why = fit_calibrator(easy, INDEX, 0, fusion, [False] * len(easy))
-    assert calibrator is None and "nothing to calibrate" in why
+    unknown = synthetic_evidence(known=0, unknown=30)  # (a calibration of known items has the stand-ins)
+    calibrator, why = fit_calibrator(unknown, INDEX, 8, fusion, [True] * len(unknown))
+    assert calibrator is None and why.startswith("every calibration answer is wrong")
+    assert "add queries of the catalog's items" in why
     few = synthetic_evidence(known=8, unknown=4)
     calibrator, why = fit_calibrator(
         few, INDEX, 8, fusion, [True] * len(few), ConfidenceConfig(min_queries=20)
