@@ -197,16 +197,24 @@ class RerankChoice:
         }
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 30) -> np.ndarray:
-    """L2-regularised logistic regression by Newton's method: (F,) weights then the bias."""
+def fit_logistic(
+    x: np.ndarray,
+    y: np.ndarray,
+    l2: float = 1.0,
+    iterations: int = 30,
+    sample_weight: np.ndarray | None = None,
+) -> np.ndarray:
+    """L2-regularised logistic regression by Newton's method: (F,) weights then the bias; each row
+    counting ``sample_weight`` times (1 without)."""
     design = np.hstack([x, np.ones((len(x), 1))])
+    weight = np.ones(len(x)) if sample_weight is None else np.asarray(sample_weight, np.float64)
     w = np.zeros(design.shape[1])
     penalty = np.full(design.shape[1], l2)
     penalty[-1] = 0.0  # the bias is not shrunk
     for _ in range(iterations):
         p = sigmoid(design @ w)
-        gradient = design.T @ (p - y) + penalty * w
-        hessian = design.T @ (design * (p * (1 - p))[:, None]) + np.diag(penalty + 1e-9)
+        gradient = design.T @ (weight * (p - y)) + penalty * w
+        hessian = design.T @ (design * (weight * p * (1 - p))[:, None]) + np.diag(penalty + 1e-9)
         step = np.linalg.solve(hessian, gradient)
         w -= step
         if np.abs(step).max() < 1e-8:

@@ -21,8 +21,8 @@ or below which the answers are of items the catalog lacks at ``absent_precision`
 the expected unknown share. Its evidence of absence: the
 queries of items left out of the catalog, and every known item's query answered as if its
 item had been left out (``leave_item_out``), all out of fold. The heads learn from the latter
-only where the calibration queries hold no unknown item (``with_stand_ins``): a draw of them,
-at the expected unknown share, stands in for the unknown items production will send.
+only where the calibration queries hold no unknown item (``with_stand_ins``): weighed to the
+expected unknown share, they stand in for the unknown items production will send.
 Legend: N answers (about 2 per query), F = len(ANSWER_FEATURES).
 """
 
@@ -112,26 +112,33 @@ def answer_rows(
     )
 
 
-def isotonic_knots(z: np.ndarray, y: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Isotonic regression of 0/1 ``y`` on ``z`` (pool-adjacent-violators): (block mean z, block mean y)."""
+def isotonic_knots(
+    z: np.ndarray, y: np.ndarray, weight: np.ndarray | None = None
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Isotonic regression of 0/1 ``y`` on ``z`` (pool-adjacent-violators), each answer counting
+    ``weight`` times (1 without): (block mean z, block mean y)."""
     order = np.argsort(z, kind="stable")
-    blocks: list[list[float]] = []  # [sum z, sum y, count]
-    for zi, yi in zip(z[order].tolist(), y[order].tolist(), strict=True):
-        blocks.append([zi, yi, 1.0])
+    w = np.ones(len(z)) if weight is None else np.asarray(weight, np.float64)
+    blocks: list[list[float]] = []  # [sum w z, sum w y, sum w]
+    for zi, yi, wi in zip(z[order].tolist(), y[order].tolist(), w[order].tolist(), strict=True):
+        blocks.append([wi * zi, wi * yi, wi])
         while len(blocks) > 1 and blocks[-2][1] / blocks[-2][2] >= blocks[-1][1] / blocks[-1][2]:
             last = blocks.pop()
             blocks[-1] = [a + b for a, b in zip(blocks[-1], last, strict=True)]
     return tuple(b[0] / b[2] for b in blocks), tuple(b[1] / b[2] for b in blocks)
 
 
-def fit_head(x: np.ndarray, y: np.ndarray, listed: int, method: str) -> Head:
-    """One head on (N, F) features and (N,) 0/1 labels."""
+def fit_head(
+    x: np.ndarray, y: np.ndarray, listed: int, method: str, weight: np.ndarray | None = None
+) -> Head:
+    """One head on (N, F) features and (N,) 0/1 labels, each answer counting ``weight`` times."""
     mean, scale = x.mean(axis=0), x.std(axis=0)
     scale[scale < 1e-9] = 1.0  # a constant feature (e.g. never re-ranked) carries no weight
-    coefficients = fit_logistic((x - mean) / scale, y)
+    coefficients = fit_logistic((x - mean) / scale, y, sample_weight=weight)
     head = Head(listed, tuple(mean.tolist()), tuple(scale.tolist()), tuple(coefficients.tolist()))
     if method == "isotonic":
-        head = Head(listed, head.mean, head.scale, head.coefficients, isotonic_knots(head.logits(x), y))
+        knots = isotonic_knots(head.logits(x), y, weight)
+        head = Head(listed, head.mean, head.scale, head.coefficients, knots)
     return head
 
 
@@ -151,16 +158,17 @@ def out_of_fold(
     folds: int,
     seed: int,
     extra: tuple[np.ndarray, np.ndarray] | None = None,
+    weight: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) probabilities of each answer from a head fitted on the other folds' queries, and those
-    of the ``extra`` answers (features, query index: each predicted by the head its query's fold
-    held out), which the heads do not learn from."""
+    """(N,) probabilities of each answer from a head fitted on the other folds' queries (each answer
+    counting ``weight`` times), and those of the ``extra`` answers (features, query index: each
+    predicted by the head its query's fold held out), which the heads do not learn from."""
     queries = np.random.default_rng(seed).permutation(int(query.max()) + 1)
     extra_x, extra_query = extra if extra is not None else (np.zeros((0, x.shape[1])), np.zeros(0, int))
     probabilities, extra_probabilities = np.zeros(len(y)), np.zeros(len(extra_query))
     for held in np.array_split(queries, folds):
         test, extra_test = np.isin(query, held), np.isin(extra_query, held)
-        head = fit_head(x[~test], y[~test], listed, method)
+        head = fit_head(x[~test], y[~test], listed, method, None if weight is None else weight[~test])
         probabilities[test] = head.probabilities(x[test])
         if extra_test.any():
             extra_probabilities[extra_test] = head.probabilities(extra_x[extra_test])
@@ -202,29 +210,32 @@ def left_out_rows(
 
 
 def with_stand_ins(
-    rows: AnswerRows, left: AnswerRows, left_query: np.ndarray, share: float, seed: int
-) -> tuple[AnswerRows, np.ndarray]:
-    """``rows`` and, standing in for the unknown items a calibration without any lacks, the left-out
-    answers of a seeded draw of its queries, as many as make ``share`` of the queries; and (N,) bool
-    marking the stand-ins. A head fitted on known items alone rates a new item's photo as sure as a
-    known one's (it has seen no wrong answer like it); these make it pay for them at production's mix."""
-    queries = np.unique(left_query)
-    wanted = min(len(queries), round(share / (1.0 - share) * len(np.unique(rows.query))))
-    drawn = np.random.default_rng(seed).choice(queries, size=wanted, replace=False)
-    take = np.isin(left_query, drawn)
+    rows: AnswerRows, left: AnswerRows, left_query: np.ndarray, share: float
+) -> tuple[AnswerRows, np.ndarray, np.ndarray]:
+    """``rows`` and, standing in for the unknown items a calibration without any lacks, every left-out
+    answer, weighed so that they make ``share`` of the queries; (N,) bool marking the stand-ins, and
+    (N,) the answers' weights (1 for the calibration's own). A head fitted on known items alone rates
+    a new item's photo as sure as a known one's (it has seen no wrong answer like it); the stand-ins
+    make it pay for them at production's mix."""
+    own_queries, left_queries = len(np.unique(rows.query)), len(np.unique(left_query))
+    stand_in_weight = share / (1.0 - share) * own_queries / left_queries
     joined = AnswerRows(
-        np.concatenate([rows.features, left.features[:, take]], axis=1),
-        np.concatenate([rows.labels, left.labels[:, take]], axis=1),
-        np.r_[rows.query, left_query[take]],
-        np.r_[rows.auto, left.auto[take]],
-        np.r_[rows.known, np.zeros(int(take.sum()), bool)],
+        np.concatenate([rows.features, left.features], axis=1),
+        np.concatenate([rows.labels, left.labels], axis=1),
+        np.r_[rows.query, left_query],
+        np.r_[rows.auto, left.auto],
+        np.r_[rows.known, np.zeros(len(left_query), bool)],
     )
-    return joined, np.r_[np.zeros(len(rows.query), bool), np.ones(int(take.sum()), bool)]
+    stand_in = np.r_[np.zeros(len(rows.query), bool), np.ones(len(left_query), bool)]
+    return joined, stand_in, np.where(stand_in, stand_in_weight, 1.0)
 
 
-def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[float, dict[str, Any]]:
+def operating_point(
+    p: np.ndarray, correct: np.ndarray, target: float, weight: np.ndarray | None = None
+) -> tuple[float, dict[str, Any]]:
     """The lowest threshold, ``target`` or above, whose answers (p >= threshold) reach ``target``
-    precision, and its figures; UNREACHABLE (nothing IDENTIFIED) when no threshold does.
+    precision (each answer counting ``weight`` times), and its figures; UNREACHABLE (nothing
+    IDENTIFIED) when no threshold does.
 
     Not below ``target``: the precision of answers down to a lower threshold is paid for by the
     confident ones, and holds only for the calibration queries' mix. A production with more items
@@ -232,17 +243,20 @@ def operating_point(p: np.ndarray, correct: np.ndarray, target: float) -> tuple[
     answers each calibrated to ``target`` keep it whatever the mix.
     """
     order = np.argsort(-p, kind="stable")
-    p_sorted, hits = p[order], np.cumsum(correct[order])
+    w = np.ones(len(p)) if weight is None else np.asarray(weight, np.float64)[order]
+    p_sorted, hits, counted = p[order], np.cumsum(w * correct[order]), np.cumsum(w)
     last = np.r_[np.nonzero(np.diff(p_sorted))[0], len(p) - 1]  # the last answer of each distinct p
-    precision = hits[last] / (last + 1)
+    precision = hits[last] / counted[last]
     meets = np.nonzero((precision >= target) & (p_sorted[last] >= target))[0]
     if not len(meets):
         return UNREACHABLE, {"precision": None, "precision_lower_95": None, "coverage": 0.0, "identified": 0}
     best = int(last[meets[-1]])
+    reached = float(hits[best] / counted[best])
     stats = {
-        "precision": float(hits[best] / (best + 1)),
-        "precision_lower_95": precision_lower_bound(int(hits[best]), best + 1),
-        "coverage": (best + 1) / len(p),
+        "precision": reached,
+        # the Wilson bound of the (weighed) precision over the answers' count
+        "precision_lower_95": precision_lower_bound(round(reached * (best + 1)), best + 1),
+        "coverage": float(counted[best] / counted[-1]),
         "identified": best + 1,
     }
     return float(p_sorted[best]), stats
@@ -338,9 +352,10 @@ def fit_heads(
     left_query: np.ndarray,
     features: Sequence[str],
     config: ConfidenceConfig,
+    weight: np.ndarray,
 ) -> FittedHeads | str:
-    """The heads on ``features``, each logistic or isotonic by the lower out-of-fold Brier score;
-    why not, when an answer set has one class only."""
+    """The heads on ``features``, each logistic or isotonic by the lower out-of-fold Brier score (each
+    answer counting ``weight`` times); why not, when an answer set has one class only."""
     columns = [ANSWER_FEATURES.index(name) for name in features]
     fitted = FittedHeads([], [], [], [])
     for m in range(MAX_LISTED):
@@ -354,10 +369,13 @@ def fit_heads(
         scores = {}
         extra = (left.features[m][:, columns], group[left_query])
         for method in METHODS:
-            p, p_left = out_of_fold(x, y, group[rows.query], m + 1, method, config.folds, config.seed, extra)
-            scores[method] = (p, float(np.mean((p - y) ** 2)), expected_calibration_error(p, y), p_left)
+            p, p_left = out_of_fold(
+                x, y, group[rows.query], m + 1, method, config.folds, config.seed, extra, weight
+            )
+            brier = float(np.average((p - y) ** 2, weights=weight))
+            scores[method] = (p, brier, expected_calibration_error(p, y), p_left)
         method = min(METHODS, key=lambda name: scores[name][1])
-        fitted.heads.append(fit_head(x, y, m + 1, method))
+        fitted.heads.append(fit_head(x, y, m + 1, method, weight))
         fitted.oof.append(scores[method][0])
         fitted.oof_left.append(scores[method][3])
         fitted.stats.append(
@@ -395,14 +413,16 @@ def fit_calibrator(
         return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
-    stand_in = np.zeros(len(rows.query), bool)
+    stand_in, weight = np.zeros(len(rows.query), bool), np.ones(len(rows.query))
     if rows.known.all() and len(left_query):  # no unknown item among the calibration queries
-        rows, stand_in = with_stand_ins(rows, left, left_query, share, config.seed)
-    fitted = fit_heads(rows, left, group, left_query, features, config)
+        rows, stand_in, weight = with_stand_ins(rows, left, left_query, share)
+    fitted = fit_heads(rows, left, group, left_query, features, config, weight)
     if isinstance(fitted, str):
         return None, fitted
     relative = (
-        fit_heads(rows, left, group, left_query, relative_features, config) if relative_features else None
+        fit_heads(rows, left, group, left_query, relative_features, config, weight)
+        if relative_features
+        else None
     )
     if isinstance(relative, str):
         return None, relative
@@ -415,7 +435,7 @@ def fit_calibrator(
         (relative.oof, relative.oof_left) if relative else (fitted.oof, fitted.oof_left)
     )
     correct = rows.labels[0][auto]
-    threshold, point = operating_point(oof[0][auto], correct, config.target_precision)
+    threshold, point = operating_point(oof[0][auto], correct, config.target_precision, weight[auto])
     own = auto & ~stand_in  # the calibration queries' own answers (the stand-ins are among the left-out)
     in_catalog = np.max([p[own] for p in absence_oof], axis=0)
     known = rows.known[own]
@@ -431,13 +451,18 @@ def fit_calibrator(
     stats = {
         "queries": queries,
         "unknown_queries": len(set(group[rows.query[own]][~known].tolist())),
-        # known items' queries answered as if left out that the heads learned from, for want of unknown ones
+        # known items' queries answered as if left out that the heads learned from, for want of unknown
+        # ones, and the weight of each of their answers (theirs: share / (1 - share) of the queries)
         "stand_in_unknown_queries": len(set(group[rows.query[stand_in]].tolist())),
+        "stand_in_weight": float(weight[stand_in][0]) if stand_in.any() else 0.0,
         "target_precision": config.target_precision,
         "operating_point": {"on": f"out-of-fold ({config.folds} folds), AUTO answers", **point},
         "absence_point": absent,
-        "answers": calibration_answers(rows.features[0][auto], oof[0][auto], point["coverage"]),
-        "ece_auto": expected_calibration_error(oof[0][auto], correct),
+        # the calibration's own answers, as live ones will be compared with them
+        "answers": calibration_answers(
+            rows.features[0][own], oof[0][own], float(np.mean(oof[0][own] >= threshold))
+        ),
+        "ece_auto": expected_calibration_error(oof[0][own], rows.labels[0][own]),
         **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[own]]),
         "heads": fitted.stats,
         "relative_heads": relative.stats if relative else [],

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from indexer.calibration import fit_logistic
 from indexer.confidence_training import (
     LEFT_OUT_SUFFIX,
     absence_point,
@@ -259,8 +260,9 @@ def test_without_unknown_items_known_ones_left_out_stand_in_for_them():
         fusion = Fusion("linear", weight=0.5)
         calibrator, why = fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence))
         assert why == "" and calibrator is not None and calibrator.stats["unknown_queries"] == 0
-        # the heads learned from a draw of the left-out answers: 0.1 / 0.9 of the queries
-        assert calibrator.stats["stand_in_unknown_queries"] == round(len(evidence) / 9)
+        # the heads learned from every left-out answer, weighed to 0.1 / 0.9 of the queries
+        assert calibrator.stats["stand_in_unknown_queries"] == len(evidence)
+        assert calibrator.stats["stand_in_weight"] == pytest.approx(1 / 9)
         absent = calibrator.stats["absence_point"]
         assert absent["left_out_answers"] == len(evidence) and absent["expected_unknown_share"] == 0.1
         return calibrator
@@ -419,6 +421,21 @@ def test_operating_point_is_the_lowest_threshold_reaching_the_precision_and_the_
     )
     tied = operating_point(np.array([0.9, 0.9, 0.5]), np.array([1, 0, 1], bool), 0.99)
     assert tied[0] == UNREACHABLE  # a tie cannot be split
+
+
+def test_a_weight_counts_as_that_many_copies_of_the_answer():
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=(40, 2)), (rng.random(40) < 0.5).astype(float)
+    twice = np.r_[np.arange(40), np.arange(10)]  # the first ten answers twice
+    weight = np.r_[np.full(10, 2.0), np.ones(30)]
+    np.testing.assert_allclose(fit_logistic(x, y, sample_weight=weight), fit_logistic(x[twice], y[twice]))
+    z = x[:, 0]
+    np.testing.assert_allclose(isotonic_knots(z, y, weight), isotonic_knots(z[twice], y[twice]))
+    p, correct = np.array([0.999, 0.995, 0.993, 0.991]), np.array([1, 1, 0, 1], bool)
+    weighed = operating_point(p, correct, 0.5, np.array([1.0, 1.0, 3.0, 1.0]))
+    copies = operating_point(np.r_[p, 0.993, 0.993], np.r_[correct, False, False], 0.5)
+    assert weighed[0] == copies[0] == 0.991 and weighed[1]["precision"] == copies[1]["precision"] == 0.5
+    assert weighed[1]["coverage"] == copies[1]["coverage"] == 1.0
 
 
 def test_calibration_error_auroc_and_risk_coverage():
