@@ -21,9 +21,8 @@ or below which the answers are of items the catalog lacks at ``absent_precision`
 the expected unknown share. Its evidence of absence: the
 queries of items left out of the catalog, and every known item's query answered as if its
 item had been left out (``leave_item_out``), all out of fold. The heads learn from the latter
-only where the calibration's own unknown items make less than the expected unknown share of its
-queries (``with_stand_ins``): weighing the difference, they stand in for the unknown items
-production will send.
+only where the calibration queries hold no unknown item (``with_stand_ins``): weighed to the
+expected unknown share, they stand in for the unknown items production will send.
 Legend: N answers (about 2 per query), F = len(ANSWER_FEATURES).
 """
 
@@ -213,18 +212,13 @@ def left_out_rows(
 def with_stand_ins(
     rows: AnswerRows, left: AnswerRows, left_query: np.ndarray, share: float
 ) -> tuple[AnswerRows, np.ndarray, np.ndarray]:
-    """``rows`` and, where its queries of unknown items make less than ``share`` of them, every
-    left-out answer, standing in for the missing ones: together weighing the difference, in
-    queries; (N,) bool marking the stand-ins, and (N,) the answers' weights (1 for the calibration's
-    own). Unchanged where the calibration's own unknown items reach ``share``. A head fitted on
-    known items alone rates a new item's photo as sure as a known one's (it has seen no wrong answer
-    like it); the stand-ins make it pay for them at production's mix."""
-    known_queries = len(np.unique(rows.query[rows.known]))
-    unknown_queries = len(np.unique(rows.query[~rows.known]))
-    missing = share / (1.0 - share) * known_queries - unknown_queries  # in queries
-    none = np.zeros(len(rows.query), bool)
-    if missing <= 0 or not len(left_query):
-        return rows, none, np.ones(len(rows.query))
+    """``rows`` and, standing in for the unknown items a calibration without any lacks, every left-out
+    answer, weighed so that they make ``share`` of the queries; (N,) bool marking the stand-ins, and
+    (N,) the answers' weights (1 for the calibration's own). A head fitted on known items alone rates
+    a new item's photo as sure as a known one's (it has seen no wrong answer like it); the stand-ins
+    make it pay for them at production's mix."""
+    own_queries, left_queries = len(np.unique(rows.query)), len(np.unique(left_query))
+    stand_in_weight = share / (1.0 - share) * own_queries / left_queries
     joined = AnswerRows(
         np.concatenate([rows.features, left.features], axis=1),
         np.concatenate([rows.labels, left.labels], axis=1),
@@ -232,8 +226,8 @@ def with_stand_ins(
         np.r_[rows.auto, left.auto],
         np.r_[rows.known, np.zeros(len(left_query), bool)],
     )
-    stand_in = np.r_[none, np.ones(len(left_query), bool)]
-    return joined, stand_in, np.where(stand_in, missing / len(np.unique(left_query)), 1.0)
+    stand_in = np.r_[np.zeros(len(rows.query), bool), np.ones(len(left_query), bool)]
+    return joined, stand_in, np.where(stand_in, stand_in_weight, 1.0)
 
 
 def operating_point(
@@ -419,7 +413,9 @@ def fit_calibrator(
         return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
-    rows, stand_in, weight = with_stand_ins(rows, left, left_query, share)
+    stand_in, weight = np.zeros(len(rows.query), bool), np.ones(len(rows.query))
+    if rows.known.all() and len(left_query):  # no unknown item among the calibration queries
+        rows, stand_in, weight = with_stand_ins(rows, left, left_query, share)
     fitted = fit_heads(rows, left, group, left_query, features, config, weight)
     if isinstance(fitted, str):
         return None, fitted

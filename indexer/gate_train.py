@@ -452,10 +452,9 @@ def report_calibrator(calibrator: Calibrator, progress: Callable[[str], None]) -
     absent = stats["absence_point"]
     if stats.get("stand_in_unknown_queries"):
         progress(
-            f"the calibration's queries of items the catalog lacks make less than the expected unknown "
-            f"share ({absent['expected_unknown_share']:.2f}): the heads also learned from "
+            f"no calibration query of an item the catalog lacks: the heads also learned from "
             f"{stats['stand_in_unknown_queries']} known items' queries answered with their item left out, "
-            f"standing in for the rest ({stats['stand_in_weight']:.3f} of a query each)"
+            f"standing in for unknown items at a share of {absent['expected_unknown_share']:.2f}"
         )
     if calibrator.absent_threshold is None:
         progress(f"NOT_IN_CATALOG: never ({absent['why']}); answers not vouched for are AMBIGUOUS")

@@ -248,7 +248,7 @@ def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_p
     assert threshold is None and "no threshold reaches precision 0.95" in stats["why"]
 
 
-def test_known_items_left_out_stand_in_for_the_unknown_items_calibration_lacks():
+def test_without_unknown_items_known_ones_left_out_stand_in_for_them():
     def fitted_without_unknowns(unrecognisable: int) -> Calibrator:
         # no query of an unknown item: ``unrecognisable`` photos of known items with the flat,
         # unsupported scores of an unknown item's photo
@@ -285,13 +285,6 @@ def test_known_items_left_out_stand_in_for_the_unknown_items_calibration_lacks()
     figures = rates(clean)
     assert figures["unknown absent"] > 0.5 and figures["unknown identified"] == 0.0
     assert figures["known absent"] <= 0.05 and figures["known identified"] > 0.5
-    # unknown items' own queries count first: the stand-ins make up only what they lack of 0.1
-    evidence = synthetic_evidence(unknown=5)  # 5 of 85 queries
-    calibrator, _ = fit_calibrator(evidence, INDEX, 8, Fusion("linear", weight=0.5), [True] * len(evidence))
-    assert calibrator.stats["stand_in_weight"] == pytest.approx((80 / 9 - 5) / 80)
-    evidence = synthetic_evidence(unknown=10)  # 10 of 90: the expected share already
-    calibrator, _ = fit_calibrator(evidence, INDEX, 8, Fusion("linear", weight=0.5), [True] * len(evidence))
-    assert calibrator.stats["stand_in_unknown_queries"] == 0 == calibrator.stats["stand_in_weight"]
     # known items whose photos look as unknown as the left-out answers: absence is no longer evidenced
     many = fitted_without_unknowns(30)
     assert many.absent_threshold is None or many.absent_threshold < clean.absent_threshold
