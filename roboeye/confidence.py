@@ -129,7 +129,8 @@ class ConfidenceConfig:
     absent_precision: float = 0.95  # of NOT_IN_CATALOG answers: the share of them truly not in the catalog
     # the share of production's queries whose item the catalog lacks (new SKUs not yet indexed, a wrong
     # tote), that NOT_IN_CATALOG's precision is weighed to: calibration's own mix is the protocol's
-    # choice, and its left-out answers make half of it
+    # choice, and its left-out answers make half of it; in a calibration without unknown items, the
+    # weight of the left-out answers in the heads' fit (``indexer.confidence_training.with_stand_ins``)
     expected_unknown_share: float = 0.1
     folds: int = 5  # out-of-fold evidence for the method choice and the operating point
     min_queries: int = 20  # fewer calibration queries: no calibrator is published

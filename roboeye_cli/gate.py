@@ -157,7 +157,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         type=float,
         default=ConfidenceConfig.expected_unknown_share,
         help="the share of production's queries whose item the catalog lacks, that NOT_IN_CATALOG's "
-        "precision is weighed to",
+        "precision is weighed to, and, where the calibration queries hold no such item, the weight of "
+        "the known items' queries answered with their item left out that stand in for them",
     )
     train.add_argument(
         "--calibrator-features",
