@@ -10,13 +10,18 @@ them as ``queries_calib.csv``). From them, in this order:
    (the best weight moves with the photos: 0.75 on grocery, 0.5 on eth80), so it gets no
    benefit of the doubt; the record says whether the choice beats it beyond chance;
 2. the pool size K and the fusion (linear weights, the geometric order, reciprocal
-   rank fusion, a learned re-scorer judged out of fold), each with and without the text
-   evidence at each of TEXT_WEIGHTS where the words were read, by ALWAYS Recall@1. The
+   rank fusion, a learned re-scorer judged out of fold), by ALWAYS Recall@1. The
    stated setting holds unless a candidate beats it by more than chance (``beats``: a
    paired sign test over the queries where the two differ), since re-ranking can break
    many answers that stage one got right and a few dozen calibration queries rank the
-   grid's neighbours by noise (``beyond_chance_best``); then
-3. whether the evidence can teach a gate at all (``cannot_teach``), and the share of
+   grid's neighbours by noise (``beyond_chance_best``);
+3. where the words were read, the text evidence's weight at that K and fusion (``with_text``):
+   kept where the words tell the queries' items from their siblings beyond chance
+   (``sibling_order``) and cost no calibration query's top answer overall. The words only act
+   between siblings, so that is the question to ask of them: a sign test over the top answers
+   would see only the few 2D errors among siblings (5 of 43 Packages calibration photos), where
+   the words' verdicts on siblings are more (16 right to 2 wrong on the same photos); then
+4. whether the evidence can teach a gate at all (``cannot_teach``), and the share of
    them a fallback fires on so that a fire budget holds in production
    (``budgeted_share``).
 """
@@ -31,7 +36,14 @@ from typing import Any
 
 import numpy as np
 
-from indexer.evaluate import ONE_SIDED_5_PERCENT, Galleries, beats, mean_reciprocal_rank, recall_at_k
+from indexer.evaluate import (
+    ONE_SIDED_5_PERCENT,
+    Galleries,
+    beats,
+    beyond_chance,
+    mean_reciprocal_rank,
+    recall_at_k,
+)
 from indexer.evidence import (
     EmbeddedQuery,
     QueryEvidence,
@@ -276,6 +288,14 @@ def top1_hits(
     )
 
 
+@dataclass(frozen=True)
+class RerankSearch:
+    choice: RerankChoice  # K, the fusion and its text weight
+    grid: list[RerankChoice]  # every candidate scored, the text weights at the chosen K and fusion among them
+    default_held: bool  # no K and fusion beat the default beyond chance
+    sibling_order: tuple[int, int] | None  # the words' (wins, losses) among siblings; None: none read
+
+
 def choose_rerank_settings(
     evidence: Sequence[QueryEvidence],
     item_of_reference: np.ndarray,
@@ -284,10 +304,10 @@ def choose_rerank_settings(
     default: tuple[int, Fusion],
     learned_folds: int = 4,
     seed: int = 0,
-) -> tuple[RerankChoice, list[RerankChoice], bool]:
+) -> RerankSearch:
     """The (K, fusion) whose ALWAYS ranking has the best Recall@1, then MRR, then the smallest K, among
-    ``default`` and the candidates that ``beats`` it; the grid; whether the default held because none
-    did. Fusions: linear with each weight (1 = geometric order), RRF, and, with ``learned_folds`` >= 2
+    ``default`` and the candidates that ``beats`` it, then its text weight (``with_text``).
+    Fusions: linear with each weight (1 = geometric order), RRF, and, with ``learned_folds`` >= 2
     and enough queries, the learned re-scorer, judged out of fold and refitted on all."""
     if not evidence or not pool_sizes or not fusion_weights:
         raise ValueError("need queries, pool sizes and fusion weights to choose the re-ranking settings")
@@ -303,23 +323,81 @@ def choose_rerank_settings(
     def key(i: int) -> tuple[float, float, int]:
         return round(grid[i].recall_at_1, 9), round(grid[i].mrr, 9), -grid[i].pool_size
 
-    text_weights = (0.0,) + (TEXT_WEIGHTS if any(e.words is not None for e in evidence) else ())
     for k in sorted(set(pool_sizes)):
         for fusion in [Fusion("linear", weight=w) for w in sorted(set(fusion_weights))] + [Fusion("rrf")]:
-            for t in text_weights:
-                with_text = replace(fusion, text_weight=t)
-                add(k, with_text, [ranking(e, item_of_reference, k, with_text) for e in evidence])
+            add(k, fusion, [ranking(e, item_of_reference, k, fusion) for e in evidence])
         if learned_folds >= 2 and len(evidence) >= 5 * learned_folds:
             fitted = fit_learned_fusion(evidence, item_of_reference, k)
-            for t in text_weights:
-                ranked = _out_of_fold_learned(evidence, item_of_reference, k, learned_folds, seed, t)
-                if ranked is not None and fitted is not None:
-                    add(k, replace(fitted, text_weight=t), ranked)
+            ranked = _out_of_fold_learned(evidence, item_of_reference, k, learned_folds, seed)
+            if ranked is not None and fitted is not None:
+                add(k, fitted, ranked)
     if default not in [(c.pool_size, c.fusion) for c in grid]:  # a grid without the default's K or w
         add(*default, [ranking(e, item_of_reference, *default) for e in evidence])
     at_default = [(c.pool_size, c.fusion) for c in grid].index(default)
     best, held = beyond_chance_best(hits, at_default, key)
-    return grid[best], grid, held
+    if not any(e.words is not None for e in evidence):
+        return RerankSearch(grid[best], grid, held, None)
+    choice, weighed, order = with_text(evidence, item_of_reference, grid[best], learned_folds, seed)
+    return RerankSearch(choice, grid + weighed, held, order)
+
+
+def sibling_order(
+    evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray, pool: int
+) -> tuple[int, int]:
+    """(wins, losses) of the words at telling each query's item from its siblings among the items
+    of the 2D top ``pool``: a win where the item's text evidence is above every sibling's, a loss
+    where a sibling's is above it; ties, and queries without words or without the item and a
+    sibling of it in the pool, count neither."""
+    wins = losses = 0
+    for ev in evidence:
+        text = ev.text_evidence(item_of_reference, pool)
+        if text is None or ev.text is None or ev.truth not in text:
+            continue
+        siblings = ev.text.siblings(ev.truth, list(text))
+        if siblings:
+            own, rival = text[ev.truth].score, max(text[s].score for s in siblings)
+            wins, losses = wins + (own > rival), losses + (own < rival)
+    return wins, losses
+
+
+def with_text(
+    evidence: Sequence[QueryEvidence],
+    item_of_reference: np.ndarray,
+    chosen: RerankChoice,
+    learned_folds: int = 4,
+    seed: int = 0,
+) -> tuple[RerankChoice, list[RerankChoice], tuple[int, int]]:
+    """``chosen`` with the text weight of TEXT_WEIGHTS whose ALWAYS ranking has the best Recall@1,
+    then MRR, then the smaller weight, where the words tell items from their siblings beyond chance
+    (``sibling_order``) and that ranking's Recall@1 is at least ``chosen``'s; else ``chosen``
+    as it is. Also each weight's figures, and the words' (wins, losses)."""
+    k, fusion = chosen.pool_size, chosen.fusion
+    order = sibling_order(evidence, item_of_reference, k)
+    if not beyond_chance(*order):
+        return chosen, [], order
+    truths = [e.truth for e in evidence]
+    weighed = []
+    for t in TEXT_WEIGHTS:
+        with_weight = replace(fusion, text_weight=t)
+        ranked = (
+            _out_of_fold_learned(evidence, item_of_reference, k, learned_folds, seed, t)
+            if fusion.kind == "learned"
+            else [ranking(e, item_of_reference, k, with_weight) for e in evidence]
+        )
+        if ranked is not None:
+            weighed.append(
+                RerankChoice(
+                    k, with_weight, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
+                )
+            )
+    best = max(
+        weighed,
+        key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), -c.fusion.text_weight),
+        default=None,
+    )
+    if best is None or round(best.recall_at_1, 9) < round(chosen.recall_at_1, 9):
+        return chosen, weighed, order
+    return best, weighed, order
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from indexer.confidence_training import fit_calibrator
 from indexer.cross_fit import GATE_INPUT as CROSS_FIT_GATE_INPUT
 from indexer.cross_fit import cross_fitted_evidence
 from indexer.csv_files import LabelledQuery, seeded_sample
-from indexer.evaluate import Galleries, answers_to_show, beats, format_figure
+from indexer.evaluate import Galleries, answers_to_show, beats, beyond_chance, format_figure
 from indexer.evidence import (
     EmbeddedQuery,
     QueryEvidence,
@@ -179,6 +179,7 @@ class RerankSettings:
     hit_choice: np.ndarray  # (Q,) bool: the re-ranked top item is right with ``choice``
     too_easy: bool  # the evidence cannot teach a gate, and the choice fell back to the default
     reason: str  # why no gate can be taught ("": one can)
+    sibling_order: tuple[int, int] | None = None  # the words' (wins, losses) among siblings; None: unread
 
 
 def sample_calibration_queries(
@@ -309,9 +310,10 @@ def choose_k_and_fusion(
     """K and the fusion by the ALWAYS policy's Recall@1, or config's fallback K and w where the
     evidence cannot teach a gate (``cannot_teach``)."""
     default = (config.fallback_pool_size, Fusion("linear", weight=config.fallback_fusion_weight))
-    choice, grid, default_held = choose_rerank_settings(
+    search = choose_rerank_settings(
         evidence, item_of_reference, config.pool_sizes, config.fusion_weights, default, seed=config.seed
     )
+    choice, grid, default_held = search.choice, search.grid, search.default_held
     learned = (  # for the ablation's row
         choice.fusion
         if choice.fusion.kind == "learned"
@@ -330,7 +332,22 @@ def choose_k_and_fusion(
         f"the grid ranged {min(c.recall_at_1 for c in grid):.3f}-{max(c.recall_at_1 for c in grid):.3f})"
         + (" [fallback]" if too_easy else " [the default: none beat it beyond chance]" * default_held)
     )
-    return RerankSettings(choice, grid, default_held, learned, hit_2d, hit_choice, too_easy, reason)
+    if search.sibling_order is not None and not too_easy:
+        progress(text_weight_line(search.sibling_order, choice.fusion.text_weight))
+    return RerankSettings(
+        choice, grid, default_held, learned, hit_2d, hit_choice, too_easy, reason, search.sibling_order
+    )
+
+
+def text_weight_line(order: tuple[int, int], weight: float) -> str:
+    """What gate training says of the text weight it chose from the words' (wins, losses) among siblings."""
+    wins, losses = order
+    said = f"the words told the item from its siblings on {wins} calibration queries and not on {losses}"
+    if weight > 0:
+        return f"text weight {weight:g}: {said} (beyond chance)"
+    if beyond_chance(wins, losses):
+        return f"text weight 0: {said}, but every weight lost top answers"
+    return f"text weight 0: {said} (within chance)"
 
 
 def choose_margin(
@@ -514,6 +531,9 @@ def train_and_publish(
         "rerank_grid": [c.as_dict() for c in settings.grid],
         # whether config's fallback K and w held, no grid point beating them beyond chance
         "rerank_default_held": settings.default_held,
+        "text_sibling_order": None
+        if settings.sibling_order is None
+        else dict(zip(("wins", "losses"), settings.sibling_order, strict=True)),
         "learned_fusion": settings.learned_fusion.as_dict() if settings.learned_fusion else None,
         "pool_margins": [asdict(c) for c in margins],
         "part_weights": parts and part_weights_record(parts),

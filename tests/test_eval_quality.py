@@ -221,7 +221,9 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
     # the whole-gallery geometric order puts a first (its second reference has geo 1.0), and so
     # does RRF over a pool of 2 (a tie, kept in 2D order): the smaller pool wins. The default
     # (K=4, w=0.5) answers b: three queries are beyond chance against it
-    best, grid, held = choose_rerank_settings([wants_a] * 3, items, (2, 4), (0.5, 1.0), (4, HALF))
+    search = choose_rerank_settings([wants_a] * 3, items, (2, 4), (0.5, 1.0), (4, HALF))
+    best, grid, held = search.choice, search.grid, search.default_held
+    assert search.sibling_order is None  # no words read: no text weight to choose
     assert len(grid) == 6  # 2 pool sizes x (2 weights + RRF); too few queries for the learned one
     hits = {(c.pool_size, c.fusion.describe()) for c in grid if c.recall_at_1 == 1.0}
     assert hits == {(4, "geometric order"), (4, "rrf k=10"), (2, "rrf k=10")}
@@ -229,7 +231,8 @@ def test_rerank_settings_are_chosen_by_always_recall_then_mrr_then_smaller_pool(
     # K=2 (any w) and K=4, w=0.5 all reach 8/9 with the same MRR: the smaller pool wins
     geometric = Fusion("linear", weight=1.0)
     queries = [wants_b] * 8 + [wants_a]
-    best, _, held = choose_rerank_settings(queries, items, (4, 2), (1.0, 0.5), (4, geometric))
+    search = choose_rerank_settings(queries, items, (4, 2), (1.0, 0.5), (4, geometric))
+    best, held = search.choice, search.default_held
     assert (best.pool_size, best.fusion) == (2, HALF) and not held
     assert best.recall_at_1 == pytest.approx(8 / 9) and best.mrr == pytest.approx((8 + 0.5) / 9)
     features, labels, (hit_2d, hit_reranked) = label_evidence(
@@ -286,14 +289,14 @@ def test_the_default_settings_hold_unless_beaten_beyond_chance():
     wants_b, wants_a = _evidence(items, scores, geo, truth="b"), _evidence(items, scores, geo, truth="a")
     # K=2 reaches 2/3 and the default (K=4, geometric order) 1/3: 2 wins to 1 loss, within chance
     geometric = Fusion("linear", weight=1.0)
-    best, grid, held = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4, 2), (1.0, 0.5),
-                                              (4, geometric))  # fmt: skip
+    search = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4, 2), (1.0, 0.5), (4, geometric))
+    best, grid, held = search.choice, search.grid, search.default_held
     assert held and (best.pool_size, best.fusion) == (4, geometric)
     assert best.recall_at_1 == pytest.approx(1 / 3)
     assert max(c.recall_at_1 for c in grid) == pytest.approx(2 / 3)
     # a default outside the grid is scored too
-    best, grid, held = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4,), (0.5,),
-                                              (2, geometric))  # fmt: skip
+    search = choose_rerank_settings([wants_b, wants_b, wants_a], items, (4,), (0.5,), (2, geometric))
+    best, grid, held = search.choice, search.grid, search.default_held
     assert held and (best.pool_size, best.fusion) == (2, geometric) and len(grid) == 3
 
 

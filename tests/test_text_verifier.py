@@ -179,3 +179,48 @@ def test_a_region_holds_the_lines_on_the_matched_item_and_bounds_the_read():
     assert Region(outline, 10).bounds((400, 600)) == (90, 90, 210, 310)
     assert Region(outline, 10).bounds((250, 150)) == (90, 90, 150, 250)  # within the image
     assert Region(outline + 1000, 10).bounds((250, 150)) == (150, 250, 150, 250)  # off it: empty
+
+
+def _read_query(truth: str, words: list[str]):
+    from indexer.csv_files import LabelledQuery
+    from indexer.evidence import QueryEvidence
+
+    scores, ids = _stage()  # 2D: the blueberry pack first, the vanilla one a close second
+    stage = StageOne(np.zeros(2, np.float32), scores, ids, rank_items(scores, ids, ITEMS))
+    geo = np.array([0.8, 0.8, 0.8, 0.1], np.float32)  # geometry cannot tell the two packs apart
+    return QueryEvidence(
+        LabelledQuery("q", truth, []), stage, geo, None, None, 0.1, 0.01, 0.001, 0.05, 0.02,
+        words_of(words), TEXT, 0.5,
+    )  # fmt: skip
+
+
+def test_calibration_weighs_the_words_where_they_tell_siblings_apart_beyond_chance():
+    from indexer.calibration import choose_rerank_settings, sibling_order
+    from indexer.gate_train import text_weight_line
+
+    default = (4, Fusion("linear", weight=0.5))
+    vanilla = [_read_query("alpro-vanilla", ["alpro", "vanilla"])] * 3  # 2D wrong, the words right
+    search = choose_rerank_settings(vanilla, ITEMS, (4,), (0.5,), default)
+    assert search.default_held and search.sibling_order == (3, 0)  # 3 to 0: beyond chance
+    assert search.choice.fusion == Fusion("linear", weight=0.5, text_weight=0.25)  # the least that fixes all
+    assert search.choice.recall_at_1 == 1.0
+    assert [c.fusion.text_weight for c in search.grid if c.fusion.weighs_text] == [0.25, 0.5, 1.0]
+    assert text_weight_line((3, 0), 0.25) == (
+        "text weight 0.25: the words told the item from its siblings on 3 calibration queries and not "
+        "on 0 (beyond chance)"
+    )
+    # 2 to 0 is within chance: no text, and no text weight scored
+    few = choose_rerank_settings(vanilla[:2], ITEMS, (4,), (0.5,), default)
+    assert (few.choice.fusion, few.sibling_order) == (default[1], (2, 0))
+    assert not any(c.fusion.weighs_text for c in few.grid)
+    assert text_weight_line((2, 0), 0.0).endswith("(within chance)")
+    # beyond chance (6 to 1), but the one wrong read would break an answer 2D got right: no text
+    blueberry = [_read_query("alpro-blueberry", ["alpro", "blueberry"])] * 6
+    misread = [_read_query("alpro-blueberry", ["alpro", "vanilla"])]
+    assert sibling_order(blueberry + misread, ITEMS, 4) == (6, 1)
+    kept = choose_rerank_settings(blueberry + misread, ITEMS, (4,), (0.5,), default)
+    assert kept.choice.fusion == default[1] and kept.choice.recall_at_1 == 1.0
+    assert min(c.recall_at_1 for c in kept.grid if c.fusion.weighs_text) == pytest.approx(6 / 7)
+    assert text_weight_line((6, 1), 0.0).endswith("but every weight lost top answers")
+    # a pool of 1 holds only the blueberry pack, not the item: nothing to judge the words by
+    assert sibling_order(vanilla, ITEMS, 1) == (0, 0)
