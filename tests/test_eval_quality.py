@@ -318,6 +318,7 @@ def test_gate_training_publishes_the_chosen_pool_and_fusion(coil_root):
     expected = default if training["rerank_default_held"] else (best["pool_size"], best["fusion"])
     published = manifest.content.rerank
     assert (published.pool_size, Fusion.from_dict(published.fusion).describe()) == expected
+    assert manifest.content.text is None and training["text_sibling_order"] is None  # no words to weigh
 
 
 @pytest.fixture(scope="module")
