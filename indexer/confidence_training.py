@@ -266,30 +266,19 @@ def absence_point(
     in_catalog: np.ndarray, known: np.ndarray, target: float, expected_unknown_share: float
 ) -> tuple[float | None, dict[str, Any]]:
     """The highest threshold whose answers (in_catalog <= threshold) are of unknown items at
-    ``target`` precision, and its figures; None (never NOT_IN_CATALOG) when no threshold is.
+    ``target`` precision, and its figures (``absence_figures``); None (never NOT_IN_CATALOG) when
+    no threshold is.
 
     The precision is weighed to ``expected_unknown_share``: each unknown answer counts share /
     calibration's share, each known one (1 - share) / (1 - calibration's share), so a calibration
     set richer in unknown items than production does not buy NOT_IN_CATALOG answers that
     production would find wrong.
     """
+    stats = absence_figures(in_catalog, known, None, target, expected_unknown_share)
     unknown = ~known
-    calibration_share = float(unknown.mean()) if len(known) else 0.0
-    share = expected_unknown_share
-    stats: dict[str, Any] = {
-        "target_precision": target,
-        "calibration_unknown_share": calibration_share,
-        "expected_unknown_share": share,
-        "precision": None,
-        "precision_lower_95": None,
-        "not_in_catalog": 0,
-        "unknown_answered": 0.0,
-        "known_answered": 0.0,
-    }
     if not unknown.any():
         return None, stats | {"why": "no calibration answer of an item left out of the catalog"}
-    weight_unknown = share / calibration_share
-    weight_known = (1.0 - share) / (1.0 - calibration_share) if calibration_share < 1.0 else 0.0
+    weight_unknown, weight_known = _absence_weights(known, expected_unknown_share)
     order = np.argsort(in_catalog, kind="stable")
     p_sorted = in_catalog[order]
     unknown_below = np.cumsum(unknown[order])
@@ -300,15 +289,52 @@ def absence_point(
     meets = np.nonzero(precision >= target)[0]
     if not len(meets):
         return None, stats | {"why": f"no threshold reaches precision {target}"}
-    best = int(last[meets[-1]])
-    hits, answers = int(unknown_below[best]), best + 1
-    weighted = float(precision[meets[-1]])
-    return float(p_sorted[best]), stats | {
-        "precision": weighted,
+    threshold = float(p_sorted[int(last[meets[-1]])])
+    return threshold, absence_figures(in_catalog, known, threshold, target, expected_unknown_share)
+
+
+def _absence_weights(known: np.ndarray, expected_unknown_share: float) -> tuple[float, float]:
+    """What an unknown and a known answer each weigh in NOT_IN_CATALOG's precision (``absence_point``)."""
+    calibration_share = float((~known).mean()) if len(known) else 0.0
+    share = expected_unknown_share
+    weight_unknown = share / calibration_share if calibration_share > 0.0 else 0.0
+    weight_known = (1.0 - share) / (1.0 - calibration_share) if calibration_share < 1.0 else 0.0
+    return weight_unknown, weight_known
+
+
+def absence_figures(
+    in_catalog: np.ndarray,
+    known: np.ndarray,
+    threshold: float | None,
+    target: float,
+    expected_unknown_share: float,
+) -> dict[str, Any]:
+    """NOT_IN_CATALOG's figures on these answers at ``threshold`` (None: never): its precision
+    weighed as ``absence_point`` weighs it, the Wilson bound, the answers, and the shares of the
+    unknown and the known answers it takes."""
+    unknown = ~known
+    stats: dict[str, Any] = {
+        "target_precision": target,
+        "calibration_unknown_share": float(unknown.mean()) if len(known) else 0.0,
+        "expected_unknown_share": expected_unknown_share,
+        "precision": None,
+        "precision_lower_95": None,
+        "not_in_catalog": 0,
+        "unknown_answered": 0.0,
+        "known_answered": 0.0,
+    }
+    answered = in_catalog <= threshold if threshold is not None else np.zeros(len(known), bool)
+    answers, hits = int(answered.sum()), int((answered & unknown).sum())
+    if not answers:
+        return stats
+    weight_unknown, weight_known = _absence_weights(known, expected_unknown_share)
+    weighted = weight_unknown * hits / (weight_unknown * hits + weight_known * (answers - hits))
+    return stats | {
+        "precision": float(weighted),
         # the Wilson bound of the weighted precision over the answers' count
         "precision_lower_95": precision_lower_bound(round(weighted * answers), answers),
         "not_in_catalog": answers,
-        "unknown_answered": hits / int(unknown.sum()),
+        "unknown_answered": hits / max(int(unknown.sum()), 1),
         "known_answered": (answers - hits) / max(int(known.sum()), 1),
     }
 
@@ -431,23 +457,36 @@ def fit_calibrator(
     oof = (
         [np.maximum(a, b) for a, b in zip(fitted.oof, relative.oof, strict=True)] if relative else fitted.oof
     )
-    absence_oof, absence_left = (
-        (relative.oof, relative.oof_left) if relative else (fitted.oof, fitted.oof_left)
+    oof_left = (
+        [np.maximum(a, b) for a, b in zip(fitted.oof_left, relative.oof_left, strict=True)]
+        if relative
+        else fitted.oof_left
     )
     correct = rows.labels[0][auto]
     threshold, point = operating_point(oof[0][auto], correct, config.target_precision, weight[auto])
     own = auto & ~stand_in  # the calibration queries' own answers (the stand-ins are among the left-out)
-    in_catalog = np.max([p[own] for p in absence_oof], axis=0)
     known = rows.known[own]
-    # NOT_IN_CATALOG's evidence: the unknown items' answers and every known item's left out
-    left_in_catalog = np.max([p[left.auto] for p in absence_left], axis=0) if len(left.query) else np.zeros(0)
+
+    def best_claim(own_oof: list[np.ndarray], left_oof: list[np.ndarray]) -> np.ndarray:
+        """The answers' most confident claims (their ``in_catalog`` under those heads): the calibration
+        queries' own, then every known item's answered as if it were left out."""
+        left_best = np.max([p[left.auto] for p in left_oof], axis=0) if len(left.query) else np.zeros(0)
+        return np.r_[np.max([p[own] for p in own_oof], axis=0), left_best]
+
+    # NOT_IN_CATALOG's evidence: the unknown items' answers and the left-out ones. Its threshold is
+    # placed on the relative heads' claims, which a new camera does not lower; the answers'
+    # in_catalog, by which it is applied, is their best claim of either set (``Calibrator.assess``)
+    in_catalog = best_claim(oof, oof_left)
+    absent_known = np.r_[known, np.zeros(len(in_catalog) - len(known), bool)]
     absent_threshold, absent = absence_point(
-        np.r_[in_catalog, left_in_catalog],
-        np.r_[known, np.zeros(len(left_in_catalog), bool)],
+        best_claim(relative.oof, relative.oof_left) if relative else in_catalog,
+        absent_known,
         config.absent_precision,
         share,
     )
-    absent["left_out_answers"] = len(left_in_catalog)
+    if relative and absent_threshold is not None:
+        absent |= absence_figures(in_catalog, absent_known, absent_threshold, config.absent_precision, share)
+    absent["left_out_answers"] = len(absent_known) - len(known)
     stats = {
         "queries": queries,
         "unknown_queries": len(set(group[rows.query[own]][~known].tolist())),
@@ -463,7 +502,7 @@ def fit_calibrator(
             rows.features[0][own], oof[0][own], float(np.mean(oof[0][own] >= threshold))
         ),
         "ece_auto": expected_calibration_error(oof[0][own], rows.labels[0][own]),
-        **known_vs_unknown(in_catalog, known, [evidence[q].truth for q in rows.query[own]]),
+        **known_vs_unknown(in_catalog[: len(known)], known, [evidence[q].truth for q in rows.query[own]]),
         "heads": fitted.stats,
         "relative_heads": relative.stats if relative else [],
     }

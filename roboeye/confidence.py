@@ -13,8 +13,10 @@ Two sets of heads answer the same claims: ``heads`` on the features gate trainin
 of them by default) and ``relative_heads`` on ``RELATIVE_FEATURES``, which read no absolute 2D score.
 A new camera lowers the absolute scores: heads that read them grow cautious there, and sharp where
 the photos look like calibration's; the relative heads hold across cameras. A claim's confidence is
-the more confident of the two, and the evidence of absence is the relative heads' alone, so a
-known item's photo from another camera is not taken for an unknown item's.
+the more confident of the two. The evidence of absence is placed on the relative heads' scale (gate
+training sets ``absent_threshold`` on their claims), so a known item's photo from another camera is
+not taken for an unknown item's; the absolute heads can only hold it back: an answer whose claims
+either set vouches for is not of an item the catalog lacks.
 
 The verdict at a minimum confidence t (the request's, or the bundle's threshold):
 IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and, where the top item has
@@ -22,7 +24,8 @@ siblings in contention (items of its words, ``roboeye.identify.siblings_in_conte
 the words read on the query favour it over them (``words_confirm``); otherwise
 AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
 t; otherwise NOT_IN_CATALOG only on evidence of absence: the answer's ``in_catalog``
-(the best relative head, or the best head where there are none) is at most ``absent_threshold``,
+(its most confident claim, of either set of heads: an answer sure of its items is of an item the
+catalog holds) is at most ``absent_threshold``,
 the operating point at which calibration's answers of items left out of the catalog reached the
 target precision of NOT_IN_CATALOG; otherwise AMBIGUOUS, listing the first MAX_LISTED items: not
 sure is not "not ours". A calibrator that saw no unknown item has no ``absent_threshold`` and never
@@ -244,11 +247,10 @@ class Calibrator:
             [answer_features(items, h.listed, reranked, sibling_similarity) for h in self.heads]
         )  # (heads, F): each claim's features, read by both sets of heads
         listed = head_probabilities(self.heads, self.features, features)
-        in_catalog = max(listed)
         if self.relative_heads:
             relative = head_probabilities(self.relative_heads, self.relative_features, features)
             listed = tuple(max(a, b) for a, b in zip(listed, relative, strict=True))
-            in_catalog = max(relative)
+        in_catalog = max(listed)  # each claim (the true item among the first m) says it is here
         answer = Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, in_catalog=in_catalog)
         unsettled = bool(siblings) and not words_confirm(items, siblings)
         if listed[0] >= t and not unsettled:

@@ -10,6 +10,7 @@ import pytest
 from indexer.calibration import fit_logistic
 from indexer.confidence_training import (
     LEFT_OUT_SUFFIX,
+    absence_figures,
     absence_point,
     answer_rows,
     fit_calibrator,
@@ -160,7 +161,7 @@ def test_a_camera_that_lowers_every_2d_score_sends_known_items_to_not_in_catalog
         fit_calibrator(evidence, INDEX, 8, fusion, [True] * len(evidence), ConfidenceConfig(features=("x",)))
 
 
-def test_both_sets_of_heads_answer_the_more_confident_and_only_the_relative_ones_say_absent(fitted):
+def test_both_sets_of_heads_answer_the_more_confident_and_neither_says_absent_where_the_other_vouches(fitted):
     assert fitted.relative_features == RELATIVE_FEATURES and len(fitted.relative_heads) == MAX_LISTED
     assert fitted.stats["relative_heads"] and len(fitted.stats["relative_heads"]) == MAX_LISTED
     items = _items("a", "b", "c", "d")
@@ -169,17 +170,23 @@ def test_both_sets_of_heads_answer_the_more_confident_and_only_the_relative_ones
     sharp = Calibrator(tuple(sure), 0.99, {}, ANSWER_FEATURES, 0.5, relative, RELATIVE_FEATURES)
     answer = sharp.assess(items, False, SIBLINGS)
     assert answer.verdict is Verdict.IDENTIFIED and answer.confidence == pytest.approx(0.995)
-    assert answer.in_catalog == pytest.approx(0.3)  # the relative heads' alone
+    assert answer.in_catalog == pytest.approx(0.995)  # its most confident claim, of either set
     cautious = replace(sharp, heads=tuple(unsure))  # a new camera: the absolute scores fell
     answer = cautious.assess(items, False, SIBLINGS)
     assert answer.listed_confidences == pytest.approx((0.3, 0.3, 0.3))
+    assert answer.in_catalog == pytest.approx(0.3)
     assert answer.verdict is Verdict.NOT_IN_CATALOG  # the relative heads are sure enough of absence
     held = replace(
         cautious, relative_heads=tuple(_constant_head(m, 0.6, len(RELATIVE_FEATURES)) for m in (1, 2, 3))
     )
     assert (
         held.assess(items, False, SIBLINGS).verdict is Verdict.AMBIGUOUS
-    )  # not "not ours" on the others' say
+    )  # not "not ours" on the cautious heads' say
+    # the relative heads would say absent, but the absolute ones vouch for the answer at 0.7: an
+    # answer likely right is of an item the catalog holds
+    vouched = replace(cautious, heads=tuple(_constant_head(m, 0.7) for m in (1, 2, 3)))
+    answer = vouched.assess(items, False, SIBLINGS)
+    assert answer.verdict is Verdict.AMBIGUOUS and answer.in_catalog == pytest.approx(0.7)
     restored = Calibrator.from_manifest(sharp.as_dict())
     assert restored.relative_heads == sharp.relative_heads and restored.relative_features == RELATIVE_FEATURES
     with pytest.raises(BundleError, match="relative heads"):
@@ -246,6 +253,15 @@ def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_p
     assert threshold is None and "no calibration answer of an item left out" in stats["why"]
     threshold, stats = absence_point(in_catalog[::-1].copy(), known, 0.95, 0.4)  # unknowns look known
     assert threshold is None and "no threshold reaches precision 0.95" in stats["why"]
+    # a threshold placed on one set of claims, applied to the answers' best claims of both sets: the
+    # answers that the other set vouches for above it (the first two) are no longer taken
+    vouched = np.r_[0.5, 0.5, in_catalog[2:]]
+    figures = absence_figures(vouched, known, 0.15, 0.95, 0.4)
+    assert figures["not_in_catalog"] == 1 and figures["unknown_answered"] == 0.25
+    assert figures["precision"] == 1.0 and figures["known_answered"] == 0.0
+    threshold, stats = absence_point(in_catalog, known, 0.95, 0.4)
+    assert absence_figures(in_catalog, known, threshold, 0.95, 0.4) == stats  # its own figures, one rule
+    assert absence_figures(in_catalog, known, None, 0.95, 0.4)["not_in_catalog"] == 0
 
 
 def test_without_unknown_items_known_ones_left_out_stand_in_for_them():
