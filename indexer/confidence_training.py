@@ -16,9 +16,11 @@ twice, on ``config.features`` and on ``config.relative_features`` (``roboeye.con
 claim's confidence is the more confident of the two). The operating point is the lowest
 threshold at which the IDENTIFIED answers reach the target precision, on the out-of-fold
 confidences of the answers AUTO gives with the published gate. NOT_IN_CATALOG's operating point
-(``absence_point``) is the highest ``in_catalog`` (of the relative heads, where there are any) at
-or below which the answers are of items the catalog lacks at ``absent_precision``, weighed to
-the expected unknown share. Its evidence of absence: the
+(``absence_point``) is the highest ``in_catalog`` (of the relative heads' claims, where there are
+any) at or below which the answers are of items the catalog lacks at ``absent_precision``, weighed
+to the expected unknown share, kept where the answers it takes (their best claims of either set,
+as ``Calibrator.assess`` applies it) are of unknown items more often than not beyond chance
+(``thin_absence_evidence``). Its evidence of absence: the
 queries of items left out of the catalog, and every known item's query answered as if its
 item had been left out (``leave_item_out``), all out of fold. The heads learn from the latter
 only where the calibration queries hold no unknown item (``with_stand_ins``): weighed to the
@@ -262,6 +264,11 @@ def operating_point(
     return float(p_sorted[best]), stats
 
 
+# NOT_IN_CATALOG's threshold needs out-of-fold answers that are of unknown items more often than not
+# beyond chance (their precision's 95% lower bound above this): one or two answers show nothing.
+MIN_ABSENT_LOWER_BOUND = 0.5
+
+
 def absence_point(
     in_catalog: np.ndarray, known: np.ndarray, target: float, expected_unknown_share: float
 ) -> tuple[float | None, dict[str, Any]]:
@@ -291,6 +298,19 @@ def absence_point(
         return None, stats | {"why": f"no threshold reaches precision {target}"}
     threshold = float(p_sorted[int(last[meets[-1]])])
     return threshold, absence_figures(in_catalog, known, threshold, target, expected_unknown_share)
+
+
+def thin_absence_evidence(figures: dict[str, Any]) -> str:
+    """Why NOT_IN_CATALOG's threshold with these figures (``absence_figures``) rests on too few
+    answers to keep; "" where its precision's lower bound is above MIN_ABSENT_LOWER_BOUND."""
+    bound, answers = figures["precision_lower_95"], figures["not_in_catalog"]
+    if bound is not None and bound > MIN_ABSENT_LOWER_BOUND:
+        return ""
+    shown = "no answer" if bound is None else f"{answers} answer{'s' * (answers != 1)}"
+    return (
+        f"its best threshold takes {shown} out of fold, too few to show that they are of unknown "
+        f"items more often than not (95% lower bound {'-' if bound is None else f'{bound:.3f}'})"
+    )
 
 
 def _absence_weights(known: np.ndarray, expected_unknown_share: float) -> tuple[float, float]:
@@ -486,6 +506,11 @@ def fit_calibrator(
     )
     if relative and absent_threshold is not None:
         absent |= absence_figures(in_catalog, absent_known, absent_threshold, config.absent_precision, share)
+    why = thin_absence_evidence(absent) if absent_threshold is not None else ""
+    if why:
+        absent_threshold = None
+        never = absence_figures(in_catalog, absent_known, None, config.absent_precision, share)
+        absent = never | {"why": why}
     absent["left_out_answers"] = len(absent_known) - len(known)
     stats = {
         "queries": queries,

@@ -19,6 +19,7 @@ from indexer.confidence_training import (
     operating_point,
     out_of_fold,
     query_groups,
+    thin_absence_evidence,
 )
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import (
@@ -262,6 +263,13 @@ def test_not_in_catalog_is_answered_where_calibrations_unknown_items_reach_its_p
     threshold, stats = absence_point(in_catalog, known, 0.95, 0.4)
     assert absence_figures(in_catalog, known, threshold, 0.95, 0.4) == stats  # its own figures, one rule
     assert absence_figures(in_catalog, known, None, 0.95, 0.4)["not_in_catalog"] == 0
+    # a threshold is kept only where its answers are of unknown items more often than not beyond
+    # chance: 3 right of 3 (lower bound 0.53) are, 2 of 2 (0.42) are not, nor is no answer
+    assert thin_absence_evidence(stats) == ""
+    two = absence_figures(in_catalog, known, 0.1, 0.95, 0.4)
+    assert two["not_in_catalog"] == 2 and "takes 2 answers out of fold, too few" in thin_absence_evidence(two)
+    assert "(95% lower bound 0.425)" in thin_absence_evidence(two)
+    assert "no answer" in thin_absence_evidence(absence_figures(in_catalog, known, 0.01, 0.95, 0.4))
 
 
 def test_without_unknown_items_known_ones_left_out_stand_in_for_them():
