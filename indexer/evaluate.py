@@ -24,7 +24,7 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from indexer.shifts import shift_view
-from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict
+from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict, describe_words
 from roboeye.gate import reciprocal_rank
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
@@ -388,7 +388,8 @@ def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:
 
 ANSWER_COLUMNS = (
     "query_id", "true_item", "known", "verdict", "confidence", "in_catalog_confidence", "right",
-    "item_1", "score_1", "item_2", "score_2", "item_3", "score_3", "fired", "degraded", "views",
+    "item_1", "score_1", "words_1", "item_2", "score_2", "words_2", "item_3", "score_3", "words_3",
+    "fired", "degraded", "views",
 )  # fmt: skip
 
 
@@ -396,7 +397,8 @@ def answer_rows(
     outcomes: Sequence[QueryOutcome], catalog_items: Collection[str] | None = None
 ) -> list[list[object]]:
     """One row per query (``ANSWER_COLUMNS``) for ``roboeye eval --answers``: what came back and
-    whether it was right. ``known`` is blank where the catalog's items are not known (a server
+    whether it was right, with each of the top 3 items' words read for it and against it
+    (``describe_words``). ``known`` is blank where the catalog's items are not known (a server
     run), as are the confidences an answer does not carry."""
 
     def figure(value: float | None) -> str:
@@ -404,13 +406,16 @@ def answer_rows(
 
     rows = []
     for o in outcomes:
-        top = [[m.item_id, figure(m.score)] for m in o.answer.matches[:3]]
-        top += [["", ""]] * (3 - len(top))
+        top = [
+            [m.item_id, figure(m.score), describe_words(m.matched_words, m.contradicting_words)]
+            for m in o.answer.matches[:3]
+        ]
+        top += [["", "", ""]] * (3 - len(top))
         known = "" if catalog_items is None else int(o.query.item_id in catalog_items)
         rows.append([
             o.query.query_id, o.query.item_id, known, o.answer.verdict.name,
             figure(o.answer.confidence), figure(o.answer.in_catalog_confidence),
-            int(o.ranked_items[:1] == [o.query.item_id]), *(v for pair in top for v in pair),
+            int(o.ranked_items[:1] == [o.query.item_id]), *(v for match in top for v in match),
             int(o.answer.reranked), int(o.answer.degraded), o.views_used,
         ])  # fmt: skip
     return rows

@@ -430,7 +430,7 @@ def test_coil_multiview_protocol_has_three_views_30_degrees_apart(tmp_path):
 
 
 def test_views_on_demand_sends_the_next_view_while_the_answer_says_it_may_settle(tmp_path):
-    from indexer.evaluate import answer_rows
+    from indexer.evaluate import ANSWER_COLUMNS, answer_rows
     from roboeye.answers import Identification, Match, StageTimings
 
     views = []
@@ -457,7 +457,8 @@ def test_views_on_demand_sends_the_next_view_while_the_answer_says_it_may_settle
     assert sent == [1, 2, 1, 2, 3] and [o.views_used for o in outcomes] == [2, 3]
     assert [o.answer.verdict for o in outcomes] == [Verdict.IDENTIFIED, Verdict.AMBIGUOUS]
     assert summarise(outcomes)["mean_views_used"] == 2.5
-    assert [row[-1] for row in answer_rows(outcomes)] == [2, 3]
+    views_column = ANSWER_COLUMNS.index("views")
+    assert [row[views_column] for row in answer_rows(outcomes)] == [2, 3]
     sent.clear()
     fixed = run_queries(identify, queries, RerankPolicy.AUTO, galleries=galleries)
     assert sent == [3, 3] and [o.views_used for o in fixed] == [3, 3]

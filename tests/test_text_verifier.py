@@ -127,6 +127,14 @@ def test_text_evidence_crosses_the_wire_both_ways():
     again = from_proto_identification(to_proto_identification(answer))
     assert again.matches[0].text_score == pytest.approx(0.5) and again.matches[0].matched_words == ["Vanilj"]
     assert again.matches[1].text_score is None and again.matches[1].matched_words == []
+    # and onto the answers file, for each of the top items
+    from indexer.csv_files import LabelledQuery
+    from indexer.evaluate import ANSWER_COLUMNS, QueryOutcome, answer_rows
+
+    answer.matches[1].contradicting_words = ["Vanilj"]
+    [row] = answer_rows([QueryOutcome(LabelledQuery("q", "a", []), answer, 0.1)])
+    words = {c: row[ANSWER_COLUMNS.index(c)] for c in ("words_1", "words_2", "words_3")}
+    assert words == {"words_1": "+Vanilj", "words_2": "-Vanilj", "words_3": ""}
 
 
 def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_words():
