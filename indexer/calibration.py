@@ -288,6 +288,11 @@ def top1_hits(
     )
 
 
+def scored_choice(k: int, fusion: Fusion, ranked: list[list[str]], truths: Sequence[str]) -> RerankChoice:
+    """(K, fusion) with the Recall@1 and MRR of its ALWAYS rankings ``ranked``."""
+    return RerankChoice(k, fusion, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths))
+
+
 @dataclass(frozen=True)
 class RerankSearch:
     choice: RerankChoice  # K, the fusion and its text weight
@@ -316,8 +321,7 @@ def choose_rerank_settings(
     hits: list[np.ndarray] = []
 
     def add(k: int, fusion: Fusion, ranked: list[list[str]]) -> None:
-        recall, mrr = recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
-        grid.append(RerankChoice(k, fusion, recall, mrr))
+        grid.append(scored_choice(k, fusion, ranked, truths))
         hits.append(top1_of(ranked, truths))
 
     def key(i: int) -> tuple[float, float, int]:
@@ -385,11 +389,7 @@ def with_text(
             else [ranking(e, item_of_reference, k, with_weight) for e in evidence]
         )
         if ranked is not None:
-            weighed.append(
-                RerankChoice(
-                    k, with_weight, recall_at_k(ranked, truths, 1), mean_reciprocal_rank(ranked, truths)
-                )
-            )
+            weighed.append(scored_choice(k, with_weight, ranked, truths))
     best = max(
         weighed,
         key=lambda c: (round(c.recall_at_1, 9), round(c.mrr, 9), -c.fusion.text_weight),
