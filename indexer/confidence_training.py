@@ -15,7 +15,9 @@ answers fall in the same fold) is refitted on all queries and published. The hea
 twice, on ``config.features`` and on ``config.relative_features`` (``roboeye.confidence``: a
 claim's confidence is the more confident of the two). The operating point is the lowest
 threshold at which the IDENTIFIED answers reach the target precision, on the out-of-fold
-confidences of the answers AUTO gives with the published gate. NOT_IN_CATALOG's operating point
+confidences of the answers AUTO gives with the published gate; an answer the words do not settle
+(a sibling of its top item in contention, ``words_settle``) is IDENTIFIED at no threshold, as in
+``Calibrator.assess``. NOT_IN_CATALOG's operating point
 (``absence_point``) is the highest ``in_catalog`` (of the relative heads' claims, where there are
 any) at or below which the answers are of items the catalog lacks at ``absent_precision``, weighed
 to the expected unknown share, kept where the answers it takes (their best claims of either set,
@@ -57,9 +59,11 @@ from roboeye.confidence import (
     answer_features,
     check_features,
     cumulative_counts,
+    words_settle,
 )
-from roboeye.identify import IdentifyCatalog, StageOne, words_only
+from roboeye.identify import IdentifyCatalog, StageOne, siblings_in_contention, words_only
 from roboeye.ranking import Fusion
+from roboeye.text import CatalogText
 
 METHODS = ("logistic", "isotonic")
 LEFT_OUT_SUFFIX = " (left out)"  # the truth of a known item's query answered with its item left out
@@ -74,6 +78,9 @@ class AnswerRows:
     query: np.ndarray  # (N,) index of the answer's query
     auto: np.ndarray  # (N,) bool: the answer AUTO gives with the published gate
     known: np.ndarray  # (N,) bool: the query's item is in the catalog
+    # (N,) bool: the words let the answer be IDENTIFIED (``words_settle``); the others never are, at
+    # any confidence, so the operating point is placed on the answers the service may identify
+    settled: np.ndarray
 
 
 def answer_rows(
@@ -82,11 +89,14 @@ def answer_rows(
     pool: int,
     fusion: Fusion,
     fired: Sequence[bool],
+    text: CatalogText | None = None,
 ) -> AnswerRows:
-    """The 2D and the re-ranked answer of each query (``fired``: whether AUTO re-ranks it)."""
+    """The 2D and the re-ranked answer of each query (``fired``: whether AUTO re-ranks it); ``text``:
+    the catalog's words where the bundle reads them (``IdentifyCatalog.reads_words``), whose
+    siblings in contention the words must settle."""
     item_of_reference, siblings = index.item_of_reference, index.sibling_similarity
     catalog_items = set(item_of_reference.tolist())
-    features, labels, query, auto, known = [], [], [], [], []
+    features, labels, query, auto, known, settled = [], [], [], [], [], []
     for n, (ev, fire) in enumerate(zip(evidence, fired, strict=True)):
         # the answer AUTO gives when the gate holds: 2D, with the words where they were read
         held = answer_items(ev, item_of_reference, pool, words_only(fusion)) if ev.words is not None else None
@@ -100,10 +110,11 @@ def answer_rows(
             query.append(n)
             auto.append(reranked == (bool(fire) and len(answers) > 1))
             known.append(ev.truth in catalog_items)
+            settled.append(words_settle(items, siblings_in_contention(text, items)))
     if not features:
         return AnswerRows(
             np.zeros((MAX_LISTED, 0, len(ANSWER_FEATURES))), np.zeros((MAX_LISTED, 0)),
-            np.zeros(0, int), np.zeros(0, bool), np.zeros(0, bool),
+            np.zeros(0, int), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool),
         )  # fmt: skip
     return AnswerRows(
         np.transpose(np.array(features, np.float64), (1, 0, 2)),
@@ -111,6 +122,7 @@ def answer_rows(
         np.array(query),
         np.array(auto, bool),
         np.array(known, bool),
+        np.array(settled, bool),
     )
 
 
@@ -198,6 +210,7 @@ def left_out_rows(
     pool: int,
     fusion: Fusion,
     fired: Sequence[bool],
+    text: CatalogText | None = None,
 ) -> tuple[AnswerRows, np.ndarray]:
     """The answers of every known item's query with its item left out (``leave_item_out``), and
     the index in ``evidence`` of each answer's query. The pool is cut to the geometric scores
@@ -207,7 +220,7 @@ def left_out_rows(
     known = [n for n, ev in enumerate(evidence) if ev.truth in catalog_items]
     left_out = [leave_item_out(evidence[n], item_of_reference) for n in known]
     depth = min((len(ev.geo) for ev in left_out if len(ev.geo)), default=pool)
-    rows = answer_rows(left_out, index, min(pool, depth), fusion, [fired[n] for n in known])
+    rows = answer_rows(left_out, index, min(pool, depth), fusion, [fired[n] for n in known], text)
     return rows, np.asarray(known, int)[rows.query]
 
 
@@ -227,23 +240,30 @@ def with_stand_ins(
         np.r_[rows.query, left_query],
         np.r_[rows.auto, left.auto],
         np.r_[rows.known, np.zeros(len(left_query), bool)],
+        np.r_[rows.settled, left.settled],
     )
     stand_in = np.r_[np.zeros(len(rows.query), bool), np.ones(len(left_query), bool)]
     return joined, stand_in, np.where(stand_in, stand_in_weight, 1.0)
 
 
 def operating_point(
-    p: np.ndarray, correct: np.ndarray, target: float, weight: np.ndarray | None = None
+    p: np.ndarray,
+    correct: np.ndarray,
+    target: float,
+    weight: np.ndarray | None = None,
+    eligible: np.ndarray | None = None,
 ) -> tuple[float, dict[str, Any]]:
-    """The lowest threshold, ``target`` or above, whose answers (p >= threshold) reach ``target``
-    precision (each answer counting ``weight`` times), and its figures; UNREACHABLE (nothing
-    IDENTIFIED) when no threshold does.
+    """The lowest threshold, ``target`` or above, whose answers (p >= threshold, and ``eligible``:
+    those the verdict may identify) reach ``target`` precision (each answer counting ``weight``
+    times), and its figures; UNREACHABLE (nothing IDENTIFIED) when no threshold does.
 
     Not below ``target``: the precision of answers down to a lower threshold is paid for by the
     confident ones, and holds only for the calibration queries' mix. A production with more items
     the catalog lacks (say, a catalog that fell behind) would get more wrong IDENTIFIED answers;
     answers each calibrated to ``target`` keep it whatever the mix.
     """
+    if eligible is not None:  # below any threshold: identified at none, still in the coverage's count
+        p = np.where(eligible, p, -1.0)
     order = np.argsort(-p, kind="stable")
     w = np.ones(len(p)) if weight is None else np.asarray(weight, np.float64)[order]
     p_sorted, hits, counted = p[order], np.cumsum(w * correct[order]), np.cumsum(w)
@@ -439,8 +459,10 @@ def fit_calibrator(
     fusion: Fusion,
     fired: Sequence[bool],
     config: ConfidenceConfig | None = None,
+    text: CatalogText | None = None,
 ) -> tuple[Calibrator | None, str]:
-    """(the calibrator, "") or (None, why not)."""
+    """(the calibrator, "") or (None, why not); ``text``: the catalog's words where the bundle reads
+    them, for the verdict's word rule (``words_settle``)."""
     config = config or ConfidenceConfig()
     if not 0.0 < config.target_precision <= 1.0:
         raise ValueError(f"the target precision must be in (0, 1], got {config.target_precision}")
@@ -457,8 +479,8 @@ def fit_calibrator(
     queries = int(group.max()) + 1 if len(group) else 0
     if queries < max(config.min_queries, config.folds):
         return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
-    rows = answer_rows(evidence, index, pool, fusion, fired)
-    left, left_query = left_out_rows(evidence, index, pool, fusion, fired)
+    rows = answer_rows(evidence, index, pool, fusion, fired, text)
+    left, left_query = left_out_rows(evidence, index, pool, fusion, fired, text)
     stand_in, weight = np.zeros(len(rows.query), bool), np.ones(len(rows.query))
     if rows.known.all() and len(left_query):  # no unknown item among the calibration queries
         rows, stand_in, weight = with_stand_ins(rows, left, left_query, share)
@@ -483,7 +505,9 @@ def fit_calibrator(
         else fitted.oof_left
     )
     correct = rows.labels[0][auto]
-    threshold, point = operating_point(oof[0][auto], correct, config.target_precision, weight[auto])
+    threshold, point = operating_point(
+        oof[0][auto], correct, config.target_precision, weight[auto], rows.settled[auto]
+    )
     own = auto & ~stand_in  # the calibration queries' own answers (the stand-ins are among the left-out)
     known = rows.known[own]
 
@@ -524,7 +548,9 @@ def fit_calibrator(
         "absence_point": absent,
         # the calibration's own answers, as live ones will be compared with them
         "answers": calibration_answers(
-            rows.features[0][own], oof[0][own], float(np.mean(oof[0][own] >= threshold))
+            rows.features[0][own],
+            oof[0][own],
+            float(np.mean((oof[0][own] >= threshold) & rows.settled[own])),
         ),
         "ece_auto": expected_calibration_error(oof[0][own], rows.labels[0][own]),
         **known_vs_unknown(in_catalog[: len(known)], known, [evidence[q].truth for q in rows.query[own]]),

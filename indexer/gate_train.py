@@ -441,8 +441,9 @@ def fit_answer_calibrator(
     fires; None, said why, where it cannot be fitted."""
     fired = [gate_decision(gate, e.stage, RerankPolicy.AUTO)[0] for e in all_evidence]
     calibrator, why = fit_calibrator(
-        all_evidence, catalog.index, choice.pool_size, choice.fusion, fired, confidence
-    )
+        all_evidence, catalog.index, choice.pool_size, choice.fusion, fired, confidence,
+        catalog.text if catalog.reads_words else None,
+    )  # fmt: skip
     if calibrator is None:
         progress(f"no calibrator: {why}; answers will have no confidence (verdict UNSPECIFIED)")
     else:

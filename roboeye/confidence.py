@@ -115,6 +115,12 @@ def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
     return all(i.text is not None and i.text.contradicting for i in items if i.item_id in siblings)
 
 
+def words_settle(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
+    """Whether the words let the top item be IDENTIFIED: it has no sibling in contention, or the
+    words read tell it from each of them (``words_confirm``)."""
+    return not siblings or words_confirm(items, siblings)
+
+
 def cumulative_counts(values: Sequence[float], bounds: Sequence[float]) -> list[int]:
     """How many ``values`` are at most each bound (a Prometheus histogram's ``le`` buckets)."""
     ordered = np.sort(np.asarray(values, np.float64))
@@ -252,8 +258,7 @@ class Calibrator:
             listed = tuple(max(a, b) for a, b in zip(listed, relative, strict=True))
         in_catalog = max(listed)  # each claim (the true item among the first m) says it is here
         answer = Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, in_catalog=in_catalog)
-        unsettled = bool(siblings) and not words_confirm(items, siblings)
-        if listed[0] >= t and not unsettled:
+        if listed[0] >= t and words_settle(items, siblings):
             return replace(answer, verdict=Verdict.IDENTIFIED)
         if listed[0] >= t:  # sure of the item's kind, not of which sibling: list those not ruled out
             last = max(n for n, i in enumerate(items[:MAX_LISTED], start=1) if i.item_id in siblings)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from roboeye.answers import Identification, Match, StageTimings, StageTwoScores, Verdict
-from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
+from roboeye.confidence import ANSWER_FEATURES, UNREACHABLE, Calibrator, Head
 from roboeye.identify import StageOne, siblings_in_contention, words_only
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.text import CatalogText, TextMatch, words_of
@@ -232,3 +232,32 @@ def test_calibration_weighs_the_words_where_they_tell_siblings_apart_beyond_chan
     assert text_weight_line((6, 1), 0.0).endswith("but every weight lost top answers")
     # a pool of 1 holds only the blueberry pack, not the item: nothing to judge the words by
     assert sibling_order(vanilla, ITEMS, 1) == (0, 0)
+
+
+
+def test_calibration_counts_as_identified_only_the_answers_the_words_settle():
+    from indexer.confidence_training import answer_rows, operating_point
+    from roboeye.catalog import CatalogIndex, build_flat_index
+
+    index = CatalogIndex(build_flat_index(np.eye(len(ITEMS), dtype=np.float32)), ITEMS.tolist())
+    fusion = Fusion("linear", weight=0.5, text_weight=0.5)
+    unread = _read_query("alpro-blueberry", [])
+    unread.words = None
+    queries = [_read_query("alpro-vanilla", ["alpro", "vanilla"]), _read_query("alpro-blueberry", ["alpro"]),
+               unread]  # fmt: skip
+    rows = answer_rows(queries, index, 4, fusion, [True] * 3, TEXT)
+    auto = rows.auto
+    # vanilla: its word seen and the blueberry pack's lacking it; "alpro" alone tells neither; unread
+    assert rows.settled[auto].tolist() == [True, False, False]
+    assert answer_rows(queries, index, 4, fusion, [True] * 3).settled.all()  # no words: nothing to settle
+    # a sure answer the words leave unsettled is never IDENTIFIED, so it neither counts as one nor
+    # holds the threshold up when it is wrong
+    p, correct = np.array([0.999, 0.998, 0.995]), np.array([False, True, True])
+    assert operating_point(p, correct, 0.99)[0] == UNREACHABLE
+    threshold, point = operating_point(p, correct, 0.99, eligible=np.array([False, True, True]))
+    assert (threshold, point["identified"], point["precision"]) == (0.995, 2, 1.0)
+    assert point["coverage"] == pytest.approx(2 / 3)  # the held-back answer still counts among all
+    right = np.array([True, True, False])
+    p = np.array([0.999, 0.995, 0.993])
+    assert operating_point(p, right, 0.99)[1]["identified"] == 2
+    assert operating_point(p, right, 0.99, eligible=np.array([False, True, True]))[1]["identified"] == 1
