@@ -25,6 +25,7 @@ from indexer.evidence import (
     POOL_SIZES,
     QueryEvidence,
     ranking,
+    served_answer,
     verified_pairs,
     with_pool_margin,
 )
@@ -223,10 +224,15 @@ def ablation_table(
     fired = none
     if all(e.gate_fired is not None for e in evidence):
         fired = np.array([e.gate_fired for e in evidence])
-        gated = [a if f else b for a, b, f in zip(after, two_d, fired, strict=True)]
+        # where the gate held, serving still runs stage two for the words it reads (AUTO's answer)
+        gated = [
+            a if f else [i.item_id for i in served_answer(e, item_of_reference, k, fusion, False)]
+            for a, e, f in zip(after, evidence, fired, strict=True)
+        ]
+        staged = fired | np.array([e.words is not None for e in evidence])
         precision, recall = precision_recall(fired, labels)
         add(f"gated, top {k} {fusion.describe()}", gated, k, fired,
-            base + gate_cost + np.where(fired, cost(k) - base, 0.0), precision, recall)  # fmt: skip
+            base + gate_cost + np.where(staged, cost(k) - base, 0.0), precision, recall)  # fmt: skip
     add(f"oracle gate ({label_rule} labels), top {k} {fusion.describe()}", oracle, k, labels,
         base + np.where(labels, cost(k) - base, 0.0))  # fmt: skip
     return Ablation(

@@ -45,7 +45,7 @@ from indexer.evaluate import (
     open_set_figures,
     precision_lower_bound,
 )
-from indexer.evidence import QueryEvidence, answer_items
+from indexer.evidence import QueryEvidence, served_answer
 from roboeye.catalog import CatalogIndex
 from roboeye.confidence import (
     ANSWER_FEATURES,
@@ -61,7 +61,7 @@ from roboeye.confidence import (
     cumulative_counts,
     words_settle,
 )
-from roboeye.identify import IdentifyCatalog, StageOne, siblings_in_contention, words_only
+from roboeye.identify import IdentifyCatalog, StageOne, siblings_in_contention
 from roboeye.ranking import Fusion
 from roboeye.text import CatalogText
 
@@ -98,11 +98,9 @@ def answer_rows(
     catalog_items = set(item_of_reference.tolist())
     features, labels, query, auto, known, settled = [], [], [], [], [], []
     for n, (ev, fire) in enumerate(zip(evidence, fired, strict=True)):
-        # the answer AUTO gives when the gate holds: 2D, with the words where they were read
-        held = answer_items(ev, item_of_reference, pool, words_only(fusion)) if ev.words is not None else None
-        answers = [(held or answer_items(ev, item_of_reference, 0, fusion), False)]
+        answers = [(served_answer(ev, item_of_reference, pool, fusion, False), False)]
         if pool and len(ev.geo):
-            answers.append((answer_items(ev, item_of_reference, pool, fusion), True))
+            answers.append((served_answer(ev, item_of_reference, pool, fusion, True), True))
         for items, reranked in answers:
             ids = [i.item_id for i in items]
             features.append([answer_features(items, m, reranked, siblings) for m in range(1, MAX_LISTED + 1)])
@@ -581,7 +579,7 @@ def evidence_open_set_figures(
     assessments, correct = [], []
     for ev, fire in zip(evidence, fired, strict=True):
         reranked = bool(fire) and len(ev.geo) > 0
-        answer = answer_items(ev, item_of_reference, catalog.pool_size if reranked else 0, catalog.fusion)
+        answer = served_answer(ev, item_of_reference, catalog.pool_size, catalog.fusion, reranked)
         assessments.append(catalog.assess(answer, reranked))
         correct.append(answer[0].item_id == ev.truth if answer else False)
     return open_set_figures(

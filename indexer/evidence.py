@@ -25,7 +25,7 @@ import numpy as np
 from indexer.csv_files import LabelledQuery
 from indexer.evaluate import EVAL_TOP_K, Galleries
 from roboeye.answers import RerankPolicy
-from roboeye.identify import IdentifyCatalog, StageOne, gate_decision
+from roboeye.identify import IdentifyCatalog, StageOne, gate_decision, words_only
 from roboeye.images import ImageLimits, decode_image
 from roboeye.ranking import Fusion, RankedItem, rank_items, verified
 from roboeye.rerank import RerankCatalog, score_stage_two, scorer_takes_features
@@ -192,6 +192,19 @@ def answer_items(
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
     text = ev.text_evidence(item_of_reference, pool)
     return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, verified_geo(ev)[:pool], fusion, text)
+
+
+def served_answer(
+    ev: QueryEvidence, item_of_reference: np.ndarray, pool: int, fusion: Fusion, reranked: bool
+) -> list[RankedItem]:
+    """The answer serving gives (``IdentifyCatalog.finish``): re-ranked by ``fusion`` over the 2D top
+    ``pool`` references, or, where the gate held, the 2D order, with the words' evidence at
+    ``fusion``'s text weight where they were read (``words_only``)."""
+    if reranked:
+        return answer_items(ev, item_of_reference, pool, fusion)
+    if ev.words is not None:
+        return answer_items(ev, item_of_reference, pool, words_only(fusion))
+    return answer_items(ev, item_of_reference, 0, fusion)
 
 
 def verified_geo_mask(ev: QueryEvidence, pool: int) -> np.ndarray:

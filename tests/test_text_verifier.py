@@ -261,3 +261,35 @@ def test_calibration_counts_as_identified_only_the_answers_the_words_settle():
     p = np.array([0.999, 0.995, 0.993])
     assert operating_point(p, right, 0.99)[1]["identified"] == 2
     assert operating_point(p, right, 0.99, eligible=np.array([False, True, True]))[1]["identified"] == 1
+
+
+def test_where_the_gate_held_the_ablation_and_the_open_set_figures_take_the_answer_serving_gives():
+    from dataclasses import replace as with_fields
+
+    from indexer.ablation import ablation_table
+    from indexer.confidence_training import evidence_open_set_figures
+    from roboeye.catalog import CatalogIndex, build_flat_index
+
+    held = with_fields(_read_query("alpro-vanilla", ["alpro", "vanilla"]), gate_fired=False)
+    fusion = Fusion("linear", weight=0.5, text_weight=0.5)
+    table = ablation_table([held], ITEMS, fusion, bundle_pool=4, pool_sizes=(4,))
+    gated = next(r for r in table.rows if r.name.startswith("gated"))
+    # the words put the vanilla pack first without geometry; their read is paid, with the pool's pairs
+    assert (gated.recall[0], gated.fire_rate) == (1.0, 0.0)
+    assert gated.seconds_per_query == pytest.approx(0.1 + 0.01 + 0.001 + 0.05 + 4 * 0.02 + 0.5)
+    unread = with_fields(held, words=None)
+    assert next(r for r in ablation_table([unread], ITEMS, fusion, 4, (4,)).rows if r.name.startswith(
+        "gated")).recall[0] == 0.0  # fmt: skip
+
+    class Catalog:  # what evidence_open_set_figures reads of an IdentifyCatalog
+        index = CatalogIndex(build_flat_index(np.eye(len(ITEMS), dtype=np.float32)), ITEMS.tolist())
+        calibrator, pool_size = Calibrator((_confident(1), _confident(2), _confident(3)), 0.99), 4
+
+        def assess(self, items, reranked):
+            siblings = siblings_in_contention(TEXT, items)
+            return self.calibrator.assess(items, reranked, np.zeros(4), None, siblings)
+
+    Catalog.fusion = fusion
+    figures = evidence_open_set_figures(Catalog(), [held], [False])
+    assert figures["verdicts"]["identified"] == 1  # the words read tell it from the blueberry pack
+    assert evidence_open_set_figures(Catalog(), [unread], [False])["verdicts"]["identified"] == 0
