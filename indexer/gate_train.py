@@ -52,6 +52,7 @@ from indexer.evidence import (
     collect_evidence,
     embed_queries,
     ranking,
+    served_answer,
     with_pool_margin,
 )
 from roboeye.answers import RerankPolicy
@@ -85,13 +86,15 @@ def label_evidence(
     """Gate features, labels and hits for queries re-ranked with ``choice``.
 
     Returns features (B, D') = the gate's ``input_kind`` input per query; labels (B,) = 1 where
-    re-ranking helps by ``rule`` ("mrr" or "topk"); and (hit@1 2D, hit@1 re-ranked), each (B,)
-    0/1, for choosing the threshold.
+    re-ranking helps by ``rule`` ("mrr" or "topk"); and (hit@1 held, hit@1 re-ranked), each (B,)
+    0/1, for choosing the threshold. Held is AUTO's answer where the gate holds (``served_answer``):
+    the 2D order, re-ordered by the words where they are read.
     """
     features, labels, hit_2d, hit_reranked = [], [], [], []
+    k, fusion = choice.pool_size, choice.fusion
     for ev in evidence:
-        before = ranking(ev, item_of_reference)
-        after = ranking(ev, item_of_reference, choice.pool_size, choice.fusion)
+        before = [item.item_id for item in served_answer(ev, item_of_reference, k, fusion, False)]
+        after = ranking(ev, item_of_reference, k, fusion)
         features.append(gate_input(input_kind, ev.stage.embedding, ev.stage.scores_2d))
         labels.append(LABEL_RULES[rule](before, after, ev.truth))
         hit_2d.append(before[:1] == [ev.truth])
@@ -396,7 +399,7 @@ def train_or_fall_back(
         progress(
             f"labelled {len(labels)} queries ({config.label_rule} rule): "
             f"{int(labels.sum())} gain from re-ranking; "
-            f"Recall@1 2D {hits[0].mean():.3f}, re-ranked {hits[1].mean():.3f}"
+            f"Recall@1 where the gate holds {hits[0].mean():.3f}, re-ranked {hits[1].mean():.3f}"
         )
         gate = train_gate(features, labels, config, hits)
         selection = gate.stats["threshold_selection"]

@@ -293,3 +293,17 @@ def test_where_the_gate_held_the_ablation_and_the_open_set_figures_take_the_answ
     figures = evidence_open_set_figures(Catalog(), [held], [False])
     assert figures["verdicts"]["identified"] == 1  # the words read tell it from the blueberry pack
     assert evidence_open_set_figures(Catalog(), [unread], [False])["verdicts"]["identified"] == 0
+
+
+def test_the_gate_learns_what_re_ranking_adds_to_the_answer_where_it_holds():
+    from indexer.calibration import RerankChoice
+    from indexer.gate_train import label_evidence
+
+    choice = RerankChoice(4, Fusion("linear", weight=0.5, text_weight=0.5), 1.0, 1.0)
+    read = _read_query("alpro-vanilla", ["alpro", "vanilla"])  # 2D: the blueberry pack first
+    unread = _read_query("alpro-vanilla", [])
+    unread.words = None
+    _, labels, (held, reranked) = label_evidence([read, unread], ITEMS, choice)
+    # the words read put the vanilla pack first where the gate holds: re-ranking adds nothing there;
+    # unread, the held answer is the 2D one, and geometry cannot tell the packs apart either
+    assert held.tolist() == [1, 0] and reranked.tolist() == [1, 0] and labels.tolist() == [0, 0]
