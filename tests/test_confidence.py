@@ -562,3 +562,19 @@ def test_risk_coverage_plot_is_drawn(tmp_path):
     risk_coverage_plot(figures, tmp_path / "risk.png")
     image = cv2.imread(str(tmp_path / "risk.png"))
     assert image is not None and image.shape[2] == 3 and (image < 250).any()
+
+
+def test_answers_the_words_leave_unsettled_are_identified_at_no_threshold():
+    from roboeye.text import CatalogText, words_of
+
+    evidence = synthetic_evidence()
+    fusion = Fusion("linear", weight=0.5)
+    fired = [True] * len(evidence)
+    plain, _ = fit_calibrator(evidence, INDEX, 8, fusion, fired)
+    # every item of one brand, and no query's words read: no answer listing two items is settled
+    one_brand = CatalogText({i: words_of([i]) for i in ITEMS.tolist()}, {i: "Acme" for i in ITEMS.tolist()})
+    unread, why = fit_calibrator(evidence, INDEX, 8, fusion, fired, text=one_brand)
+    assert why == "" and plain.stats["answers"]["identified_share"] > 0.3
+    assert unread.stats["operating_point"]["identified"] == 0 and unread.threshold == UNREACHABLE
+    assert unread.stats["answers"]["identified_share"] == 0.0
+    assert [h.coefficients for h in unread.heads] == [h.coefficients for h in plain.heads]  # the same heads
