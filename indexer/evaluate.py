@@ -389,7 +389,7 @@ def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:
 ANSWER_COLUMNS = (
     "query_id", "true_item", "known", "verdict", "confidence", "in_catalog_confidence", "right",
     "item_1", "score_1", "words_1", "item_2", "score_2", "words_2", "item_3", "score_3", "words_3",
-    "fired", "degraded", "views",
+    "fired", "degraded", "views", "words_read",
 )  # fmt: skip
 
 
@@ -398,8 +398,9 @@ def answer_rows(
 ) -> list[list[object]]:
     """One row per query (``ANSWER_COLUMNS``) for ``roboeye eval --answers``: what came back and
     whether it was right, with each of the top 3 items' words read for it and against it
-    (``describe_words``). ``known`` is blank where the catalog's items are not known (a server
-    run), as are the confidences an answer does not carry."""
+    (``describe_words``), and whether the words were read at all (stage two reads them wherever
+    siblings are in contention, fired or not: the read's cost). ``known`` is blank where the
+    catalog's items are not known (a server run), as are the confidences an answer does not carry."""
 
     def figure(value: float | None) -> str:
         return "" if value is None else f"{value:.4f}"
@@ -417,6 +418,7 @@ def answer_rows(
             figure(o.answer.confidence), figure(o.answer.in_catalog_confidence),
             int(o.ranked_items[:1] == [o.query.item_id]), *(v for match in top for v in match),
             int(o.answer.reranked), int(o.answer.degraded), o.views_used,
+            int(any(m.text_score is not None for m in o.answer.matches)),
         ])  # fmt: skip
     return rows
 

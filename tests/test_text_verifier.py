@@ -133,8 +133,12 @@ def test_text_evidence_crosses_the_wire_both_ways():
 
     answer.matches[1].contradicting_words = ["Vanilj"]
     [row] = answer_rows([QueryOutcome(LabelledQuery("q", "a", []), answer, 0.1)])
-    words = {c: row[ANSWER_COLUMNS.index(c)] for c in ("words_1", "words_2", "words_3")}
-    assert words == {"words_1": "+Vanilj", "words_2": "-Vanilj", "words_3": ""}
+    words = {c: row[ANSWER_COLUMNS.index(c)] for c in ("words_1", "words_2", "words_3", "words_read")}
+    assert words == {"words_1": "+Vanilj", "words_2": "-Vanilj", "words_3": "", "words_read": 1}
+    for match in answer.matches:
+        match.text_score = None
+    [unread] = answer_rows([QueryOutcome(LabelledQuery("q", "a", []), answer, 0.1)])
+    assert unread[ANSWER_COLUMNS.index("words_read")] == 0
 
 
 def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_words():
