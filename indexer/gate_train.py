@@ -90,16 +90,16 @@ def label_evidence(
     0/1, for choosing the threshold. Held is AUTO's answer where the gate holds (``served_answer``):
     the 2D order, re-ordered by the words where they are read.
     """
-    features, labels, hit_2d, hit_reranked = [], [], [], []
+    features, labels, hit_held, hit_reranked = [], [], [], []
     k, fusion = choice.pool_size, choice.fusion
     for ev in evidence:
         before = [item.item_id for item in served_answer(ev, item_of_reference, k, fusion, False)]
         after = ranking(ev, item_of_reference, k, fusion)
         features.append(gate_input(input_kind, ev.stage.embedding, ev.stage.scores_2d))
         labels.append(LABEL_RULES[rule](before, after, ev.truth))
-        hit_2d.append(before[:1] == [ev.truth])
+        hit_held.append(before[:1] == [ev.truth])
         hit_reranked.append(after[:1] == [ev.truth])
-    hits = (np.array(hit_2d, np.int64), np.array(hit_reranked, np.int64))
+    hits = (np.array(hit_held, np.int64), np.array(hit_reranked, np.int64))
     return np.stack(features), np.array(labels, np.int64), hits
 
 
