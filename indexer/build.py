@@ -141,19 +141,25 @@ def catalog_words(
     return {item: words_of(found) for item, found in per_item.items()}
 
 
+def printed_items(item_ids: Sequence[str], lines: Sequence[Sequence[str]]) -> set[str]:
+    """The items some of whose references showed words (``words_of`` their read lines)."""
+    return {item for item, read in zip(item_ids, lines, strict=True) if words_of(read)}
+
+
 def text_block(
     words: dict[str, list[Word]],
     brands: dict[str, str],
     reader: TextReader | None,
     sources: Sequence[str],
     read_seconds: float,
+    printed: set[str],
 ) -> tuple[CatalogText, Text] | None:
-    """The catalog's words (and its items' brands) and the manifest's record of them; None when no
-    item has any words."""
+    """The catalog's words (and its items' brands, and which items' references showed words) and
+    the manifest's record of them; None when no item has any words."""
     items_with_words = sum(1 for found in words.values() if found)
     if not items_with_words:
         return None
-    text = CatalogText(words, brands)
+    text = CatalogText(words, brands, printed)
     read_with = None if reader is None else Backend(reader.backend_id, reader.config())
     record = Text(read_with, tuple(sources), items_with_words, round(read_seconds, 3), len(text.brands()))
     return text, record
@@ -329,7 +335,8 @@ def build_bundle(
         own.join(item_texts, "--item-text")
     sources = (["references"] if reading else []) + (["catalog"] if own else [])
     words = catalog_words(catalog.item_ids, lines, own.texts)
-    text = text_block(words, own.brands, reader, sources, read_seconds)
+    printed = printed_items(catalog.item_ids, lines)
+    text = text_block(words, own.brands, reader, sources, read_seconds, printed)
     if text is not None:
         record, items = text[1], len(set(catalog.item_ids))
         progress(f"{record.items_with_words} of {items} items have words, {record.items_with_brand} a brand")

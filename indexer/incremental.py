@@ -29,6 +29,7 @@ from indexer.build import (
     catalog_words,
     checked_recall,
     embed_references,
+    printed_items,
     read_catalog,
     take_text_lines,
     text_block,
@@ -118,20 +119,26 @@ def _checked_recall(index: CatalogIndex, block: dict[str, Any]) -> dict[str, Any
 
 
 def _changed_text(
-    old: Manifest, added: dict[str, list[Word]], added_brands: dict[str, str], removed: set[str]
-) -> tuple[dict[str, list[Word]], dict[str, str]]:
-    """The items' words and brands after the change: the removed items' gone, the added references'
-    words joined to their items' (new or known), a brand given now replacing the one before."""
+    old: Manifest,
+    added: dict[str, list[Word]],
+    added_brands: dict[str, str],
+    added_printed: set[str],
+    removed: set[str],
+) -> tuple[dict[str, list[Word]], dict[str, str], set[str]]:
+    """The items' words, brands and printed items after the change: the removed items' gone, the
+    added references' words joined to their items' (new or known), a brand given now replacing the
+    one before, an item printed once its new references show words."""
     text = load_catalog_text(old)
     words = {} if text is None else {item: list(text.words(item)) for item in text.items()}
     brands = {} if text is None else text.brands()
+    printed = set() if text is None else {item for item in words if text.prints_words(item)}
     for item in removed:
         words.pop(item, None)
         brands.pop(item, None)
     for item, found in added.items():
         known = {w.key for w in words.get(item, [])}
         words[item] = words.get(item, []) + [w for w in found if w.key not in known]
-    return words, {**brands, **added_brands}
+    return words, {**brands, **added_brands}, (printed | added_printed) - removed
 
 
 def _publish_change(
@@ -144,6 +151,7 @@ def _publish_change(
     policy: DriftPolicy,
     words: dict[str, list[Word]],
     brands: dict[str, str],
+    printed: set[str],
     read_seconds: float = 0.0,
     new_sources: tuple[str, ...] = (),
 ) -> tuple[Manifest, list[str]]:
@@ -152,7 +160,7 @@ def _publish_change(
     reader = load_text_reader(old.manifest)
     sources = tuple(dict.fromkeys((before_text.sources if before_text else ()) + new_sources))
     read_seconds += before_text.read_seconds if before_text else 0
-    text = text_block(words, brands, reader, sources, read_seconds)
+    text = text_block(words, brands, reader, sources, read_seconds, printed)
     before = content.changes_since_fit
     changes = Changes(
         before.added_references + update.get("added_references", 0),
@@ -203,7 +211,8 @@ def add_items(
     vectors, features = embed_references(new.images, embedder, scorer, load_text_reader(manifest))
     lines, read_seconds = take_text_lines(features)
     added = catalog_words(new.item_ids, lines, new.text.texts)
-    words, brands = _changed_text(manifest, added, new.text.brands, set())
+    printed = printed_items(new.item_ids, lines)
+    words, brands, printed = _changed_text(manifest, added, new.text.brands, printed, set())
     progress(f"embedded {len(vectors)} new references ({time.perf_counter() - start:.1f} s)")
     extend_index(old.index.index, old.index.spec, vectors)
     item_ids = list(old.store.item_ids) + new.item_ids
@@ -229,8 +238,9 @@ def add_items(
     }
     new_sources = ("catalog",) if new.text else ()
     published, advice = _publish_change(
-        old, store, index, write_files, update, added_items, policy, words, brands, read_seconds, new_sources
-    )
+        old, store, index, write_files, update, added_items, policy, words, brands, printed, read_seconds,
+        new_sources,
+    )  # fmt: skip
     seconds = time.perf_counter() - start
     progress(f"published {published.directory}: +{len(new.item_ids)} references ({seconds:.1f} s)")
     return CatalogChange(published, len(new.item_ids), 0, seconds, advice)
@@ -272,8 +282,10 @@ def remove_items(
     )
     removed_refs = len(old.store.item_ids) - len(keep)
     update = {"op": "remove", "removed_items": len(removed), "removed_references": removed_refs}
-    words, brands = _changed_text(old.manifest, {}, {}, removed)
-    published, advice = _publish_change(old, store, index, lambda _: None, update, 0, policy, words, brands)
+    words, brands, printed = _changed_text(old.manifest, {}, {}, set(), removed)
+    published, advice = _publish_change(
+        old, store, index, lambda _: None, update, 0, policy, words, brands, printed
+    )
     seconds = time.perf_counter() - start
     progress(f"published {published.directory}: -{removed_refs} references of {len(removed)} items")
     return CatalogChange(published, 0, removed_refs, seconds, advice)

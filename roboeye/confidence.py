@@ -19,9 +19,11 @@ not taken for an unknown item's; the absolute heads can only hold it back: an an
 either set vouches for is not of an item the catalog lacks.
 
 The verdict at a minimum confidence t (the request's, or the bundle's threshold):
-IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and, where the top item has
-siblings in contention (items of its words, ``roboeye.identify.siblings_in_contention``),
-the words read on the query favour it over them (``words_confirm``); otherwise
+IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and the words settle it
+(``words_settle``): where the top item's pack shows words (``CatalogText.prints_words``), some of
+them were seen on the query, and where it has siblings in contention (items of its words,
+``roboeye.identify.siblings_in_contention``), the words read favour it over them
+(``words_confirm``); otherwise
 AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
 t; otherwise NOT_IN_CATALOG only on evidence of absence: the answer's ``in_catalog``
 (its most confident claim, of either set of heads: an answer sure of its items is of an item the
@@ -109,15 +111,25 @@ def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
     that share words with it): some of its own words were seen and none of a sibling's that it
     lacks, and each sibling lacks a word that was seen. Never when the words were not read: a
     higher text score alone is not enough, since a catalog's record of a pack's words is partial."""
-    top = items[0].text if items else None
-    if top is None or not top.matched or top.contradicting:
+    if not words_shown(items):
         return False
     return all(i.text is not None and i.text.contradicting for i in items if i.item_id in siblings)
 
 
-def words_settle(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
-    """Whether the words let the top item be IDENTIFIED: it has no sibling in contention, or the
-    words read tell it from each of them (``words_confirm``)."""
+def words_shown(items: Sequence[RankedItem]) -> bool:
+    """Whether the words read on the query show some of the top item's own and none of a sibling's
+    that it lacks."""
+    top = items[0].text if items else None
+    return top is not None and bool(top.matched) and not top.contradicting
+
+
+def words_settle(items: Sequence[RankedItem], siblings: Sequence[str], printed: bool = False) -> bool:
+    """Whether the words let the top item be IDENTIFIED: where its pack shows words (``printed``),
+    some of them were seen on the query (``words_shown``: a robot that has not read a label has not
+    checked it); and it has no sibling in contention, or the words read tell it from each of them
+    (``words_confirm``)."""
+    if printed and not words_shown(items):
+        return False
     return not siblings or words_confirm(items, siblings)
 
 
@@ -242,10 +254,12 @@ class Calibrator:
         sibling_similarity: np.ndarray,
         min_confidence: float | None = None,
         siblings: Sequence[str] = (),
+        printed: bool = False,
     ) -> Assessment:
         """The verdict on ``items`` (the whole answer, final order; ``sibling_similarity`` of the
         catalog's references) at ``min_confidence`` (None: the bundle's threshold); ``siblings``:
-        the items in contention that share the top item's words."""
+        the items in contention that share the top item's words; ``printed``: the top item's pack
+        shows words (``words_settle``)."""
         t = self.threshold if min_confidence is None else min_confidence
         if not items:
             return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t, in_catalog=0.0)
@@ -258,10 +272,12 @@ class Calibrator:
             listed = tuple(max(a, b) for a, b in zip(listed, relative, strict=True))
         in_catalog = max(listed)  # each claim (the true item among the first m) says it is here
         answer = Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, in_catalog=in_catalog)
-        if listed[0] >= t and words_settle(items, siblings):
+        if listed[0] >= t and words_settle(items, siblings, printed):
             return replace(answer, verdict=Verdict.IDENTIFIED)
-        if listed[0] >= t:  # sure of the item's kind, not of which sibling: list those not ruled out
-            last = max(n for n, i in enumerate(items[:MAX_LISTED], start=1) if i.item_id in siblings)
+        if listed[0] >= t:  # sure of the look, not of the words: the top item and its siblings
+            last = max(
+                (n for n, i in enumerate(items[:MAX_LISTED], start=1) if i.item_id in siblings), default=1
+            )
             return replace(answer, ambiguous_item_ids=[i.item_id for i in items[:last]])
         for head, p in zip(self.heads[1:], listed[1:], strict=True):
             if p >= t and len(items) >= head.listed:

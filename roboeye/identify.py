@@ -79,6 +79,12 @@ def siblings_in_contention(text: CatalogText | None, items: Sequence[RankedItem]
     return text.siblings(items[0].item_id, [i.item_id for i in items[1:MAX_LISTED]])
 
 
+def top_prints_words(text: CatalogText | None, items: Sequence[RankedItem]) -> bool:
+    """Whether the top item's pack shows words (``CatalogText.prints_words``): it is IDENTIFIED
+    only where some of them are seen on the query."""
+    return text is not None and bool(items) and text.prints_words(items[0].item_id)
+
+
 def words_only(fusion: Fusion) -> Fusion:
     """The fusion of an answer whose stage two ran for the words alone: the 2D order, the text
     evidence at ``fusion``'s weight."""
@@ -159,9 +165,13 @@ class IdentifyCatalog:
         return self.text is not None and text is not None and text.reader is not None
 
     def words_needed(self, stage: StageOne) -> bool:
-        """Whether stage two should read the query's words: stage one's top items include siblings
-        that only the words may tell apart (``siblings_in_contention``) and the bundle reads words."""
-        return self.reads_words and bool(siblings_in_contention(self.text, stage.items))
+        """Whether stage two should read the query's words: the bundle reads words, and stage one's
+        top item shows words of its own (``top_prints_words``) or its first items include siblings
+        that only the words may tell apart (``siblings_in_contention``)."""
+        items = stage.items
+        return self.reads_words and (
+            top_prints_words(self.text, items) or bool(siblings_in_contention(self.text, items))
+        )
 
     def stage_one(self, embedding: np.ndarray, depth: int, candidate_items: Sequence[str] = ()) -> StageOne:
         """Search the ``depth`` nearest references (of the candidate items only, if any)."""
@@ -189,9 +199,12 @@ class IdentifyCatalog:
         """The verdict on ``finish``'s answer (UNSPECIFIED, no confidence, without a calibrator)."""
         if self.calibrator is None:
             return Assessment()
-        siblings = siblings_in_contention(self.text, items) if self.reads_words else []
+        text = self.text if self.reads_words else None
         similarity = self.index.sibling_similarity
-        return self.calibrator.assess(items, reranked, similarity, min_confidence, siblings)
+        return self.calibrator.assess(
+            items, reranked, similarity, min_confidence, siblings_in_contention(text, items),
+            top_prints_words(text, items),
+        )  # fmt: skip
 
 
 class IdentifyEngine:

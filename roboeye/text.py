@@ -139,7 +139,10 @@ class CatalogText:
     and the items' brands where the catalog records them."""
 
     def __init__(
-        self, item_words: Mapping[str, Sequence[Word]], brands: Mapping[str, str] | None = None
+        self,
+        item_words: Mapping[str, Sequence[Word]],
+        brands: Mapping[str, str] | None = None,
+        printed: Iterable[str] = (),
     ) -> None:
         self._words: dict[str, tuple[Word, ...]] = {}
         for item_id, words in item_words.items():
@@ -160,6 +163,7 @@ class CatalogText:
             if brand.strip() and item_id in self._words
         }
         self._brand_keys = {item_id: brand_keys(brand) for item_id, brand in self._brands.items()}
+        self._printed = frozenset(item_id for item_id in printed if self._words.get(item_id))
         # item id -> what makes its siblings: its brand's keys where the catalog has brands, else its words
         self._sibling_keys = (
             {item_id: self._brand_keys.get(item_id, frozenset()) for item_id in self._words}
@@ -185,6 +189,11 @@ class CatalogText:
     def brands(self) -> dict[str, str]:
         """item id -> brand, for the items the catalog gives one."""
         return dict(self._brands)
+
+    def prints_words(self, item_id: str) -> bool:
+        """Whether words were read off the item's reference views (its pack shows them), not only
+        written in the catalog's text (a fruit's title)."""
+        return item_id in self._printed
 
     def words(self, item_id: str) -> tuple[Word, ...]:
         """The item's distinct words; () for an item with none or one the catalog does not know."""
@@ -280,23 +289,30 @@ class CatalogText:
 
     # -- bundle -------------------------------------------------------------------------------
     def as_json(self) -> dict[str, Any]:
-        """{"words": item id -> list of [display, key], "brands": item id -> brand}, for the bundle."""
+        """{"words": item id -> list of [display, key], "brands": item id -> brand, "printed": the
+        items whose references showed words}, for the bundle."""
         words = {item_id: [[w.display, w.key] for w in words] for item_id, words in self._words.items()}
-        return {"words": words, "brands": dict(self._brands)}
+        return {"words": words, "brands": dict(self._brands), "printed": sorted(self._printed)}
 
     @classmethod
     def from_json(cls, data: Any) -> CatalogText:
-        """Inverse of ``as_json``, or the item id -> word lists of bundles from before brands;
-        BundleError naming the first malformed entry."""
+        """Inverse of ``as_json``, or the item id -> word lists of bundles from before brands (and
+        bundles from before "printed": no item's print known); BundleError naming the first
+        malformed entry."""
         if not isinstance(data, dict):
             raise BundleError(f"catalog text must be a JSON object, got {type(data).__name__}")
         brands: Any = {}
-        if set(data) == {"words", "brands"} and isinstance(data["words"], dict):
-            data, brands = data["words"], data["brands"]
+        printed: Any = []
+        if set(data) in ({"words", "brands"}, {"words", "brands", "printed"}) and isinstance(
+            data["words"], dict
+        ):
+            data, brands, printed = data["words"], data["brands"], data.get("printed", [])
         if not isinstance(brands, dict) or not all(
             isinstance(k, str) and isinstance(v, str) for k, v in brands.items()
         ):
             raise BundleError("catalog text: brands must map item ids to strings")
+        if not isinstance(printed, list) or not all(isinstance(item_id, str) for item_id in printed):
+            raise BundleError("catalog text: printed must be a list of item ids")
         item_words: dict[str, list[Word]] = {}
         for item_id, words in data.items():
             if not isinstance(item_id, str) or not isinstance(words, list):
@@ -313,4 +329,4 @@ class CatalogText:
                         "(two non-empty strings)"
                     )
                 item_words[item_id].append(Word(entry[0], entry[1]))
-        return cls(item_words, brands)
+        return cls(item_words, brands, printed)

@@ -67,6 +67,7 @@ def test_the_build_reads_each_reference_and_joins_the_catalog_text(root: Path) -
     words = load_catalog_text(manifest)
     keys = {item: {w.key for w in words.words(item)} for item in PACKS}
     assert "alpro" in keys["Alpro-Vanilla-Soyghurt"]  # read off the pack
+    assert words.prints_words("Alpro-Vanilla-Soyghurt")
     assert {"yofu", "750g"} <= keys["Alpro-Blueberry-Soyghurt"]  # from the catalog's own text
     assert words.siblings("Alpro-Vanilla-Soyghurt", list(PACKS)) == ["Alpro-Blueberry-Soyghurt"]
     assert json.loads(manifest.file(CATALOG_TEXT_FILE).read_text())["words"].keys() == set(PACKS)
@@ -97,11 +98,14 @@ def test_add_reads_the_new_references_and_remove_drops_the_items_words(root: Pat
     words = load_catalog_text(added)
     assert "jordgubb" in {w.key for w in words.words(item)} and "yoggi" in {w.key for w in words.words(item)}
     assert added.content.text.items_with_words == 4
+    assert words.prints_words(item)  # "yoggi" was read off its new reference
     assert words.words("Alpro-Vanilla-Soyghurt") == load_catalog_text(read_manifest(root)).words(
         "Alpro-Vanilla-Soyghurt"
     )
     removed = remove_items(added.directory, ["Alpro-Vanilla-Soyghurt"], progress=lambda _: None).manifest
     assert "Alpro-Vanilla-Soyghurt" not in load_catalog_text(removed).items()
+    assert not load_catalog_text(removed).prints_words("Alpro-Vanilla-Soyghurt")
+    assert load_catalog_text(removed).prints_words(item)
     assert removed.content.text.items_with_words == 3
 
 
@@ -174,9 +178,13 @@ def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(
     query = LabelledQuery("q", "Alpro-Vanilla-Soyghurt", [photo / "Alpro-Vanilla-Soyghurt_001.jpg"])
     engine = local_engine(root)
     assert engine.catalog.reads_words
-    stage = engine.catalog.stage_one(engine.catalog.embedder.embed_views(
-        [decode_image(query.images[0].read_bytes(), ImageLimits(), "q")]), 3)  # fmt: skip
+    view = decode_image(query.images[0].read_bytes(), ImageLimits(), "q")
+    embedding = engine.catalog.embedder.embed_views([view])
+    stage = engine.catalog.stage_one(embedding, 3)
     assert engine.catalog.words_needed(stage)  # the two Alpro soyghurts are among the three
+    alone = engine.catalog.stage_one(embedding, 1)  # no sibling in contention
+    printed = engine.catalog.text.prints_words(alone.items[0].item_id)
+    assert printed and engine.catalog.words_needed(alone)  # its pack's words to check
     answer = engine.identify(request_for(query, RerankPolicy.ALWAYS))
     by_item = {m.item_id: m for m in answer.matches}
     assert by_item["Alpro-Vanilla-Soyghurt"].matched_words and "Vanilla" in by_item[

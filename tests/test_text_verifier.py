@@ -5,13 +5,15 @@ and cross the wire; the catalog's words are built into the bundle (``roboeye.tex
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from roboeye.answers import Identification, Match, StageTimings, StageTwoScores, Verdict
 from roboeye.confidence import ANSWER_FEATURES, UNREACHABLE, Calibrator, Head
-from roboeye.identify import StageOne, siblings_in_contention, words_only
+from roboeye.errors import BundleError
+from roboeye.identify import StageOne, siblings_in_contention, top_prints_words, words_only
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.text import CatalogText, TextMatch, words_of
 from services.common.convert import (
@@ -23,13 +25,12 @@ from services.common.convert import (
 
 # references 0, 1 of the blueberry soyghurt, 2 of the vanilla one, 3 of a milk of another brand
 ITEMS = np.array(["alpro-blueberry", "alpro-blueberry", "alpro-vanilla", "arla-milk"], dtype=object)
-TEXT = CatalogText(
-    {
-        "alpro-blueberry": words_of(["alpro", "Blueberry Soyghurt"]),
-        "alpro-vanilla": words_of(["alpro", "Vanilla Soyghurt"]),
-        "arla-milk": words_of(["Arla", "Mellanmjölk"]),
-    }
-)
+TEXT_WORDS = {
+    "alpro-blueberry": words_of(["alpro", "Blueberry Soyghurt"]),
+    "alpro-vanilla": words_of(["alpro", "Vanilla Soyghurt"]),
+    "arla-milk": words_of(["Arla", "Mellanmjölk"]),
+}
+TEXT = CatalogText(TEXT_WORDS)
 
 
 def _stage() -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +106,33 @@ def test_identified_needs_the_words_to_favour_the_top_item_over_its_siblings():
     items[0].text = TextMatch(0.3, ("Yofu", "alpro"), ("Vanilla",))
     items[2].text = TextMatch(0.2, ("Vanilla", "alpro"), ("Yofu",))
     assert calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"]).verdict is Verdict.AMBIGUOUS
+
+
+def test_a_pack_that_shows_words_is_identified_only_where_some_of_them_were_seen():
+    calibrator = Calibrator((_confident(1), _confident(2), _confident(3)), 0.99)
+    items = [RankedItem(i, 0.9, 0.9, 0.8, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
+    unread = calibrator.assess(items, True, np.zeros(4), printed=True)
+    assert unread.verdict is Verdict.AMBIGUOUS and unread.ambiguous_item_ids == ["alpro-blueberry"]
+    items[0].text = TextMatch(0.0, (), ())  # read, but none of its words seen
+    assert calibrator.assess(items, True, np.zeros(4), printed=True).verdict is Verdict.AMBIGUOUS
+    items[0].text = TextMatch(0.0, ("Blueberry",), ())  # no sibling to tell it from: a score of 0
+    assert calibrator.assess(items, True, np.zeros(4), printed=True).verdict is Verdict.IDENTIFIED
+    items[0].text = None  # a catalog title alone (a fruit's): its look is the evidence
+    assert calibrator.assess(items, True, np.zeros(4), printed=False).verdict is Verdict.IDENTIFIED
+
+
+def test_the_words_are_read_where_the_top_item_prints_words_of_its_own():
+    text = CatalogText(TEXT_WORDS, printed=["alpro-blueberry", "fruit"])
+    assert text.prints_words("alpro-blueberry") and not text.prints_words("alpro-vanilla")
+    assert not text.prints_words("fruit")  # no words of its own: nothing to read for
+    assert CatalogText.from_json(text.as_json()).prints_words("alpro-blueberry")
+    older = {"words": text.as_json()["words"], "brands": {}}
+    assert not CatalogText.from_json(older).prints_words("alpro-blueberry")
+    with pytest.raises(BundleError, match="printed"):
+        CatalogText.from_json({**older, "printed": "alpro-blueberry"})
+    items = [RankedItem(i, 0.9, 0.9, None, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
+    assert top_prints_words(text, items) and not top_prints_words(text, items[1:])
+    assert not top_prints_words(None, items) and not top_prints_words(text, [])
 
 
 def test_text_evidence_crosses_the_wire_both_ways():
@@ -254,6 +282,12 @@ def test_calibration_counts_as_identified_only_the_answers_the_words_settle():
     # vanilla: its word seen and the blueberry pack's lacking it; "alpro" alone tells neither; unread
     assert rows.settled[auto].tolist() == [True, False, False]
     assert answer_rows(queries, index, 4, fusion, [True] * 3).settled.all()  # no words: nothing to settle
+    # no sibling in contention (the vanilla pack has no words here), but a pack that shows words
+    alone = {item: TEXT_WORDS[item] for item in ("alpro-blueberry", "arla-milk")}
+    for printed, settled in (([], [True, True]), (["alpro-blueberry"], [True, False])):
+        text = CatalogText(alone, printed=printed)
+        lone = [replace(_read_query("alpro-blueberry", ["blueberry"]), text=text), replace(unread, text=text)]
+        assert answer_rows(lone, index, 4, fusion, [True] * 2, text).settled[[1, 3]].tolist() == settled
     # a sure answer the words leave unsettled is never IDENTIFIED, so it neither counts as one nor
     # holds the threshold up when it is wrong
     p, correct = np.array([0.999, 0.998, 0.995]), np.array([False, True, True])
@@ -268,20 +302,18 @@ def test_calibration_counts_as_identified_only_the_answers_the_words_settle():
 
 
 def test_where_the_gate_held_the_ablation_and_the_open_set_figures_take_the_answer_serving_gives():
-    from dataclasses import replace as with_fields
-
     from indexer.ablation import ablation_table
     from indexer.confidence_training import evidence_open_set_figures
     from roboeye.catalog import CatalogIndex, build_flat_index
 
-    held = with_fields(_read_query("alpro-vanilla", ["alpro", "vanilla"]), gate_fired=False)
+    held = replace(_read_query("alpro-vanilla", ["alpro", "vanilla"]), gate_fired=False)
     fusion = Fusion("linear", weight=0.5, text_weight=0.5)
     table = ablation_table([held], ITEMS, fusion, bundle_pool=4, pool_sizes=(4,))
     gated = next(r for r in table.rows if r.name.startswith("gated"))
     # the words put the vanilla pack first without geometry; their read is paid, with the pool's pairs
     assert (gated.recall[0], gated.fire_rate) == (1.0, 0.0)
     assert gated.seconds_per_query == pytest.approx(0.1 + 0.01 + 0.001 + 0.05 + 4 * 0.02 + 0.5)
-    unread = with_fields(held, words=None)
+    unread = replace(held, words=None)
     assert next(r for r in ablation_table([unread], ITEMS, fusion, 4, (4,)).rows if r.name.startswith(
         "gated")).recall[0] == 0.0  # fmt: skip
 
