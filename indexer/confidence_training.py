@@ -16,7 +16,7 @@ twice, on ``config.features`` and on ``config.relative_features`` (``roboeye.con
 claim's confidence is the more confident of the two). The operating point is the lowest
 threshold at which the IDENTIFIED answers reach the target precision, on the out-of-fold
 confidences of the answers AUTO gives with the published gate; an answer the words do not settle
-(``words_settle``: a sibling of its top item in contention, or a pack whose words went unseen) is
+(``words_settle``: a sibling of its top item in contention, or its printed words unseen) is
 IDENTIFIED at no threshold, as in ``Calibrator.assess``. NOT_IN_CATALOG's operating point
 (``absence_point``) is the highest ``in_catalog`` (of the relative heads' claims, where there are
 any) at or below which the answers are of items the catalog lacks at ``absent_precision``, weighed
@@ -61,7 +61,7 @@ from roboeye.confidence import (
     cumulative_counts,
     words_settle,
 )
-from roboeye.identify import IdentifyCatalog, StageOne, siblings_in_contention, top_prints_words
+from roboeye.identify import IdentifyCatalog, StageOne, siblings_in_contention, top_told_by_words
 from roboeye.ranking import Fusion
 from roboeye.text import CatalogText
 
@@ -109,7 +109,7 @@ def answer_rows(
             auto.append(reranked == (bool(fire) and len(answers) > 1))
             known.append(ev.truth in catalog_items)
             settled.append(
-                words_settle(items, siblings_in_contention(text, items), top_prints_words(text, items))
+                words_settle(items, siblings_in_contention(text, items), top_told_by_words(text, items))
             )
     if not features:
         return AnswerRows(

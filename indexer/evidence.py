@@ -191,7 +191,8 @@ def answer_items(
     if pool > len(ev.geo) and pool < len(ev.ref_ids):
         raise ValueError(f"pool {pool} is deeper than the {len(ev.geo)} geometric scores collected")
     text = ev.text_evidence(item_of_reference, pool)
-    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, verified_geo(ev)[:pool], fusion, text)
+    geo = verified_geo(ev)[:pool]
+    return rank_items(ev.ref_scores, ev.ref_ids, item_of_reference, geo, fusion, text, ev.text)
 
 
 def served_answer(

@@ -20,8 +20,8 @@ either set vouches for is not of an item the catalog lacks.
 
 The verdict at a minimum confidence t (the request's, or the bundle's threshold):
 IDENTIFIED when head 1 (the answer's ``confidence``) reaches t and the words settle it
-(``words_settle``): where the top item's pack shows words (``CatalogText.prints_words``), some of
-them were seen on the query, and where it has siblings in contention (items of its words,
+(``words_settle``): where the top item is told by its printed words (``CatalogText.told_by_words``),
+some of them were seen on the query, and where it has siblings in contention (items of its words,
 ``roboeye.identify.siblings_in_contention``), the words read favour it over them
 (``words_confirm``); otherwise
 AMBIGUOUS, listing the first m items, for the smallest m >= 2 whose head reaches
@@ -123,12 +123,12 @@ def words_shown(items: Sequence[RankedItem]) -> bool:
     return top is not None and bool(top.matched) and not top.contradicting
 
 
-def words_settle(items: Sequence[RankedItem], siblings: Sequence[str], printed: bool = False) -> bool:
-    """Whether the words let the top item be IDENTIFIED: where its pack shows words (``printed``),
-    some of them were seen on the query (``words_shown``: a robot that has not read a label has not
-    checked it); and it has no sibling in contention, or the words read tell it from each of them
-    (``words_confirm``)."""
-    if printed and not words_shown(items):
+def words_settle(items: Sequence[RankedItem], siblings: Sequence[str], by_words: bool = False) -> bool:
+    """Whether the words let the top item be IDENTIFIED: where its printed words tell it from the
+    catalog (``by_words``), some of them were seen on the query (``words_shown``: a label not read
+    is not checked); and it has no sibling in contention, or the words read tell it from each of
+    them (``words_confirm``)."""
+    if by_words and not words_shown(items):
         return False
     return not siblings or words_confirm(items, siblings)
 
@@ -254,12 +254,12 @@ class Calibrator:
         sibling_similarity: np.ndarray,
         min_confidence: float | None = None,
         siblings: Sequence[str] = (),
-        printed: bool = False,
+        by_words: bool = False,
     ) -> Assessment:
         """The verdict on ``items`` (the whole answer, final order; ``sibling_similarity`` of the
         catalog's references) at ``min_confidence`` (None: the bundle's threshold); ``siblings``:
-        the items in contention that share the top item's words; ``printed``: the top item's pack
-        shows words (``words_settle``)."""
+        the items in contention that share the top item's words; ``by_words``: the top item is told
+        by its printed words (``words_settle``)."""
         t = self.threshold if min_confidence is None else min_confidence
         if not items:
             return Assessment(Verdict.NOT_IN_CATALOG, 0.0, (0.0,) * len(self.heads), t, in_catalog=0.0)
@@ -272,7 +272,7 @@ class Calibrator:
             listed = tuple(max(a, b) for a, b in zip(listed, relative, strict=True))
         in_catalog = max(listed)  # each claim (the true item among the first m) says it is here
         answer = Assessment(Verdict.AMBIGUOUS, listed[0], listed, t, in_catalog=in_catalog)
-        if listed[0] >= t and words_settle(items, siblings, printed):
+        if listed[0] >= t and words_settle(items, siblings, by_words):
             return replace(answer, verdict=Verdict.IDENTIFIED)
         if listed[0] >= t:  # sure of the look, not of the words: the top item and its siblings
             last = max(

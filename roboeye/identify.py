@@ -79,10 +79,10 @@ def siblings_in_contention(text: CatalogText | None, items: Sequence[RankedItem]
     return text.siblings(items[0].item_id, [i.item_id for i in items[1:MAX_LISTED]])
 
 
-def top_prints_words(text: CatalogText | None, items: Sequence[RankedItem]) -> bool:
-    """Whether the top item's pack shows words (``CatalogText.prints_words``): it is IDENTIFIED
-    only where some of them are seen on the query."""
-    return text is not None and bool(items) and text.prints_words(items[0].item_id)
+def top_told_by_words(text: CatalogText | None, items: Sequence[RankedItem]) -> bool:
+    """Whether the top item is told from the catalog by its printed words
+    (``CatalogText.told_by_words``): it is IDENTIFIED only where some of them are seen on the query."""
+    return text is not None and bool(items) and text.told_by_words(items[0].item_id)
 
 
 def words_only(fusion: Fusion) -> Fusion:
@@ -166,11 +166,11 @@ class IdentifyCatalog:
 
     def words_needed(self, stage: StageOne) -> bool:
         """Whether stage two should read the query's words: the bundle reads words, and stage one's
-        top item shows words of its own (``top_prints_words``) or its first items include siblings
+        top item is told by its printed words (``top_told_by_words``) or its first items include siblings
         that only the words may tell apart (``siblings_in_contention``)."""
         items = stage.items
         return self.reads_words and (
-            top_prints_words(self.text, items) or bool(siblings_in_contention(self.text, items))
+            top_told_by_words(self.text, items) or bool(siblings_in_contention(self.text, items))
         )
 
     def stage_one(self, embedding: np.ndarray, depth: int, candidate_items: Sequence[str] = ()) -> StageOne:
@@ -190,8 +190,9 @@ class IdentifyCatalog:
             return rank_items(stage.ref_scores, stage.ref_ids, item_of_reference)
         fusion = self.fusion if reranked else words_only(self.fusion)
         return rank_items(
-            stage.ref_scores, stage.ref_ids, item_of_reference, scores.geometric, fusion, scores.text
-        )
+            stage.ref_scores, stage.ref_ids, item_of_reference, scores.geometric, fusion, scores.text,
+            self.text,
+        )  # fmt: skip
 
     def assess(
         self, items: Sequence[RankedItem], reranked: bool, min_confidence: float | None = None
@@ -203,7 +204,7 @@ class IdentifyCatalog:
         similarity = self.index.sibling_similarity
         return self.calibrator.assess(
             items, reranked, similarity, min_confidence, siblings_in_contention(text, items),
-            top_prints_words(text, items),
+            top_told_by_words(text, items),
         )  # fmt: skip
 
 

@@ -13,9 +13,11 @@ s and the geometric score g of the 2D top K references (the pool):
   follow in 2D order with score 0.
 
 Where the words on the pack were read (``roboeye.text``), every fusion adds
-``text_weight * t`` to each pool item's score, t in [-1, 1] its text evidence: the
-item's own words seen raise it, a pool sibling's words that the item lacks lower it.
-The items carry their text evidence whatever the weight: the verdict reads it.
+``text_weight * (t - t_best)`` to each pool item's score, t in [-1, 1] its text evidence (the
+item's own words seen raise it, a pool sibling's words that the item lacks lower it) and t_best
+the best of its pool siblings' and its own (``CatalogText.ranking_evidence``): the words re-order
+siblings, and lift no item over another brand's. The items carry their text evidence whatever the
+weight: the verdict reads it.
 
 Stage two verifies only the pool references whose 2D score lies within the bundle's pool margin of
 the best one (``verified``; the others keep g = 0 and stay in the pool), unless the words are read.
@@ -33,7 +35,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 
 from roboeye.errors import BundleError
-from roboeye.text import TextMatch
+from roboeye.text import CatalogText, TextMatch
 
 FusionKind = Literal["linear", "rrf", "learned"]
 FUSION_KINDS: tuple[FusionKind, ...] = get_args(FusionKind)
@@ -165,12 +167,14 @@ def rank_items(
     geo: np.ndarray | None = None,
     fusion: Fusion | None = None,
     text: Mapping[str, TextMatch] | None = None,
+    catalog_text: CatalogText | None = None,
 ) -> list[RankedItem]:
     """All items of the R searched references, in answer order.
 
     ``ref_scores`` (R,) descending and ``ref_ids`` (R,) are stage one's references; ``geo``
     (G,) the geometric scores of the first G of them (None or empty: the 2D order); ``text``
-    the pool items' text evidence (None: the words were not read).
+    the pool items' text evidence (None: the words were not read), scored against
+    ``catalog_text``, whose siblings it ranks by where the fusion weighs the words.
     """
     geo = np.zeros(0) if geo is None else np.asarray(geo, np.float64)
     if len(geo) > len(ref_ids):
@@ -204,8 +208,11 @@ def rank_items(
         probabilities = iter(learned_probabilities(item_features(items), fusion.coefficients).tolist())
         for item in items:
             item.score = next(probabilities) if item.geometric_score is not None else 0.0
-    if fusion.weighs_text:
+    read = {item.item_id: item.text for item in items if item.text is not None}
+    if fusion.weighs_text and read:
+        if catalog_text is None:
+            raise ValueError("ranking by the words needs the catalog's text they were scored against")
+        shift = catalog_text.ranking_evidence(read)
         for item in items:
-            if item.text is not None:
-                item.score += fusion.text_weight * item.text.score
+            item.score += fusion.text_weight * shift.get(item.item_id, 0.0)
     return sorted(items, key=lambda item: -item.score)  # stable: 2D order on ties

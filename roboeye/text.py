@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import re
 import unicodedata
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -163,12 +164,16 @@ class CatalogText:
             if brand.strip() and item_id in self._words
         }
         self._brand_keys = {item_id: brand_keys(brand) for item_id, brand in self._brands.items()}
-        self._printed = frozenset(item_id for item_id in printed if self._words.get(item_id))
         # item id -> what makes its siblings: its brand's keys where the catalog has brands, else its words
         self._sibling_keys = (
             {item_id: self._brand_keys.get(item_id, frozenset()) for item_id in self._words}
             if self._brands
             else self._word_keys
+        )
+        self._printed = frozenset(item_id for item_id in printed if self._words.get(item_id))
+        kin = Counter(key for keys in self._sibling_keys.values() for key in keys)
+        self._told_by_words = frozenset(
+            item_id for item_id in self._printed if any(kin[k] > 1 for k in self._sibling_keys[item_id])
         )
         df: dict[str, int] = {}
         for keys in self._keys.values():
@@ -194,6 +199,12 @@ class CatalogText:
         """Whether words were read off the item's reference views (its pack shows them), not only
         written in the catalog's text (a fruit's title)."""
         return item_id in self._printed
+
+    def told_by_words(self, item_id: str) -> bool:
+        """Whether the item's words are what tell it from the catalog: its pack shows them
+        (``prints_words``) and the catalog holds siblings of it (``siblings``). An item without one
+        is told by its look (a box seen from the side that bears no print)."""
+        return item_id in self._told_by_words
 
     def words(self, item_id: str) -> tuple[Word, ...]:
         """The item's distinct words; () for an item with none or one the catalog does not know."""
@@ -272,6 +283,19 @@ class CatalogText:
                 tuple(display[seen[s]] for s in np.flatnonzero(against)),
             )
         return out
+
+    def ranking_evidence(self, evidence: Mapping[str, TextMatch]) -> dict[str, float]:
+        """What the words add to each of ``evidence``'s items in the ranking (``roboeye.ranking``):
+        its evidence less the best of its siblings' among those items, so 0 for the best supported
+        of its siblings and for an item without one, less for the others. The words then re-order
+        siblings and never lift an item over another brand's for words both carry ("mjölk" on two
+        milks, only one of which has a sibling in the pool to score against)."""
+        items = list(evidence)
+        return {
+            item: evidence[item].score
+            - max([evidence[item].score] + [evidence[kin].score for kin in self.siblings(item, items)])
+            for item in items
+        }
 
     def _sibling_matrix(
         self, pool: Sequence[str], members: np.ndarray, pool_keys: Sequence[str], has: np.ndarray,

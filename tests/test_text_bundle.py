@@ -183,8 +183,8 @@ def test_identify_asks_stage_two_for_the_words_where_siblings_are_in_contention(
     stage = engine.catalog.stage_one(embedding, 3)
     assert engine.catalog.words_needed(stage)  # the two Alpro soyghurts are among the three
     alone = engine.catalog.stage_one(embedding, 1)  # no sibling in contention
-    printed = engine.catalog.text.prints_words(alone.items[0].item_id)
-    assert printed and engine.catalog.words_needed(alone)  # its pack's words to check
+    assert engine.catalog.text.told_by_words(alone.items[0].item_id)
+    assert engine.catalog.words_needed(alone)  # its printed words to check
     answer = engine.identify(request_for(query, RerankPolicy.ALWAYS))
     by_item = {m.item_id: m for m in answer.matches}
     assert by_item["Alpro-Vanilla-Soyghurt"].matched_words and "Vanilla" in by_item[

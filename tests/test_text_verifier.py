@@ -13,7 +13,7 @@ import pytest
 from roboeye.answers import Identification, Match, StageTimings, StageTwoScores, Verdict
 from roboeye.confidence import ANSWER_FEATURES, UNREACHABLE, Calibrator, Head
 from roboeye.errors import BundleError
-from roboeye.identify import StageOne, siblings_in_contention, top_prints_words, words_only
+from roboeye.identify import StageOne, siblings_in_contention, top_told_by_words, words_only
 from roboeye.ranking import Fusion, RankedItem, rank_items
 from roboeye.text import CatalogText, TextMatch, words_of
 from services.common.convert import (
@@ -44,13 +44,31 @@ def test_the_words_put_the_right_flavour_first_where_text_has_a_weight():
     assert text["alpro-vanilla"].score > 0 > text["alpro-blueberry"].score
     unread = rank_items(scores, ids, ITEMS, geo, Fusion("linear", weight=0.5), text)
     assert unread[0].item_id == "alpro-blueberry"  # text weight 0: the words do not count
-    read = rank_items(scores, ids, ITEMS, geo, Fusion("linear", weight=0.5, text_weight=0.5), text)
+    read = rank_items(scores, ids, ITEMS, geo, Fusion("linear", weight=0.5, text_weight=0.5), text, TEXT)
     assert [i.item_id for i in read][:2] == ["alpro-vanilla", "alpro-blueberry"]
     assert read[0].text.matched[0] == "Vanilla" and "Vanilla" in read[1].text.contradicting
     for kind in ("rrf", "learned"):
         coefficients = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0) if kind == "learned" else ()
         fusion = Fusion(kind, coefficients=coefficients, text_weight=1.0)
-        assert rank_items(scores, ids, ITEMS, geo, fusion, text)[0].item_id == "alpro-vanilla"
+        assert rank_items(scores, ids, ITEMS, geo, fusion, text, TEXT)[0].item_id == "alpro-vanilla"
+    with pytest.raises(ValueError, match="catalog's text"):
+        rank_items(scores, ids, ITEMS, geo, fusion, text)
+
+
+def test_the_words_re_order_siblings_and_lift_no_item_over_another_brands():
+    # a milk of another brand, with no sibling in the pool, first in 2D; the soyghurts' word "alpro"
+    # seen, which only one of them shows where the other's record lacks it
+    text = CatalogText({**TEXT_WORDS, "alpro-vanilla": words_of(["Vanilla Soyghurt"])})
+    scores, ids = np.array([0.90, 0.88, 0.86, 0.5], np.float32), np.array([3, 0, 2, 1])
+    evidence = text.score(words_of(["alpro"]), ["arla-milk", "alpro-blueberry", "alpro-vanilla"])
+    assert evidence["alpro-blueberry"].score > 0 == evidence["arla-milk"].score
+    lead = evidence["alpro-blueberry"].score - evidence["alpro-vanilla"].score
+    assert text.ranking_evidence(evidence) == pytest.approx(
+        {"arla-milk": 0.0, "alpro-blueberry": 0.0, "alpro-vanilla": -lead}
+    )
+    ranked = rank_items(scores, ids, ITEMS, np.zeros(4), Fusion("linear", weight=0.0, text_weight=1.0),
+                        evidence, text)  # fmt: skip
+    assert [i.item_id for i in ranked] == ["arla-milk", "alpro-blueberry", "alpro-vanilla"]
 
 
 def test_the_text_weight_round_trips_and_older_fusions_read_as_without_text():
@@ -79,7 +97,7 @@ def test_words_read_where_the_gate_held_keep_the_2d_order_and_weigh_the_text():
     assert [i.item_id for i in held] == ["alpro-blueberry", "alpro-vanilla", "arla-milk"]  # the 2D order
     assert held[0].text.matched[0] == "Blueberry" and held[1].text.contradicting == ("Blueberry",)
     vanilla = TEXT.score(words_of(["alpro", "vanilla"]), ["alpro-blueberry", "alpro-vanilla", "arla-milk"])
-    weighed = rank_items(scores, ids, ITEMS, geo, words_only(Fusion("rrf", text_weight=1.0)), vanilla)
+    weighed = rank_items(scores, ids, ITEMS, geo, words_only(Fusion("rrf", text_weight=1.0)), vanilla, TEXT)
     assert weighed[0].item_id == "alpro-vanilla"  # the bundle's text weight still applies
 
 
@@ -111,28 +129,31 @@ def test_identified_needs_the_words_to_favour_the_top_item_over_its_siblings():
 def test_a_pack_that_shows_words_is_identified_only_where_some_of_them_were_seen():
     calibrator = Calibrator((_confident(1), _confident(2), _confident(3)), 0.99)
     items = [RankedItem(i, 0.9, 0.9, 0.8, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
-    unread = calibrator.assess(items, True, np.zeros(4), printed=True)
+    unread = calibrator.assess(items, True, np.zeros(4), by_words=True)
     assert unread.verdict is Verdict.AMBIGUOUS and unread.ambiguous_item_ids == ["alpro-blueberry"]
     items[0].text = TextMatch(0.0, (), ())  # read, but none of its words seen
-    assert calibrator.assess(items, True, np.zeros(4), printed=True).verdict is Verdict.AMBIGUOUS
+    assert calibrator.assess(items, True, np.zeros(4), by_words=True).verdict is Verdict.AMBIGUOUS
     items[0].text = TextMatch(0.0, ("Blueberry",), ())  # no sibling to tell it from: a score of 0
-    assert calibrator.assess(items, True, np.zeros(4), printed=True).verdict is Verdict.IDENTIFIED
+    assert calibrator.assess(items, True, np.zeros(4), by_words=True).verdict is Verdict.IDENTIFIED
     items[0].text = None  # a catalog title alone (a fruit's): its look is the evidence
-    assert calibrator.assess(items, True, np.zeros(4), printed=False).verdict is Verdict.IDENTIFIED
+    assert calibrator.assess(items, True, np.zeros(4), by_words=False).verdict is Verdict.IDENTIFIED
 
 
-def test_the_words_are_read_where_the_top_item_prints_words_of_its_own():
-    text = CatalogText(TEXT_WORDS, printed=["alpro-blueberry", "fruit"])
+def test_the_words_are_read_where_the_top_item_is_told_by_its_printed_words():
+    text = CatalogText(TEXT_WORDS, printed=["alpro-blueberry", "arla-milk", "fruit"])
     assert text.prints_words("alpro-blueberry") and not text.prints_words("alpro-vanilla")
     assert not text.prints_words("fruit")  # no words of its own: nothing to read for
-    assert CatalogText.from_json(text.as_json()).prints_words("alpro-blueberry")
+    assert text.told_by_words("alpro-blueberry")  # the vanilla soyghurt is its sibling
+    assert text.prints_words("arla-milk") and not text.told_by_words("arla-milk")  # no sibling
+    back = CatalogText.from_json(text.as_json())
+    assert back.prints_words("arla-milk") and back.told_by_words("alpro-blueberry")
     older = {"words": text.as_json()["words"], "brands": {}}
     assert not CatalogText.from_json(older).prints_words("alpro-blueberry")
     with pytest.raises(BundleError, match="printed"):
         CatalogText.from_json({**older, "printed": "alpro-blueberry"})
     items = [RankedItem(i, 0.9, 0.9, None, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
-    assert top_prints_words(text, items) and not top_prints_words(text, items[1:])
-    assert not top_prints_words(None, items) and not top_prints_words(text, [])
+    assert top_told_by_words(text, items) and not top_told_by_words(text, items[1:])
+    assert not top_told_by_words(None, items) and not top_told_by_words(text, [])
 
 
 def test_text_evidence_crosses_the_wire_both_ways():
@@ -282,8 +303,9 @@ def test_calibration_counts_as_identified_only_the_answers_the_words_settle():
     # vanilla: its word seen and the blueberry pack's lacking it; "alpro" alone tells neither; unread
     assert rows.settled[auto].tolist() == [True, False, False]
     assert answer_rows(queries, index, 4, fusion, [True] * 3).settled.all()  # no words: nothing to settle
-    # no sibling in contention (the vanilla pack has no words here), but a pack that shows words
+    # no sibling in contention (the vanilla pack has no words here), but one in the catalog
     alone = {item: TEXT_WORDS[item] for item in ("alpro-blueberry", "arla-milk")}
+    alone["alpro-mango"] = words_of(["alpro", "Mango Soyghurt"])
     for printed, settled in (([], [True, True]), (["alpro-blueberry"], [True, False])):
         text = CatalogText(alone, printed=printed)
         lone = [replace(_read_query("alpro-blueberry", ["blueberry"]), text=text), replace(unread, text=text)]
