@@ -321,16 +321,14 @@ class CatalogText:
     @classmethod
     def from_json(cls, data: Any) -> CatalogText:
         """Inverse of ``as_json``, or the item id -> word lists of bundles from before brands (and
-        bundles from before "printed": no item's print known); BundleError naming the first
-        malformed entry."""
+        bundles from before "printed": no item's print known); keys a later version adds are left
+        unread. BundleError naming the first malformed entry."""
         if not isinstance(data, dict):
             raise BundleError(f"catalog text must be a JSON object, got {type(data).__name__}")
         brands: Any = {}
         printed: Any = []
-        if set(data) in ({"words", "brands"}, {"words", "brands", "printed"}) and isinstance(
-            data["words"], dict
-        ):
-            data, brands, printed = data["words"], data["brands"], data.get("printed", [])
+        if isinstance(data.get("words"), dict):  # an item's words are a list: this is no item
+            data, brands, printed = data["words"], data.get("brands", {}), data.get("printed", [])
         if not isinstance(brands, dict) or not all(
             isinstance(k, str) and isinstance(v, str) for k, v in brands.items()
         ):

@@ -149,6 +149,9 @@ def test_the_words_are_read_where_the_top_item_is_told_by_its_printed_words():
     assert back.prints_words("arla-milk") and back.told_by_words("alpro-blueberry")
     older = {"words": text.as_json()["words"], "brands": {}}
     assert not CatalogText.from_json(older).prints_words("alpro-blueberry")
+    later = CatalogText.from_json({**text.as_json(), "added_later": {"alpro-blueberry": 1}})  # unread
+    assert later.words("alpro-blueberry") == text.words("alpro-blueberry")
+    assert "added_later" not in later.items()
     with pytest.raises(BundleError, match="printed"):
         CatalogText.from_json({**older, "printed": "alpro-blueberry"})
     items = [RankedItem(i, 0.9, 0.9, None, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
