@@ -399,7 +399,7 @@ def answer_rows(
     """One row per query (``ANSWER_COLUMNS``) for ``roboeye eval --answers``: what came back and
     whether it was right, with each of the top 3 items' words read for it and against it
     (``describe_words``), and whether the words were read at all (stage two reads them wherever
-    siblings are in contention, fired or not: the read's cost). ``known`` is blank where the
+    ``IdentifyCatalog.words_needed``, fired or not: the read's cost). ``known`` is blank where the
     catalog's items are not known (a server run), as are the confidences an answer does not carry."""
 
     def figure(value: float | None) -> str:

@@ -58,7 +58,7 @@ class RerankJob:
     deadline: float | None = None  # time.monotonic(); the job stops between views and pairs past it
     cancelled: threading.Event | None = None
     features: list[LocalFeatures] | None = None  # used instead of the views' pixels where they fit
-    read_text: bool = False  # read the views' words (embed-gate asks where siblings are in contention)
+    read_text: bool = False  # read the views' words (``IdentifyCatalog.words_needed``)
 
 
 ServedRerank = ServedEngine[RerankEngine]
