@@ -48,7 +48,11 @@ def describe_verdict(answer: Identification) -> str:
     if answer.confidence_threshold is not None:
         line += f" (min {answer.confidence_threshold:.3f})"
     if answer.ambiguous_item_ids:
-        line += "  one of: " + ", ".join(answer.ambiguous_item_ids)
+        threshold = answer.confidence_threshold
+        # sure enough, yet AMBIGUOUS: the words did not settle it (``roboeye.confidence.words_settle``)
+        unsettled = threshold is not None and answer.confidence >= threshold
+        line += "  not settled by the words: " if unsettled else "  one of: "
+        line += ", ".join(answer.ambiguous_item_ids)
     return line
 
 

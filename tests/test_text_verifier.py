@@ -159,6 +159,18 @@ def test_the_words_are_read_where_the_top_item_is_told_by_its_printed_words():
     assert not top_told_by_words(None, items) and not top_told_by_words(text, [])
 
 
+def test_the_cli_says_when_the_words_held_a_sure_answer_back():
+    from roboeye_cli.identify import describe_verdict
+
+    answer = Identification(
+        [], False, None, False, "", "v1", StageTimings(), np.zeros(2), [], [], verdict=Verdict.AMBIGUOUS,
+        confidence=0.999, confidence_threshold=0.99, ambiguous_item_ids=["alpro-blueberry"],
+    )  # fmt: skip
+    assert describe_verdict(answer).endswith("not settled by the words: alpro-blueberry")
+    answer.confidence = 0.6
+    assert describe_verdict(answer).endswith("one of: alpro-blueberry")
+
+
 def test_text_evidence_crosses_the_wire_both_ways():
     scores = StageTwoScores(
         np.array([0.5, 0.25], np.float32),
