@@ -208,8 +208,8 @@ def rank_items(
         probabilities = iter(learned_probabilities(item_features(items), fusion.coefficients).tolist())
         for item in items:
             item.score = next(probabilities) if item.geometric_score is not None else 0.0
-    read = {item.item_id: item.text for item in items if item.text is not None}
-    if fusion.weighs_text and read:
+    read = {item.item_id: item.text for item in items if item.text is not None} if fusion.weighs_text else {}
+    if read:
         if catalog_text is None:
             raise ValueError("ranking by the words needs the catalog's text they were scored against")
         shift = catalog_text.ranking_evidence(read)
