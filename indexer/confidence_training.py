@@ -586,6 +586,7 @@ def evidence_open_set_figures(
         correct.append(answer[0].item_id == ev.truth if answer else False)
     return open_set_figures(
         [a.verdict for a in assessments],
+        [a.ambiguity for a in assessments],
         [a.confidence for a in assessments],
         [a.in_catalog for a in assessments],
         correct,

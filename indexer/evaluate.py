@@ -24,7 +24,14 @@ import numpy as np
 
 from indexer.csv_files import LabelledQuery
 from indexer.shifts import shift_view
-from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict, describe_words
+from roboeye.answers import (
+    Ambiguity,
+    Identification,
+    IdentifyRequest,
+    RerankPolicy,
+    Verdict,
+    describe_words,
+)
 from roboeye.gate import reciprocal_rank
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
@@ -198,6 +205,7 @@ def risk_coverage(confidence: Sequence[float], correct: Sequence[bool]) -> list[
 
 def open_set_figures(
     verdicts: Sequence[Verdict],
+    ambiguities: Sequence[Ambiguity],
     confidence: Sequence[float],
     in_catalog: Sequence[float],
     correct: Sequence[bool],
@@ -208,7 +216,8 @@ def open_set_figures(
     beside ``calibrated_ece``; AUROC of ``in_catalog`` separating ``known`` queries from those of items
     the catalog lacks, with its ``auroc_interval`` over the queries' true ``items``; precision (and
     its ``precision_lower_bound``) and coverage of IDENTIFIED (coverage: share of all queries); how
-    often unknown items come back NOT_IN_CATALOG; the risk-coverage curve."""
+    often unknown items come back NOT_IN_CATALOG; the verdicts, and the AMBIGUOUS ones by why
+    (``ambiguities``); the risk-coverage curve."""
     verdict = np.array([v.value for v in verdicts])
     y, is_known = np.asarray(correct, bool), np.asarray(known, bool)
     identified = verdict == Verdict.IDENTIFIED.value
@@ -227,6 +236,11 @@ def open_set_figures(
             float((verdict[~is_known] == Verdict.NOT_IN_CATALOG.value).mean()) if (~is_known).any() else None
         ),
         "verdicts": {v.value: int((verdict == v.value).sum()) for v in Verdict},
+        "ambiguous_by_why": {
+            why.value: sum(a is why for a in ambiguities)
+            for why in Ambiguity
+            if why is not Ambiguity.UNSPECIFIED
+        },
         "risk_coverage": risk_coverage(confidence, y),
     }
 
@@ -252,7 +266,8 @@ def open_set_markdown(figures: dict[str, Any]) -> str:
     return "\n".join(
         ["| open set | |", "| --- | ---: |"]
         + [f"| {key} | {format_figure(figures[key])} |" for key in keys]
-        + [f"| verdicts | {format_figure(figures['verdicts'])} |", ""]
+        + [f"| verdicts | {format_figure(figures['verdicts'])} |"]
+        + [f"| ambiguous by why | {format_figure(figures['ambiguous_by_why'])} |", ""]
     )
 
 
@@ -389,7 +404,7 @@ def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:
 ANSWER_COLUMNS = (
     "query_id", "true_item", "known", "verdict", "confidence", "in_catalog_confidence", "right",
     "item_1", "score_1", "words_1", "item_2", "score_2", "words_2", "item_3", "score_3", "words_3",
-    "fired", "degraded", "views", "words_read",
+    "fired", "degraded", "views", "words_read", "ambiguity",
 )  # fmt: skip
 
 
@@ -398,8 +413,9 @@ def answer_rows(
 ) -> list[list[object]]:
     """One row per query (``ANSWER_COLUMNS``) for ``roboeye eval --answers``: what came back and
     whether it was right, with each of the top 3 items' words read for it and against it
-    (``describe_words``), and whether the words were read at all (stage two reads them wherever
-    ``IdentifyCatalog.words_needed``, fired or not: the read's cost). ``known`` is blank where the
+    (``describe_words``), whether the words were read at all (stage two reads them wherever
+    ``IdentifyCatalog.words_needed``, fired or not: the read's cost), and why an answer is
+    AMBIGUOUS. ``known`` is blank where the
     catalog's items are not known (a server run), as are the confidences an answer does not carry."""
 
     def figure(value: float | None) -> str:
@@ -419,6 +435,7 @@ def answer_rows(
             int(o.ranked_items[:1] == [o.query.item_id]), *(v for match in top for v in match),
             int(o.answer.reranked), int(o.answer.degraded), o.views_used,
             int(any(m.text_score is not None for m in o.answer.matches)),
+            "" if o.answer.ambiguity is Ambiguity.UNSPECIFIED else o.answer.ambiguity.value,
         ])  # fmt: skip
     return rows
 
@@ -471,6 +488,7 @@ def summarise(
         answers = [o.answer for o in all_outcomes]
         summary["open_set"] = open_set_figures(
             [a.verdict for a in answers],
+            [a.ambiguity for a in answers],
             [a.confidence for a in answers],
             [a.confidence if a.in_catalog_confidence is None else a.in_catalog_confidence for a in answers],
             [o.ranked_items[:1] == [o.query.item_id] for o in all_outcomes],

@@ -29,6 +29,16 @@ class Verdict(enum.Enum):
     NOT_IN_CATALOG = "not_in_catalog"  # on evidence of absence (``roboeye.confidence``)
 
 
+class Ambiguity(enum.Enum):
+    """Why an answer is AMBIGUOUS, so that the cell knows what its next look should show."""
+
+    UNSPECIFIED = "unspecified"  # not AMBIGUOUS, or a server from before the field
+    # sure of the look, not of the printed words that tell the top item from its siblings: show its label
+    LABEL = "label"
+    CANDIDATES = "candidates"  # the item is one of the listed ones, at the confidence; not which
+    UNSURE = "unsure"  # no item nor set of them reaches the confidence, and nothing says it is absent
+
+
 @dataclass
 class IdentifyRequest:
     views: list[bytes]
@@ -85,6 +95,7 @@ class Identification:
     confidence: float | None = None  # calibrated P(the top item is the true one); None without a calibrator
     confidence_threshold: float | None = None  # the minimum confidence the verdict was given at
     ambiguous_item_ids: list[str] = field(default_factory=list)  # AMBIGUOUS: the items too close to call
+    ambiguity: Ambiguity = Ambiguity.UNSPECIFIED  # AMBIGUOUS: why
     in_catalog_confidence: float | None = None  # P(the catalog holds the item); not sent
     # AMBIGUOUS on fewer views than the service takes: send this call's views again with another
     another_view_may_settle: bool = False

@@ -30,7 +30,9 @@ t; otherwise NOT_IN_CATALOG only on evidence of absence: the answer's ``in_catal
 catalog holds) is at most ``absent_threshold``,
 the operating point at which calibration's answers of items left out of the catalog reached the
 target precision of NOT_IN_CATALOG; otherwise AMBIGUOUS, listing the first MAX_LISTED items: not
-sure is not "not ours". A calibrator that saw no unknown item has no ``absent_threshold`` and never
+sure is not "not ours". An AMBIGUOUS answer says why (``Ambiguity``): LABEL where head 1 reached t
+and the words did not settle it, CANDIDATES where a head m >= 2 reached it, UNSURE otherwise.
+A calibrator that saw no unknown item has no ``absent_threshold`` and never
 answers NOT_IN_CATALOG (but for an answer with no item at all). A bundle without a calibrator
 answers with verdict UNSPECIFIED and no confidence.
 Legend: I answered items, F = len(ANSWER_FEATURES).
@@ -45,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from roboeye.answers import Verdict
+from roboeye.answers import Ambiguity, Verdict
 from roboeye.errors import BundleError
 from roboeye.ranking import RankedItem, sigmoid
 
@@ -217,6 +219,7 @@ class Assessment:
     listed_confidences: tuple[float, ...] = ()  # P(the true item is among the first m), m = 1..MAX_LISTED
     threshold: float | None = None  # the minimum confidence the verdict was given at
     ambiguous_item_ids: list[str] = field(default_factory=list)  # AMBIGUOUS: the items too close to call
+    ambiguity: Ambiguity = Ambiguity.UNSPECIFIED  # AMBIGUOUS: why
     in_catalog: float | None = None  # how sure the calibrator is that the catalog holds the item
 
 
@@ -278,13 +281,17 @@ class Calibrator:
             last = max(
                 (n for n, i in enumerate(items[:MAX_LISTED], start=1) if i.item_id in siblings), default=1
             )
-            return replace(answer, ambiguous_item_ids=[i.item_id for i in items[:last]])
+            held = [i.item_id for i in items[:last]]
+            return replace(answer, ambiguous_item_ids=held, ambiguity=Ambiguity.LABEL)
         for head, p in zip(self.heads[1:], listed[1:], strict=True):
             if p >= t and len(items) >= head.listed:
-                return replace(answer, ambiguous_item_ids=[i.item_id for i in items[: head.listed]])
+                listed_items = [i.item_id for i in items[: head.listed]]
+                return replace(answer, ambiguous_item_ids=listed_items, ambiguity=Ambiguity.CANDIDATES)
         if self.absent_threshold is not None and in_catalog <= self.absent_threshold:
             return replace(answer, verdict=Verdict.NOT_IN_CATALOG)
-        return replace(answer, ambiguous_item_ids=[i.item_id for i in items[:MAX_LISTED]])
+        return replace(
+            answer, ambiguous_item_ids=[i.item_id for i in items[:MAX_LISTED]], ambiguity=Ambiguity.UNSURE
+        )
 
     def as_dict(self) -> dict[str, Any]:
         """The manifest's ``confidence`` section."""

@@ -308,6 +308,7 @@ class IdentifyEngine:
             confidence=assessment.confidence,
             confidence_threshold=assessment.threshold,
             ambiguous_item_ids=assessment.ambiguous_item_ids,
+            ambiguity=assessment.ambiguity,
             in_catalog_confidence=assessment.in_catalog,
             another_view_may_settle=(
                 assessment.verdict is Verdict.AMBIGUOUS and len(request.views) < self.settings.max_views

@@ -42,15 +42,15 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
 def describe_verdict(answer: Identification) -> str:
     """One line: the verdict, the confidence and the operating point it was given at."""
+    from roboeye.answers import Ambiguity
+
     if answer.confidence is None:
         return "verdict UNSPECIFIED (the catalog has no calibrator: rank only)"
     line = f"verdict {answer.verdict.name}  confidence {answer.confidence:.3f}"
     if answer.confidence_threshold is not None:
         line += f" (min {answer.confidence_threshold:.3f})"
     if answer.ambiguous_item_ids:
-        threshold = answer.confidence_threshold
-        # sure enough, yet AMBIGUOUS: the words did not settle it (``roboeye.confidence.words_settle``)
-        unsettled = threshold is not None and answer.confidence >= threshold
+        unsettled = answer.ambiguity is Ambiguity.LABEL  # ``roboeye.confidence.words_settle``
         line += "  not settled by the words: " if unsettled else "  one of: "
         line += ", ".join(answer.ambiguous_item_ids)
     return line

@@ -34,7 +34,7 @@ from indexer.evaluate import (
 )
 from indexer.evidence import QueryEvidence
 from indexer.gate_train import view_prefixes
-from roboeye.answers import Verdict
+from roboeye.answers import Ambiguity, Verdict
 from roboeye.catalog import CatalogIndex, build_flat_index
 from roboeye.confidence import (
     ANSWER_FEATURES,
@@ -217,20 +217,23 @@ def test_verdict_rule_ambiguous_lists_the_smallest_confident_set():
     calibrator = Calibrator((_constant_head(1, 0.6), _constant_head(2, 0.9), _constant_head(3, 0.995)), 0.99)
     answer = calibrator.assess(_items("a", "b", "c", "d"), False, SIBLINGS)
     assert answer.verdict is Verdict.AMBIGUOUS and answer.ambiguous_item_ids == ["a", "b", "c"]
+    assert answer.ambiguity is Ambiguity.CANDIDATES
     assert answer.confidence == pytest.approx(0.6) and answer.in_catalog == pytest.approx(0.995)
     lower = calibrator.assess(_items("a", "b", "c", "d"), False, SIBLINGS, min_confidence=0.85)
     assert lower.verdict is Verdict.AMBIGUOUS and lower.ambiguous_item_ids == ["a", "b"]
     identified = calibrator.assess(_items("a", "b", "c"), False, SIBLINGS, min_confidence=0.5)
-    assert identified.verdict is Verdict.IDENTIFIED
+    assert identified.verdict is Verdict.IDENTIFIED and identified.ambiguity is Ambiguity.UNSPECIFIED
     unsure = (_constant_head(1, 0.2), _constant_head(2, 0.3), _constant_head(3, 0.4))
     # nothing vouched for, and no evidence of absence: not sure, which is not "not ours"
     answer = Calibrator(unsure, 0.99).assess(_items("a", "b", "c", "d"), False, SIBLINGS)
     assert answer.verdict is Verdict.AMBIGUOUS and answer.ambiguous_item_ids == ["a", "b", "c"]
+    assert answer.ambiguity is Ambiguity.UNSURE
     looks_known = Calibrator(unsure, 0.99, absent_threshold=0.35).assess(_items("a", "b"), False, SIBLINGS)
     assert looks_known.verdict is Verdict.AMBIGUOUS and looks_known.ambiguous_item_ids == ["a", "b"]
     absent = Calibrator(unsure, 0.99, absent_threshold=0.4)
     answer = absent.assess(_items("a", "b", "c", "d"), False, SIBLINGS)
     assert answer.verdict is Verdict.NOT_IN_CATALOG and answer.ambiguous_item_ids == []
+    assert answer.ambiguity is Ambiguity.UNSPECIFIED
     assert Calibrator(unsure, 0.99).assess([], False, SIBLINGS).verdict is Verdict.NOT_IN_CATALOG
 
 
@@ -535,6 +538,7 @@ def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
     V = Verdict
     figures = open_set_figures(
         [V.IDENTIFIED, V.IDENTIFIED, V.AMBIGUOUS, V.NOT_IN_CATALOG, V.NOT_IN_CATALOG],
+        [Ambiguity.UNSPECIFIED] * 2 + [Ambiguity.LABEL] + [Ambiguity.UNSPECIFIED] * 2,
         [0.99, 0.98, 0.5, 0.1, 0.05],
         [0.99, 0.99, 0.9, 0.2, 0.1],
         [True, False, False, False, False],
@@ -545,6 +549,7 @@ def test_open_set_figures_count_verdicts_of_known_and_unknown_queries():
     assert figures["identified_coverage_of_known"] == pytest.approx(2 / 3)
     assert figures["unknown_not_in_catalog_rate"] == 1.0 and figures["auroc_known_vs_unknown"] == 1.0
     assert figures["verdicts"] == {"unspecified": 0, "identified": 2, "ambiguous": 1, "not_in_catalog": 2}
+    assert figures["ambiguous_by_why"] == {"label": 1, "candidates": 0, "unsure": 0}
     assert figures["identified_precision_lower_95"] == pytest.approx(precision_lower_bound(1, 2))
     assert figures["auroc_interval_90"] == [1.0, 1.0] and figures["ece_if_calibrated"] > 0
 
@@ -556,7 +561,8 @@ def test_risk_coverage_plot_is_drawn(tmp_path):
 
     V = Verdict
     figures = open_set_figures(
-        [V.IDENTIFIED, V.NOT_IN_CATALOG, V.NOT_IN_CATALOG], [0.99, 0.4, 0.1], [0.99, 0.5, 0.2],
+        [V.IDENTIFIED, V.NOT_IN_CATALOG, V.NOT_IN_CATALOG], [Ambiguity.UNSPECIFIED] * 3, [0.99, 0.4, 0.1],
+        [0.99, 0.5, 0.2],
         [True, True, False], [True, True, False], ["a", "b", "x"],
     )  # fmt: skip
     risk_coverage_plot(figures, tmp_path / "risk.png")

@@ -26,7 +26,7 @@ from indexer.evaluate import (
 )
 from indexer.evidence import QueryEvidence, collect_evidence, ranking, verified_pairs, with_pool_margin
 from indexer.gate_train import RerankSettings, choose_margin, label_evidence
-from roboeye.answers import RerankPolicy, Verdict
+from roboeye.answers import Ambiguity, RerankPolicy, Verdict
 from roboeye.bundle import read_manifest
 from roboeye.errors import BundleError
 from roboeye.gate import GateTrainingConfig, choose_threshold, topk_label, topk_score, train_gate
@@ -387,6 +387,7 @@ def test_report_writes_a_page_and_its_images(coil_evidence, tmp_path):
     table = ablation_table(evidence, catalog.index.item_of_reference, catalog.fusion, catalog.pool_size)
     open_set = open_set_figures(
         [Verdict.IDENTIFIED, Verdict.NOT_IN_CATALOG, Verdict.NOT_IN_CATALOG],
+        [Ambiguity.UNSPECIFIED] * 3,
         [0.99, 0.4, 0.1],
         [0.99, 0.5, 0.2],
         [True, True, False],

@@ -14,7 +14,7 @@ from indexer.build import build_bundle
 from indexer.csv_files import read_queries_csv
 from indexer.evaluate import local_engine, run_queries, summarise
 from indexer.gate_train import train_and_publish
-from roboeye.answers import IdentifyRequest, RerankPolicy, Verdict
+from roboeye.answers import Ambiguity, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
 from roboeye.bundle import read_manifest
 from roboeye.confidence import ANSWER_FEATURES, Calibrator, Head
@@ -201,6 +201,7 @@ def test_the_engine_gives_the_calibrators_verdict(engine, query):
     assert stricter.another_view_may_settle and len(query.images) < 3
     wire = from_proto_identification(to_proto_identification(stricter))
     assert wire.another_view_may_settle and wire.verdict is Verdict.AMBIGUOUS
+    assert stricter.ambiguity is wire.ambiguity is Ambiguity.CANDIDATES  # one of the two listed
     three = IdentifyRequest(views=[query.images[0].read_bytes()] * 3, top_k=1, min_confidence=0.95)
     all_views = calibrated.identify(three)
     assert all_views.verdict is Verdict.AMBIGUOUS and not all_views.another_view_may_settle
@@ -208,6 +209,7 @@ def test_the_engine_gives_the_calibrators_verdict(engine, query):
     assert len(stricter.ambiguous_item_ids) == 2  # listed although top_k is 1
     unsure = calibrated.identify(_request(query, min_confidence=0.995))  # no evidence of absence
     assert unsure.verdict is Verdict.AMBIGUOUS and len(unsure.ambiguous_item_ids) == 3
+    assert from_proto_identification(to_proto_identification(unsure)).ambiguity is Ambiguity.UNSURE
     absent = Calibrator(heads, 0.8, absent_threshold=0.99)  # answers like this were of unknown items
     refused = IdentifyEngine(replace(engine.catalog, calibrator=absent), engine.reranker).identify(
         _request(query, min_confidence=0.995)
@@ -236,6 +238,10 @@ def test_verdicts_are_counted(engine, query):
     embed_gate_server._observe(calibrated, RerankPolicy.AUTO)
     assert observed("roboeye_answer_confidence", "0.95") == low  # 0.97 is above the 0.95 bucket
     assert observed("roboeye_answer_confidence", "0.99") == high + 1
+    label = REGISTRY.get_sample_value("roboeye_ambiguous_answers_total", {"ambiguity": "label"})
+    held_back = replace(answer, verdict=Verdict.AMBIGUOUS, ambiguity=Ambiguity.LABEL)
+    embed_gate_server._observe(held_back, RerankPolicy.AUTO)
+    assert REGISTRY.get_sample_value("roboeye_ambiguous_answers_total", {"ambiguity": "label"}) == label + 1
     verified = observed("roboeye_rerank_references", "4.0"), observed("roboeye_rerank_references")
     embed_gate_server._observe(replace(answer, references_verified=3), RerankPolicy.AUTO)
     embed_gate_server._observe(replace(answer, references_verified=0), RerankPolicy.AUTO)  # none scored

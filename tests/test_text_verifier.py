@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from roboeye.answers import Identification, Match, StageTimings, StageTwoScores, Verdict
+from roboeye.answers import Ambiguity, Identification, Match, StageTimings, StageTwoScores, Verdict
 from roboeye.confidence import ANSWER_FEATURES, UNREACHABLE, Calibrator, Head
 from roboeye.errors import BundleError
 from roboeye.identify import StageOne, siblings_in_contention, top_told_by_words, words_only
@@ -113,7 +113,7 @@ def test_identified_needs_the_words_to_favour_the_top_item_over_its_siblings():
                                                                              "alpro-vanilla"])]  # fmt: skip
     assert calibrator.assess(items, True, similarity).verdict is Verdict.IDENTIFIED  # no sibling rule
     unread = calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"])
-    assert unread.verdict is Verdict.AMBIGUOUS
+    assert unread.verdict is Verdict.AMBIGUOUS and unread.ambiguity is Ambiguity.LABEL
     assert unread.ambiguous_item_ids == ["alpro-blueberry", "arla-milk", "alpro-vanilla"]
     items[0].text, items[2].text = TextMatch(0.5, ("Blueberry",), ()), TextMatch(-0.5, (), ("Blueberry",))
     read = calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"])
@@ -131,6 +131,7 @@ def test_a_pack_that_shows_words_is_identified_only_where_some_of_them_were_seen
     items = [RankedItem(i, 0.9, 0.9, 0.8, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
     unread = calibrator.assess(items, True, np.zeros(4), by_words=True)
     assert unread.verdict is Verdict.AMBIGUOUS and unread.ambiguous_item_ids == ["alpro-blueberry"]
+    assert unread.ambiguity is Ambiguity.LABEL
     items[0].text = TextMatch(0.0, (), ())  # read, but none of its words seen
     assert calibrator.assess(items, True, np.zeros(4), by_words=True).verdict is Verdict.AMBIGUOUS
     items[0].text = TextMatch(0.0, ("Blueberry",), ())  # no sibling to tell it from: a score of 0
@@ -165,9 +166,10 @@ def test_the_cli_says_when_the_words_held_a_sure_answer_back():
     answer = Identification(
         [], False, None, False, "", "v1", StageTimings(), np.zeros(2), [], [], verdict=Verdict.AMBIGUOUS,
         confidence=0.999, confidence_threshold=0.99, ambiguous_item_ids=["alpro-blueberry"],
+        ambiguity=Ambiguity.LABEL,
     )  # fmt: skip
     assert describe_verdict(answer).endswith("not settled by the words: alpro-blueberry")
-    answer.confidence = 0.6
+    answer.ambiguity = Ambiguity.CANDIDATES
     assert describe_verdict(answer).endswith("one of: alpro-blueberry")
 
 
@@ -202,7 +204,10 @@ def test_text_evidence_crosses_the_wire_both_ways():
     for match in answer.matches:
         match.text_score = None
     [unread] = answer_rows([QueryOutcome(LabelledQuery("q", "a", []), answer, 0.1)])
-    assert unread[ANSWER_COLUMNS.index("words_read")] == 0
+    assert unread[ANSWER_COLUMNS.index("words_read")] == 0 and unread[ANSWER_COLUMNS.index("ambiguity")] == ""
+    answer.verdict, answer.ambiguity = Verdict.AMBIGUOUS, Ambiguity.LABEL
+    [held] = answer_rows([QueryOutcome(LabelledQuery("q", "a", []), answer, 0.1)])
+    assert held[ANSWER_COLUMNS.index("ambiguity")] == "label"
 
 
 def test_the_ablation_counts_same_brand_errors_and_rows_with_and_without_the_words():

@@ -15,7 +15,7 @@ import pytest
 from grpc_tools import protoc
 
 from indexer.csv_files import read_queries_csv
-from roboeye.answers import Identification, Match, StageTimings, Verdict
+from roboeye.answers import Ambiguity, Identification, Match, StageTimings, Verdict
 from roboeye.v1 import roboeye_pb2 as pb
 from services.common import convert
 from services.embed_gate import server as embed_gate_server
@@ -101,6 +101,7 @@ def _new_answer() -> Identification:
         confidence=0.62,
         confidence_threshold=0.97,
         ambiguous_item_ids=["a", "b"],
+        ambiguity=Ambiguity.CANDIDATES,
     )
 
 
@@ -137,6 +138,7 @@ def test_old_and_new_messages_understand_each_other(old_stubs):
         answer.verdict is Verdict.UNSPECIFIED
         and answer.confidence is None
         and answer.ambiguous_item_ids == []
+        and answer.ambiguity is Ambiguity.UNSPECIFIED
     )
     assert [m.item_id for m in answer.matches] == ["a"] and answer.catalog_version == "v1"
 
@@ -148,7 +150,9 @@ def test_new_messages_round_trip_the_verdict():
     assert message.verdict == pb.VERDICT_AMBIGUOUS and list(message.ambiguous_item_ids) == ["a", "b"]
     back = convert.from_proto_identification(message)
     assert back.verdict is Verdict.AMBIGUOUS and back.confidence == pytest.approx(0.62)
-    assert back.confidence_threshold == pytest.approx(0.97)
+    assert back.confidence_threshold == pytest.approx(0.97) and back.ambiguity is Ambiguity.CANDIDATES
+    message.ambiguity = 7  # a reason a newer server gives
+    assert convert.from_proto_identification(message).ambiguity is Ambiguity.UNSPECIFIED
     request = convert.from_proto_identify_request(pb.IdentifyRequest.FromString(_new_request_bytes()), 1.0)
     assert request.min_confidence == pytest.approx(0.5)
 

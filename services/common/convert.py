@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from roboeye.answers import (
+    Ambiguity,
     Identification,
     IdentifyRequest,
     Match,
@@ -34,6 +35,13 @@ _VERDICT_TO_PROTO = {
     Verdict.NOT_IN_CATALOG: pb.VERDICT_NOT_IN_CATALOG,
 }
 _VERDICT_FROM_PROTO = {v: k for k, v in _VERDICT_TO_PROTO.items()}
+_AMBIGUITY_TO_PROTO = {
+    Ambiguity.UNSPECIFIED: pb.AMBIGUITY_UNSPECIFIED,
+    Ambiguity.LABEL: pb.AMBIGUITY_LABEL,
+    Ambiguity.CANDIDATES: pb.AMBIGUITY_CANDIDATES,
+    Ambiguity.UNSURE: pb.AMBIGUITY_UNSURE,
+}
+_AMBIGUITY_FROM_PROTO = {v: k for k, v in _AMBIGUITY_TO_PROTO.items()}
 _TIMING_FIELDS = [f.name for f in pb.StageTimings.DESCRIPTOR.fields]
 
 
@@ -86,6 +94,7 @@ def to_proto_identification(result: Identification) -> pb.IdentifyResponse:
         ambiguous_item_ids=result.ambiguous_item_ids,
         confidence_threshold=result.confidence_threshold,
         another_view_may_settle=result.another_view_may_settle,
+        ambiguity=_AMBIGUITY_TO_PROTO[result.ambiguity],
     )
     if result.gate_probability is not None:
         message.gate_probability = result.gate_probability
@@ -125,6 +134,7 @@ def from_proto_identification(message: pb.IdentifyResponse) -> Identification:
         ),
         ambiguous_item_ids=list(message.ambiguous_item_ids),
         another_view_may_settle=message.another_view_may_settle,
+        ambiguity=_AMBIGUITY_FROM_PROTO.get(message.ambiguity, Ambiguity.UNSPECIFIED),  # a newer server's
     )
 
 

@@ -49,6 +49,12 @@ VERDICTS = Counter(
     "Identify answers by verdict (identified, ambiguous, not_in_catalog; unspecified: no calibrator).",
     ["verdict"],
 )
+AMBIGUOUS = Counter(
+    "roboeye_ambiguous_answers_total",
+    "AMBIGUOUS answers by why: label (sure of the look, not of the words), candidates (one of the listed "
+    "items), unsure.",
+    ["ambiguity"],
+)
 TOP_SCORE_2D = Histogram(
     "roboeye_answer_top_score_2d",
     "The Identify answers' top 2D score (stage one's best item); calibration's is in the manifest.",

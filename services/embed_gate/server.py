@@ -10,7 +10,7 @@ from pathlib import Path
 
 import grpc
 
-from roboeye.answers import Identification, IdentifyRequest, RerankPolicy, Verdict
+from roboeye.answers import Ambiguity, Identification, IdentifyRequest, RerankPolicy, Verdict
 from roboeye.bundle import MANIFEST
 from roboeye.feedback import open_store
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
@@ -72,6 +72,9 @@ _STAGE_SECONDS = {stage: metrics.STAGE_SECONDS.labels(SERVICE, stage) for stage 
 # Every verdict's series too: a share of IDENTIFIED answers (the drift alert's) is 0 from the start,
 # not missing until the first one.
 _VERDICTS = {verdict: metrics.VERDICTS.labels(verdict.value) for verdict in Verdict}
+_AMBIGUITIES = {
+    why: metrics.AMBIGUOUS.labels(why.value) for why in Ambiguity if why is not Ambiguity.UNSPECIFIED
+}
 
 
 def _observe(answer: Identification, policy: RerankPolicy) -> None:
@@ -82,6 +85,8 @@ def _observe(answer: Identification, policy: RerankPolicy) -> None:
     if answer.degraded_reason:
         metrics.DEGRADED.labels(answer.degraded_reason).inc()
     _VERDICTS[answer.verdict].inc()
+    if answer.ambiguity in _AMBIGUITIES:
+        _AMBIGUITIES[answer.ambiguity].inc()
     if answer.scores_2d:
         metrics.TOP_SCORE_2D.observe(answer.scores_2d[0])
     if answer.confidence is not None:
