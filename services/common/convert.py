@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import enum
 import time
+from typing import Any
 
 import numpy as np
 
@@ -22,25 +24,17 @@ from roboeye.local_features import FeatureLayout, LocalFeatures
 from roboeye.text import TextMatch
 from roboeye.v1 import roboeye_pb2 as pb
 
-_POLICY_TO_PROTO = {
-    RerankPolicy.AUTO: pb.RERANK_POLICY_AUTO,
-    RerankPolicy.ALWAYS: pb.RERANK_POLICY_ALWAYS,
-    RerankPolicy.NEVER: pb.RERANK_POLICY_NEVER,
-}
+
+def _to_proto_enum(domain: type[enum.Enum], wire: Any, prefix: str) -> dict[Any, int]:
+    """Each member of ``domain`` -> the value of ``wire`` (a proto enum) named ``PREFIX_MEMBER``."""
+    return {member: wire.Value(f"{prefix}_{member.name}") for member in domain}
+
+
+_POLICY_TO_PROTO = _to_proto_enum(RerankPolicy, pb.RerankPolicy, "RERANK_POLICY")
 _POLICY_FROM_PROTO = {v: k for k, v in _POLICY_TO_PROTO.items()}
-_VERDICT_TO_PROTO = {
-    Verdict.UNSPECIFIED: pb.VERDICT_UNSPECIFIED,
-    Verdict.IDENTIFIED: pb.VERDICT_IDENTIFIED,
-    Verdict.AMBIGUOUS: pb.VERDICT_AMBIGUOUS,
-    Verdict.NOT_IN_CATALOG: pb.VERDICT_NOT_IN_CATALOG,
-}
+_VERDICT_TO_PROTO = _to_proto_enum(Verdict, pb.Verdict, "VERDICT")
 _VERDICT_FROM_PROTO = {v: k for k, v in _VERDICT_TO_PROTO.items()}
-_AMBIGUITY_TO_PROTO = {
-    Ambiguity.UNSPECIFIED: pb.AMBIGUITY_UNSPECIFIED,
-    Ambiguity.LABEL: pb.AMBIGUITY_LABEL,
-    Ambiguity.CANDIDATES: pb.AMBIGUITY_CANDIDATES,
-    Ambiguity.UNSURE: pb.AMBIGUITY_UNSURE,
-}
+_AMBIGUITY_TO_PROTO = _to_proto_enum(Ambiguity, pb.Ambiguity, "AMBIGUITY")
 _AMBIGUITY_FROM_PROTO = {v: k for k, v in _AMBIGUITY_TO_PROTO.items()}
 _TIMING_FIELDS = [f.name for f in pb.StageTimings.DESCRIPTOR.fields]
 
