@@ -50,9 +50,8 @@ def describe_verdict(answer: Identification) -> str:
     if answer.confidence_threshold is not None:
         line += f" (min {answer.confidence_threshold:.3f})"
     if answer.ambiguous_item_ids:
-        unsettled = answer.ambiguity is Ambiguity.LABEL  # ``roboeye.confidence.words_settle``
-        line += "  not settled by the words: " if unsettled else "  one of: "
-        line += ", ".join(answer.ambiguous_item_ids)
+        why = {Ambiguity.LABEL: "not settled by the words", Ambiguity.UNSURE: "unsure, most like"}
+        line += f"  {why.get(answer.ambiguity, 'one of')}: " + ", ".join(answer.ambiguous_item_ids)
     return line
 
 

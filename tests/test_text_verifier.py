@@ -170,7 +170,9 @@ def test_the_cli_says_when_the_words_held_a_sure_answer_back():
     )  # fmt: skip
     assert describe_verdict(answer).endswith("not settled by the words: alpro-blueberry")
     answer.ambiguity = Ambiguity.CANDIDATES
-    assert describe_verdict(answer).endswith("one of: alpro-blueberry")
+    assert describe_verdict(answer).endswith("  one of: alpro-blueberry")
+    answer.ambiguity = Ambiguity.UNSURE
+    assert describe_verdict(answer).endswith("  unsure, most like: alpro-blueberry")
 
 
 def test_text_evidence_crosses_the_wire_both_ways():
