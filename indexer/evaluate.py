@@ -415,8 +415,8 @@ def answer_rows(
     whether it was right, with each of the top 3 items' words read for it and against it
     (``describe_words``), whether the words were read at all (stage two reads them wherever
     ``IdentifyCatalog.words_needed``, fired or not: the read's cost), and why an answer is
-    AMBIGUOUS. ``known`` is blank where the
-    catalog's items are not known (a server run), as are the confidences an answer does not carry."""
+    AMBIGUOUS. ``known`` is blank where the catalog's items are not known (a server run), as are the
+    confidences an answer does not carry."""
 
     def figure(value: float | None) -> str:
         return "" if value is None else f"{value:.4f}"
