@@ -7,22 +7,25 @@ import sys
 from pathlib import Path
 
 import grpc
+import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from PIL import Image
+from prometheus_client import REGISTRY
 
 import roboeye_cli.main as cli
 from indexer.csv_files import read_queries_csv
-from roboeye.answers import IdentifyRequest, RerankPolicy
+from roboeye.answers import IdentifyRequest, RerankPolicy, StageTwoScores
 from roboeye.bundle import resolve_bundle
+from roboeye.errors import InvalidInputError
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.embed_gate import server as embed_gate_server
 from services.embed_gate.client import IdentifierClient
 from services.embed_gate.server import EmbedGateConfig
 from services.geometric_rerank import server as rerank_server
-from services.geometric_rerank.server import RerankConfig
+from services.geometric_rerank.server import RerankConfig, RerankJob
 from services.testing import start_both
 
 
@@ -174,3 +177,23 @@ def test_services_as_separate_processes(coil_root, test_queries, capsys):
     finally:
         codes = [p.stop() for p in reversed(processes)]
     assert codes == [0] * len(processes)  # SIGTERM is a clean exit
+
+
+def test_the_reranker_times_each_part_of_stage_two_and_each_read():
+    def count(part: str) -> float:
+        labels = {"service": "geometric_rerank", "stage": part}
+        return REGISTRY.get_sample_value("roboeye_stage_seconds_count", labels) or 0.0
+
+    class Engine:
+        def rerank(self, version, images, reference_ids, stop, features, read_text):
+            if not reference_ids:
+                raise InvalidInputError("no reference ids to re-rank against")
+            words = [] if read_text else None  # read, if nothing was seen
+            return StageTwoScores(np.zeros(len(reference_ids), np.float32), words=words, read_seconds=0.3)
+
+    before = {part: count(part) for part in ("prepare", "pairs", "read")}
+    jobs = [RerankJob("v1", [None], [0], read_text=True), RerankJob("v1", [None], [0, 1])]
+    jobs.append(RerankJob("v1", [None], []))  # refused: counted nowhere
+    results = rerank_server._run_jobs(Engine(), jobs)
+    assert isinstance(results[2], InvalidInputError) and results[0].words == []
+    assert {part: count(part) - n for part, n in before.items()} == {"prepare": 2, "pairs": 2, "read": 1}

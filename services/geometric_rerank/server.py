@@ -25,6 +25,7 @@ from roboeye.rerank import RerankCatalog, RerankEngine
 from roboeye.stopping import check_stop
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
+from services.common import metrics
 from services.common.batching import MicroBatcher, for_backend
 from services.common.bundle_holder import BundleHolder, ServedEngine, publish_catalog_metrics
 from services.common.catalog_service import (
@@ -63,19 +64,31 @@ class RerankJob:
 
 ServedRerank = ServedEngine[RerankEngine]
 
+# Stage two's parts, each call: the views' geometric preparation, the pairs, and the read of the
+# views' words where it ran (the read costs most where it runs; its count is the calls that read).
+_PART_SECONDS = {part: metrics.STAGE_SECONDS.labels(SERVICE, part) for part in ("prepare", "pairs", "read")}
+
+
+def _observe(scores: StageTwoScores) -> None:
+    _PART_SECONDS["prepare"].observe(scores.prepare_seconds)
+    _PART_SECONDS["pairs"].observe(scores.pair_seconds)
+    if scores.words is not None:
+        _PART_SECONDS["read"].observe(scores.read_seconds)
+
 
 def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[StageTwoScores | Exception]:
     results: list[StageTwoScores | Exception] = []
     for job in jobs:
         try:
             stop = functools.partial(check_stop, job.deadline, job.cancelled, "re-ranking")
-            results.append(
-                engine.rerank(
-                    job.catalog_version, job.images, job.reference_ids, stop, job.features, job.read_text
-                )
+            scores = engine.rerank(
+                job.catalog_version, job.images, job.reference_ids, stop, job.features, job.read_text
             )
         except Exception as exc:  # one bad call must not fail its batch-mates
             results.append(exc)
+            continue
+        _observe(scores)
+        results.append(scores)
     return results
 
 

@@ -31,6 +31,7 @@ def test_metrics_endpoint_exposes_stages_codes_and_catalog(stack, coil_root, que
     version = resolve_bundle(coil_root).name
     for needle in (
         'roboeye_stage_seconds_bucket{le="0.1",service="embed_gate",stage="embed"}',
+        'roboeye_stage_seconds_bucket{le="0.1",service="geometric_rerank",stage="pairs"}',
         'grpc_server_handled_total{grpc_code="OK",grpc_method="Identify",grpc_service="roboeye.v1.Identifier"}',
         'grpc_server_handled_total{grpc_code="INVALID_ARGUMENT",grpc_method="Identify"',
         "grpc_server_handling_seconds_bucket",
