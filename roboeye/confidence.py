@@ -50,6 +50,7 @@ import numpy as np
 from roboeye.answers import Ambiguity, Verdict
 from roboeye.errors import BundleError
 from roboeye.ranking import RankedItem, sigmoid
+from roboeye.text import tells_apart
 
 ANSWER_FEATURES = (
     "score_2d",
@@ -111,11 +112,13 @@ def answer_features(
 def words_confirm(items: Sequence[RankedItem], siblings: Sequence[str]) -> bool:
     """Whether the words read on the query tell the top item from each of its ``siblings`` (items
     that share words with it): some of its own words were seen and none of a sibling's that it
-    lacks, and each sibling lacks a word that was seen. Never when the words were not read: a
-    higher text score alone is not enough, since a catalog's record of a pack's words is partial."""
+    lacks, and each sibling lacks one of the top item's words that was seen (``tells_apart``).
+    Never when the words were not read: a higher text score alone is not enough, since a
+    catalog's record of a pack's words is partial."""
     if not words_shown(items):
         return False
-    return all(i.text is not None and i.text.contradicting for i in items if i.item_id in siblings)
+    top = items[0].text
+    return all(i.text is not None and tells_apart(top, i.text) for i in items if i.item_id in siblings)
 
 
 def words_shown(items: Sequence[RankedItem]) -> bool:

@@ -27,7 +27,7 @@ from rapidfuzz import fuzz, process
 
 from roboeye.errors import BundleError
 
-__all__ = ["CatalogText", "TextMatch", "Word", "brand_keys", "words_of"]
+__all__ = ["CatalogText", "TextMatch", "Word", "brand_keys", "tells_apart", "words_of"]
 
 # Shorter reads are mostly pieces of a stylised logo ("GOR", "GUN" of God Morgon) or of a price tag:
 # unique to the one reference they were read on, they would weigh as much as a flavour. The words
@@ -107,6 +107,16 @@ class TextMatch:
 
 
 NO_EVIDENCE = TextMatch(0.0, (), ())
+
+
+def tells_apart(match: TextMatch, sibling: TextMatch) -> bool:
+    """Whether the words read show one of ``match``'s item's own words that ``sibling``'s item
+    lacks: one of ``sibling.contradicting`` (seen words of its siblings that it lacks) is among
+    ``match.matched``. A word of a third item's pack beside them, which both lack, tells neither
+    from the other. Compared by key, so a word another item spells otherwise is missed: that only
+    holds an answer back."""
+    own = {key for word in match.matched if (key := _key(word)) is not None}
+    return any(_key(word) in own for word in sibling.contradicting)
 
 
 def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:

@@ -126,6 +126,32 @@ def test_identified_needs_the_words_to_favour_the_top_item_over_its_siblings():
     assert calibrator.assess(items, True, similarity, siblings=["alpro-vanilla"]).verdict is Verdict.AMBIGUOUS
 
 
+def test_a_third_packs_word_that_both_siblings_lack_does_not_tell_them_apart():
+    # no brands: siblings share a word; "drink" makes the juice a sibling of the strawberry drink
+    # only, and its "Apelsin" read off the pack beside them is a word neither Yoggi has
+    text = CatalogText(
+        {
+            "yoggi-vanilla": words_of(["Yoggi Vanilla"]),
+            "yoggi-drink": words_of(["Yoggi Jordgubb Drink"]),
+            "apelsin-drink": words_of(["Apelsin Drink"]),
+        },
+        printed=["yoggi-vanilla", "yoggi-drink", "apelsin-drink"],
+    )
+    pool = ["yoggi-vanilla", "yoggi-drink", "apelsin-drink"]
+    calibrator = Calibrator((_confident(1), _confident(2), _confident(3)), 0.99)
+
+    def verdict(read: list[str]) -> Verdict:
+        evidence = text.score(words_of(read), pool)
+        items = [RankedItem(i, 0.9, 0.9, 0.8, n + 1, n, evidence[i]) for n, i in enumerate(pool)]
+        siblings = siblings_in_contention(text, items)
+        assert siblings == ["yoggi-drink"]
+        by_words = top_told_by_words(text, items)
+        return calibrator.assess(items, True, np.zeros(3), None, siblings, by_words).verdict
+
+    assert verdict(["YOGGI", "APELSIN"]) is Verdict.AMBIGUOUS  # against the drink, not for Vanilla
+    assert verdict(["YOGGI", "VANILLA"]) is Verdict.IDENTIFIED  # a word of its own the drink lacks
+
+
 def test_a_pack_that_shows_words_is_identified_only_where_some_of_them_were_seen():
     calibrator = Calibrator((_confident(1), _confident(2), _confident(3)), 0.99)
     items = [RankedItem(i, 0.9, 0.9, 0.8, n + 1, n) for n, i in enumerate(["alpro-blueberry", "arla-milk"])]
