@@ -58,12 +58,12 @@ ServedIdentify = ServedEngine[IdentifyEngine]
 
 def _load(bundle: Path, config: EmbedGateConfig, reranker: GrpcReranker) -> ServedIdentify:
     engine = IdentifyEngine(IdentifyCatalog.load(bundle), reranker, config.settings)
+    # before the batcher's thread starts: a refused catalog leaves no thread holding it
+    engine.identify(IdentifyRequest(views=[encode_image(warm_up_image())], policy=RerankPolicy.NEVER))
     embedder = engine.catalog.embedder
     batching = for_backend(config.batching, embedder.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "embed", embedder.embed_queries_and_features, batching)
-    served = ServedIdentify(engine, batcher)
-    engine.identify(IdentifyRequest(views=[encode_image(warm_up_image())], policy=RerankPolicy.NEVER))
-    return served
+    return ServedIdentify(engine, batcher)
 
 
 # Made once: every stage's series exists (at 0) from the first scrape, so rate() sees the first

@@ -94,9 +94,10 @@ def _run_jobs(engine: RerankEngine, jobs: list[RerankJob]) -> list[StageTwoScore
 
 def _load(bundle: Path, config: RerankConfig) -> ServedRerank:
     engine = RerankEngine(RerankCatalog.load(bundle), config.max_pairs, config.max_views, config.limits)
+    # before the batcher's thread starts: a refused catalog leaves no thread holding it
+    engine.rerank(engine.catalog.version, [warm_up_image()], [0])
     batching = for_backend(config.batching, engine.catalog.scorer.gains_from_batches)
     batcher = MicroBatcher(SERVICE, "rerank", lambda jobs: _run_jobs(engine, jobs), batching)
-    engine.rerank(engine.catalog.version, [warm_up_image()], [0])
     return ServedRerank(engine, batcher)
 
 

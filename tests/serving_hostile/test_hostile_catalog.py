@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -31,12 +32,15 @@ from roboeye.bundle import (
 )
 from roboeye.errors import BundleError
 from roboeye.gate import TrainedGate
-from roboeye.identify import IdentifyCatalog
+from roboeye.identify import IdentifyCatalog, IdentifyEngine
+from roboeye.rerank import RerankEngine
 from roboeye.v1 import roboeye_pb2 as pb
 from roboeye.v1 import roboeye_pb2_grpc as pb_grpc
 from services.common.bundle_holder import BundleHolder
+from services.embed_gate import server as embed_gate
 from services.embed_gate.server import EmbedGateConfig
 from services.embed_gate.server import create_server as create_embed_gate
+from services.geometric_rerank import server as geometric_rerank
 
 # -- 4. the catalog watcher -----------------------------------------------------------------------
 
@@ -173,3 +177,21 @@ def test_the_watcher_serves_a_staged_version_only_once_promoted(tmp_path):
     holder.poll()
     assert holder.version == "v2" and [s.manifest.version for s in loads] == ["v1", "v2"]
     holder.close()
+
+
+def test_a_catalog_refused_at_warm_up_leaves_no_batcher_thread_behind(root, monkeypatch):
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError("warm-up")
+
+    def batchers() -> int:
+        return sum(t.name.endswith("-batcher") for t in threading.enumerate())
+
+    before = batchers()
+    monkeypatch.setattr(RerankEngine, "rerank", out_of_memory)
+    monkeypatch.setattr(IdentifyEngine, "identify", out_of_memory)
+    bundle = resolve_bundle(root)
+    with pytest.raises(MemoryError):
+        geometric_rerank._load(bundle, geometric_rerank.RerankConfig(root))
+    with pytest.raises(MemoryError):
+        embed_gate._load(bundle, EmbedGateConfig(root, reranker="127.0.0.1:1"), reranker=None)
+    assert batchers() == before  # the watcher retries a refused version every minute
