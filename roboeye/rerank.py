@@ -114,8 +114,8 @@ def score_stage_two(
     before each view, each PAIRS_PER_CHECK pairs and each view read."""
     scorer = catalog.scorer
     from_features = scorer_takes_features(scorer, features)
-    pixels_needed = read_text or not from_features
-    if pixels_needed and any(image is None for image in images):
+    reads = read_text and catalog.can_read  # a bundle without a reader or words reads nothing
+    if (reads or not from_features) and any(image is None for image in images):
         raise InvalidInputError("the views were not decoded and their local features do not fit")
     references = [catalog.store.reference(int(r)) for r in reference_ids]
     prepare_seconds = pair_seconds = 0.0
@@ -136,7 +136,7 @@ def score_stage_two(
         per_view.append(np.concatenate(parts) if parts else np.zeros(0, np.float32))
     geometric = np.mean(per_view, axis=0).astype(np.float32) if per_view else np.zeros(0, np.float32)
     scores = StageTwoScores(geometric, prepare_seconds=prepare_seconds, pair_seconds=pair_seconds)
-    if read_text and catalog.can_read:
+    if reads:
         t = time.perf_counter()
         # the words on the item geometry matched best, not on its neighbours in the view
         best = references[int(np.argmax(geometric))] if len(references) else None

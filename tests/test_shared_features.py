@@ -39,6 +39,11 @@ def test_the_embedder_hands_over_what_the_verifier_would_extract(coil_root, view
     assert not engine.needs_pixels(features)
     from_features = engine.rerank(rerank.version, [None] * len(views), ids, features=features).geometric
     np.testing.assert_allclose(from_features, from_pixels, atol=1e-6)
+    # a bundle without a reader reads nothing, so asking for the words needs no pixels either
+    assert not rerank.can_read and not engine.needs_pixels(features, read_text=True)
+    read = engine.rerank(rerank.version, [None] * len(views), ids, features=features, read_text=True)
+    np.testing.assert_array_equal(read.geometric, from_features)
+    assert read.text is None
     other = [replace(f, layout=sift_layout(SiftSettings(long_side=320))) for f in features]
     assert engine.needs_pixels(other)  # other settings: the pixels are needed
     with pytest.raises(InvalidInputError, match="not decoded"):
