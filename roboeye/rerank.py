@@ -174,7 +174,7 @@ class RerankEngine:
             raise InvalidInputError("catalog_version is empty: name the catalog the reference ids come from")
         if catalog_version != self.catalog.version:
             raise CatalogMismatchError(
-                f"references are from catalog {catalog_version[:128]}, "
+                f"references are from catalog {catalog_version[:128]!r}, "
                 f"this re-ranker serves {self.catalog.version}"
             )
         if not view_count:

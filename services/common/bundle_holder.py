@@ -140,7 +140,7 @@ class BundleHolder(Generic[S]):
                 served = self._served.get(version)
                 if served is None:
                     raise CatalogMismatchError(
-                        f"catalog {version[:128]} is not loaded here (serving {', '.join(self._served)})"
+                        f"catalog {version[:128]!r} is not loaded here (serving {', '.join(self._served)})"
                     )
             else:
                 served = self.current

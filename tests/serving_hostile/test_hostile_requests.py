@@ -37,6 +37,11 @@ def test_reranker_checks_the_catalog_version_before_decoding(stack, query_views)
         code, _ = status_of(lambda: rerank(stack.reranker.port, wrong))
     assert code == grpc.StatusCode.FAILED_PRECONDITION
     assert cost.seconds < 1 and cost.peak_growth < 50 * MiB
+    # the caller's version is quoted in the answer and the warning log, so it cannot forge log lines
+    forged = "x\n2026-12-24 04:50:00,000 WARNING services: swapped catalog A -> B"
+    request = pb.RerankRequest(catalog_version=forged, views=query_views[:1], reference_ids=[0])
+    code, details = status_of(lambda: rerank(stack.reranker.port, request))
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "\n" not in details and "'x\\n2026" in details
     empty = pb.RerankRequest(catalog_version="", views=query_views[:1], reference_ids=[0])
     code, details = status_of(lambda: rerank(stack.reranker.port, empty))
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "catalog_version is empty" in details
