@@ -15,6 +15,8 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from services.common.tls import ChannelTls, secure_or_insecure_channel
+
 SERVING, BAD_ARGUMENTS, RPC_FAILED, TIMED_OUT, NOT_SERVING = 0, 1, 2, 3, 4
 
 
@@ -27,17 +29,16 @@ def check(
     key: Path | None = None,
     server_name: str | None = None,
 ) -> tuple[int, str]:
-    """Ask ``target``'s grpc.health.v1 service about ``service``; returns (exit code, message)."""
-    if ca is not None:
-        credentials = grpc.ssl_channel_credentials(
-            ca.read_bytes(),
-            key.read_bytes() if key else None,
-            cert.read_bytes() if cert else None,
-        )
-        options = [("grpc.ssl_target_name_override", server_name)] if server_name else []
-        channel = grpc.secure_channel(target, credentials, options)
-    else:
-        channel = grpc.insecure_channel(target)
+    """Ask ``target``'s grpc.health.v1 service about ``service``; returns (exit code, message).
+    BAD_ARGUMENTS for a client certificate without its key (or the other way round), TLS options
+    without ``ca``, or a TLS file that cannot be read."""
+    if ca is None and (cert or key or server_name):
+        return BAD_ARGUMENTS, "--tls-cert, --tls-key and --tls-name need --tls-ca"
+    tls = None if ca is None else ChannelTls(ca, cert, key, server_name)
+    try:
+        channel = secure_or_insecure_channel(target, tls, [])
+    except (OSError, ValueError) as exc:
+        return BAD_ARGUMENTS, f"TLS: {exc}"
     with channel:
         try:
             response = health_pb2_grpc.HealthStub(channel).Check(

@@ -241,4 +241,11 @@ def test_healthcheck_exit_codes(capsys):
     assert healthcheck_main(["--port", "1", "--timeout", "0.5"]) == 2
     assert "UNAVAILABLE" in capsys.readouterr().err
     assert healthcheck_main(["--bogus"]) == 1
+    # TLS options the probe cannot use are bad arguments, never an abort in gRPC's core
+    ca = REPO / "pyproject.toml"  # any readable file: the probe fails before it is parsed as PEM
+    assert healthcheck_main(["--port", "1", "--tls-ca", str(ca), "--tls-key", str(ca)]) == 1
+    assert "needs both cert and key" in capsys.readouterr().err
+    assert healthcheck_main(["--port", "1", "--tls-ca", str(REPO / "missing.pem")]) == 1
+    assert healthcheck_main(["--port", "1", "--tls-cert", str(ca)]) == 1
+    assert "need --tls-ca" in capsys.readouterr().err
     assert (REPO / "services" / "common" / "healthcheck.py").is_file()
