@@ -164,7 +164,9 @@ class RerankEngine:
         limits: ImageLimits | None = None,
     ) -> None:
         self.catalog = catalog
-        self.max_pairs = max_pairs
+        # the catalog's own pool (K, its bundle's choice) always fits: a smaller cap would refuse
+        # every call its embed-gate makes
+        self.max_pairs = max(max_pairs, catalog.manifest.content.rerank.pool_size)
         self.max_views = max_views
         self.limits = limits or ImageLimits()
 

@@ -108,3 +108,16 @@ def test_the_reranker_scores_from_features_without_decoding_the_views(coil_root,
         assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     finally:
         running.stop(0)
+
+
+def test_the_reranker_takes_its_catalogs_whole_pool_whatever_its_cap(coil_root):
+    catalog = RerankCatalog.load(coil_root)
+    content = catalog.manifest.content
+    pool = 80  # over the service's default cap of 64 pairs a call
+    wide = replace(catalog, manifest=replace(catalog.manifest, content=replace(
+        content, rerank=replace(content.rerank, pool_size=pool))))  # fmt: skip
+    references = len(catalog.store.item_ids)
+    engine = RerankEngine(wide, max_pairs=64)
+    engine.validate(catalog.version, 1, [n % references for n in range(pool)])  # its embed-gate's calls
+    with pytest.raises(InvalidInputError, match="at most 80 allowed"):
+        engine.validate(catalog.version, 1, [0] * (pool + 1))

@@ -47,7 +47,7 @@ class RerankConfig(CatalogServiceConfig):
     """``roboeye serve rerank``: the settings both services take, and the limits of one call."""
 
     limits: ImageLimits = ImageLimits()
-    max_pairs: int = 64  # reference ids per call
+    max_pairs: int = 64  # reference ids per call (at least the catalog's pool size)
     max_views: int = 3
 
 
