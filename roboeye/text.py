@@ -168,12 +168,15 @@ class CatalogText:
         self._word_keys = {
             item_id: {k for k in keys if _makes_siblings(k)} for item_id, keys in self._keys.items()
         }
-        self._brands = {  # of the items it has words of
-            item_id: brand.strip()
-            for item_id, brand in (brands or {}).items()
-            if brand.strip() and item_id in self._words
+        # of the items it has words of; a brand without a key ("-", "n/a") is a blank cell, not a
+        # brand: one would make siblings by brand of the whole catalog, and of no item
+        brands = brands or {}
+        self._brand_keys = {
+            item_id: keys
+            for item_id, brand in brands.items()
+            if item_id in self._words and (keys := brand_keys(brand))
         }
-        self._brand_keys = {item_id: brand_keys(brand) for item_id, brand in self._brands.items()}
+        self._brands = {item_id: brands[item_id].strip() for item_id in self._brand_keys}
         # item id -> what makes its siblings: its brand's keys where the catalog has brands, else its words
         self._sibling_keys = (
             {item_id: self._brand_keys.get(item_id, frozenset()) for item_id in self._words}

@@ -192,6 +192,14 @@ def test_with_brands_siblings_are_the_brands_items_not_those_sharing_words(groce
     assert not without.by_brand and without.siblings("banana", ["leek", "milk"]) == ["leek", "milk"]
 
 
+@pytest.mark.parametrize("placeholder", ["-", "n/a", " ? "])
+def test_a_brand_cell_without_a_name_is_no_brand(grocer: CatalogText, placeholder: str) -> None:
+    words = {item: grocer.words(item) for item in grocer.items()}
+    catalog = CatalogText(words, {"banana": placeholder})  # one blank-like cell in a catalog of none
+    assert not catalog.by_brand and catalog.brands() == {}
+    assert catalog.siblings("banana", ["leek", "milk"]) == ["leek", "milk"]  # by shared word, as without
+
+
 def test_with_brands_another_brands_word_neither_confirms_nor_contradicts(grocer: CatalogText) -> None:
     scores = grocer.score(words_of(["Havredryck", "Ecological"]), ["milk", "oatly", "cream"])
     assert scores["milk"].contradicting == () and scores["oatly"].score == 0.0  # no sibling in the pool
