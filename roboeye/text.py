@@ -39,8 +39,12 @@ PARTIAL_MIN_LENGTH = 5  # shorter words would be found inside too many unrelated
 
 _TOKEN = re.compile(r"[^\W_]+")  # runs of letters and digits; everything else separates
 # Amounts are kept as keys: items of one flavour differ by size (500g against 1kg), and the unit
-# keeps them apart from the prices and dates that are digits only.
-_AMOUNT = re.compile(r"\d+(?:g|kg|ml|cl|dl|l)")
+# keeps them apart from the prices and dates that are digits only. A key "1.5l"; a pack prints
+# "1,5 L" or "3 DL" as well as "3dl", and its number and unit make one token.
+_AMOUNT = re.compile(r"\d+(?:\.\d+)?(?:g|kg|ml|cl|dl|l)")
+_AMOUNT_OR_TOKEN = re.compile(
+    r"(?<![^\W_])\d+(?:[.,]\d+)?[ \u00a0]?(?:kg|g|ml|cl|dl|l)(?![^\W_])|[^\W_]+", re.IGNORECASE
+)
 # Digits OCR reads in place of look-alike letters.
 _LOOKALIKE = str.maketrans({"0": "o", "1": "l", "5": "s", "8": "b"})
 
@@ -67,9 +71,10 @@ def _folded(token: str) -> str:
 def _key(token: str) -> str | None:
     """The matching key of one token, or None for noise (too short, under two letters)."""
     key = _folded(token)
+    amount = key.replace(",", ".").replace(" ", "")  # "1,5 l" (the no-break space folds to one)
+    if _AMOUNT.fullmatch(amount):
+        return amount
     letters = sum(c.isalpha() for c in key)
-    if _AMOUNT.fullmatch(key):
-        return key
     if letters < 2:  # prices, dates, fat percentages ("100s", "2.1%")
         return None
     # A word: >= 2 letters and at most 1 digit ("V4NILLA", "M1LD"); its look-alike digits are letters.
@@ -92,7 +97,7 @@ def words_of(texts: Iterable[str]) -> list[Word]:
     """Tokenise + normalise; drop noise; one Word per distinct key (first display form kept), in order."""
     out: dict[str, Word] = {}
     for text in texts:
-        for token in _TOKEN.findall(unicodedata.normalize("NFC", text)):
+        for token in _AMOUNT_OR_TOKEN.findall(unicodedata.normalize("NFC", text)):
             key = _key(token)
             if key is not None and key not in out:
                 out[key] = Word(token, key)
@@ -119,6 +124,18 @@ def tells_apart(match: TextMatch, sibling: TextMatch) -> bool:
     return any(_key(word) in own for word in sibling.contradicting)
 
 
+def _ratios(a: Sequence[str], b: Sequence[str]) -> np.ndarray:
+    """(A, B) float32 ``fuzz.ratio`` of each pair of keys, where an amount meets another key 100
+    for the same amount, else 0: a number read is that number, not a spelling of a near one (750g
+    and 75g, 1.25l and 1.5l)."""
+    ratio = process.cdist(a, b, scorer=fuzz.ratio, dtype=np.float32)
+    amount_a = np.array([_AMOUNT.fullmatch(k) is not None for k in a], bool)
+    amount_b = np.array([_AMOUNT.fullmatch(k) is not None for k in b], bool)
+    rows, cols = np.nonzero(amount_a[:, None] | amount_b[None, :])
+    ratio[rows, cols] = [100.0 if a[i] == b[j] else 0.0 for i, j in zip(rows, cols, strict=True)]
+    return ratio
+
+
 def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:
     """(Q, W) float32: 0..100 where query key q matches catalog key w, else 0.
 
@@ -127,7 +144,7 @@ def _similarity(query: Sequence[str], catalog: Sequence[str]) -> np.ndarray:
     (a compound holding w, or a truncated read of it): "JUICE" is the pool's "juice", not also a
     piece of a sibling's "apelsinjuice".
     """
-    ratio = process.cdist(query, catalog, scorer=fuzz.ratio, dtype=np.float32)  # (Q, W)
+    ratio = _ratios(query, catalog)  # (Q, W)
     out = np.where(ratio >= RATIO_MIN, ratio, 0).astype(np.float32)
     q_len = np.array([len(q) for q in query])[:, None]
     w_len = np.array([len(w) for w in catalog])[None, :]
@@ -266,7 +283,7 @@ class CatalogText:
             return {item_id: NO_EVIDENCE for item_id in pool}
         column = {key: j for j, key in enumerate(pool_keys)}
         # (S, W): the pool keys spelling each seen key (a key spells itself)
-        alike = process.cdist(seen, pool_keys, scorer=fuzz.ratio, score_cutoff=RATIO_MIN) > 0
+        alike = _ratios(seen, pool_keys) >= RATIO_MIN
         spellings = [[pool_keys[j] for j in np.flatnonzero(row)] for row in alike]
         members = np.zeros((len(pool), len(pool_keys)), np.float32)  # (I, W) 1 where item i has key w
         for i, item_id in enumerate(pool):

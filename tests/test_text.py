@@ -45,6 +45,21 @@ def test_prices_dates_and_percentages_are_dropped_amounts_kept() -> None:
     assert keys(["1kg"]) == ["1kg"]  # an amount, not a word: its 1 stays a digit
 
 
+def test_an_amount_printed_with_a_space_or_a_decimal_comma_is_one_key() -> None:
+    printed = ["500 g", "1,5 L", "12% FETT-3 DL", "0.33l", "1\u00a0kg"]
+    assert keys(printed) == ["500g", "1.5l", "fett", "3dl", "0.33l", "1kg"]
+    assert words_of(["1,5 L"]) == [Word("1,5 L", "1.5l")]  # displayed as printed
+    assert keys(["1 liter", "2 glas"]) == ["liter", "glas"]  # a unit only where no letter follows
+
+
+def test_an_amount_matches_only_the_same_amount() -> None:
+    catalog = CatalogText({"small": words_of(["Cola Zero 0,5 l"]), "large": words_of(["Cola Zero 1,5 l"])})
+    scores = catalog.score(words_of(["COLA ZERO 1.5L"]), ["small", "large"])
+    assert scores["large"].score > scores["small"].score and scores["small"].contradicting == ("1,5 l",)
+    sizes = CatalogText({"a": words_of(["Yoghurt 750g"]), "b": words_of(["Yoghurt 1kg"])})
+    assert sizes.score(words_of(["YOGHURT 75g"]), ["a", "b"])["a"].matched == ("Yoghurt",)  # 75g is not 750g
+
+
 def test_short_tokens_are_dropped_and_keys_are_distinct_first_display_kept() -> None:
     assert words_of(["ab KO eko Arla ARLA arla"]) == [Word("Arla", "arla")]  # "eko": under four letters
 
