@@ -63,8 +63,9 @@ class Word:
 
 
 def _folded(token: str) -> str:
-    """Case and accents folded (the accents decomposed and dropped)."""
-    folded = unicodedata.normalize("NFKD", token.casefold())
+    """Case and accents folded (the accents decomposed and dropped); the dotless i as i, since
+    casefold takes "I" to "i" but leaves "ı" (Turkish "kırmızı" on a label read "KIRMIZI")."""
+    folded = unicodedata.normalize("NFKD", token.casefold().replace("ı", "i"))
     return "".join(c for c in folded if not unicodedata.combining(c))
 
 

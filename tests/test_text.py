@@ -26,6 +26,10 @@ def test_decomposed_accents_read_as_one_letter() -> None:
     assert words_of(["A\u0308PPLE"]) == [Word("ÄPPLE", "apple")]
 
 
+def test_the_dotless_i_folds_as_the_capital_i_does() -> None:
+    assert keys(["kırmızı"]) == keys(["KIRMIZI"]) == keys(["Kirmizi"]) == ["kirmizi"]
+
+
 def test_punctuation_and_spaces_split_words() -> None:
     assert (
         keys(["Mild&Creamy", "Yofu-Soyghurt/vanilla_bean"])
