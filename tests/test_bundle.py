@@ -288,6 +288,16 @@ def test_a_staged_version_is_not_served_until_promoted(tmp_path):
         promote(tmp_path)
 
 
+def test_promote_refuses_a_bad_keep_before_anything_changes(tmp_path):
+    _make_version(tmp_path, "v1", content=tiny_content(gate=GATE))
+    publish(tmp_path, "v1")
+    _stage(tmp_path, "v2", GATE)
+    with pytest.raises(BundleError, match="keep at least 2"):
+        promote(tmp_path, keep=1)
+    assert resolve_bundle(tmp_path).name == "v1" and resolve_bundle(tmp_path / STAGED).name == "v2"
+    assert promote(tmp_path, keep=2).version == "v2"
+
+
 def test_promote_refuses_a_staged_version_changed_after_staging(tmp_path):
     _stage(tmp_path, "v1", GATE)
     (tmp_path / "v1" / "index.faiss").write_bytes(b"late")

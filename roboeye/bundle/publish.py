@@ -58,7 +58,10 @@ def release(manifest: Manifest, staged: bool) -> None:
 
 def promote(root: Path, keep: int | None = None) -> Manifest:
     """Publish the staged version: its pin and every checksum verified, refused without a gate (AUTO
-    would never re-rank); ``STAGED`` is removed, then versions beyond the newest ``keep`` are pruned."""
+    would never re-rank); ``STAGED`` is removed, then versions beyond the newest ``keep`` are pruned.
+    A ``keep`` prune would refuse is refused before anything changes."""
+    if keep is not None:
+        _check_keep(keep)
     if staged_version_of(root) is None:
         raise BundleError(f"{root / STAGED} does not exist: nothing is staged (index build --stage)")
     manifest = read_manifest(root / STAGED)  # pin and every checksum
@@ -88,8 +91,7 @@ def versions(root: Path) -> list[str]:
 
 def prune(root: Path, keep: int) -> list[str]:
     """Remove the oldest versions beyond the newest ``keep``; never the published or the staged one."""
-    if keep < MIN_KEEP:
-        raise BundleError(f"keep at least {MIN_KEEP} versions (the published one and a rollback), got {keep}")
+    _check_keep(keep)
     spared = {_current(root), staged_version_of(root)}
     listed = versions(root)
     removed = [v for v in listed[: max(len(listed) - keep, 0)] if v not in spared]
@@ -114,6 +116,11 @@ def clean(root: Path) -> list[str]:
         (root / STAGED).unlink()
         fsync_dir(root)
     return removed
+
+
+def _check_keep(keep: int) -> None:
+    if keep < MIN_KEEP:
+        raise BundleError(f"keep at least {MIN_KEEP} versions (the published one and a rollback), got {keep}")
 
 
 def _current(root: Path) -> str | None:
