@@ -36,7 +36,7 @@ from indexer.build import (
     write_catalog_text,
     write_version,
 )
-from roboeye.backends import scorer_class
+from roboeye.backends import TextReader, scorer_class
 from roboeye.bundle import Changes, Content, Manifest, new_version_name, publish_root_of, read_manifest
 from roboeye.catalog import (
     CATALOG_TEXT_FILE,
@@ -141,6 +141,13 @@ def _changed_text(
     return words, {**brands, **added_brands}, (printed | added_printed) - removed
 
 
+def _reference_reader(manifest: Manifest) -> TextReader | None:
+    """The reader for the new references' words: the bundle's, only where its build read the references
+    (``--no-read-references`` records a reader for the queries alone)."""
+    text = manifest.content.text
+    return load_text_reader(manifest) if text is not None and "references" in text.sources else None
+
+
 def _publish_change(
     old: _Published,
     store: ReferenceStore,
@@ -208,7 +215,7 @@ def add_items(
     manifest = old.manifest
     embedder = load_embedder(manifest)
     scorer = scorer_class(manifest.content.scorer.backend).from_config(manifest.content.scorer.config)
-    vectors, features = embed_references(new.images, embedder, scorer, load_text_reader(manifest))
+    vectors, features = embed_references(new.images, embedder, scorer, _reference_reader(manifest))
     lines, read_seconds = take_text_lines(features)
     added = catalog_words(new.item_ids, lines, new.text.texts)
     printed = printed_items(new.item_ids, lines)

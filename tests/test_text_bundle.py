@@ -109,6 +109,23 @@ def test_add_reads_the_new_references_and_remove_drops_the_items_words(root: Pat
     assert removed.content.text.items_with_words == 3
 
 
+def test_add_reads_no_words_off_the_new_references_where_the_build_read_none(reader, tmp_path: Path) -> None:
+    rows = [[item, str(_image(path)), ""] for item, path in PACKS.items()]
+    rows[0][2] = "Blueberry Yofu Soyghurt"
+    write_csv(tmp_path / "catalog.csv", ["item_id", "image", "title"], rows)
+    embedder = RootSiftVladEmbedder.from_options({"codebook_size": 8})
+    build_bundle(tmp_path / "catalog.csv", tmp_path / "root", embedder, SiftRansacScorer(), pool_size=4,
+                 progress=lambda _: None, reader=reader, read_references=False)  # fmt: skip
+    item, path = ADDED
+    write_csv(tmp_path / "add.csv", ["item_id", "image", "title"], [[item, str(_image(path)), "Jordgubb"]])
+    added = add_items(tmp_path / "root", tmp_path / "add.csv", progress=lambda _: None).manifest
+    text = added.content.text
+    assert text.reader.backend == "rapidocr" and text.sources == ("catalog",) and text.read_seconds == 0
+    words = load_catalog_text(added)
+    assert {w.key for w in words.words(item)} == {"jordgubb"}  # nothing read off the pack ("yoggi")
+    assert not words.prints_words(item)
+
+
 def test_the_cli_takes_the_items_words_from_the_catalog_alone(tmp_path: Path) -> None:
     from roboeye_cli import main as cli
 
