@@ -314,6 +314,7 @@ def build_bundle(
     """
     if training_queries and not embedder.learns_from_photos:
         raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
+    bundle_store.check_publish_root(out_root)  # before any image is read
     start = time.perf_counter()
     catalog = read_catalog(catalog_csv)
     progress(f"read {len(catalog.images)} reference images of {len(set(catalog.item_ids))} items")

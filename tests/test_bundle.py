@@ -65,6 +65,22 @@ def test_a_published_version_is_never_rewritten(tmp_path):
         _make_version(tmp_path, "v1", b"other")
 
 
+def test_a_version_is_never_written_inside_a_version(tmp_path, coil_protocol):
+    from indexer.build import build_bundle
+    from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+
+    bundle = _make_version(tmp_path, "v1")
+    publish(tmp_path, "v1")
+    with pytest.raises(BundleError, match=r"v1 is a bundle version \(it holds manifest.json\)"):
+        _make_version(bundle, "v2")
+    said, embedder = [], RootSiftVladEmbedder()
+    with pytest.raises(BundleError, match=f"write to its publish root {tmp_path} instead"):
+        build_bundle(coil_protocol[0], bundle, embedder, SiftRansacScorer(), progress=said.append)
+    assert said == []  # refused before any image was read
+    assert sorted(p.name for p in bundle.iterdir()) == ["index.faiss", MANIFEST]
+    assert read_manifest(tmp_path).version == "v1"
+
+
 def test_checksum_mismatch_is_detected(tmp_path):
     bundle = _make_version(tmp_path, "v1")
     (bundle / "index.faiss").write_bytes(b"tampered")

@@ -59,12 +59,23 @@ def new_version_name() -> str:
     return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
 
 
+def check_publish_root(root: Path) -> Path:
+    """``root`` unless it is itself a version (holds a manifest): versions go beside it, not in it."""
+    if (root / MANIFEST).is_file():
+        raise BundleError(
+            f"{root} is a bundle version (it holds {MANIFEST}), not a publish root: "
+            f"write to its publish root {root.parent} instead"
+        )
+    return root
+
+
 @contextmanager
 def staged_version(root: Path, version: str | None = None) -> Iterator[tuple[Path, str]]:
     """Yield a private staging directory; on success it is renamed to ``root/version`` (no pointer moves).
 
     On any error the staging directory is removed and nothing under ``root`` changes.
     """
+    check_publish_root(root)
     root.mkdir(parents=True, exist_ok=True)
     version = version or new_version_name()
     if (root / version).exists():
