@@ -335,6 +335,19 @@ def test_prune_keeps_the_newest_and_never_the_served_or_staged_ones(tmp_path):
         prune(tmp_path / "absent", keep=2)
 
 
+def test_versions_made_within_one_second_are_pruned_oldest_first(tmp_path):
+    made = []
+    for _ in range(12):  # well within a second: the names' time alone orders them
+        with staged_version(tmp_path) as (staging, name):
+            (staging / "index.faiss").write_bytes(b"data")
+            write_manifest(staging, name, CONTENT)
+        made.append(name)
+    assert versions(tmp_path) == made
+    publish(tmp_path, made[-1])
+    prune(tmp_path, keep=2)
+    assert versions(tmp_path) == made[-2:]  # the published one and its rollback
+
+
 def test_clean_drops_what_an_unfinished_reindex_left(tmp_path):
     _make_version(tmp_path, "v1", content=tiny_content(gate=GATE))
     publish(tmp_path, "v1")

@@ -2,9 +2,9 @@
 
 A publish root holds one directory per version and pointer files naming versions::
 
-    ROOT/CURRENT                      "20261213T001500Z-3fa2c1 <sha256 of its manifest.json>"
-    ROOT/STAGED                       the same, for a version built but not yet published
-    ROOT/20261213T001500Z-3fa2c1/     manifest.json, index.faiss, references.json, ...
+    ROOT/CURRENT                         "20261213T001500.250000Z-3fa2c1 <sha256 of its manifest.json>"
+    ROOT/STAGED                          the same, for a version built but not yet published
+    ROOT/20261213T001500.250000Z-3fa2c1/ manifest.json, index.faiss, references.json, ...
 
 A version directory is written under a temporary name, fsynced, and renamed into
 place (``write_version``); only then may a pointer name it (``roboeye.bundle.publish``).
@@ -56,7 +56,9 @@ def check_version_name(name: str) -> str:
 
 
 def new_version_name() -> str:
-    return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
+    """The UTC time to the microsecond, then a random suffix: names sort in creation order (``prune``
+    relies on it), also of versions made within one second."""
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ") + "-" + secrets.token_hex(3)
 
 
 def check_publish_root(root: Path) -> Path:
