@@ -72,9 +72,11 @@ class LabelledQuery:
     container_id: str = ""
 
 
-def _rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
+def read_csv_rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
+    """The rows of a CSV input whose header has the ``required`` columns, each filled in; ValueError
+    naming the file otherwise. UTF-8, with or without the byte-order mark Excel writes."""
     try:
-        with open(path, newline="") as handle:
+        with open(path, newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
             missing = [c for c in required if c not in (reader.fieldnames or [])]
             if missing:
@@ -82,6 +84,8 @@ def _rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
             rows = list(reader)
     except OSError as exc:
         raise ValueError(f"cannot read {path}: {exc}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not UTF-8 text; save it as UTF-8 CSV") from None
     for line, row in enumerate(rows, start=2):
         empty = [c for c in required if not (row.get(c) or "").strip()]
         if empty:
@@ -95,14 +99,14 @@ def read_catalog_csv(path: Path) -> list[CatalogRow]:
     base = path.parent
     return [
         CatalogRow(r["item_id"].strip(), base / r["image"].strip(), _texts(r), _brand(r))
-        for r in _rows(path, ("item_id", "image"))
+        for r in read_csv_rows(path, ("item_id", "image"))
     ]
 
 
 def read_item_text_csv(path: Path) -> ItemTexts:
     """Each item's texts and brand, from a CSV with ``item_id`` and at least one of TEXT_COLUMNS
     and BRAND_COLUMN."""
-    rows = _rows(path, ("item_id",))
+    rows = read_csv_rows(path, ("item_id",))
     columns = (*TEXT_COLUMNS, BRAND_COLUMN)
     if not set(columns) & set(rows[0]):
         raise ValueError(f"{path}: header has none of the text columns {', '.join(columns)}")
@@ -115,7 +119,7 @@ def read_item_text_csv(path: Path) -> ItemTexts:
 def read_queries_csv(path: Path) -> list[LabelledQuery]:
     base = path.parent
     queries: dict[str, LabelledQuery] = {}
-    for line, row in enumerate(_rows(path, ("query_id", "item_id", "image")), start=2):
+    for line, row in enumerate(read_csv_rows(path, ("query_id", "item_id", "image")), start=2):
         qid, item = row["query_id"].strip(), row["item_id"].strip()
         query = queries.setdefault(
             qid, LabelledQuery(qid, item, container_id=(row.get("container_id") or "").strip())

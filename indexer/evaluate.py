@@ -11,7 +11,6 @@ open-set figures, where they must come back NOT_IN_CATALOG.
 
 from __future__ import annotations
 
-import csv
 import math
 import random
 import time
@@ -22,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from indexer.csv_files import LabelledQuery
+from indexer.csv_files import LabelledQuery, read_csv_rows
 from indexer.shifts import shift_view
 from roboeye.answers import (
     Ambiguity,
@@ -276,22 +275,11 @@ def open_set_markdown(figures: dict[str, Any]) -> str:
 
 def read_containers_csv(path: Path) -> dict[str, list[str]]:
     """``container_id,item_id`` rows -> container id -> item ids (in file order, no duplicates)."""
-    try:
-        with open(path, newline="") as handle:
-            reader = csv.DictReader(handle)
-            missing = [c for c in ("container_id", "item_id") if c not in (reader.fieldnames or [])]
-            if missing:
-                raise ValueError(f"{path}: header lacks column(s) {missing}; expected container_id,item_id")
-            rows = list(reader)
-    except OSError as exc:
-        raise ValueError(f"cannot read {path}: {exc}") from None
     containers: dict[str, list[str]] = {}
-    for row in rows:
+    for row in read_csv_rows(path, ("container_id", "item_id")):
         items = containers.setdefault(row["container_id"].strip(), [])
         if row["item_id"].strip() not in items:
             items.append(row["item_id"].strip())
-    if not containers:
-        raise ValueError(f"{path} has a header but no rows")
     return containers
 
 

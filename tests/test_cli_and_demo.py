@@ -62,6 +62,16 @@ def test_index_build_reports_bad_catalogs(tmp_path, capsys, content, message):
     assert not (tmp_path / "out" / "CURRENT").exists()
 
 
+def test_csv_inputs_may_open_with_a_byte_order_mark_and_must_be_utf8(tmp_path, capsys):
+    catalog = tmp_path / "catalog.csv"
+    catalog.write_bytes("item_id,image,title\na,b.png,Crème\n".encode("utf-8-sig"))  # as Excel saves it
+    [row] = read_catalog_csv(catalog)
+    assert (row.item_id, row.text) == ("a", ["Crème"])
+    catalog.write_bytes("item_id,image,title\na,b.png,Crème\n".encode("latin-1"))
+    assert cli.main(["index", "build", "--catalog", str(catalog), "--out", str(tmp_path / "out")]) == 2
+    assert f"{catalog}: not UTF-8 text" in capsys.readouterr().err
+
+
 def test_queries_with_conflicting_labels_are_refused(tmp_path):
     (tmp_path / "q.csv").write_text("query_id,item_id,image\nq1,a,x.jpg\nq1,b,y.jpg\n")
     with pytest.raises(ValueError, match="rows for items 'a' and 'b'"):

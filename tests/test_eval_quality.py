@@ -145,6 +145,15 @@ def test_container_csv_restricts_each_query(tmp_path):
         container_galleries([LabelledQuery("q", "a", [])], containers)
 
 
+def test_container_csv_may_open_with_a_byte_order_mark(tmp_path):
+    path = tmp_path / "containers.csv"
+    path.write_bytes("container_id,item_id\nc0,a\n".encode("utf-8-sig"))
+    assert read_containers_csv(path) == {"c0": ["a"]}
+    path.write_text("container_id,item_id\nc0,\n")
+    with pytest.raises(ValueError, match="containers.csv:2: empty item_id"):
+        read_containers_csv(path)
+
+
 # ---------------------------------------------------------------- the ablation
 
 
