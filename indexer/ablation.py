@@ -116,6 +116,13 @@ def _label(before: list[str], after: list[str], truth: str, rule: LabelRule) -> 
     return LABEL_RULES[rule](before, after, truth)
 
 
+def gate_decisions(evidence: Sequence[QueryEvidence]) -> np.ndarray:
+    """The gate's decision per query: all False unless every query met the gate."""
+    if all(e.gate_fired is not None for e in evidence):
+        return np.array([e.gate_fired for e in evidence], bool)
+    return np.zeros(len(evidence), bool)
+
+
 def ablation_table(
     evidence: Sequence[QueryEvidence],
     item_of_reference: np.ndarray,
@@ -221,9 +228,8 @@ def ablation_table(
         [_label(b, a, t, label_rule) for b, a, t in zip(two_d, after, truths, strict=True)], bool
     )
     oracle = [a if lab else b for a, b, lab in zip(after, two_d, labels, strict=True)]
-    fired = none
+    fired = gate_decisions(evidence)
     if all(e.gate_fired is not None for e in evidence):
-        fired = np.array([e.gate_fired for e in evidence])
         # where the gate held, serving still runs stage two for the words it reads (AUTO's answer)
         gated = [
             a if f else [i.item_id for i in served_answer(e, item_of_reference, k, fusion, False)]

@@ -225,6 +225,18 @@ def with_pool_margin(evidence: Sequence[QueryEvidence], margin: float | None) ->
     return [replace(ev, pool_margin=margin) for ev in evidence]
 
 
+def in_catalog_evidence(
+    all_evidence: Sequence[QueryEvidence], item_of_reference: np.ndarray
+) -> list[QueryEvidence]:
+    """The evidence of queries whose item is in the catalog: only they count for the ranking figures and
+    teach K, fusion and the gate (the others count for the open-set figures and the calibrator)."""
+    catalog_items = set(item_of_reference.tolist())
+    evidence = [e for e in all_evidence if e.truth in catalog_items]
+    if not evidence:
+        raise ValueError("none of the queries' items is in the catalog")
+    return evidence
+
+
 def verified_pairs(ev: QueryEvidence, pool: int) -> int:
     """How many of the 2D top ``pool`` references stage two scores for this query."""
     return int(verified_geo_mask(ev, min(pool, len(ev.geo))).sum())

@@ -51,6 +51,7 @@ from indexer.evidence import (
     QueryEvidence,
     collect_evidence,
     embed_queries,
+    in_catalog_evidence,
     ranking,
     served_answer,
     with_pool_margin,
@@ -290,20 +291,6 @@ def view_prefix_evidence(
     return collect_evidence(catalog, rerank, prefixes, max(config.pool_sizes), galleries, geo_all_max=0)
 
 
-def in_catalog_evidence(
-    all_evidence: list[QueryEvidence], item_of_reference: np.ndarray, progress: Callable[[str], None]
-) -> list[QueryEvidence]:
-    """The evidence of queries whose item is in the catalog: only they teach K, fusion and the gate
-    (the others teach the calibrator only)."""
-    catalog_items = set(item_of_reference.tolist())
-    evidence = [e for e in all_evidence if e.truth in catalog_items]
-    if not evidence:
-        raise ValueError("none of the calibration queries' items is in the catalog")
-    if len(evidence) < len(all_evidence):
-        progress(f"{len(all_evidence) - len(evidence)} queries of items not in the catalog: calibrator only")
-    return evidence
-
-
 def choose_k_and_fusion(
     evidence: list[QueryEvidence],
     item_of_reference: np.ndarray,
@@ -522,7 +509,9 @@ def train_and_publish(
         catalog, rerank, embedded, own, own_scored, config, galleries, progress
     )
     item_of_reference = catalog.index.item_of_reference
-    evidence = in_catalog_evidence(all_evidence, item_of_reference, progress)  # step 4 sees all
+    evidence = in_catalog_evidence(all_evidence, item_of_reference)  # step 4 sees all
+    if len(evidence) < len(all_evidence):
+        progress(f"{len(all_evidence) - len(evidence)} queries of items not in the catalog: calibrator only")
     settings = choose_k_and_fusion(evidence, item_of_reference, config, progress)
     settings, margins = choose_margin(evidence, item_of_reference, settings, config, progress)
     margin = settings.choice.pool_margin

@@ -96,11 +96,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | None, gallery: str) -> int:
-    from indexer.ablation import ablation_table, markdown_table
+    from indexer.ablation import ablation_table, gate_decisions, markdown_table
     from indexer.calibration import part_weight_rankings
     from indexer.confidence_training import evidence_open_set_figures
     from indexer.evaluate import open_set_markdown
-    from indexer.evidence import EmbeddedQuery, collect_evidence, with_pool_margin
+    from indexer.evidence import EmbeddedQuery, collect_evidence, in_catalog_evidence, with_pool_margin
     from roboeye.identify import IdentifyCatalog
     from roboeye.ranking import Fusion
     from roboeye.rerank import RerankCatalog
@@ -111,7 +111,11 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
     evidence = collect_evidence(
         catalog, rerank, queries, max(pool_sizes + [catalog.pool_size]), galleries, progress=log
     )
-    evidence = with_pool_margin(evidence, catalog.pool_margin)  # as serving verifies the pool
+    all_evidence = with_pool_margin(evidence, catalog.pool_margin)  # as serving verifies the pool
+    # Recall@k is over the catalog's items, as a policy run's; the open-set figures are over all queries
+    evidence = in_catalog_evidence(all_evidence, catalog.index.item_of_reference)
+    if log and len(evidence) < len(all_evidence):
+        log(f"{len(all_evidence) - len(evidence)} queries of items not in the catalog: open-set figures only")
     gate = catalog.manifest.content.gate
     learned = gate.training.get("learned_fusion") if gate else None
     embedded = [EmbeddedQuery(e.query, e.stage.embedding, e.embed_seconds) for e in evidence]
@@ -134,7 +138,7 @@ def _eval_ablation(args: argparse.Namespace, queries: list, galleries: dict | No
         pool_margin=catalog.pool_margin,
     )
     title = f"{args.queries} on {catalog.version}"
-    open_set = evidence_open_set_figures(catalog, evidence, ablation.fired)
+    open_set = evidence_open_set_figures(catalog, all_evidence, gate_decisions(all_evidence))
     if args.json:
         print(
             json.dumps({"title": title, "rows": [r.as_dict() for r in ablation.rows], "open_set": open_set})

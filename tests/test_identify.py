@@ -2,6 +2,7 @@
 verdicts (the calibrator gate training publishes, bundles without one, the verdict counter)."""
 
 import csv
+import json
 import math
 import time
 from dataclasses import replace
@@ -251,7 +252,7 @@ def test_verdicts_are_counted(engine, query):
     )
 
 
-def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_path, coil_protocol):
+def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_path, coil_protocol, capsys):
     catalog_csv, train_csv, test_csv = coil_protocol
     with open(catalog_csv, newline="") as handle:
         rows = list(csv.reader(handle))
@@ -288,6 +289,18 @@ def test_gate_training_publishes_a_calibrator_that_refuses_unknown_items(tmp_pat
     assert figures["unknown_queries"] == 10 and figures["auroc_known_vs_unknown"] > 0.8
     if figures["identified_precision"] is not None:  # on its own calibration queries
         assert figures["identified_precision"] >= 0.9
+
+    # the ablation's Recall@k is over the catalog's items too, as the policy run's; its open set over all
+    from roboeye_cli import main as cli
+
+    run = ["eval", "--bundle", str(root), "--queries", str(test_csv), "--json"]
+    assert cli.main([*run, "--policy", "never"]) == 0
+    policy = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert cli.main([*run, "--ablation"]) == 0
+    ablation = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    [two_d] = [r for r in ablation["rows"] if r["row"] == "2D only"]
+    assert (two_d["recall@1"], two_d["mrr"]) == (policy["recall@1"], policy["mrr"]) and policy["recall@1"] > 0
+    assert ablation["open_set"]["unknown_queries"] == policy["open_set"]["unknown_queries"] > 0
 
 
 def test_the_served_catalogs_calibration_share_is_published_for_the_drift_alert():
