@@ -314,7 +314,10 @@ def build_bundle(
     """
     if training_queries and not embedder.learns_from_photos:
         raise ValueError(f"the {embedder.backend_id} embedder does not learn from training queries")
-    bundle_store.check_publish_root(out_root)  # before any image is read
+    bundle_store.check_publish_root(out_root)  # these before any image is read
+    if pool_size < 1:
+        raise ValueError(f"the pool size (K) must be at least 1, got {pool_size}")
+    Fusion("linear", weight=fusion_weight)  # refuses a weight outside [0, 1]
     start = time.perf_counter()
     catalog = read_catalog(catalog_csv)
     progress(f"read {len(catalog.images)} reference images of {len(set(catalog.item_ids))} items")

@@ -463,14 +463,8 @@ def fit_calibrator(
 ) -> tuple[Calibrator | None, str]:
     """(the calibrator, "") or (None, why not); ``text``: the catalog's words where the bundle reads
     them, for the verdict's word rule (``words_settle``)."""
-    config = config or ConfidenceConfig()
-    if not 0.0 < config.target_precision <= 1.0:
-        raise ValueError(f"the target precision must be in (0, 1], got {config.target_precision}")
-    if not 0.0 < config.absent_precision <= 1.0:
-        raise ValueError(f"the NOT_IN_CATALOG precision must be in (0, 1], got {config.absent_precision}")
+    config = config or ConfidenceConfig()  # its ranges checked as it was made
     share = config.expected_unknown_share
-    if not 0.0 < share < 1.0:
-        raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
     features = check_features(config.features)
     relative_features = (
         () if config.relative_features in ((), features) else check_features(config.relative_features)

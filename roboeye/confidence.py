@@ -162,6 +162,15 @@ class ConfidenceConfig:
     min_queries: int = 20  # fewer calibration queries: no calibrator is published
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not 0.0 < self.target_precision <= 1.0:
+            raise ValueError(f"the target precision must be in (0, 1], got {self.target_precision}")
+        if not 0.0 < self.absent_precision <= 1.0:
+            raise ValueError(f"the NOT_IN_CATALOG precision must be in (0, 1], got {self.absent_precision}")
+        share = self.expected_unknown_share
+        if not 0.0 < share < 1.0:
+            raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
+
 
 @dataclass(frozen=True)
 class Head:

@@ -13,15 +13,10 @@ def _cmd_gate_train(args: argparse.Namespace) -> int:
     from indexer.csv_files import read_queries_csv
     from indexer.gate_train import train_and_publish
 
-    config = training_config(args)
+    config, confidence = training_config(args), confidence_config(args)  # bad ranges refused first
     queries = read_queries_csv(args.queries)
     train_and_publish(
-        args.bundle,
-        queries,
-        config,
-        max_queries=args.max_queries,
-        confidence=confidence_config(args),
-        staged=args.stage,
+        args.bundle, queries, config, max_queries=args.max_queries, confidence=confidence, staged=args.stage
     )
     return 0
 

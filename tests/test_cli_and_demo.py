@@ -62,6 +62,25 @@ def test_index_build_reports_bad_catalogs(tmp_path, capsys, content, message):
     assert not (tmp_path / "out" / "CURRENT").exists()
 
 
+@pytest.mark.parametrize(
+    "command, message",
+    [
+        (["index", "build", "--pool-size", "0"], "the pool size (K) must be at least 1, got 0"),
+        (["index", "build", "--pool-size", "-2"], "the pool size (K) must be at least 1, got -2"),
+        (["index", "build", "--fusion-weight", "7"], "the linear fusion weight must be in [0, 1], got 7.0"),
+        (["gate", "train", "--target-precision", "1.5"], "the target precision must be in (0, 1], got 1.5"),
+        (["gate", "train", "--expected-unknown-share", "2"], "the expected unknown share must be in (0, 1)"),
+    ],
+)
+def test_out_of_range_settings_are_refused_before_any_image_is_read(tmp_path, capsys, command, message):
+    rows, out = str(tmp_path / "rows.csv"), str(tmp_path / "out")
+    (tmp_path / "rows.csv").write_text("query_id,item_id,image\nq,a,missing.png\n")  # read: ":2: cannot read"
+    inputs = {"index": ["--catalog", rows, "--out", out], "gate": ["--bundle", out, "--queries", rows]}
+    assert cli.main([*command, *inputs[command[0]]]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_csv_inputs_may_open_with_a_byte_order_mark_and_must_be_utf8(tmp_path, capsys):
     catalog = tmp_path / "catalog.csv"
     catalog.write_bytes("item_id,image,title\na,b.png,Crème\n".encode("utf-8-sig"))  # as Excel saves it
