@@ -65,6 +65,22 @@ def test_a_published_version_is_never_rewritten(tmp_path):
         _make_version(tmp_path, "v1", b"other")
 
 
+def test_a_version_is_never_written_inside_a_version(tmp_path, coil_protocol):
+    from indexer.build import build_bundle
+    from roboeye.backends import RootSiftVladEmbedder, SiftRansacScorer
+
+    bundle = _make_version(tmp_path, "v1")
+    publish(tmp_path, "v1")
+    with pytest.raises(BundleError, match=r"v1 is a bundle version \(it holds manifest.json\)"):
+        _make_version(bundle, "v2")
+    said, embedder = [], RootSiftVladEmbedder()
+    with pytest.raises(BundleError, match=f"write to its publish root {tmp_path} instead"):
+        build_bundle(coil_protocol[0], bundle, embedder, SiftRansacScorer(), progress=said.append)
+    assert said == []  # refused before any image was read
+    assert sorted(p.name for p in bundle.iterdir()) == ["index.faiss", MANIFEST]
+    assert read_manifest(tmp_path).version == "v1"
+
+
 def test_checksum_mismatch_is_detected(tmp_path):
     bundle = _make_version(tmp_path, "v1")
     (bundle / "index.faiss").write_bytes(b"tampered")
@@ -288,6 +304,16 @@ def test_a_staged_version_is_not_served_until_promoted(tmp_path):
         promote(tmp_path)
 
 
+def test_promote_refuses_a_bad_keep_before_anything_changes(tmp_path):
+    _make_version(tmp_path, "v1", content=tiny_content(gate=GATE))
+    publish(tmp_path, "v1")
+    _stage(tmp_path, "v2", GATE)
+    with pytest.raises(BundleError, match="keep at least 2"):
+        promote(tmp_path, keep=1)
+    assert resolve_bundle(tmp_path).name == "v1" and resolve_bundle(tmp_path / STAGED).name == "v2"
+    assert promote(tmp_path, keep=2).version == "v2"
+
+
 def test_promote_refuses_a_staged_version_changed_after_staging(tmp_path):
     _stage(tmp_path, "v1", GATE)
     (tmp_path / "v1" / "index.faiss").write_bytes(b"late")
@@ -307,6 +333,19 @@ def test_prune_keeps_the_newest_and_never_the_served_or_staged_ones(tmp_path):
         prune(tmp_path, keep=1)
     with pytest.raises(BundleError, match="no such directory"):
         prune(tmp_path / "absent", keep=2)
+
+
+def test_versions_made_within_one_second_are_pruned_oldest_first(tmp_path):
+    made = []
+    for _ in range(12):  # well within a second: the names' time alone orders them
+        with staged_version(tmp_path) as (staging, name):
+            (staging / "index.faiss").write_bytes(b"data")
+            write_manifest(staging, name, CONTENT)
+        made.append(name)
+    assert versions(tmp_path) == made
+    publish(tmp_path, made[-1])
+    prune(tmp_path, keep=2)
+    assert versions(tmp_path) == made[-2:]  # the published one and its rollback
 
 
 def test_clean_drops_what_an_unfinished_reindex_left(tmp_path):
