@@ -59,15 +59,20 @@ class CatalogImages:
     text: ItemTexts = field(default_factory=ItemTexts)  # the items' catalog text columns and brands
 
 
-def read_catalog(catalog_csv: Path, decode: bool = True) -> CatalogImages:
-    """Read (and decode) every reference image; a bad one fails the build naming its row."""
-    rows = read_catalog_csv(catalog_csv)
+def read_catalog(
+    catalog_csv: Path, decode: bool = True, skip: Callable[[str, bytes], bool] | None = None
+) -> CatalogImages:
+    """Read (and decode) every reference image; a bad one fails the build naming its row. ``skip``
+    (item id, encoded bytes) leaves a row out; with it, a CSV of no rows reads as an empty catalog."""
+    rows = read_catalog_csv(catalog_csv, allow_empty=skip is not None)
     out = CatalogImages([], [], [], [], [])
     for line, row in enumerate(rows, start=2):
         try:
             blob = row.image.read_bytes()
         except OSError as exc:
             raise ValueError(f"{catalog_csv}:{line}: cannot read {row.image}: {exc.strerror}") from None
+        if skip is not None and skip(row.item_id, blob):
+            continue
         if decode:
             out.images.append(decode_catalog_image(blob, f"{catalog_csv}:{line} ({row.image.name})"))
         out.item_ids.append(row.item_id)

@@ -72,9 +72,10 @@ class LabelledQuery:
     container_id: str = ""
 
 
-def read_csv_rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]:
+def read_csv_rows(path: Path, required: tuple[str, ...], allow_empty: bool = False) -> list[dict[str, str]]:
     """The rows of a CSV input whose header has the ``required`` columns, each filled in; ValueError
-    naming the file otherwise. UTF-8, with or without the byte-order mark Excel writes."""
+    naming the file otherwise (also where it has no rows, unless ``allow_empty``). UTF-8, with or
+    without the byte-order mark Excel writes."""
     try:
         with open(path, newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
@@ -90,16 +91,16 @@ def read_csv_rows(path: Path, required: tuple[str, ...]) -> list[dict[str, str]]
         empty = [c for c in required if not (row.get(c) or "").strip()]
         if empty:
             raise ValueError(f"{path}:{line}: empty {', '.join(empty)}")
-    if not rows:
+    if not rows and not allow_empty:
         raise ValueError(f"{path} has a header but no rows")
     return rows
 
 
-def read_catalog_csv(path: Path) -> list[CatalogRow]:
+def read_catalog_csv(path: Path, allow_empty: bool = False) -> list[CatalogRow]:
     base = path.parent
     return [
         CatalogRow(r["item_id"].strip(), base / r["image"].strip(), _texts(r), _brand(r))
-        for r in read_csv_rows(path, ("item_id", "image"))
+        for r in read_csv_rows(path, ("item_id", "image"), allow_empty)
     ]
 
 

@@ -16,7 +16,9 @@ warrant one (``DriftPolicy``).
 
 from __future__ import annotations
 
+import hashlib
 import time
+from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -148,6 +150,36 @@ def _reference_reader(manifest: Manifest) -> TextReader | None:
     return load_text_reader(manifest) if text is not None and "references" in text.sources else None
 
 
+class _KnownViews:
+    """``index add``'s ``skip``: a row whose image the catalog already holds for its item (the same bytes),
+    or an earlier row of the same file adds, is left out, so a retried or re-exported addition adds
+    nothing twice. Only the references of the rows' own items are read."""
+
+    def __init__(self, store: ReferenceStore) -> None:
+        self._store = store
+        self._references: dict[str, list[int]] = defaultdict(list)
+        for ref_id, item in enumerate(store.item_ids):
+            self._references[item].append(ref_id)
+        self._held: dict[str, set[str]] = {}
+        self.skipped = 0
+
+    def __call__(self, item_id: str, blob: bytes) -> bool:
+        held = self._held.get(item_id)
+        if held is None:
+            references = self._references.get(item_id, [])
+            held = self._held[item_id] = {_digest(self._store.image_bytes(r)) for r in references}
+        digest = _digest(blob)
+        if digest in held:
+            self.skipped += 1
+            return True
+        held.add(digest)
+        return False
+
+
+def _digest(blob: bytes) -> str:
+    return hashlib.sha256(blob).hexdigest()
+
+
 def _publish_change(
     old: _Published,
     store: ReferenceStore,
@@ -208,10 +240,18 @@ def add_items(
     policy: DriftPolicy = DriftPolicy(),
 ) -> CatalogChange:
     """Embed the rows of ``catalog_csv`` (``item_id,image``) with the bundle's fitted embedder, append
-    them to the catalog and publish a new version; unchanged references are shared, not re-embedded."""
+    them to the catalog and publish a new version; unchanged references are shared, not re-embedded.
+    Rows the catalog already holds are left out; where that leaves none, nothing is published."""
     start = time.perf_counter()
     old = _load(bundle_path)
-    new = read_catalog(catalog_csv)
+    known = _KnownViews(old.store)
+    new = read_catalog(catalog_csv, skip=known)
+    if known.skipped:
+        held = f"{known.skipped} row(s) the catalog holds already (the same item and image)"
+        progress(f"{catalog_csv}: {held} left out")
+    if not new.item_ids:
+        progress(f"nothing new to add: {old.manifest.version} is unchanged")
+        return CatalogChange(old.manifest, 0, 0, time.perf_counter() - start)
     manifest = old.manifest
     embedder = load_embedder(manifest)
     scorer = scorer_class(manifest.content.scorer.backend).from_config(manifest.content.scorer.config)

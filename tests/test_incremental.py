@@ -110,6 +110,34 @@ def test_cli_add_refuses_bad_input_with_a_named_error(added, tmp_path, capsys):
     assert "bad.csv:2: cannot read" in capsys.readouterr().err
 
 
+def test_a_retried_add_adds_nothing_twice(added, tmp_path, capsys):
+    _, change, new_csv = added
+    root = tmp_path / "root"
+    shutil.copytree(change.manifest.directory.parent, root)
+    version = read_manifest(root).version
+    again = add_items(root, new_csv, progress=lambda _: None)  # the same rows: all held already
+    assert again.manifest.content.reference_count == read_manifest(root).content.reference_count
+    assert (again.manifest.version, again.added_references) == (version, 0)
+    assert read_manifest(root).version == version
+    with open(new_csv, newline="") as handle:
+        first = next(csv.DictReader(handle))
+    mixed = tmp_path / "mixed.csv"  # one held row, the same image under another item, a row twice
+    rows = [first, {**first, "item_id": "other"}, {**first, "item_id": "other"}]
+    with open(mixed, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, ["item_id", "image"])
+        writer.writeheader()
+        writer.writerows({"item_id": r["item_id"], "image": r["image"]} for r in rows)  # absolute paths
+    said, count = [], read_manifest(root).content.reference_count
+    grown = add_items(root, mixed, progress=said.append)
+    assert grown.added_references == 1 and grown.manifest.content.reference_count == count + 1
+    assert any("2 row(s) the catalog holds already" in line for line in said)
+    empty = tmp_path / "empty.csv"  # what a feedback export with no new items writes
+    empty.write_text("item_id,image\n")
+    assert main(["index", "add", "--bundle", str(root), "--catalog", str(empty)]) == 0
+    assert '"added_references": 0' in capsys.readouterr().out
+    assert read_manifest(root).version == grown.manifest.version
+
+
 def test_ivfpq_keeps_its_training_through_add_and_refill():
     import faiss
 
