@@ -31,6 +31,7 @@ from roboeye.answers import (
     Verdict,
     describe_words,
 )
+from roboeye.errors import InvalidInputError
 from roboeye.gate import reciprocal_rank
 from roboeye.identify import IdentifyCatalog, IdentifyEngine, IdentifySettings
 from roboeye.rerank import LocalReranker, RerankCatalog, RerankEngine
@@ -377,12 +378,22 @@ def run_queries(
         available = len(query.images) if max_views is None else min(max_views, len(query.images))
         views = 1 if views_on_demand else available
         start = time.perf_counter()
-        answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views, shift))
-        while views_on_demand and answer.another_view_may_settle and views < available:
+        while True:
+            request = request_for(query, policy, top_k, candidates, min_confidence, views, shift)
+            answer = _ask(identify, query, request)
+            if not (views_on_demand and answer.another_view_may_settle and views < available):
+                break
             views += 1
-            answer = identify(request_for(query, policy, top_k, candidates, min_confidence, views, shift))
         outcomes.append(QueryOutcome(query, answer, time.perf_counter() - start, views))
     return outcomes
+
+
+def _ask(identify: IdentifyFn, query: LabelledQuery, request: IdentifyRequest) -> Identification:
+    try:
+        return identify(request)
+    except InvalidInputError as exc:  # it says "view N ...": name the query and its files too
+        files = ", ".join(p.name for p in query.images[: len(request.views)])
+        raise InvalidInputError(f"query {query.query_id} ({files}): {exc}") from None
 
 
 def recall_at(outcomes: Sequence[QueryOutcome], k: int) -> float:

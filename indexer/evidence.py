@@ -93,7 +93,7 @@ class QueryEvidence:
 def _decode(query: LabelledQuery) -> list[np.ndarray]:
     limits = ImageLimits()  # what IdentifySettings uses by default
     return [
-        decode_image(p.read_bytes(), limits, f"{query.query_id} view {i + 1}")
+        decode_image(p.read_bytes(), limits, f"query {query.query_id} ({p.name}): view {i + 1}")
         for i, p in enumerate(query.images)
     ]
 

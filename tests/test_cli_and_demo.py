@@ -123,6 +123,15 @@ def test_multi_view_rows_group_in_order(tmp_path):
     assert [p.name for p in queries[0].images] == ["1.jpg", "2.jpg"]
 
 
+@pytest.mark.parametrize("mode", [["--policy", "never"], ["--ablation"]])
+def test_eval_names_the_query_and_file_of_a_photo_it_cannot_decode(coil_root, capsys, tmp_path, mode):
+    (tmp_path / "torn.jpg").write_bytes(b"\xff\xd8\xff\xe0 cut off")
+    (tmp_path / "q.csv").write_text("query_id,item_id,image\nshelf-7,a,torn.jpg\n")
+    run = ["eval", "--bundle", str(coil_root), "--queries", str(tmp_path / "q.csv"), *mode]
+    assert cli.main(run) == 2
+    assert "query shelf-7 (torn.jpg): view 1 has an unreadable header" in capsys.readouterr().err
+
+
 def test_eval_json_on_the_coil_bundle_and_every_answer_on_file(coil_root, coil_protocol, capsys, tmp_path):
     answers = tmp_path / "answers.csv"
     run = ["eval", "--bundle", str(coil_root), "--queries", str(coil_protocol[2]), "--policy", "never"]
