@@ -74,11 +74,14 @@ class KnownCatalog(Protocol):
 
 def check_id(value: str, what: str, max_chars: int = MAX_ITEM_ID_CHARS) -> str:
     """``value`` if it is a non-empty id of at most ``max_chars`` characters that is safe as a file or path
-    component (exports name files after records); InvalidInputError naming the problem otherwise."""
+    component (exports name files after records) and reads back from a CSV as itself (the offline jobs
+    strip each cell); InvalidInputError naming the problem otherwise."""
     if not value:
         raise InvalidInputError(f"{what} is empty")
     if len(value) > max_chars:
         raise InvalidInputError(f"{what} has {len(value)} characters, at most {max_chars} allowed")
+    if value != value.strip():
+        raise InvalidInputError(f"{what} {value[:64]!r} begins or ends with whitespace")
     if "/" in value or "\\" in value or ".." in value or any(ord(c) < 32 or ord(c) == 127 for c in value):
         raise InvalidInputError(
             f"{what} {value[:64]!r} contains a path character ('/', '\\', '..' or a control character)"
