@@ -53,7 +53,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from roboeye.feedback import open_store
 
     since = parse_time(args.since) if args.since else None
-    store = open_store(args.store)
+    store = open_store(args.store, create=False)
     try:
         counts = export_feedback(store, args.out, since)
     finally:

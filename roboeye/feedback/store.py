@@ -21,10 +21,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import unquote, urlsplit
+from urllib.parse import quote, unquote, urlsplit
 
 from roboeye.answers import Verdict
-from roboeye.errors import InvalidInputError, UnavailableError
+from roboeye.errors import InvalidInputError, NotFoundError, UnavailableError
 from roboeye.feedback.records import IMAGE_EXTENSIONS, AnswerSeen, Feedback, Receipt
 
 _SCHEMA = [
@@ -203,20 +203,24 @@ class SqliteFeedbackStore(SqlFeedbackStore):
     blob_type = "BLOB"
     id_column = "INTEGER PRIMARY KEY AUTOINCREMENT"  # ids are never reused, even after a delete
 
-    def __init__(self, path: Path, busy_timeout: float = 10.0) -> None:
+    def __init__(self, path: Path, busy_timeout: float = 10.0, create: bool = True) -> None:
         self.path = path
         self.busy_timeout = busy_timeout
-        self._ready = False
+        self.create = create
+        self._ready = not create  # a store only read is never made, nor its tables
 
     def describe(self) -> str:
         return f"sqlite feedback store {self.path}"
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
+        uri = f"file:{quote(str(self.path))}?mode={'rwc' if self.create else 'rw'}"
         try:
             # isolation_level=None: no implicit transactions, the BEGIN below is the only one
-            db = sqlite3.connect(self.path, timeout=self.busy_timeout, isolation_level=None)
+            db = sqlite3.connect(uri, timeout=self.busy_timeout, isolation_level=None, uri=True)
         except sqlite3.Error as exc:
+            if not self.create and not self.path.exists():
+                raise NotFoundError(f"no feedback store at {self.path}") from None
             raise UnavailableError(f"{self.describe()} cannot be opened: {exc}") from None
         try:
             db.execute("PRAGMA synchronous=FULL")
@@ -247,7 +251,7 @@ class PostgresFeedbackStore(SqlFeedbackStore):
     blob_type = "BYTEA"
     id_column = "BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY"
 
-    def __init__(self, dsn: str, connect_timeout: int = 5) -> None:
+    def __init__(self, dsn: str, connect_timeout: int = 5, create: bool = True) -> None:
         try:
             import psycopg
         except ImportError:
@@ -257,6 +261,7 @@ class PostgresFeedbackStore(SqlFeedbackStore):
         self._psycopg = psycopg
         self.dsn = dsn
         self.connect_timeout = connect_timeout
+        self.create = create
         self._lock = threading.Lock()
         self._connection: Any = None
         try:
@@ -277,6 +282,8 @@ class PostgresFeedbackStore(SqlFeedbackStore):
 
     def _connect(self) -> Any:
         db = self._psycopg.connect(self.dsn, connect_timeout=self.connect_timeout, autocommit=True)
+        if not self.create:
+            return db
         with db.transaction():
             # replicas may start together: one of them creates the tables, the others wait for it
             db.execute("SELECT pg_advisory_xact_lock(hashtext('roboeye_feedback_schema'))")
@@ -306,19 +313,20 @@ class PostgresFeedbackStore(SqlFeedbackStore):
             self._drop()
 
 
-def open_store(dsn: str) -> FeedbackStore:
+def open_store(dsn: str, create: bool = True) -> FeedbackStore:
     """The store a DSN names: ``sqlite:///PATH`` (PATH as given: ``sqlite:///data/feedback.db`` is
     relative, ``sqlite:////var/lib/roboeye/feedback.db`` absolute, as SQLAlchemy reads them) or
     ``postgresql://...`` / ``postgres://...``. Nothing is connected yet: a store that is down makes the
-    calls that need it UNAVAILABLE, never the service that holds it."""
+    calls that need it UNAVAILABLE, never the service that holds it. ``create=False`` (a reader, such as
+    an export) never makes the SQLite file or the tables: a store that is not there is NotFoundError."""
     scheme = urlsplit(dsn).scheme
     if scheme == "sqlite":
         path = unquote(dsn.removeprefix("sqlite:///"))
         if not dsn.startswith("sqlite:///") or not path:
             raise InvalidInputError(f"a SQLite feedback store is sqlite:///PATH, got {dsn!r}")
-        return SqliteFeedbackStore(Path(path))
+        return SqliteFeedbackStore(Path(path), create=create)
     if scheme in ("postgresql", "postgres"):
-        return PostgresFeedbackStore(dsn)
+        return PostgresFeedbackStore(dsn, create=create)
     raise InvalidInputError(
         f"unknown feedback store {dsn.split(':', 1)[0]!r}: use sqlite:///PATH or postgresql://..."
     )

@@ -256,3 +256,13 @@ def test_export_since_a_time_and_a_bad_time(tmp_path, capsys):
     assert (out / "catalog_additions.csv").read_text().strip() == "item_id,image"
     assert main(["feedback", "export", "--store", dsn, "--out", str(out), "--since", "yesterday"]) == 2
     assert "--since 'yesterday' is not an ISO 8601 date or time" in capsys.readouterr().err
+
+
+def test_export_of_a_store_that_is_not_there_is_refused_and_makes_nothing(tmp_path, capsys):
+    from roboeye_cli.main import main
+
+    missing = tmp_path / "typo.db"
+    out = tmp_path / "export"
+    assert main(["feedback", "export", "--store", f"sqlite:///{missing}", "--out", str(out)]) == 2
+    assert f"no feedback store at {missing}" in capsys.readouterr().err
+    assert not missing.exists() and not out.exists()
