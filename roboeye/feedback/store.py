@@ -246,12 +246,16 @@ class SqliteFeedbackStore(SqlFeedbackStore):
 
 class PostgresFeedbackStore(SqlFeedbackStore):
     """One connection, kept and shared under a lock (the Admin listener runs a few calls at a time);
-    dropped on any error and opened again by the next call, so a restarted server is picked up."""
+    dropped on any error and opened again by the next call, so a restarted server is picked up. A lock
+    held elsewhere (a request id inside another replica's transaction) is waited for ``lock_timeout``
+    seconds at most, as SQLite's busy timeout: the call is then UnavailableError, not blocked."""
 
     blob_type = "BYTEA"
     id_column = "BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY"
 
-    def __init__(self, dsn: str, connect_timeout: int = 5, create: bool = True) -> None:
+    def __init__(
+        self, dsn: str, connect_timeout: int = 5, create: bool = True, lock_timeout: float = 10.0
+    ) -> None:
         try:
             import psycopg
         except ImportError:
@@ -262,6 +266,7 @@ class PostgresFeedbackStore(SqlFeedbackStore):
         self.dsn = dsn
         self.connect_timeout = connect_timeout
         self.create = create
+        self.lock_timeout = lock_timeout
         self._lock = threading.Lock()
         self._connection: Any = None
         try:
@@ -282,6 +287,7 @@ class PostgresFeedbackStore(SqlFeedbackStore):
 
     def _connect(self) -> Any:
         db = self._psycopg.connect(self.dsn, connect_timeout=self.connect_timeout, autocommit=True)
+        db.execute("SELECT set_config('lock_timeout', %s, false)", (f"{round(self.lock_timeout * 1000)}ms",))
         if not self.create:
             return db
         with db.transaction():

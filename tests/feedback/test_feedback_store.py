@@ -167,6 +167,46 @@ def test_a_restarted_postgresql_server_is_reconnected():
         server.remove()
 
 
+def test_a_postgresql_lock_held_elsewhere_is_unavailable_after_the_lock_timeout(postgres):
+    """A replica stuck inside a transaction holding a request id (its connection cut, the server not yet
+    aware) makes a retry of that request wait on the row: it is UNAVAILABLE after the lock timeout, not
+    a thread blocked (with the store's lock, so every other record behind it) until the server gives up."""
+    import threading
+
+    import psycopg
+
+    from roboeye.feedback.store import PostgresFeedbackStore
+
+    dsn = postgres.new_database("stuck")
+    store = PostgresFeedbackStore(dsn, lock_timeout=1.0)
+    record_feedback(store, _feedback((jpeg(1),)))  # the tables exist
+    stuck = psycopg.connect(dsn)
+    stuck.execute(
+        "INSERT INTO feedback_records (request_id, recorded_at, station_id, catalog_version, "
+        "answered_item_ids, verdict, true_item_id, new_item, view_count) "
+        "VALUES ('r1', 0, 's', 'v1', '[]', 'identified', 'obj2', false, 0)"
+    )
+    outcome: list[object] = []
+
+    def retry() -> None:
+        try:
+            outcome.append(record_feedback(store, _feedback((jpeg(2),), request_id="r1")))
+        except UnavailableError as exc:
+            outcome.append(exc)
+
+    caller = threading.Thread(target=retry)
+    caller.start()
+    caller.join(10)
+    stuck.rollback()  # lets a caller that is still waiting go on
+    caller.join()
+    stuck.close()
+    assert len(outcome) == 1 and isinstance(outcome[0], UnavailableError), outcome
+    assert "lock timeout" in str(outcome[0])
+    _, receipt = record_feedback(store, _feedback((jpeg(3),), request_id="r1"))  # the next call goes on
+    assert receipt.created
+    store.close()
+
+
 def test_unknown_store_kinds_are_refused():
     for dsn, message in (
         ("mysql://x", "unknown feedback store 'mysql'"),
