@@ -22,7 +22,9 @@ if TYPE_CHECKING:
 MAX_VIEWS = 3  # as Identify takes
 MAX_ANSWERED_ITEMS = 100  # Identify's largest top_k
 MAX_REQUEST_ID_CHARS = 128
-IMAGE_EXTENSIONS = {"JPEG": "jpg", "PNG": "png", "WEBP": "webp"}  # by the format read_header reports
+# by the format read_header reports; MPO is a JPEG with further pictures after the first (phone and
+# stereo cameras), which every JPEG reader reads as its first
+IMAGE_EXTENSIONS = {"JPEG": "jpg", "MPO": "jpg", "PNG": "png", "WEBP": "webp"}
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,7 @@ def check_id(value: str, what: str, max_chars: int = MAX_ITEM_ID_CHARS) -> str:
 
 def check_feedback(feedback: Feedback, limits: ImageLimits | None = None) -> list[str]:
     """Check every size and id of ``feedback`` without decoding a pixel; returns each view's image format
-    (JPEG, PNG, WEBP) from its header. Identify's image limits apply to each view."""
+    (a key of IMAGE_EXTENSIONS) from its header. Identify's image limits apply to each view."""
     from roboeye.images import ImageLimits, read_header  # loads cv2: not when a client imports this module
 
     limits = limits or ImageLimits()

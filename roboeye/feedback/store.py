@@ -79,7 +79,7 @@ _SELECT_IMAGE = "SELECT data FROM feedback_images WHERE sha256 = ?"
 @dataclass(frozen=True)
 class StoredView:
     sha256: str
-    format: str  # JPEG, PNG or WEBP
+    format: str  # as read_header reports it: a key of IMAGE_EXTENSIONS
 
     @property
     def file_name(self) -> str:

@@ -306,3 +306,25 @@ def test_export_of_a_store_that_is_not_there_is_refused_and_makes_nothing(tmp_pa
     assert main(["feedback", "export", "--store", f"sqlite:///{missing}", "--out", str(out)]) == 2
     assert f"no feedback store at {missing}" in capsys.readouterr().err
     assert not missing.exists() and not out.exists()
+
+
+def test_a_jpeg_with_more_pictures_is_exported_as_a_jpeg(tmp_path):
+    """Phone and stereo cameras write JPEGs with further pictures after the first (an MP extension), which
+    Pillow reads as MPO: the export names it .jpg, as any JPEG, and does not stop at it."""
+    import io
+
+    from PIL import Image
+
+    from indexer.csv_files import read_catalog_csv
+    from indexer.feedback_export import export_feedback
+
+    image = Image.open(io.BytesIO(jpeg(1)))
+    buffer = io.BytesIO()
+    image.save(buffer, format="MPO", save_all=True, append_images=[image])
+    mpo = buffer.getvalue()
+    store = open_store(f"sqlite:///{tmp_path / 'feedback.db'}")
+    record_feedback(store, _feedback((mpo,), true_item_id="new-1", new_item=True))
+    export_feedback(store, tmp_path / "export")
+    [row] = read_catalog_csv(tmp_path / "export" / "catalog_additions.csv")
+    assert (row.item_id, row.image.name) == ("new-1", f"{hashlib.sha256(mpo).hexdigest()}.jpg")
+    assert row.image.read_bytes() == mpo
