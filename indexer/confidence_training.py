@@ -130,12 +130,16 @@ def isotonic_knots(
     z: np.ndarray, y: np.ndarray, weight: np.ndarray | None = None
 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Isotonic regression of 0/1 ``y`` on ``z`` (pool-adjacent-violators), each answer counting
-    ``weight`` times (1 without): (block mean z, block mean y)."""
+    ``weight`` times (1 without): (block mean z, block mean y). Answers of one z start in one block:
+    a tie is one point, whatever the answers' order."""
     order = np.argsort(z, kind="stable")
     w = np.ones(len(z)) if weight is None else np.asarray(weight, np.float64)
+    z_sorted, y_sorted, w_sorted = z[order], y[order], w[order]
+    starts = np.r_[0, np.nonzero(np.diff(z_sorted))[0] + 1]  # each distinct z's first answer
+    tied = np.add.reduceat(np.c_[w_sorted * z_sorted, w_sorted * y_sorted, w_sorted], starts).tolist()
     blocks: list[list[float]] = []  # [sum w z, sum w y, sum w]
-    for zi, yi, wi in zip(z[order].tolist(), y[order].tolist(), w[order].tolist(), strict=True):
-        blocks.append([wi * zi, wi * yi, wi])
+    for block in tied:
+        blocks.append(block)
         while len(blocks) > 1 and blocks[-2][1] / blocks[-2][2] >= blocks[-1][1] / blocks[-1][2]:
             last = blocks.pop()
             blocks[-1] = [a + b for a, b in zip(blocks[-1], last, strict=True)]

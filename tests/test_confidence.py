@@ -433,6 +433,16 @@ def test_isotonic_regression_pools_adjacent_violators():
     assert np.all(np.diff(values) > 0)
 
 
+def test_isotonic_regression_pools_tied_logits_whatever_their_order():
+    # two answers of one logit, one right: 0.5 in either order (before, 1.0 where the right one came last)
+    for y in ([0.0, 1.0], [1.0, 0.0]):
+        knots = isotonic_knots(np.array([1.0, 1.0]), np.array(y))
+        assert np.interp(1.0, *knots) == pytest.approx(0.5)
+    z = np.array([0.0, 1.0, 1.0, 1.0, 2.0])
+    for y in ([0, 0, 0, 1, 1], [0, 1, 0, 0, 1]):  # one right of the three at 1 (before: 0.4, 1 / 3)
+        assert np.interp(1.0, *isotonic_knots(z, np.array(y, float))) == pytest.approx(1 / 3)
+
+
 def test_operating_point_is_the_lowest_threshold_reaching_the_precision_and_the_target_itself():
     p, correct = np.array([0.999, 0.995, 0.993, 0.991]), np.array([1, 1, 0, 1], bool)
     threshold, point = operating_point(p, correct, 0.99)
