@@ -207,18 +207,28 @@ class Head:
     @classmethod
     def from_dict(cls, spec: dict[str, Any], f: int) -> Head:
         """``f``: how many features its calibrator has."""
+        if not isinstance(spec, dict):
+            raise ValueError(f"a head is {spec!r}, not a mapping")
         isotonic = spec.get("isotonic")
         head = cls(
             int(spec["listed"]),
-            tuple(float(v) for v in spec["mean"]),
-            tuple(float(v) for v in spec["scale"]),
-            tuple(float(v) for v in spec["coefficients"]),
-            None if isotonic is None else (tuple(map(float, isotonic[0])), tuple(map(float, isotonic[1]))),
+            _finite(spec["mean"], "a head's means"),
+            _finite(spec["scale"], "a head's scales"),
+            _finite(spec["coefficients"], "a head's coefficients"),
+            None
+            if isotonic is None
+            else (_finite(isotonic[0], "isotonic logits"), _finite(isotonic[1], "isotonic probabilities")),
         )
         if len(head.mean) != f or len(head.scale) != f or len(head.coefficients) != f + 1:
             raise ValueError(f"a head of {f} features needs {f} means and scales and {f + 1} coefficients")
-        if isotonic is not None and (len(head.isotonic[0]) != len(head.isotonic[1]) or not head.isotonic[0]):
-            raise ValueError("the isotonic knots need as many logits as probabilities, at least one")
+        if min(head.scale) <= 0.0:
+            raise ValueError(f"a head's scales must be positive, got {list(head.scale)}")
+        if head.isotonic is not None:
+            logits, probabilities = head.isotonic
+            if len(logits) != len(probabilities) or not logits:
+                raise ValueError("the isotonic knots need as many logits as probabilities, at least one")
+            if np.any(np.diff(logits) < 0) or not all(0.0 <= p <= 1.0 for p in probabilities):
+                raise ValueError("the isotonic knots need ascending logits and probabilities in [0, 1]")
         return head
 
 
@@ -330,15 +340,22 @@ class Calibrator:
         try:
             features = check_features(section["features"])
             heads = _heads(section["heads"], len(features))
+            if not heads:
+                raise ValueError("it has no heads")
             relative = section.get("relative")  # older bundles: none
             relative_features = check_features(relative["features"]) if relative else ()
             relative_heads = _heads(relative["heads"], len(relative_features)) if relative else ()
             if relative and len(relative_heads) != len(heads):
                 raise ValueError(f"{len(relative_heads)} relative heads for {len(heads)} heads")
+            threshold = float(section["threshold"])
+            if not 0.0 <= threshold <= UNREACHABLE:
+                raise ValueError(f"the threshold {threshold} is not a probability (nor UNREACHABLE)")
             absent = section.get("absent_threshold")  # older bundles: none, so never NOT_IN_CATALOG
+            if absent is not None and not 0.0 <= float(absent) <= 1.0:
+                raise ValueError(f"the absent threshold {absent} is not a probability")
             return cls(
                 heads,
-                float(section["threshold"]),
+                threshold,
                 dict(section.get("stats", {})),
                 features,
                 None if absent is None else float(absent),
@@ -351,6 +368,15 @@ class Calibrator:
 
 def _heads(specs: Sequence[dict[str, Any]], f: int) -> tuple[Head, ...]:
     heads = tuple(Head.from_dict(h, f) for h in specs)
-    if [h.listed for h in heads] != list(range(1, len(heads) + 1)):
-        raise ValueError(f"its heads claim {[h.listed for h in heads]} items, not 1, 2, ...")
+    claims = [h.listed for h in heads]
+    if len(heads) > MAX_LISTED or claims != list(range(1, len(heads) + 1)):
+        raise ValueError(f"its heads claim {claims} items, not 1, 2, ... (at most {MAX_LISTED})")
     return heads
+
+
+def _finite(values: Sequence[Any], what: str) -> tuple[float, ...]:
+    """``values`` as floats, if every one is a finite number."""
+    numbers = tuple(float(v) for v in values)
+    if not all(math.isfinite(v) for v in numbers):
+        raise ValueError(f"{what} must be finite numbers, got {list(numbers)}")
+    return numbers

@@ -1,6 +1,7 @@
 """The answer's calibrator and verdict (roboeye/confidence.py), its fitting, and the open-set figures."""
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -360,6 +361,32 @@ def test_calibrator_round_trips_through_the_manifest_and_refuses_bad_sections(fi
         Calibrator.from_manifest({**section, "heads": section["heads"][1:]})
     with pytest.raises(BundleError, match="coefficients"):
         Calibrator.from_manifest({**section, "heads": [{**section["heads"][0], "coefficients": [1.0]}]})
+
+
+def _first_head(**change) -> Callable[[dict], dict]:
+    """A change of a calibrator's section: its first head's ``change``d."""
+    return lambda section: {"heads": [{**section["heads"][0], **change}, *section["heads"][1:]]}
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        (lambda _: {"threshold": math.nan}, "threshold nan"),  # before: loaded, never IDENTIFIED
+        (lambda _: {"threshold": -1.0}, "threshold -1.0"),  # before: every answer IDENTIFIED
+        (lambda _: {"absent_threshold": 5.0}, "absent threshold 5.0"),  # before: unsure read NOT_IN_CATALOG
+        (lambda _: {"heads": []}, "no heads"),  # before: loaded, then every answer crashed
+        (lambda _: {"heads": [[1.0]]}, "not a mapping"),  # before: AttributeError
+        (lambda s: {"heads": [*s["heads"], {**s["heads"][-1], "listed": 4}]}, "at most 3"),  # 4 listed
+        (_first_head(scale=[0.0] * len(ANSWER_FEATURES)), "scales must be positive"),
+        (_first_head(coefficients=[math.inf] * (len(ANSWER_FEATURES) + 1)), "finite"),
+        (_first_head(isotonic=[[2.0, 1.0], [0.1, 0.9]]), "ascending logits"),
+        (_first_head(isotonic=[[1.0, 2.0], [0.1, 1.5]]), r"probabilities in \[0, 1\]"),
+    ],
+)
+def test_a_calibrator_with_malformed_values_is_refused_naming_them(fitted, change, named):
+    section = fitted.as_dict()
+    with pytest.raises(BundleError, match=named):
+        Calibrator.from_manifest({**section, **change(section)})
 
 
 def test_an_older_bundles_calibrator_reads_the_features_it_was_fitted_on():
