@@ -218,11 +218,17 @@ def left_out_rows(
 ) -> tuple[AnswerRows, np.ndarray]:
     """The answers of every known item's query with its item left out (``leave_item_out``), and
     the index in ``evidence`` of each answer's query. The pool is cut to the geometric scores
-    left where the item's references took some of them."""
+    left where the item's references took some of them. A query whose references are all of its item
+    (the catalog's only one) has no answer left: one of no item is NOT_IN_CATALOG whatever the heads
+    say (``Calibrator.assess``), so it shows nothing of how an unknown item's photo is answered."""
     item_of_reference = index.item_of_reference
     catalog_items = set(item_of_reference.tolist())
-    known = [n for n, ev in enumerate(evidence) if ev.truth in catalog_items]
-    left_out = [leave_item_out(evidence[n], item_of_reference) for n in known]
+    known, left_out = [], []
+    for n, ev in enumerate(evidence):
+        left = leave_item_out(ev, item_of_reference) if ev.truth in catalog_items else None
+        if left is not None and len(left.ref_ids):
+            known.append(n)
+            left_out.append(left)
     depth = min((len(ev.geo) for ev in left_out if len(ev.geo)), default=pool)
     rows = answer_rows(left_out, index, min(pool, depth), fusion, [fired[n] for n in known], text)
     return rows, np.asarray(known, int)[rows.query]

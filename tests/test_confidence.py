@@ -17,6 +17,7 @@ from indexer.confidence_training import (
     fit_calibrator,
     isotonic_knots,
     leave_item_out,
+    left_out_rows,
     operating_point,
     out_of_fold,
     query_groups,
@@ -327,6 +328,22 @@ def test_leaving_an_item_out_drops_its_references_and_their_geometric_scores():
     kept = ITEMS[ev.ref_ids] != ev.truth
     np.testing.assert_array_equal(left.geo, ev.geo[kept[: len(ev.geo)]])
     np.testing.assert_array_equal(left.ref_scores, ev.ref_scores[kept])
+
+
+def test_an_item_alone_in_its_catalog_leaves_no_left_out_answer():
+    index = CatalogIndex(build_flat_index(np.eye(1, 4, dtype=np.float32)), ["only"])
+    rng = np.random.default_rng(0)
+    known = [_evidence("only", [rng.uniform(0.5, 0.9)], [rng.uniform(0.4, 1.0)], f"k{n}") for n in range(30)]
+    unknown = [_evidence(f"new-{n}", [rng.uniform(0.1, 0.6)], [0.0], f"u{n}") for n in range(15)]
+    fusion = Fusion("linear", weight=0.5)
+    left, _ = left_out_rows(known, index, 8, fusion, [True] * len(known))
+    assert len(left.query) == 0  # before: 30 answers of no item, taken for unknown items' photos
+    # its photos alone have no wrong answer to calibrate on (before: a NOT_IN_CATALOG threshold
+    # "evidenced" by those empty answers, which are NOT_IN_CATALOG whatever the heads say)
+    calibrator, why = fit_calibrator(known, index, 8, fusion, [True] * len(known))
+    assert calibrator is None and "nothing to calibrate" in why
+    calibrator, why = fit_calibrator(known + unknown, index, 8, fusion, [True] * 45)
+    assert why == "" and calibrator.stats["absence_point"]["left_out_answers"] == 0
 
 
 def test_answer_features_compare_the_claimed_items_with_the_others():
