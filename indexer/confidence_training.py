@@ -481,8 +481,9 @@ def fit_calibrator(
     )
     group = query_groups(evidence)
     queries = int(group.max()) + 1 if len(group) else 0
-    if queries < max(config.min_queries, config.folds):
-        return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
+    needed = max(config.min_queries, config.folds)  # every fold holds out a query
+    if queries < needed:
+        return None, f"{queries} calibration queries, at least {needed} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired, text)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired, text)
     stand_in, weight = np.zeros(len(rows.query), bool), np.ones(len(rows.query))

@@ -170,6 +170,8 @@ class ConfidenceConfig:
         share = self.expected_unknown_share
         if not 0.0 < share < 1.0:
             raise ValueError(f"the expected unknown share must be in (0, 1), got {share}")
+        if self.folds < 2:
+            raise ValueError(f"out-of-fold evidence needs at least 2 folds, got {self.folds}")
 
 
 @dataclass(frozen=True)

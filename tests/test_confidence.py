@@ -432,6 +432,13 @@ def test_no_calibrator_without_wrong_answers_or_enough_queries():
     assert calibrator is None and "at least 20" in why
     with pytest.raises(ValueError, match="target precision"):
         fit_calibrator(few, INDEX, 8, fusion, [True] * len(few), ConfidenceConfig(target_precision=0.0))
+    # every fold holds out a query: more folds than queries are named (before: "at least 0")
+    many_folds = ConfidenceConfig(min_queries=0, folds=13)
+    calibrator, why = fit_calibrator(few, INDEX, 8, fusion, [True] * len(few), many_folds)
+    assert calibrator is None and "12 calibration queries, at least 13" in why
+    for folds in (0, 1):  # before: a crash deep in the fit (no fold, or one that trains on nothing)
+        with pytest.raises(ValueError, match="at least 2 folds"):
+            ConfidenceConfig(folds=folds)
 
 
 def test_a_querys_answers_on_its_first_views_count_as_that_one_query():
