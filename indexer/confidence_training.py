@@ -130,12 +130,16 @@ def isotonic_knots(
     z: np.ndarray, y: np.ndarray, weight: np.ndarray | None = None
 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Isotonic regression of 0/1 ``y`` on ``z`` (pool-adjacent-violators), each answer counting
-    ``weight`` times (1 without): (block mean z, block mean y)."""
+    ``weight`` times (1 without): (block mean z, block mean y). Answers of one z start in one block:
+    a tie is one point, whatever the answers' order."""
     order = np.argsort(z, kind="stable")
     w = np.ones(len(z)) if weight is None else np.asarray(weight, np.float64)
+    z_sorted, y_sorted, w_sorted = z[order], y[order], w[order]
+    starts = np.r_[0, np.nonzero(np.diff(z_sorted))[0] + 1]  # each distinct z's first answer
+    tied = np.add.reduceat(np.c_[w_sorted * z_sorted, w_sorted * y_sorted, w_sorted], starts).tolist()
     blocks: list[list[float]] = []  # [sum w z, sum w y, sum w]
-    for zi, yi, wi in zip(z[order].tolist(), y[order].tolist(), w[order].tolist(), strict=True):
-        blocks.append([wi * zi, wi * yi, wi])
+    for block in tied:
+        blocks.append(block)
         while len(blocks) > 1 and blocks[-2][1] / blocks[-2][2] >= blocks[-1][1] / blocks[-1][2]:
             last = blocks.pop()
             blocks[-1] = [a + b for a, b in zip(blocks[-1], last, strict=True)]
@@ -214,11 +218,17 @@ def left_out_rows(
 ) -> tuple[AnswerRows, np.ndarray]:
     """The answers of every known item's query with its item left out (``leave_item_out``), and
     the index in ``evidence`` of each answer's query. The pool is cut to the geometric scores
-    left where the item's references took some of them."""
+    left where the item's references took some of them. A query whose references are all of its item
+    (the catalog's only one) has no answer left: one of no item is NOT_IN_CATALOG whatever the heads
+    say (``Calibrator.assess``), so it shows nothing of how an unknown item's photo is answered."""
     item_of_reference = index.item_of_reference
     catalog_items = set(item_of_reference.tolist())
-    known = [n for n, ev in enumerate(evidence) if ev.truth in catalog_items]
-    left_out = [leave_item_out(evidence[n], item_of_reference) for n in known]
+    known, left_out = [], []
+    for n, ev in enumerate(evidence):
+        left = leave_item_out(ev, item_of_reference) if ev.truth in catalog_items else None
+        if left is not None and len(left.ref_ids):
+            known.append(n)
+            left_out.append(left)
     depth = min((len(ev.geo) for ev in left_out if len(ev.geo)), default=pool)
     rows = answer_rows(left_out, index, min(pool, depth), fusion, [fired[n] for n in known], text)
     return rows, np.asarray(known, int)[rows.query]
@@ -471,8 +481,9 @@ def fit_calibrator(
     )
     group = query_groups(evidence)
     queries = int(group.max()) + 1 if len(group) else 0
-    if queries < max(config.min_queries, config.folds):
-        return None, f"{queries} calibration queries, at least {config.min_queries} are needed"
+    needed = max(config.min_queries, config.folds)  # every fold holds out a query
+    if queries < needed:
+        return None, f"{queries} calibration queries, at least {needed} are needed"
     rows = answer_rows(evidence, index, pool, fusion, fired, text)
     left, left_query = left_out_rows(evidence, index, pool, fusion, fired, text)
     stand_in, weight = np.zeros(len(rows.query), bool), np.ones(len(rows.query))

@@ -1,6 +1,7 @@
 """The answer's calibrator and verdict (roboeye/confidence.py), its fitting, and the open-set figures."""
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from indexer.confidence_training import (
     fit_calibrator,
     isotonic_knots,
     leave_item_out,
+    left_out_rows,
     operating_point,
     out_of_fold,
     query_groups,
@@ -328,6 +330,22 @@ def test_leaving_an_item_out_drops_its_references_and_their_geometric_scores():
     np.testing.assert_array_equal(left.ref_scores, ev.ref_scores[kept])
 
 
+def test_an_item_alone_in_its_catalog_leaves_no_left_out_answer():
+    index = CatalogIndex(build_flat_index(np.eye(1, 4, dtype=np.float32)), ["only"])
+    rng = np.random.default_rng(0)
+    known = [_evidence("only", [rng.uniform(0.5, 0.9)], [rng.uniform(0.4, 1.0)], f"k{n}") for n in range(30)]
+    unknown = [_evidence(f"new-{n}", [rng.uniform(0.1, 0.6)], [0.0], f"u{n}") for n in range(15)]
+    fusion = Fusion("linear", weight=0.5)
+    left, _ = left_out_rows(known, index, 8, fusion, [True] * len(known))
+    assert len(left.query) == 0  # before: 30 answers of no item, taken for unknown items' photos
+    # its photos alone have no wrong answer to calibrate on (before: a NOT_IN_CATALOG threshold
+    # "evidenced" by those empty answers, which are NOT_IN_CATALOG whatever the heads say)
+    calibrator, why = fit_calibrator(known, index, 8, fusion, [True] * len(known))
+    assert calibrator is None and "nothing to calibrate" in why
+    calibrator, why = fit_calibrator(known + unknown, index, 8, fusion, [True] * 45)
+    assert why == "" and calibrator.stats["absence_point"]["left_out_answers"] == 0
+
+
 def test_answer_features_compare_the_claimed_items_with_the_others():
     items = [
         RankedItem("a", 0.9, 0.8, 0.7, 1, 0),
@@ -362,6 +380,32 @@ def test_calibrator_round_trips_through_the_manifest_and_refuses_bad_sections(fi
         Calibrator.from_manifest({**section, "heads": [{**section["heads"][0], "coefficients": [1.0]}]})
 
 
+def _first_head(**change) -> Callable[[dict], dict]:
+    """A change of a calibrator's section: its first head's ``change``d."""
+    return lambda section: {"heads": [{**section["heads"][0], **change}, *section["heads"][1:]]}
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        (lambda _: {"threshold": math.nan}, "threshold nan"),  # before: loaded, never IDENTIFIED
+        (lambda _: {"threshold": -1.0}, "threshold -1.0"),  # before: every answer IDENTIFIED
+        (lambda _: {"absent_threshold": 5.0}, "absent threshold 5.0"),  # before: unsure read NOT_IN_CATALOG
+        (lambda _: {"heads": []}, "no heads"),  # before: loaded, then every answer crashed
+        (lambda _: {"heads": [[1.0]]}, "not a mapping"),  # before: AttributeError
+        (lambda s: {"heads": [*s["heads"], {**s["heads"][-1], "listed": 4}]}, "at most 3"),  # 4 listed
+        (_first_head(scale=[0.0] * len(ANSWER_FEATURES)), "scales must be positive"),
+        (_first_head(coefficients=[math.inf] * (len(ANSWER_FEATURES) + 1)), "finite"),
+        (_first_head(isotonic=[[2.0, 1.0], [0.1, 0.9]]), "ascending logits"),
+        (_first_head(isotonic=[[1.0, 2.0], [0.1, 1.5]]), r"probabilities in \[0, 1\]"),
+    ],
+)
+def test_a_calibrator_with_malformed_values_is_refused_naming_them(fitted, change, named):
+    section = fitted.as_dict()
+    with pytest.raises(BundleError, match=named):
+        Calibrator.from_manifest({**section, **change(section)})
+
+
 def test_an_older_bundles_calibrator_reads_the_features_it_was_fitted_on():
     old = ["score_2d", "lead_2d", "geometric", "lead_geometric", "reranked"]  # before over_siblings_2d
     head = Head(1, (0.0,) * 5, (1.0,) * 5, (10.0, 0.0, 0.0, 0.0, 0.0, -5.0))  # logit 10 * score_2d - 5
@@ -388,6 +432,13 @@ def test_no_calibrator_without_wrong_answers_or_enough_queries():
     assert calibrator is None and "at least 20" in why
     with pytest.raises(ValueError, match="target precision"):
         fit_calibrator(few, INDEX, 8, fusion, [True] * len(few), ConfidenceConfig(target_precision=0.0))
+    # every fold holds out a query: more folds than queries are named (before: "at least 0")
+    many_folds = ConfidenceConfig(min_queries=0, folds=13)
+    calibrator, why = fit_calibrator(few, INDEX, 8, fusion, [True] * len(few), many_folds)
+    assert calibrator is None and "12 calibration queries, at least 13" in why
+    for folds in (0, 1):  # before: a crash deep in the fit (no fold, or one that trains on nothing)
+        with pytest.raises(ValueError, match="at least 2 folds"):
+            ConfidenceConfig(folds=folds)
 
 
 def test_a_querys_answers_on_its_first_views_count_as_that_one_query():
@@ -431,6 +482,16 @@ def test_isotonic_regression_pools_adjacent_violators():
     z = rng.normal(size=200)
     _, values = isotonic_knots(z, (rng.random(200) < 1 / (1 + np.exp(-2 * z))).astype(float))
     assert np.all(np.diff(values) > 0)
+
+
+def test_isotonic_regression_pools_tied_logits_whatever_their_order():
+    # two answers of one logit, one right: 0.5 in either order (before, 1.0 where the right one came last)
+    for y in ([0.0, 1.0], [1.0, 0.0]):
+        knots = isotonic_knots(np.array([1.0, 1.0]), np.array(y))
+        assert np.interp(1.0, *knots) == pytest.approx(0.5)
+    z = np.array([0.0, 1.0, 1.0, 1.0, 2.0])
+    for y in ([0, 0, 0, 1, 1], [0, 1, 0, 0, 1]):  # one right of the three at 1 (before: 0.4, 1 / 3)
+        assert np.interp(1.0, *isotonic_knots(z, np.array(y, float))) == pytest.approx(1 / 3)
 
 
 def test_operating_point_is_the_lowest_threshold_reaching_the_precision_and_the_target_itself():
