@@ -8,7 +8,7 @@ from shared_data import require_datasets
 
 from roboeye.backends import ReferenceData, SiftRansacScorer
 from roboeye.backends.sift_ransac import SiftRansacConfig
-from roboeye.backends.verification import hull_area, reference_coverage
+from roboeye.backends.verification import homography_inliers, hull_area, reference_coverage
 from roboeye.errors import OptionError
 from roboeye.images import ImageLimits, decode_image
 
@@ -74,3 +74,18 @@ def test_the_item_outline_is_where_the_reference_lies_in_the_view_in_its_pixels(
     assert hull_area(outline) > 0.6 * h * w
     blank = np.full_like(view, 255)
     assert scorer.item_outline(scorer.prepare_query(blank), reference, blank.shape[:2]) is None
+
+
+def test_fewer_than_four_matches_give_no_inliers_whatever_min_matches_allows():
+    """A homography needs 4 matches: with ``min_matches`` below that, a view with fewer good
+    matches scores as 0 inliers instead of OpenCV refusing the sample (a 16 px crop has a handful)."""
+    points = np.array([[0, 0], [10, 0], [0, 10]], np.float32)
+    count, pairs = homography_inliers(points, points + 5, 6.0)
+    assert count == 0 and pairs.shape == (0, 4)
+    root = require_datasets() / "opencv_samples" / "images"
+    box = decode_image((root / "box.png").read_bytes(), ImageLimits())
+    scorer = SiftRansacScorer(SiftRansacConfig(min_matches=1))
+    reference = ReferenceData(0, scorer.precompute_reference(box))
+    tiny = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    scores = scorer.score(scorer.prepare_query(tiny), [reference])
+    assert scores.tolist() == [pytest.approx(scorer.probability(0))]

@@ -153,7 +153,7 @@ class TeblidScorer(InlierVerifier):
         # found the same neighbours 4x faster than OpenCV's BFMatcher(NORM_HAMMING) (1500 x 1500: 2.7 ms)
         distances, neighbours = faiss.knn_hamming(query.descriptors, ref.descriptors, 2)  # (N, 2) each
         good = np.flatnonzero(distances[:, 0] < self.cfg.ratio * distances[:, 1])  # Lowe's ratio test
-        if len(good) < max(self.cfg.min_matches, 4):
+        if len(good) < self.cfg.min_matches:
             return 0, none
         matched = ref.points[neighbours[good, 0]]
         return homography_inliers(query.points[good], matched, self.cfg.reprojection_px)

@@ -13,7 +13,10 @@ from roboeye.backends.base import GeometricScorer, ReferenceData
 
 
 def homography_inliers(src: np.ndarray, dst: np.ndarray, reprojection_px: float) -> tuple[int, np.ndarray]:
-    """MAGSAC++ homography inliers of (M, 2) matched points: the count and the (M', 4) inlier pairs."""
+    """MAGSAC++ homography inliers of (M, 2) matched points: the count and the (M', 4) inlier pairs
+    (none for fewer than the 4 matches a homography needs)."""
+    if len(src) < 4:
+        return 0, np.zeros((0, 4), np.float32)
     _, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, reprojection_px)
     if mask is None:
         return 0, np.zeros((0, 4), np.float32)

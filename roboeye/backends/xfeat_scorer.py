@@ -200,7 +200,7 @@ class XFeatScorer(InlierVerifier):
         ref = self._reference(reference)
         none = np.zeros((0, 4), np.float32)
         i0, i1 = self.match(query, ref)
-        if len(i0) < max(self.cfg.min_matches, 4):
+        if len(i0) < self.cfg.min_matches:
             return 0, none
         return homography_inliers(query.points[i0], ref.points[i1], self.cfg.reprojection_px)
 
