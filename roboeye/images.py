@@ -22,6 +22,7 @@ ALLOWED_FORMATS = ("JPEG", "PNG", "WEBP")
 DECODE_BYTES_PER_PIXEL = 4 + 3 + 3
 DECODE_BUDGET_BYTES = 512 * 1024 * 1024
 DECODE_WAIT_SECONDS = 5.0  # the longest a call without a deadline waits for decode memory
+WIDE_GREY_MODES = ("I", "I;16", "I;16B", "I;16L")  # a 16-bit greyscale PNG opens as one of these
 
 
 @dataclass(frozen=True)
@@ -110,8 +111,9 @@ def decode_image(
 ) -> np.ndarray:
     """Decode an encoded JPEG/PNG/WebP into an RGB uint8 array (H, W, 3).
 
-    EXIF orientation is applied; transparency is composited onto white. The decode waits for room
-    in ``budget`` until ``deadline`` (time.monotonic()), then OverloadedError.
+    EXIF orientation is applied; transparency is composited onto white; 16-bit grey is scaled to 8
+    bits. The decode waits for room in ``budget`` until ``deadline`` (time.monotonic()), then
+    OverloadedError.
     """
     image = read_header(data, limits, what)
     width, height = image.size
@@ -142,6 +144,9 @@ def _decode(image: Image.Image, what: str) -> np.ndarray:
             warnings.simplefilter("ignore")
             image.load()
             image = ImageOps.exif_transpose(image)
+            if image.mode in WIDE_GREY_MODES:  # Pillow's convert clips these at 255 rather than scaling
+                wide = np.clip(np.asarray(image), 0, 65535)  # "I" is 32-bit, its PNG values 16-bit
+                image = Image.fromarray((wide >> 8).astype(np.uint8), "L")
             if image.mode in ("RGBA", "LA", "PA") or (image.mode == "P" and "transparency" in image.info):
                 rgba = image.convert("RGBA")
                 background = Image.new("RGBA", rgba.size, (255, 255, 255, 255))

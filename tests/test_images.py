@@ -131,3 +131,13 @@ def test_decoding_views_stops_between_views_past_the_deadline():
         decode_views(views, LIMITS, deadline=time.monotonic() - 1)
     with pytest.raises(InvalidInputError, match="view 2"):  # every header before any decode
         decode_views([_image("PNG"), b"junk"], LIMITS)
+
+
+def test_a_16_bit_greyscale_png_is_scaled_to_8_bits_not_clipped():
+    """Pillow's convert of a 16-bit grey image to RGB clips every value above 255 to white."""
+    grey = np.array([[0, 257 * 64, 257 * 128, 65535]], np.uint16).repeat(4, axis=1).repeat(16, axis=0)
+    buffer = io.BytesIO()
+    Image.fromarray(grey).save(buffer, format="PNG")
+    rgb = decode_image(buffer.getvalue(), LIMITS)
+    assert rgb.shape == (16, 16, 3) and rgb.dtype == np.uint8
+    assert rgb[0, ::4].tolist() == [[0] * 3, [64] * 3, [128] * 3, [255] * 3]
