@@ -64,3 +64,28 @@ def test_every_keypoint_scorer_keeps_the_scorer_contract(backend_id):
     again = scorer_class(backend_id).from_config(scorer.config())
     assert again.config() == scorer.config()
     assert again.score(again.prepare_query(scene), references).tolist() == pytest.approx(scores.tolist())
+
+
+@pytest.mark.parametrize(
+    ("backend", "options", "refusal"),
+    [
+        ("sift_ransac", {"ratio": "abc"}, "sift_ransac option ratio must be float, got 'abc'"),
+        ("sift_ransac", {"min_matches": None}, "sift_ransac option min_matches must be int, got None"),
+        ("sift_ransac", {"inlier_scale": 0}, r"inlier_scale > 0 \(got 0\)"),
+        ("sift_ransac", {"sift": 5}, "the sift option must be a mapping of SIFT settings, got 5"),
+        ("sift_ransac", {"sift": {"long_side": 0}}, r"SIFT long_side \(0\) must be >= 32"),
+        ("teblid", {"long_side": "640"}, "teblid option long_side must be int, got '640'"),
+        ("teblid", {"keypoints": "surf"}, "teblid option keypoints must be one of 'orb', 'sift'"),
+        ("xfeat", {"top_k": "many"}, "xfeat option top_k must be int, got 'many'"),
+        ("xfeat", {"min_conf": None}, "xfeat option min_conf must be float, got None"),
+        ("rootsift_vlad", {"colour_weight": "abc"}, "rootsift_vlad option colour_weight must be float"),
+        ("rootsift_vlad", {"colour_weight_candidates": 5}, "candidates must be a list of float"),
+        ("rootsift_vlad", {"sift": {"max_keypoints": True}}, "SIFT option max_keypoints must be int"),
+        ("rootsift_vlad", {"codebook_size": 0}, "rootsift_vlad codebook_size 0: each must be >= 1"),
+    ],
+)
+def test_an_option_of_the_wrong_type_or_out_of_range_is_refused_naming_it(backend, options, refusal):
+    """Refused when the backend is built, not with a TypeError (or a NaN) when it first scores."""
+    stage = embedder_class if backend == "rootsift_vlad" else scorer_class
+    with pytest.raises(OptionError, match=refusal):
+        stage(backend).from_options(options)

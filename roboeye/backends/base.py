@@ -6,11 +6,13 @@ dimension, K candidate references.
 
 from __future__ import annotations
 
+import types
+import typing
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -30,6 +32,43 @@ def check_options(backend: str, known: frozenset[str], options: dict[str, Any]) 
 
 def dataclass_option_names(config_type: type) -> frozenset[str]:
     return frozenset(f.name for f in fields(config_type))
+
+
+def check_option_types(backend: str, config: Any) -> None:
+    """OptionError naming the first field of the dataclass ``config`` whose value does not have its
+    annotated type (user options arrive as parsed JSON): int (not bool), float (an int too), str,
+    bool, a Literal's values, a union of these or None, tuple[X, ...], a nested dataclass."""
+    hints = typing.get_type_hints(type(config))
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if not _has_type(value, hints[f.name]):
+            raise OptionError(f"{backend} option {f.name} must be {_type_name(hints[f.name])}, got {value!r}")
+
+
+def _has_type(value: Any, hint: Any) -> bool:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_has_type(value, arg) for arg in args)
+    if origin is Literal:
+        return value in args
+    if origin is tuple:
+        return isinstance(value, (tuple, list)) and all(_has_type(v, args[0]) for v in value)
+    if hint is type(None):
+        return value is None
+    if hint in (int, float):
+        return isinstance(value, (int, float) if hint is float else int) and not isinstance(value, bool)
+    if hint in (str, bool) or is_dataclass(hint):
+        return isinstance(value, hint)
+    return True  # not checked here
+
+
+def _type_name(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(arg) for arg in args)
+    if origin is tuple:
+        return f"a list of {_type_name(args[0])}"
+    return getattr(hint, "__name__", None) or str(hint)
 
 
 Blocks = Sequence[tuple[int, float]]  # (length, share of the squared norm) of each unit block, in order

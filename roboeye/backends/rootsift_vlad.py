@@ -22,7 +22,13 @@ import cv2
 import faiss
 import numpy as np
 
-from roboeye.backends.base import Blocks, GlobalEmbedder, block_rescaling, dataclass_option_names
+from roboeye.backends.base import (
+    Blocks,
+    GlobalEmbedder,
+    block_rescaling,
+    check_option_types,
+    dataclass_option_names,
+)
 from roboeye.backends.sift_features import (
     SiftSettings,
     detect_sift,
@@ -31,7 +37,7 @@ from roboeye.backends.sift_features import (
     with_sift_settings,
 )
 from roboeye.backends.whitening import learned_whitening, training_pairs, unit_rows
-from roboeye.errors import BundleError
+from roboeye.errors import BundleError, OptionError
 from roboeye.images import resize_long_side
 from roboeye.local_features import LocalFeatures
 
@@ -63,12 +69,18 @@ class VladConfig:
     value_bins: int = 3
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        check_option_types("rootsift_vlad", self)
+        candidates = tuple(float(w) for w in self.colour_weight_candidates)  # JSON gives a list
+        object.__setattr__(self, "colour_weight_candidates", candidates)
+        sizes = ("codebook_size", "pca_dim", "hue_bins", "saturation_bins", "value_bins")
+        small = [f"{name} {getattr(self, name)}" for name in sizes if getattr(self, name) < 1]
+        if small:
+            raise OptionError(f"rootsift_vlad {', '.join(small)}: each must be >= 1")
+
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> VladConfig:
-        values = with_sift_settings(values)
-        if "colour_weight_candidates" in values:
-            values["colour_weight_candidates"] = tuple(float(w) for w in values["colour_weight_candidates"])
-        return cls(**values)
+        return cls(**with_sift_settings(values))
 
 
 def vlad(descriptors: np.ndarray, centroids: np.ndarray) -> np.ndarray:

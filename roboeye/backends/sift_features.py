@@ -9,6 +9,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from roboeye.backends.base import check_option_types
 from roboeye.errors import OptionError
 from roboeye.images import resize_long_side
 from roboeye.local_features import FeatureLayout, LocalFeatures
@@ -20,10 +21,20 @@ class SiftSettings:
     max_keypoints: int = 1000
     contrast_threshold: float = 0.02  # below OpenCV's 0.04: packaging is low-contrast print
 
+    def __post_init__(self) -> None:
+        check_option_types("SIFT", self)
+        if self.long_side < 32 or self.max_keypoints < 1 or self.contrast_threshold < 0:
+            raise OptionError(
+                f"SIFT long_side ({self.long_side}) must be >= 32, max_keypoints ({self.max_keypoints}) "
+                f">= 1 and contrast_threshold ({self.contrast_threshold}) >= 0"
+            )
+
 
 def with_sift_settings(values: dict[str, Any]) -> dict[str, Any]:
     """A recorded backend config with its nested ``sift`` dict turned back into SiftSettings."""
     sift = values.get("sift", {})
+    if not isinstance(sift, dict):
+        raise OptionError(f"the sift option must be a mapping of SIFT settings, got {sift!r}")
     known = {f.name for f in fields(SiftSettings)}
     unknown = sorted(set(sift) - known)
     if unknown:

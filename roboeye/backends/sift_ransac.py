@@ -13,7 +13,12 @@ from typing import Any
 import faiss
 import numpy as np
 
-from roboeye.backends.base import ReferenceData, check_options, dataclass_option_names
+from roboeye.backends.base import (
+    ReferenceData,
+    check_option_types,
+    check_options,
+    dataclass_option_names,
+)
 from roboeye.backends.sift_features import (
     SiftSettings,
     detect_sift,
@@ -40,8 +45,14 @@ class SiftRansacConfig:
     coverage_power: float = 0.5
 
     def __post_init__(self) -> None:
+        check_option_types("sift_ransac", self)
         if self.coverage_power < 0:
             raise OptionError(f"sift_ransac coverage_power must be >= 0, got {self.coverage_power}")
+        if not 0 < self.ratio <= 1 or self.inlier_scale <= 0:
+            raise OptionError(
+                f"sift_ransac ratio must be in (0, 1] (got {self.ratio}) and inlier_scale > 0 (got "
+                f"{self.inlier_scale})"
+            )
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> SiftRansacConfig:

@@ -20,7 +20,12 @@ import cv2
 import faiss
 import numpy as np
 
-from roboeye.backends.base import ReferenceData, check_options, dataclass_option_names
+from roboeye.backends.base import (
+    ReferenceData,
+    check_option_types,
+    check_options,
+    dataclass_option_names,
+)
 from roboeye.backends.sift_features import SiftSettings
 from roboeye.backends.verification import InlierVerifier, homography_inliers
 from roboeye.errors import InvalidInputError, OptionError
@@ -49,10 +54,7 @@ class TeblidConfig:
     coverage_power: float = 0.5  # as sift_ransac's (verification.reference_coverage); 0: the count alone
 
     def __post_init__(self) -> None:
-        if self.keypoints not in _WINDOW_SCALE:
-            raise OptionError(
-                f"teblid keypoints must be one of {sorted(_WINDOW_SCALE)}, got {self.keypoints!r}"
-            )
+        check_option_types("teblid", self)  # keypoints among them
         if self.bits not in _BITS:
             raise OptionError(f"teblid bits must be one of {sorted(_BITS)}, got {self.bits!r}")
         if self.long_side < 32 or self.max_keypoints < 1:

@@ -20,7 +20,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from roboeye.backends.base import ReferenceData
+from roboeye.backends.base import ReferenceData, check_option_types
 from roboeye.backends.verification import InlierVerifier, homography_inliers
 from roboeye.bundle import sha256_file
 from roboeye.errors import CheckpointError, InvalidInputError, OptionError
@@ -62,8 +62,7 @@ class XFeatConfig:
     lighterglue_weights: str | None = None  # default: the package's weights/xfeat-lighterglue.pt
 
     def __post_init__(self) -> None:
-        if self.matcher not in ("lighterglue", "mnn"):
-            raise OptionError(f"xfeat matcher must be 'lighterglue' or 'mnn', got {self.matcher!r}")
+        check_option_types("xfeat", self)  # matcher among them
         if self.long_side < 32 or self.top_k < 1:
             raise OptionError(
                 f"xfeat long_side ({self.long_side}) must be >= 32 and top_k ({self.top_k}) >= 1"
@@ -83,10 +82,11 @@ class XFeatConfig:
             kind = kinds[key]
             if value is None or not isinstance(value, str):
                 out[key] = value
-            elif kind == "int":
-                out[key] = int(value)
-            elif kind == "float":
-                out[key] = float(value)
+            elif kind in ("int", "float"):
+                try:
+                    out[key] = int(value) if kind == "int" else float(value)
+                except ValueError:
+                    raise OptionError(f"xfeat option {key} must be {kind}, got {value!r}") from None
             else:
                 out[key] = value
         return cls(**out)
