@@ -91,6 +91,9 @@ def test_options_are_checked_and_converted() -> None:
         tr.RapidOcrReader.from_options({"lang": "sv"})
     with pytest.raises(OptionError, match="det_side"):
         tr.RapidOcrConfig(det_side=8)
+    for value in (None, [480]):  # JSON null or a list: refused, not a TypeError
+        with pytest.raises(OptionError, match="rapidocr options"):
+            tr.RapidOcrConfig.from_dict({"det_side": value})
 
 
 def test_a_missing_rapidocr_names_the_install(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -135,7 +135,7 @@ class RapidOcrConfig:
         kinds = {f.name: f.type for f in fields(cls)}
         try:
             return cls(**{k: int(v) if kinds[k] == "int" else float(v) for k, v in values.items()})
-        except ValueError as exc:
+        except (TypeError, ValueError) as exc:  # e.g. "abc", null or a list for a number
             raise OptionError(f"rapidocr options {values}: {exc}") from exc
 
 
