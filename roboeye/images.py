@@ -147,7 +147,8 @@ def _decode(image: Image.Image, what: str) -> np.ndarray:
             if image.mode in WIDE_GREY_MODES:  # Pillow's convert clips these at 255 rather than scaling
                 wide = np.clip(np.asarray(image), 0, 65535)  # "I" is 32-bit, its PNG values 16-bit
                 image = Image.fromarray((wide >> 8).astype(np.uint8), "L")
-            if image.mode in ("RGBA", "LA", "PA") or (image.mode == "P" and "transparency" in image.info):
+            # a palette, grey or RGB PNG may name one transparent value or colour (its tRNS chunk)
+            if image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info:
                 rgba = image.convert("RGBA")
                 background = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
                 image = Image.alpha_composite(background, rgba)

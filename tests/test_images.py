@@ -141,3 +141,15 @@ def test_a_16_bit_greyscale_png_is_scaled_to_8_bits_not_clipped():
     rgb = decode_image(buffer.getvalue(), LIMITS)
     assert rgb.shape == (16, 16, 3) and rgb.dtype == np.uint8
     assert rgb[0, ::4].tolist() == [[0] * 3, [64] * 3, [128] * 3, [255] * 3]
+
+
+@pytest.mark.parametrize(("mode", "key"), [("RGB", (0, 0, 0)), ("L", 0)])
+def test_a_png_transparent_colour_is_composited_onto_white(mode, key):
+    """A grey or RGB PNG whose tRNS chunk makes black transparent: those pixels come out white."""
+    image = Image.new(mode, (32, 16), key)
+    image.paste(Image.new(mode, (16, 16), (10, 20, 30) if mode == "RGB" else 40), (16, 0))
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG", transparency=key)
+    rgb = decode_image(buffer.getvalue(), LIMITS)
+    assert rgb[0, 0].tolist() == [255, 255, 255]
+    assert rgb[0, -1].tolist() == ([10, 20, 30] if mode == "RGB" else [40, 40, 40])
