@@ -32,6 +32,10 @@ THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
 T = TypeVar("T")
 
 
+class Skipped(Exception):
+    """A benchmark that cannot run here (an optional package is missing); its message says why."""
+
+
 @dataclass(frozen=True)
 class Scale:
     """How big a run is: ``full`` (``make bench``), ``quick`` (``make bench QUICK=1``) or ``tiny``, the

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import Scale, Timing, built_bundle, interleaved, ms, small_protocol
+from bench.common import Scale, Skipped, Timing, built_bundle, interleaved, ms, small_protocol
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, embedder_class
+from roboeye.errors import CheckpointError
 from roboeye.gate import GateTrainingConfig
 from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
@@ -172,19 +173,22 @@ def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     """Seconds to read one grocery val photo's words at each detector size, in the region of the item
     geometry matched best (stage two's read: ``sift_ransac`` against the catalog images), and to score
     them against an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one
-    run."""
+    run; Skipped where the reader's package (an optional install) is missing."""
     from roboeye.backends import SiftRansacScorer, reader_class
     from roboeye.backends.text_reader import Region
     from roboeye.rerank import OUTLINE_MARGIN
     from roboeye.text import CatalogText, words_of
 
+    try:
+        readers = {side: reader_class("rapidocr").from_options({"det_side": side}) for side in TEXT_DET_SIDES}
+    except CheckpointError as exc:
+        raise Skipped(str(exc)) from exc
     repeats = scale.pick(3, 1, 1)
     item_ids, images, photos = catalog_and_photos(
         "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 2), scale
     )
     embedder = embedder_class("cnn_vlad").from_options({})
     embedder.fit(images, item_ids)
-    readers = {side: reader_class("rapidocr").from_options({"det_side": side}) for side in TEXT_DET_SIDES}
     pairs = zip(item_ids, images, strict=True)
     text = CatalogText({item: words_of(readers[736].read(image)) for item, image in pairs})
     pool = list(dict.fromkeys(item_ids))[:8]

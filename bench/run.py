@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from bench import catalogs, offline, search, services
-from bench.common import Scale, machine
+from bench.common import Scale, Skipped, machine
 from roboeye.bundle import write_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -61,7 +61,10 @@ def main(argv: list[str] | None = None) -> int:
         for name, run in offline_runs.items():
             if name in wanted:
                 start = time.perf_counter()
-                sections[name] = run(scale, workdir)
+                try:
+                    sections[name] = run(scale, workdir)
+                except Skipped as why:
+                    sections[name] = ({"skipped": str(why)}, [f"skipped: {why}"])
                 seconds[name] = time.perf_counter() - start
     report = {name: figures for name, (figures, _) in sections.items()}
     total = time.perf_counter() - started

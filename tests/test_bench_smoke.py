@@ -122,3 +122,12 @@ def test_vggt_speed_reports_per_pair_cost() -> None:
     report = json.loads(stdout)
     assert report["variant"] == "vggt_tiny" and report["pairs_per_forward"] == 2
     assert report["per_pair_s_median"] > 0 and report["forward_s_median"] > 0
+
+
+def test_a_benchmark_without_its_optional_package_says_it_skipped(tmp_path: Path) -> None:
+    # as without roboeye[text]: the import of rapidocr fails
+    hide = "import sys; sys.modules['rapidocr'] = None; import bench.run as b; sys.exit(b.main(sys.argv[1:]))"
+    stdout = _run(["-c", hide, "--tiny", "--only", "text_read", "--results", str(tmp_path)], 120)
+    report = json.loads((tmp_path / "latest.json").read_text())
+    assert "needs the rapidocr package" in report["text_read"]["skipped"]
+    assert "## text_read\n\nskipped: the rapidocr reader needs" in stdout
