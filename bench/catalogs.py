@@ -119,7 +119,7 @@ def index_kinds(n: int, workdir: Path, repeats: int) -> dict[str, dict]:
         r = results[kind]
         r["recall@16"] = recall(found, truth)
         r["qps_batch1"] = 1 / timings[f"{kind}@1"].median
-        r["qps_batch32"] = 32 / timings[f"{kind}@32"].median
+        r["qps_batch32"] = len(batch) / timings[f"{kind}@32"].median
         r["resident_total_mib"] = r["resident_mib"]["RssAnon"] + r["resident_mib"]["RssFile"]
     exact, ivf = results["exact"], results["ivfpq"]
     results["ratios"] = {

@@ -125,7 +125,7 @@ def compare(
     )
     for name in indexes:
         out[name]["qps_batch1"] = 1 / timings[f"{name}@1"].median
-        out[name]["qps_batch32"] = 32 / timings[f"{name}@32"].median
+        out[name]["qps_batch32"] = len(batch) / timings[f"{name}@32"].median  # fewer than 32 in a small run
         out[name]["latency_batch1_ms"] = timings[f"{name}@1"].median * 1000
     for name in indexes:
         out[name]["speedup_batch1_over_exact"] = out[name]["qps_batch1"] / out["exact"]["qps_batch1"]
