@@ -25,8 +25,10 @@ from indexer.csv_files import read_queries_csv, write_csv
 from indexer.demo import DemoConfig, generate_demo
 from indexer.gate_train import train_and_publish
 from indexer.protocols import write_protocol
+from roboeye.backends import TextReader, reader_class
+from roboeye.errors import CheckpointError
 from roboeye.gate import GateTrainingConfig
-from roboeye_cli.options import default_backends
+from roboeye_cli.options import DEFAULT_TEXT_READER, default_backends
 
 THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
 T = TypeVar("T")
@@ -219,6 +221,15 @@ def photo_rows(
     return rows[skip:wanted:step]
 
 
+def default_text_reader() -> TextReader | None:
+    """The reader of ``index build --text-reader auto`` (its default): the default reader where its
+    package, an optional install, is there; else None (no words are read)."""
+    try:
+        return reader_class(DEFAULT_TEXT_READER).from_options({})
+    except CheckpointError:
+        return None
+
+
 def built_bundle(
     workdir: Path,
     name: str = "coil100",
@@ -228,7 +239,8 @@ def built_bundle(
     synthetic: bool = False,
 ) -> tuple[Path, dict[str, Path]]:
     """A published root over a small real-photo protocol (``synthetic``: demo items, whatever ``name``)
-    on the default backends, calibrated on its calibration queries (the README's recipe: catalog-only
+    on the default backends, its references' words read as ``index build`` reads them by default
+    (``default_text_reader``), calibrated on its calibration queries (the README's recipe: catalog-only
     whitening, ``gate train`` on queries_calib, on a seeded sample of ``max_queries`` of them when
     given); built once per workdir."""
     folder = workdir / f"{'synthetic' if synthetic else name}-{items}"
@@ -240,6 +252,7 @@ def built_bundle(
             root,
             *default_backends(),
             progress=lambda _: None,
+            reader=default_text_reader(),
         )
         train_and_publish(
             root,

@@ -70,7 +70,8 @@ class Stack:
 
 
 def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
-    """Seconds per query for NEVER, ALWAYS and AUTO, in process and through gRPC, policies interleaved."""
+    """Seconds per query for NEVER, ALWAYS and AUTO, in process and through gRPC, policies interleaved;
+    the share of queries that stage two re-ranked (fire) and whose words it read (words)."""
     engine = local_engine(root)
     client = IdentifierClient(stack.target)
     results: dict[str, dict] = {}
@@ -78,6 +79,7 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
         seconds = {p: [] for p in POLICIES}
         hits = {p: 0 for p in POLICIES}
         fired = {p: 0 for p in POLICIES}
+        read = {p: 0 for p in POLICIES}
         stages = {p: dict.fromkeys(STAGES, 0.0) for p in POLICIES}
         identify(IdentifyRequest(views=[queries[0].images[0].read_bytes()]))  # warm-up
         for query in queries:
@@ -88,6 +90,7 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
                 seconds[policy].append(time.perf_counter() - start)
                 hits[policy] += answer.matches[0].item_id == query.item_id
                 fired[policy] += answer.reranked
+                read[policy] += any(match.text_score is not None for match in answer.matches)
                 for stage in STAGES:
                     stages[policy][stage] += getattr(answer.timings, f"{stage}_seconds") / len(queries)
         mean = {p: float(np.mean(seconds[p])) for p in POLICIES}
@@ -98,6 +101,7 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
                 "p95_s": float(np.percentile(seconds[p], 95)),
                 "recall@1": hits[p] / len(queries),
                 "fire_rate": fired[p] / len(queries),
+                "words_read_rate": read[p] / len(queries),
                 "stage_seconds": stages[p],
             }
             for p in POLICIES
@@ -116,13 +120,16 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
         "fusion": catalog.fusion.describe(),
         "pool_margin": catalog.pool_margin,
         "gate": gate.kind if gate else None,
+        "reads_words": catalog.reads_words,
     }
     lines = [
         f"{len(queries)} val queries; the calibrated bundle: K={catalog.pool_size}, "
-        f"{catalog.fusion.describe()}, pool margin {catalog.pool_margin}, gate {results['bundle']['gate']}",
+        f"{catalog.fusion.describe()}, pool margin {catalog.pool_margin}, gate {results['bundle']['gate']}, "
+        f"{'reads words' if catalog.reads_words else 'reads no words'}",
         "",
-        "| where | policy | s/query | p95 s | R@1 | fire | decode | embed | search | gate | rerank (ms) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| where | policy | s/query | p95 s | R@1 | fire | words "
+        "| decode | embed | search | gate | rerank (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for where in ("in_process", "grpc"):
         for p in POLICIES:
@@ -131,11 +138,11 @@ def pipeline(root: Path, queries: list, stack: Stack) -> tuple[dict, list[str]]:
             stage_ms = " | ".join(ms(st[s]) for s in STAGES)
             lines.append(
                 f"| {where} | {p.value} | {r['seconds_per_query']:.4f} | {r['p95_s']:.4f} | "
-                f"{r['recall@1']:.3f} | {r['fire_rate']:.2f} | {stage_ms} |"
+                f"{r['recall@1']:.3f} | {r['fire_rate']:.2f} | {r['words_read_rate']:.2f} | {stage_ms} |"
             )
         lines.append(
             f"| {where} | ratios | AUTO/NEVER {results[where]['auto_over_never']:.2f}, "
-            f"ALWAYS/NEVER {results[where]['always_over_never']:.2f} | | | | | | | | |"
+            f"ALWAYS/NEVER {results[where]['always_over_never']:.2f} | | | | | | | | | |"
         )
     return results, lines
 

@@ -28,6 +28,7 @@ PROMISED = {
         "always_over_never",
         "fire_rate",
         "grpc.auto.recall@1",
+        "grpc.auto.words_read_rate",
         "bundle.pool_size",
     ],
     "pipeline_eth80": ["auto_over_never", "always_over_never", "fire_rate", "in_process.never.recall@1"],
@@ -102,6 +103,8 @@ def test_every_benchmark_reports_its_figures(tmp_path: Path) -> None:
         assert f"## {section}\n" in markdown and f"## {section}\n" in stdout, f"no {section} table"
         for path in paths:
             _check_figures(report[section], path, section)
+    # the pipelines' bundle reads words as ``index build`` does by default: where rapidocr is installed
+    assert report["pipeline"]["bundle"]["reads_words"] is bool(importlib.util.find_spec("rapidocr"))
 
 
 def test_ivfpq_sweep_reports_each_setting() -> None:
