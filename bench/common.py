@@ -34,8 +34,13 @@ THREADS = int(os.environ.get("ROBOEYE_BENCH_THREADS", "2"))
 T = TypeVar("T")
 
 
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+BENCH_DATASETS = ("coil100", "eth80", "grocery_store")  # what the real-photo benchmarks read
+
+
 class Skipped(Exception):
-    """A benchmark that cannot run here (an optional package is missing); its message says why."""
+    """A benchmark that cannot run here (an optional package or a dataset is missing); its message
+    says why."""
 
 
 @dataclass(frozen=True)
@@ -137,10 +142,11 @@ def ms(seconds: float) -> str:
 
 
 def shared_datasets() -> Path:
-    path = Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
-    if not (path / "coil100" / "manifest.csv").is_file():
-        raise SystemExit(f"benchmarks need the real photos in {path}")
-    return path
+    """DATASETS, where the real photos are; Skipped where one of the datasets the benchmarks read is not."""
+    missing = [name for name in BENCH_DATASETS if not (DATASETS / name / "manifest.csv").is_file()]
+    if missing:
+        raise Skipped(f"no {', '.join(missing)} photos (manifest.csv) in {DATASETS}")
+    return DATASETS
 
 
 def small_protocol(

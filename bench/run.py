@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
         "--tiny", action="store_true", help="smoke run on synthetic photos (tests/test_bench_smoke.py)"
     )
     every = [
-        *("pipeline", "shared_features", "grpc", "grpc_overhead", "batching", "torch_threads"),
+        *(name for name in services.BENCHMARKS if name != "pipeline_eth80"),
         *("search", "stage_one", "rerank", "text_read", "catalogs"),
     ]
     parser.add_argument(
@@ -55,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     with tempfile.TemporaryDirectory(prefix="roboeye-bench-") as tmp:
         workdir = Path(tmp)
-        sections.update(services.run(scale, workdir, wanted))
+        try:
+            sections.update(services.run(scale, workdir, wanted))
+        except Skipped as why:
+            sections.update({name: _skipped(why) for name in services.BENCHMARKS if name in wanted})
         if sections:
             seconds["services"] = time.perf_counter() - started
         for name, run in offline_runs.items():
@@ -64,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     sections[name] = run(scale, workdir)
                 except Skipped as why:
-                    sections[name] = ({"skipped": str(why)}, [f"skipped: {why}"])
+                    sections[name] = _skipped(why)
                 seconds[name] = time.perf_counter() - start
     report = {name: figures for name, (figures, _) in sections.items()}
     total = time.perf_counter() - started
@@ -82,6 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     write_atomic(args.results / "latest.md", "\n".join(lines).encode())
     print("\n".join(lines))
     return 0
+
+
+def _skipped(why: Skipped) -> tuple[dict, list[str]]:
+    """The section of a benchmark that could not run: why."""
+    return {"skipped": str(why)}, [f"skipped: {why}"]
 
 
 if __name__ == "__main__":

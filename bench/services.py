@@ -46,6 +46,7 @@ PIPELINES = {
     "pipeline": ("grocery_packages", 31, 10, None),
     "pipeline_eth80": ("eth80", 80, 20, 300),
 }
+BENCHMARKS = (*PIPELINES, "shared_features", "grpc", "grpc_overhead", "batching", "torch_threads")
 STAGES = ("decode", "embed", "search", "gate", "rerank")
 TORCH_THREAD_COUNTS = (1, 2)  # what ``roboeye serve --torch-threads`` chooses between on 2 cores
 
@@ -393,8 +394,7 @@ def _run(scale: Scale, workdir: Path, wanted: set[str]) -> dict[str, tuple[dict,
         root, paths = _pipeline_bundle(workdir, name, scale)
         queries = seeded_sample(read_queries_csv(paths["val"]), scale.pick(PIPELINES[name][3], 12, 4), seed=0)
         out |= _stacked(root, {name: lambda stack, r=root, q=queries: pipeline(r, q, stack)})
-    others = {"pipeline", "shared_features", "grpc", "grpc_overhead", "batching", "torch_threads"}
-    if not wanted & others:
+    if not wanted & set(BENCHMARKS) - {"pipeline_eth80"}:
         return out
     root, paths = _pipeline_bundle(workdir, "pipeline", scale)
     queries = read_queries_csv(paths["val"])[: scale.pick(None, 12, 4)]

@@ -134,3 +134,16 @@ def test_a_benchmark_without_its_optional_package_says_it_skipped(tmp_path: Path
     report = json.loads((tmp_path / "latest.json").read_text())
     assert "needs the rapidocr package" in report["text_read"]["skipped"]
     assert "## text_read\n\nskipped: the rapidocr reader needs" in stdout
+
+
+def test_a_benchmark_without_its_dataset_says_it_skipped(tmp_path: Path) -> None:
+    empty = tmp_path / "datasets"
+    empty.mkdir()
+    # the benchmarks' datasets folder pointed at an empty one
+    point = "import sys, bench.common as c, bench.run as b; c.DATASETS = c.Path(sys.argv.pop(1))"
+    args = [str(empty), "--quick", "--only", "grpc", "stage_one", "--results", str(tmp_path)]
+    stdout = _run(["-c", f"{point}; sys.exit(b.main(sys.argv[1:]))", *args], 120)
+    report = json.loads((tmp_path / "latest.json").read_text())
+    for section in ("grpc", "stage_one"):
+        assert report[section]["skipped"].startswith("no coil100, eth80, grocery_store photos"), section
+    assert "## stage_one\n\nskipped: no coil100" in stdout
