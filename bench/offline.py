@@ -33,7 +33,9 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     embedded (``cnn_vlad``, its SIFT features handed over), and a query fired at K,
     ``score_stage_two`` from those features against the first K references of its stage-one ranking;
     at K=32 also with each candidate pool margin of ``gate train`` (only the references within it
-    of the best 2D score, ``ranking.verified``).
+    of the best 2D score, ``ranking.verified``). Where the bundle would read a photo's words
+    (``IdentifyCatalog.words_needed``), its fired query reads them too, over every reference of the
+    pool, as stage two does.
     """
     # 32 references (tiny: 16 demo items of 2 views, the pipelines' tiny root)
     root, paths = built_bundle(workdir, "grocery", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
@@ -44,8 +46,12 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     embedded = [embedder.embed_queries_and_features([[photo]])[0] for photo in photos]
     stages = [identify.stage_one(embedding, max(RERANK_POOLS)) for embedding, _ in embedded]
     ranked = [stage.ref_ids for stage in stages]
-    within = {  # margin -> each photo's references at K=32 within it
-        m: [s.ref_ids[: max(RERANK_POOLS)][verified(s.ref_scores[: max(RERANK_POOLS)], m)] for s in stages]
+    reads = [identify.words_needed(stage) for stage in stages]
+    within = {  # margin -> each photo's references at K=32 within it (all where its words are read)
+        m: [
+            s.ref_ids[: max(RERANK_POOLS)][verified(s.ref_scores[: max(RERANK_POOLS)], None if read else m)]
+            for s, read in zip(stages, reads, strict=True)
+        ]
         for m in MARGINS
     }
     prepared = [scorer.prepare_features(features[0]) for _, features in embedded]
@@ -63,7 +69,7 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     def fired(k: int, margin: float | None = None) -> None:
         for i, (_, features) in enumerate(embedded):
             ids = ranked[i][:k] if margin is None else within[margin][i]
-            score_stage_two(catalog, [None], ids.tolist(), features)
+            score_stage_two(catalog, [photos[i]], ids.tolist(), features, read_text=reads[i])
 
     variants = {"stage one": lambda: [embedder.embed_queries_and_features([[photo]]) for photo in photos]}
     for k in RERANK_POOLS:
@@ -76,9 +82,10 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
         name: timing.median / len(photos)
         for name, timing in interleaved(variants, scale.pick(5, 2, 1)).items()
     }
-    results: dict = {"photos": len(photos), "stage_one_s": t["stage one"]}
+    results: dict = {"photos": len(photos), "words_read": sum(reads), "stage_one_s": t["stage one"]}
     lines = [
-        f"{len(photos)} val photos a round; stage one (cnn_vlad embed) {ms(t['stage one'])} ms per query",
+        f"{len(photos)} val photos a round ({sum(reads)} whose words a fired query reads); stage one "
+        f"(cnn_vlad embed) {ms(t['stage one'])} ms per query",
         "",
         "| K | stored ms/pair | both sides ms/pair | both sides / stored | fired query ms "
         "| fired / stage one |",
