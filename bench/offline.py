@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import Scale, Timing, built_bundle, interleaved, ms, small_protocol
+from bench.common import Scale, Skipped, Timing, built_bundle, interleaved, ms, small_protocol
 from indexer.build import load_catalog_images
 from indexer.csv_files import read_queries_csv
 from roboeye.backends import ReferenceData, embedder_class
+from roboeye.errors import CheckpointError
 from roboeye.gate import GateTrainingConfig
 from roboeye.identify import IdentifyCatalog
 from roboeye.images import ImageLimits, decode_image
@@ -32,7 +33,9 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     embedded (``cnn_vlad``, its SIFT features handed over), and a query fired at K,
     ``score_stage_two`` from those features against the first K references of its stage-one ranking;
     at K=32 also with each candidate pool margin of ``gate train`` (only the references within it
-    of the best 2D score, ``ranking.verified``).
+    of the best 2D score, ``ranking.verified``). Where the bundle would read a photo's words
+    (``IdentifyCatalog.words_needed``), its fired query reads them too, over every reference of the
+    pool, as stage two does.
     """
     # 32 references (tiny: 16 demo items of 2 views, the pipelines' tiny root)
     root, paths = built_bundle(workdir, "grocery", scale.pick(32, 32, 16), 1, synthetic=scale.synthetic)
@@ -43,8 +46,12 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     embedded = [embedder.embed_queries_and_features([[photo]])[0] for photo in photos]
     stages = [identify.stage_one(embedding, max(RERANK_POOLS)) for embedding, _ in embedded]
     ranked = [stage.ref_ids for stage in stages]
-    within = {  # margin -> each photo's references at K=32 within it
-        m: [s.ref_ids[: max(RERANK_POOLS)][verified(s.ref_scores[: max(RERANK_POOLS)], m)] for s in stages]
+    reads = [identify.words_needed(stage) for stage in stages]
+    within = {  # margin -> each photo's references at K=32 within it (all where its words are read)
+        m: [
+            s.ref_ids[: max(RERANK_POOLS)][verified(s.ref_scores[: max(RERANK_POOLS)], None if read else m)]
+            for s, read in zip(stages, reads, strict=True)
+        ]
         for m in MARGINS
     }
     prepared = [scorer.prepare_features(features[0]) for _, features in embedded]
@@ -62,7 +69,7 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     def fired(k: int, margin: float | None = None) -> None:
         for i, (_, features) in enumerate(embedded):
             ids = ranked[i][:k] if margin is None else within[margin][i]
-            score_stage_two(catalog, [None], ids.tolist(), features)
+            score_stage_two(catalog, [photos[i]], ids.tolist(), features, read_text=reads[i])
 
     variants = {"stage one": lambda: [embedder.embed_queries_and_features([[photo]]) for photo in photos]}
     for k in RERANK_POOLS:
@@ -75,9 +82,10 @@ def rerank_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
         name: timing.median / len(photos)
         for name, timing in interleaved(variants, scale.pick(5, 2, 1)).items()
     }
-    results: dict = {"photos": len(photos), "stage_one_s": t["stage one"]}
+    results: dict = {"photos": len(photos), "words_read": sum(reads), "stage_one_s": t["stage one"]}
     lines = [
-        f"{len(photos)} val photos a round; stage one (cnn_vlad embed) {ms(t['stage one'])} ms per query",
+        f"{len(photos)} val photos a round ({sum(reads)} whose words a fired query reads); stage one "
+        f"(cnn_vlad embed) {ms(t['stage one'])} ms per query",
         "",
         "| K | stored ms/pair | both sides ms/pair | both sides / stored | fired query ms "
         "| fired / stage one |",
@@ -172,19 +180,22 @@ def text_read_cost(scale: Scale, workdir: Path) -> tuple[dict, list[str]]:
     """Seconds to read one grocery val photo's words at each detector size, in the region of the item
     geometry matched best (stage two's read: ``sift_ransac`` against the catalog images), and to score
     them against an 8-item pool, beside stage one's embedding of the same photo (``cnn_vlad``), in one
-    run."""
+    run; Skipped where the reader's package (an optional install) is missing."""
     from roboeye.backends import SiftRansacScorer, reader_class
     from roboeye.backends.text_reader import Region
     from roboeye.rerank import OUTLINE_MARGIN
     from roboeye.text import CatalogText, words_of
 
+    try:
+        readers = {side: reader_class("rapidocr").from_options({"det_side": side}) for side in TEXT_DET_SIDES}
+    except CheckpointError as exc:
+        raise Skipped(str(exc)) from exc
     repeats = scale.pick(3, 1, 1)
     item_ids, images, photos = catalog_and_photos(
         "grocery_packages", workdir / "text-cost", scale.pick(16, 16, 2), scale
     )
     embedder = embedder_class("cnn_vlad").from_options({})
     embedder.fit(images, item_ids)
-    readers = {side: reader_class("rapidocr").from_options({"det_side": side}) for side in TEXT_DET_SIDES}
     pairs = zip(item_ids, images, strict=True)
     text = CatalogText({item: words_of(readers[736].read(image)) for item, image in pairs})
     pool = list(dict.fromkeys(item_ids))[:8]

@@ -28,6 +28,7 @@ PROMISED = {
         "always_over_never",
         "fire_rate",
         "grpc.auto.recall@1",
+        "grpc.auto.words_read_rate",
         "bundle.pool_size",
     ],
     "pipeline_eth80": ["auto_over_never", "always_over_never", "fire_rate", "in_process.never.recall@1"],
@@ -102,6 +103,8 @@ def test_every_benchmark_reports_its_figures(tmp_path: Path) -> None:
         assert f"## {section}\n" in markdown and f"## {section}\n" in stdout, f"no {section} table"
         for path in paths:
             _check_figures(report[section], path, section)
+    # the pipelines' bundle reads words as ``index build`` does by default: where rapidocr is installed
+    assert report["pipeline"]["bundle"]["reads_words"] is bool(importlib.util.find_spec("rapidocr"))
 
 
 def test_ivfpq_sweep_reports_each_setting() -> None:
@@ -122,3 +125,25 @@ def test_vggt_speed_reports_per_pair_cost() -> None:
     report = json.loads(stdout)
     assert report["variant"] == "vggt_tiny" and report["pairs_per_forward"] == 2
     assert report["per_pair_s_median"] > 0 and report["forward_s_median"] > 0
+
+
+def test_a_benchmark_without_its_optional_package_says_it_skipped(tmp_path: Path) -> None:
+    # as without roboeye[text]: the import of rapidocr fails
+    hide = "import sys; sys.modules['rapidocr'] = None; import bench.run as b; sys.exit(b.main(sys.argv[1:]))"
+    stdout = _run(["-c", hide, "--tiny", "--only", "text_read", "--results", str(tmp_path)], 120)
+    report = json.loads((tmp_path / "latest.json").read_text())
+    assert "needs the rapidocr package" in report["text_read"]["skipped"]
+    assert "## text_read\n\nskipped: the rapidocr reader needs" in stdout
+
+
+def test_a_benchmark_without_its_dataset_says_it_skipped(tmp_path: Path) -> None:
+    empty = tmp_path / "datasets"
+    empty.mkdir()
+    # the benchmarks' datasets folder pointed at an empty one
+    point = "import sys, bench.common as c, bench.run as b; c.DATASETS = c.Path(sys.argv.pop(1))"
+    args = [str(empty), "--quick", "--only", "grpc", "stage_one", "--results", str(tmp_path)]
+    stdout = _run(["-c", f"{point}; sys.exit(b.main(sys.argv[1:]))", *args], 120)
+    report = json.loads((tmp_path / "latest.json").read_text())
+    for section in ("grpc", "stage_one"):
+        assert report[section]["skipped"].startswith("no coil100, eth80, grocery_store photos"), section
+    assert "## stage_one\n\nskipped: no coil100" in stdout
