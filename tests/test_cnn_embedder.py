@@ -252,10 +252,10 @@ def test_unknown_options_are_refused_with_the_known_ones_listed():
     with pytest.raises(OptionError, match="gem_p must be at least 1"):
         embedder_class("cnn").from_options({"gem_p": 0.5})
     for options, message in [
-        ({"centre_weight": "abc"}, "cnn option centre_weight has the wrong type: got 'abc', expected float"),
-        ({"img_size": 64.0}, "cnn option img_size has the wrong type: got 64.0, expected int"),
-        ({"background_threshold": True}, "background_threshold has the wrong type"),
-        ({"extra_sizes": 96}, "extra_sizes has the wrong type: got 96"),
+        ({"centre_weight": "abc"}, "cnn option centre_weight must be float, got 'abc'"),
+        ({"img_size": 64.0}, "cnn option img_size must be int, got 64.0"),
+        ({"background_threshold": True}, "background_threshold must be int | None, got True"),
+        ({"extra_sizes": 96}, "extra_sizes must be a list of int, got 96"),
     ]:
         with pytest.raises(OptionError, match=re.escape(message)):
             embedder_class("cnn").from_options(options)
